@@ -1,0 +1,1 @@
+"""Ancillary LQR feedback and tube computations for lapd tube-based NMPC."""

@@ -1,0 +1,1 @@
+"""lapd interface contract: topic names, QoS profiles, units and message packing."""

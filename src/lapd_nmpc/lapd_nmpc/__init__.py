@@ -1,0 +1,1 @@
+"""Nominal nonlinear MPC for the lapd laser cladding cell."""

@@ -1,0 +1,17 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>lapd_nmpc</name>
+  <version>0.1.0</version>
+  <description>Nominal nonlinear MPC for the lapd laser cladding cell.</description>
+  <maintainer email="maintainers@lapd.dev">lapd maintainers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>lapd_model</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

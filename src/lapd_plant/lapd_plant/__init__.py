@@ -1,0 +1,1 @@
+"""Simulated laser-cladding plant for lapd."""

@@ -1,0 +1,1 @@
+"""Offline closed-loop simulation, scenarios, metrics and figures for lapd."""
