@@ -1,0 +1,604 @@
+"""Ancillary LQR feedback along the nominal plan, and its tube (paper Sec. 3.2, Table 2).
+
+For every reference step k of a :class:`~lapd_model.plan.NominalPlan`
+(once per step, not per sample):
+
+1. linearise the tracking-error model ``e' = F(e, u)`` of Eqs. (13)-(15) at
+   ``(z_k, gamma_k, reference at s_k)`` (Eq. 22).  The Jacobians come from a
+   CasADi SX function built once per controller from
+   :func:`lapd_model.model.tracking_error_dynamics`; the model equations are
+   not written a second time here;
+2. discretise the affine model ``e' = A e + B u + c`` at the ancillary
+   sampling length ``delta s = Delta s / M`` by the exact zero-order hold
+   (matrix exponential of ``[[A, B, c], [0, 0, 0]]``), Eq. (23);
+3. solve the infinite-horizon discrete LQR of Eq. (29) for
+   ``u_a = K_k eps`` (Eq. 27), giving ``A_K,k = A_d + B_d K_k`` (Eq. 28).
+
+The nominal trajectory at the ancillary samples ``s_k + j delta s``
+(j = 0..M-1) is the nominal model integrated by RK4 with ``gamma_k`` held,
+restarted from ``plan.errors[k]`` at every step start; the end point of the
+plan is ``plan.errors[N]``.
+
+The applied input is ``u = gamma_k + K_k (x - z)`` (Eqs. 26-27), with x the
+measured errors at the sample at or before the current s, saturated to the
+actuator box U.  Non-finite values never leave :meth:`AncillaryController.control`:
+it falls back to the nominal input and says so.
+
+Tube (Eq. 30).  ``R_{i+1} = A_K,i R_i (+) W_sub`` from ``R_0 = {0}`` over all
+N M ancillary samples of the plan, as centred zonotopes (generator
+matrices: a linear map multiplies the generators, a Minkowski sum
+concatenates them, the box hull half-widths are the row sums of their
+absolute values).
+
+*Disturbance per ancillary sample.*  W is stated per reference step Delta s
+(|w_H| <= 0.2 mm, |w_T| <= 100 K, Sec. 4) and normalised by H0 and T_m.
+With M ancillary samples per step each sample gets ``W_sub = W / M``: the
+disturbance accumulated over one reference step (M samples) is then bounded
+by W whatever M, i.e. the same disturbance per unit track length.  M = 1 is
+exactly the paper's set.
+
+*Order reduction.*  When a zonotope has more than ``max_generators``
+columns, the oldest columns are replaced by their axis-aligned box (two
+diagonal generators holding the row sums of their absolute values).  The
+box contains the zonotope of those generators, so the reduced set contains
+the exact one, and so do all its later images: the reported tube remains
+an over-approximation.  The default (32) keeps the paper's N = 4, M = 4
+plan exact.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+
+from lapd_model.model import (
+    InputBox,
+    ReferencePoint,
+    errors_from_state,
+    inputs_from_normalised,
+    state_from_errors,
+    tracking_error_dynamics,
+)
+from lapd_model.parameters import ModelParameters
+from lapd_model.plan import NominalPlan
+
+from lapd_ancillary.config import AncillaryConfig
+
+__all__ = [
+    "AncillaryController",
+    "AncillaryOutput",
+    "AncillaryPlanSamples",
+    "build_linearisation",
+    "discretise",
+    "lqr_gain",
+    "reduce_generators",
+]
+
+
+# --------------------------------------------------------------------------- #
+# Pure helpers                                                                 #
+# --------------------------------------------------------------------------- #
+def discretise(A, B, c, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation of ``x' = A x + B u + c`` over ``step``.
+
+    Parameters
+    ----------
+    A : (n, n), B : (n, m), c : (n,)
+        Continuous (spatial) affine model.
+    step : float
+        Sampling length [m] (> 0).
+
+    Returns
+    -------
+    (A_d, B_d, c_d)
+        ``x_{k+1} = A_d x_k + B_d u_k + c_d`` with u held over the step:
+        the top blocks of ``expm([[A, B, c], [0, 0, 0]] * step)``.
+    """
+    A = np.atleast_2d(np.asarray(A, dtype=float))
+    B = np.asarray(B, dtype=float).reshape(A.shape[0], -1)
+    c = np.asarray(c, dtype=float).reshape(A.shape[0])
+    if not step > 0.0:
+        raise ValueError(f"step = {step!r}: must be > 0")
+    n, m = B.shape
+    augmented = np.zeros((n + m + 1, n + m + 1))
+    augmented[:n, :n] = A
+    augmented[:n, n:n + m] = B
+    augmented[:n, n + m] = c
+    phi = scipy.linalg.expm(augmented * step)
+    return phi[:n, :n].copy(), phi[:n, n:n + m].copy(), phi[:n, n + m].copy()
+
+
+def lqr_gain(A_d, B_d, Q, R) -> tuple[np.ndarray, np.ndarray]:
+    """Infinite-horizon discrete LQR (Eq. 29) for ``u_a = K eps``.
+
+    Returns
+    -------
+    (K, P)
+        ``P`` solves the discrete algebraic Riccati equation and
+        ``K = -(R + B' P B)^-1 B' P A``, so that ``A + B K`` is stable.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        When the Riccati equation has no stabilising solution or the result
+        is not finite.
+    """
+    A_d = np.asarray(A_d, dtype=float)
+    B_d = np.asarray(B_d, dtype=float)
+    Q = np.asarray(Q, dtype=float)
+    R = np.asarray(R, dtype=float)
+    try:
+        P = scipy.linalg.solve_discrete_are(A_d, B_d, Q, R)
+    except ValueError as exc:  # scipy reports some failures as ValueError
+        raise np.linalg.LinAlgError(str(exc)) from exc
+    K = -np.linalg.solve(R + B_d.T @ P @ B_d, B_d.T @ P @ A_d)
+    if not (np.all(np.isfinite(P)) and np.all(np.isfinite(K))):
+        raise np.linalg.LinAlgError("LQR solution is not finite")
+    return K, P
+
+
+def reduce_generators(generators: np.ndarray, max_generators: int) -> np.ndarray:
+    """Outer order reduction of a centred zonotope.
+
+    If ``generators`` (n, p) has more than ``max_generators`` columns, the
+    oldest (leftmost) ones are replaced by the n diagonal generators of
+    their box hull, leaving exactly ``max_generators`` columns.  The result
+    contains the original zonotope.
+    """
+    n, p = generators.shape
+    if p <= max_generators:
+        return generators
+    merge = p - max_generators + n
+    box = np.diag(np.sum(np.abs(generators[:, :merge]), axis=1))
+    return np.hstack([box, generators[:, merge:]])
+
+
+def build_linearisation(params: ModelParameters) -> ca.Function:
+    """CasADi function ``(z[2], u[2], r[4]) -> (F[2], A = dF/dz, B = dF/du)``.
+
+    ``r = (H_d, dH_d/ds, T_d, dT_d/ds)``; F is
+    :func:`lapd_model.model.tracking_error_dynamics` (Eqs. 13-15).
+    """
+    z = ca.SX.sym("z", 2)
+    u = ca.SX.sym("u", 2)
+    r = ca.SX.sym("r", 4)
+    f1, f2 = tracking_error_dynamics(
+        z[0], z[1], u[0], u[1], ReferencePoint(r[0], r[1], r[2], r[3]), params
+    )
+    F = ca.vertcat(f1, f2)
+    return ca.Function(
+        "lapd_ancillary_linearisation", [z, u, r],
+        [F, ca.jacobian(F, z), ca.jacobian(F, u)],
+        ["z", "u", "r"], ["F", "A", "B"],
+    )
+
+
+def _build_rk4_step(linearisation: ca.Function) -> ca.Function:
+    """One RK4 step ``(z, u, r_start, r_mid, r_end, h) -> z_next`` of the nominal model."""
+    z = ca.SX.sym("z", 2)
+    u = ca.SX.sym("u", 2)
+    r0 = ca.SX.sym("r0", 4)
+    rm = ca.SX.sym("rm", 4)
+    r1 = ca.SX.sym("r1", 4)
+    h = ca.SX.sym("h")
+
+    def f(state, ref):
+        return linearisation(state, u, ref)[0]
+
+    k1 = f(z, r0)
+    k2 = f(z + 0.5 * h * k1, rm)
+    k3 = f(z + 0.5 * h * k2, rm)
+    k4 = f(z + h * k3, r1)
+    return ca.Function(
+        "lapd_ancillary_rk4", [z, u, r0, rm, r1, h], [z + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)]
+    )
+
+
+def _reference_vector(reference: ReferencePoint) -> np.ndarray:
+    return np.array(
+        [
+            float(reference.height_m),
+            float(reference.dheight_ds),
+            float(reference.temperature_K),
+            float(reference.dtemperature_ds),
+        ]
+    )
+
+
+def _reference_from_vector(vector: np.ndarray) -> ReferencePoint:
+    return ReferencePoint(float(vector[0]), float(vector[1]), float(vector[2]), float(vector[3]))
+
+
+# --------------------------------------------------------------------------- #
+# Outputs                                                                      #
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class AncillaryOutput:
+    """One ancillary control decision (all fields finite).
+
+    Attributes
+    ----------
+    power_W, speed_m_per_s : applied inputs u = gamma_k + K_k eps (Eqs. 26-27),
+        saturated to U when configured
+    nominal_power_W, nominal_speed_m_per_s : gamma_k of the plan
+    nominal_height_m, nominal_temperature_K : nominal state at the sample
+    eps : (2,) normalised mismatch x - z (zeros when ``fallback``)
+    saturated : whether the input was clipped to U
+    sample_index : ancillary sample used (0 .. N M - 1)
+    step_index : reference step k = sample_index // M
+    fallback : a non-finite value appeared (measurement, s or gain result);
+        the nominal input was applied instead
+    """
+
+    power_W: float
+    speed_m_per_s: float
+    nominal_power_W: float
+    nominal_speed_m_per_s: float
+    nominal_height_m: float
+    nominal_temperature_K: float
+    eps: np.ndarray
+    saturated: bool
+    sample_index: int
+    step_index: int = 0
+    fallback: bool = False
+
+
+@dataclass(frozen=True)
+class AncillaryPlanSamples:
+    """The current plan on the ancillary grid (P = N M samples, P + 1 points).
+
+    Attributes
+    ----------
+    s_m : (P + 1,) sample positions [m]
+    nominal_errors : (P + 1, 2) nominal normalised errors z
+    nominal_height_m, nominal_temperature_K : (P + 1,) nominal states
+    tube_height_m, tube_temperature_K : (P + 1,) box-hull half-widths of R_i
+    nominal_power_W, nominal_speed_m_per_s : (P,) gamma held on each sample
+    gains : (P, 2, 2) K of each sample (normalised units, u_a = K eps)
+    closed_loop : (P, 2, 2) A_K of each sample
+    """
+
+    s_m: np.ndarray
+    nominal_errors: np.ndarray
+    nominal_height_m: np.ndarray
+    nominal_temperature_K: np.ndarray
+    tube_height_m: np.ndarray
+    tube_temperature_K: np.ndarray
+    nominal_power_W: np.ndarray
+    nominal_speed_m_per_s: np.ndarray
+    gains: np.ndarray
+    closed_loop: np.ndarray
+
+
+# --------------------------------------------------------------------------- #
+# Controller                                                                   #
+# --------------------------------------------------------------------------- #
+class AncillaryController:
+    """Local LQR feedback along the nominal plan and the reachable-set tube.
+
+    Parameters
+    ----------
+    params : ModelParameters
+        The nominal model.
+    config : AncillaryConfig, optional
+        Weights, M, W, saturation (defaults: ancillary 1, M = 4).
+    step_m : float
+        NMPC sampling length Delta s [m]; plans must use it.
+    integration_steps : int
+        RK4 steps per ancillary sample for the nominal trajectory.
+    max_generators : int
+        Zonotope order limit of the tube (>= 4); see the module notes.
+    """
+
+    def __init__(
+        self,
+        params: ModelParameters,
+        config: AncillaryConfig | None = None,
+        step_m: float = 0.25e-3,
+        *,
+        integration_steps: int = 4,
+        max_generators: int = 32,
+    ) -> None:
+        if not (isinstance(step_m, (int, float)) and math.isfinite(step_m) and step_m > 0.0):
+            raise ValueError(f"step_m = {step_m!r}: must be a finite number > 0")
+        if int(integration_steps) != integration_steps or integration_steps < 1:
+            raise ValueError(f"integration_steps = {integration_steps!r}: must be an integer >= 1")
+        if int(max_generators) != max_generators or max_generators < 4:
+            raise ValueError(f"max_generators = {max_generators!r}: must be an integer >= 4")
+        self.params = params
+        self.config = config if config is not None else AncillaryConfig()
+        self.step_m = float(step_m)
+        self.substeps = int(self.config.substeps)
+        self.sample_step_m = self.step_m / self.substeps
+        self.integration_steps = int(integration_steps)
+        self.max_generators = int(max_generators)
+        self.box = InputBox.actuator(params)
+        self.Q = np.diag(self.config.Q_K)
+        self.R = np.diag(self.config.R_K)
+        self._linearisation = build_linearisation(params)
+        self._rk4 = _build_rk4_step(self._linearisation)
+        # Disturbance set per ancillary sample, normalised (Eq. 12), as generators.
+        self.disturbance_generators = np.diag(
+            [
+                self.config.disturbance_height_m / params.height_scale_m / self.substeps,
+                self.config.disturbance_temperature_K / params.melting_temperature_K / self.substeps,
+            ]
+        )
+        self._plan: NominalPlan | None = None
+
+    # ----------------------------------------------------------------- model
+    def linearise(self, errors, inputs, reference: ReferencePoint):
+        """(F, A, B) of Eq. (22) at a point, as numpy arrays ((2,), (2, 2), (2, 2))."""
+        F, A, B = self._linearisation(
+            np.asarray(errors, dtype=float), np.asarray(inputs, dtype=float), _reference_vector(reference)
+        )
+        return np.asarray(F).reshape(2), np.asarray(A), np.asarray(B)
+
+    # ------------------------------------------------------------------ plan
+    @property
+    def plan(self) -> NominalPlan | None:
+        """The plan in use (None before :meth:`set_plan`)."""
+        return self._plan
+
+    @property
+    def samples(self) -> int:
+        """Number P = N M of ancillary samples of the current plan."""
+        self._require_plan()
+        return self._plan.steps * self.substeps
+
+    def set_plan(
+        self,
+        plan: NominalPlan,
+        reference_points: Sequence[ReferencePoint] | None = None,
+        reference_at: Callable[[float], ReferencePoint] | None = None,
+    ) -> None:
+        """Take a new nominal plan (Table 2, steps 1-2): gains, nominal samples, tube.
+
+        Parameters
+        ----------
+        plan : NominalPlan
+            N steps on a grid of spacing ``step_m``; must be finite.
+        reference_points : sequence of N ReferencePoint, optional
+            Desired profile and slopes at s_0 .. s_{N-1}: the linearisation
+            points.  Taken from ``reference_at`` when omitted.
+        reference_at : callable s -> ReferencePoint, optional
+            Desired profile at any s; used at the ancillary samples (to turn
+            measurements into errors and to integrate the nominal model).
+            When omitted, the reference of step k is extended linearly from
+            ``reference_points[k]`` with its slopes.
+
+        Raises
+        ------
+        ValueError
+            On a malformed or non-finite plan or reference, or a step length
+            different from ``step_m``.
+        """
+        if reference_points is None and reference_at is None:
+            raise ValueError("set_plan needs reference_points or reference_at")
+        steps = plan.steps
+        s_grid = np.asarray(plan.s_m, dtype=float)
+        errors = np.asarray(plan.errors, dtype=float)
+        inputs = np.asarray(plan.inputs, dtype=float)
+        if steps < 1 or s_grid.shape != (steps + 1,) or errors.shape != (steps + 1, 2) or inputs.shape != (steps, 2):
+            raise ValueError(
+                f"malformed plan: s_m {s_grid.shape}, errors {errors.shape}, inputs {inputs.shape}"
+            )
+        if not (np.all(np.isfinite(s_grid)) and np.all(np.isfinite(errors)) and np.all(np.isfinite(inputs))):
+            raise ValueError("plan holds non-finite values")
+        if not np.allclose(np.diff(s_grid), self.step_m, rtol=1e-6, atol=0.0):
+            raise ValueError(
+                f"plan step {plan.step_m!r} m differs from the controller step_m {self.step_m!r} m"
+            )
+        if reference_points is None:
+            reference_points = [reference_at(float(s)) for s in s_grid[:-1]]
+        if len(reference_points) != steps:
+            raise ValueError(f"{len(reference_points)} reference points for a plan of {steps} steps")
+        step_refs = np.array([_reference_vector(r) for r in reference_points])
+        if not np.all(np.isfinite(step_refs)):
+            raise ValueError("non-finite reference point")
+
+        M = self.substeps
+        delta = self.sample_step_m
+        s0 = float(s_grid[0])
+
+        def reference_vector(s: float, k: int) -> np.ndarray:
+            if reference_at is not None:
+                vector = _reference_vector(reference_at(float(s)))
+            else:
+                vector = step_refs[k].copy()
+                offset = float(s) - float(s_grid[k])
+                vector[0] += vector[1] * offset
+                vector[2] += vector[3] * offset
+            if not np.all(np.isfinite(vector)):
+                raise ValueError(f"non-finite reference at s = {s!r} m")
+            return vector
+
+        P = steps * M
+        sample_s = s0 + delta * np.arange(P + 1)
+        sample_s[::M] = s_grid  # exact step starts
+        sample_refs = np.zeros((P + 1, 4))
+        nominal = np.zeros((P + 1, 2))
+        gains = np.zeros((steps, 2, 2))
+        closed = np.zeros((steps, 2, 2))
+        discrete = []
+        gain_ok = np.ones(steps, dtype=bool)
+        end_mismatch = np.zeros(steps)
+        h = delta / self.integration_steps
+        for k in range(steps):
+            # Linearisation, ZOH at delta s, LQR (once per reference step).
+            F, A, B = self.linearise(errors[k], inputs[k], _reference_from_vector(step_refs[k]))
+            c = F - A @ errors[k] - B @ inputs[k]
+            A_d, B_d, c_d = discretise(A, B, c, delta)
+            discrete.append((A_d, B_d, c_d))
+            try:
+                K, _ = lqr_gain(A_d, B_d, self.Q, self.R)
+            except np.linalg.LinAlgError:
+                K = np.zeros((2, 2))  # feed-forward only on this step
+                gain_ok[k] = False
+            gains[k] = K
+            closed[k] = A_d + B_d @ K
+            # Nominal trajectory at the samples of step k, restarted from z_k.
+            state = errors[k].copy()
+            for j in range(M):
+                i = k * M + j
+                s_i = float(sample_s[i])
+                sample_refs[i] = reference_vector(s_i, k)
+                nominal[i] = state
+                for n in range(self.integration_steps):
+                    s_a = s_i + n * h
+                    r_start = sample_refs[i] if n == 0 else reference_vector(s_a, k)
+                    state = np.asarray(
+                        self._rk4(
+                            state, inputs[k], r_start,
+                            reference_vector(s_a + 0.5 * h, k), reference_vector(s_a + h, k), h,
+                        )
+                    ).reshape(2)
+            end_mismatch[k] = float(np.max(np.abs(state - errors[k + 1])))
+        nominal[P] = errors[steps]
+        sample_refs[P] = reference_vector(float(sample_s[P]), steps - 1)
+        if not np.all(np.isfinite(nominal)):
+            raise ValueError("nominal trajectory is not finite (model integration failed)")
+
+        # Tube, Eq. (30): R_0 = {0}, R_{i+1} = A_K,i R_i (+) W_sub.
+        widths = np.zeros((P + 1, 2))
+        generators = np.zeros((2, 0))
+        for i in range(P):
+            generators = np.hstack([closed[i // M] @ generators, self.disturbance_generators])
+            generators = reduce_generators(generators, self.max_generators)
+            widths[i + 1] = np.sum(np.abs(generators), axis=1)
+
+        heights, temperatures = state_from_errors(
+            nominal[:, 0], nominal[:, 1],
+            ReferencePoint(sample_refs[:, 0], sample_refs[:, 1], sample_refs[:, 2], sample_refs[:, 3]),
+            self.params,
+        )
+        self._plan = plan
+        self._step_refs = step_refs
+        self._sample_s = sample_s
+        self._sample_refs = sample_refs
+        self._nominal = nominal
+        self._nominal_height = np.asarray(heights, dtype=float)
+        self._nominal_temperature = np.asarray(temperatures, dtype=float)
+        self._inputs = inputs
+        self._gains = gains
+        self._closed = closed
+        self._discrete = discrete
+        self._widths = widths
+        self.gain_ok = gain_ok
+        #: max |integrated end of step k - plan.errors[k+1]| (normalised): plan consistency.
+        self.end_mismatch = end_mismatch
+
+    def _require_plan(self) -> None:
+        if self._plan is None:
+            raise RuntimeError("no nominal plan: call set_plan first")
+
+    # --------------------------------------------------------------- queries
+    def step_gain(self, k: int) -> np.ndarray:
+        """K_k (2, 2) of reference step k."""
+        self._require_plan()
+        return self._gains[k].copy()
+
+    def step_closed_loop(self, k: int) -> np.ndarray:
+        """A_K,k = A_d,k + B_d,k K_k of reference step k."""
+        self._require_plan()
+        return self._closed[k].copy()
+
+    def step_discretisation(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A_d, B_d, c_d) of reference step k at delta s."""
+        self._require_plan()
+        return tuple(m.copy() for m in self._discrete[k])
+
+    def sample_index(self, s_m: float) -> int:
+        """Ancillary sample at or before ``s_m`` (floor), clamped to [0, N M - 1]."""
+        self._require_plan()
+        if not math.isfinite(s_m):
+            return 0
+        offset = (float(s_m) - float(self._sample_s[0])) / self.sample_step_m
+        i = int(math.floor(offset + 1e-9))
+        return min(max(i, 0), self.samples - 1)
+
+    def tube_half_width(self, i: int) -> tuple[float, float]:
+        """Box-hull half-widths (height [m], temperature [K]) of R_i, i = 0..N M."""
+        self._require_plan()
+        if not 0 <= i <= self.samples:
+            raise IndexError(f"tube sample {i} outside 0..{self.samples}")
+        w = self._widths[i]
+        return float(w[0] * self.params.height_scale_m), float(w[1] * self.params.melting_temperature_K)
+
+    def tube_half_width_normalised(self, i: int) -> np.ndarray:
+        """Box-hull half-widths of R_i in normalised errors."""
+        self._require_plan()
+        return self._widths[i].copy()
+
+    def plan_samples(self) -> AncillaryPlanSamples:
+        """The whole plan on the ancillary grid (see :class:`AncillaryPlanSamples`)."""
+        self._require_plan()
+        M = self.substeps
+        power, speed = inputs_from_normalised(self._inputs[:, 0], self._inputs[:, 1], self.params)
+        return AncillaryPlanSamples(
+            s_m=self._sample_s.copy(),
+            nominal_errors=self._nominal.copy(),
+            nominal_height_m=self._nominal_height.copy(),
+            nominal_temperature_K=self._nominal_temperature.copy(),
+            tube_height_m=self._widths[:, 0] * self.params.height_scale_m,
+            tube_temperature_K=self._widths[:, 1] * self.params.melting_temperature_K,
+            nominal_power_W=np.repeat(np.asarray(power, dtype=float), M),
+            nominal_speed_m_per_s=np.repeat(np.asarray(speed, dtype=float), M),
+            gains=np.repeat(self._gains, M, axis=0),
+            closed_loop=np.repeat(self._closed, M, axis=0),
+        )
+
+    # --------------------------------------------------------------- control
+    def control(self, s_m: float, height_m: float, temperature_K: float) -> AncillaryOutput:
+        """Applied input at track position ``s_m`` from the measured (H, T) (Eqs. 26-27)."""
+        self._require_plan()
+        fallback = not math.isfinite(s_m)
+        i = self.sample_index(s_m)
+        k = i // self.substeps
+        gamma = self._inputs[k]
+        reference = _reference_from_vector(self._sample_refs[i])
+        nominal_height = float(self._nominal_height[i])
+        nominal_temperature = float(self._nominal_temperature[i])
+        nominal_power, nominal_speed = inputs_from_normalised(gamma[0], gamma[1], self.params)
+        # eps = x - z, both through Eq. (12) at the sample's reference, z taken
+        # from the stored physical nominal state so that x == z gives eps == 0 exactly.
+        nominal_errors = np.array(
+            errors_from_state(nominal_height, nominal_temperature, reference, self.params), dtype=float
+        )
+        try:
+            measured = np.array(
+                errors_from_state(float(height_m), float(temperature_K), reference, self.params), dtype=float
+            )
+        except (TypeError, ValueError):
+            measured = np.full(2, np.nan)
+        eps = measured - nominal_errors
+        u = gamma + self._gains[k] @ eps
+        if fallback or not (np.all(np.isfinite(eps)) and np.all(np.isfinite(u))):
+            fallback = True
+            eps = np.zeros(2)
+            u = gamma.copy()
+        power, speed = inputs_from_normalised(float(u[0]), float(u[1]), self.params)
+        saturated = False
+        if self.config.saturate:
+            clipped_power, clipped_speed = self.box.clip(power, speed)
+            clipped_power, clipped_speed = float(clipped_power), float(clipped_speed)
+            saturated = clipped_power != power or clipped_speed != speed
+            power, speed = clipped_power, clipped_speed
+        return AncillaryOutput(
+            power_W=float(power),
+            speed_m_per_s=float(speed),
+            nominal_power_W=float(nominal_power),
+            nominal_speed_m_per_s=float(nominal_speed),
+            nominal_height_m=nominal_height,
+            nominal_temperature_K=nominal_temperature,
+            eps=eps,
+            saturated=bool(saturated),
+            sample_index=int(i),
+            step_index=int(k),
+            fallback=bool(fallback),
+        )

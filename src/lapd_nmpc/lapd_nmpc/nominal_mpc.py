@@ -1,0 +1,415 @@
+"""Nominal nonlinear MPC in the spatial coordinate (paper Sec. 3.1, Eqs. 16-21).
+
+The optimal control problem (19) is discretised by multiple shooting on the
+grid s_0 + k Delta s, k = 0..N_p, with an RK4 integrator of the tracking-error
+dynamics (13)-(15) (``integrator_substeps`` RK4 steps per Delta s; the
+dynamics are smooth and their spatial rate 1/(v tau_H) stays below 4400 /m on
+V, so two RK4 steps per 0.25 mm are accurate to about 1e-5).
+
+Cost (17)-(18): ``sum_k Delta s (z_k' Q z_k + gamma_k' R gamma_k) + 1/2 z_Np' z_Np``
+with s in metres, as the stability conditions (20) assume.
+
+Constraints: shooting continuity; gamma_k in V (U shrunk about its centre by
+alpha_2); rate limits |gamma_k - gamma_{k-1}| <= Delta V with gamma_{-1} the
+last applied input; optionally the terminal half-space (21).
+
+The NLP is built once (with the reference samples, the measured state and the
+last input as parameters), optionally compiled to C, and each solve is warm
+started from the previous solution shifted by the N steps that elapsed.  A
+failed solve returns the shifted previous plan, re-simulated from the
+measured state, so a plan is always available and never contains NaN.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import casadi as ca
+import numpy as np
+
+from lapd_model.model import (
+    InputBox,
+    ReferencePoint,
+    errors_from_state,
+    state_from_errors,
+    tracking_error_dynamics,
+)
+from lapd_model.parameters import ModelParameters
+from lapd_model.plan import NominalPlan
+from lapd_model.stability import require_parameter_conditions, terminal_constraint
+from lapd_model.steady_state import inverse_steady_state
+from lapd_nmpc.config import NmpcConfig
+
+#: Callable giving the desired profile at an array of track positions [m].
+ReferenceFunction = Callable[[np.ndarray], ReferencePoint]
+
+
+def _rk4_step(dynamics, z, u, refs, h):
+    """One RK4 step of ``z' = dynamics(z, u, ref)`` with refs at (start, middle, end)."""
+    k1 = dynamics(z, u, refs[0])
+    k2 = dynamics(z + 0.5 * h * k1, u, refs[1])
+    k3 = dynamics(z + 0.5 * h * k2, u, refs[1])
+    k4 = dynamics(z + h * k3, u, refs[2])
+    return z + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def cache_dir() -> Path:
+    """Where compiled NLPs are kept between runs (``$LAPD_CACHE_DIR`` or ~/.cache/lapd)."""
+    return Path(os.environ.get("LAPD_CACHE_DIR", Path.home() / ".cache" / "lapd"))
+
+
+@dataclass
+class SolverStatistics:
+    """Counters over the controller's life."""
+
+    solves: int = 0
+    failures: int = 0
+    terminal_active: int = 0
+    terminal_infeasible: int = 0
+    solve_times_s: list | None = None
+
+    def __post_init__(self) -> None:
+        if self.solve_times_s is None:
+            self.solve_times_s = []
+
+
+class NominalMPC:
+    """The nominal NMPC of Eq. (19).
+
+    Parameters
+    ----------
+    params : ModelParameters
+        The controller's (nominal) model.
+    config : NmpcConfig
+        Horizon, weights, bounds and solver.
+
+    Raises
+    ------
+    StabilityConditionError
+        When the weights violate Eq. (20).
+    """
+
+    def __init__(self, params: ModelParameters, config: NmpcConfig | None = None) -> None:
+        self.params = params
+        self.config = config = config or NmpcConfig()
+        self.conditions = require_parameter_conditions(
+            config.q11, config.q22, config.r11, config.K1, config.K2, params
+        )
+        self.actuator_box = InputBox.actuator(params)
+        self.tightened_box = self.actuator_box.tightened(config.input_tightening)
+        self.input_low = np.array([
+            self.tightened_box.power_min_W / params.power_max_W,
+            self.tightened_box.speed_min_m_per_s / params.speed_max_m_per_s,
+        ])
+        self.input_high = np.array([
+            self.tightened_box.power_max_W / params.power_max_W,
+            self.tightened_box.speed_max_m_per_s / params.speed_max_m_per_s,
+        ])
+        self.rate_limit = np.array([config.rate_limit_power, config.rate_limit_speed])
+        self.statistics = SolverStatistics()
+        self._previous: tuple[np.ndarray, np.ndarray] | None = None  # (z_1..z_Np, gamma_0..Np-1)
+        self._build()
+
+    # ------------------------------------------------------------------ build
+    @property
+    def reference_offsets_m(self) -> np.ndarray:
+        """Positions, relative to s_0, where the reference is sampled (RK4 nodes)."""
+        c = self.config
+        return np.arange(2 * c.integrator_substeps * c.prediction_steps + 1) * (
+            c.step_m / (2 * c.integrator_substeps)
+        )
+
+    def _build(self) -> None:
+        c, p = self.config, self.params
+        n_sub = c.integrator_substeps
+        n_ref = len(self.reference_offsets_m)
+
+        def dynamics(z, u, ref):
+            f1, f2 = tracking_error_dynamics(z[0], z[1], u[0], u[1], ref, p)
+            return ca.vertcat(f1, f2)
+
+        # One shooting interval as a CasADi function, built once and reused.
+        z = ca.SX.sym("z", 2)
+        u = ca.SX.sym("u", 2)
+        ref = ca.SX.sym("ref", 4, 2 * n_sub + 1)
+        h = c.step_m / n_sub
+        zk = z
+        for j in range(n_sub):
+            nodes = [ReferencePoint(*ca.vertsplit(ref[:, 2 * j + i])) for i in range(3)]
+            zk = _rk4_step(dynamics, zk, u, nodes, h)
+        self._interval = ca.Function("interval", [z, u, ref], [zk])
+
+        Np = c.prediction_steps
+        states = ca.SX.sym("z", 2, Np)  # z_1 .. z_Np
+        inputs = ca.SX.sym("gamma", 2, Np)  # gamma_0 .. gamma_Np-1
+        z0 = ca.SX.sym("z0", 2)
+        last_input = ca.SX.sym("u_last", 2)
+        refs = ca.SX.sym("refs", 4, n_ref)
+        Q = ca.diag(ca.DM([c.q11, c.q22]))
+        R = ca.diag(ca.DM([c.r11, c.r22]))
+
+        cost = 0
+        gaps, rates = [], []
+        previous_state, previous_input = z0, last_input
+        for k in range(Np):
+            gamma = inputs[:, k]
+            window = refs[:, 2 * n_sub * k: 2 * n_sub * (k + 1) + 1]
+            # Eq. (17): integral of the stage cost by the rectangle rule on Delta s.
+            cost += c.step_m * (ca.bilin(Q, previous_state) + ca.bilin(R, gamma))
+            gaps.append(self._interval(previous_state, gamma, window) - states[:, k])
+            rates.append(gamma - previous_input)
+            previous_state, previous_input = states[:, k], gamma
+        terminal = states[:, Np - 1]
+        cost += 0.5 * ca.dot(terminal, terminal)  # Eq. (18)
+
+        constraints = [ca.vertcat(*gaps), ca.vertcat(*rates)]
+        lbg = [np.zeros(2 * Np), -np.tile(self.rate_limit, Np)]
+        ubg = [np.zeros(2 * Np), np.tile(self.rate_limit, Np)]
+        if c.terminal_constraint:
+            terminal_ref = ReferencePoint(*ca.vertsplit(refs[:, n_ref - 1]))
+            constraints.append(
+                terminal_constraint(terminal[0], terminal[1], inputs[0, Np - 1], terminal_ref, c.r22, c.K2, p)
+            )
+            lbg.append([-np.inf])
+            ubg.append([0.0])
+        self._terminal_index = 4 * Np if c.terminal_constraint else None
+
+        decision = ca.vertcat(ca.vec(states), ca.vec(inputs))
+        parameters = ca.vertcat(z0, last_input, ca.vec(refs))
+        nlp = {"x": decision, "p": parameters, "f": cost, "g": ca.vertcat(*constraints)}
+        self._lbg = np.concatenate(lbg)
+        self._ubg = np.concatenate(ubg)
+        big = 1e3  # error states are O(0.1); a loose box keeps the QP bounded
+        self._lbx = np.concatenate([np.full(2 * Np, -big), np.tile(self.input_low, Np)])
+        self._ubx = np.concatenate([np.full(2 * Np, big), np.tile(self.input_high, Np)])
+        self._solver = self._make_solver(nlp)
+
+    def _solver_options(self) -> tuple[str, dict]:
+        c = self.config
+        if c.solver == "ipopt":
+            return "ipopt", {
+                "ipopt": {
+                    "print_level": 0,
+                    "sb": "yes",
+                    "tol": c.tolerance,
+                    "max_iter": c.max_iterations,
+                    "mu_strategy": "adaptive",
+                },
+                "print_time": False,
+            }
+        return "sqpmethod", {
+            "qpsol": "qrqp",
+            "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
+                              "error_on_fail": False},
+            "hessian_approximation": "exact",
+            "convexify_strategy": "eigen-clip",  # robust from poor starts (regularize stalls)
+            "max_iter": c.max_iterations,
+            "tol_pr": c.tolerance,
+            "tol_du": c.tolerance,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "print_time": False,
+            "error_on_fail": False,
+        }
+
+    def _make_solver(self, nlp: dict) -> ca.Function:
+        plugin, options = self._solver_options()
+        solver = ca.nlpsol("nmpc", plugin, nlp, options)
+        if not self.config.compile:
+            return solver
+        library = self._compiled_library(solver)
+        if library is None:
+            return solver
+        return ca.nlpsol("nmpc", plugin, str(library), options)
+
+    def _compiled_library(self, solver: ca.Function) -> Path | None:
+        """Compile the NLP's functions to a shared library, cached by source hash."""
+        compiler = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+        if compiler is None:
+            return None
+        folder = cache_dir() / "nmpc"
+        folder.mkdir(parents=True, exist_ok=True)
+        source_name = f"nlp_{os.getpid()}_{id(self)}.c"
+        cwd = os.getcwd()
+        try:
+            os.chdir(folder)
+            solver.generate_dependencies(source_name)
+        finally:
+            os.chdir(cwd)
+        source = folder / source_name
+        digest = hashlib.sha256(source.read_bytes()).hexdigest()[:16]
+        library = folder / f"nlp_{digest}.so"
+        if not library.exists():
+            partial = folder / f".{library.name}.{os.getpid()}"
+            result = subprocess.run(
+                [compiler, "-O2", "-fPIC", "-shared", str(source), "-o", str(partial), "-lm"],
+                capture_output=True, text=True,
+            )
+            if result.returncode != 0:
+                source.unlink(missing_ok=True)
+                return None
+            partial.replace(library)  # atomic: parallel runs never load half a file
+        source.unlink(missing_ok=True)
+        return library
+
+    # ------------------------------------------------------------------ solve
+    def reset(self) -> None:
+        """Forget the warm start (a new track)."""
+        self._previous = None
+
+    def plan(self, s0_m: float, height_m: float, temperature_K: float,
+             last_power_W: float, last_speed_m_per_s: float,
+             reference_at: ReferenceFunction) -> NominalPlan:
+        """Solve Eq. (19) from the measured state and return the N-step reference.
+
+        Parameters
+        ----------
+        s0_m : float
+            Current track position s_0 [m].
+        height_m, temperature_K : float
+            Measured state x_N that initialises the nominal state (Table 2, step 1).
+        last_power_W, last_speed_m_per_s : float
+            The last applied input, origin of the rate limits Delta V.
+        reference_at : callable
+            Desired profile at an array of positions [m].
+        """
+        c, p = self.config, self.params
+        Np, N = c.prediction_steps, c.reference_steps
+        offsets = self.reference_offsets_m
+        ref = reference_at(s0_m + offsets)
+        ref_matrix = np.vstack([
+            np.broadcast_to(np.asarray(v, dtype=float), offsets.shape)
+            for v in (ref.height_m, ref.dheight_ds, ref.temperature_K, ref.dtemperature_ds)
+        ])
+        start = ReferencePoint(*ref_matrix[:, 0])
+        z0 = np.array(errors_from_state(height_m, temperature_K, start, p), dtype=float)
+        last_input = np.array([last_power_W / p.power_max_W, last_speed_m_per_s / p.speed_max_m_per_s])
+        last_input = np.clip(np.nan_to_num(last_input, nan=0.5), self.input_low - self.rate_limit,
+                             self.input_high + self.rate_limit)
+        guess = self._initial_guess(z0, last_input, ref_matrix)
+        parameters = np.concatenate([z0, last_input, ref_matrix.T.ravel()])
+
+        started = time.perf_counter()
+        solution = self._solver(x0=guess, p=parameters, lbx=self._lbx, ubx=self._ubx,
+                                lbg=self._lbg, ubg=self._ubg)
+        elapsed = time.perf_counter() - started
+        stats = self._solver.stats()
+        x = np.asarray(solution["x"]).ravel()
+        g = np.asarray(solution["g"]).ravel()
+        states = x[: 2 * Np].reshape(Np, 2)
+        inputs = x[2 * Np:].reshape(Np, 2)
+        success = bool(stats.get("success", False)) and np.all(np.isfinite(x))
+        if success:
+            # Accept only what respects the constraints: a QP solver may return
+            # "success" on a slightly infeasible point at its iteration limit.
+            tolerance = 1e-6
+            success = bool(np.all(g >= self._lbg - tolerance) and np.all(g <= self._ubg + tolerance))
+        terminal_active = False
+        if self._terminal_index is not None:
+            terminal_active = bool(g[self._terminal_index] > -1e-6)
+        self.statistics.solves += 1
+        self.statistics.solve_times_s.append(elapsed)
+        if not success:
+            self.statistics.failures += 1
+            if self._terminal_index is not None:
+                self.statistics.terminal_infeasible += 1
+            inputs = self._fallback_inputs(last_input)
+            states = self._simulate(z0, inputs, ref_matrix)
+        elif terminal_active:
+            self.statistics.terminal_active += 1
+        self._previous = (states, inputs)
+        return self._make_plan(s0_m, z0, states[:N], inputs[:N], ref_matrix, success, elapsed, stats,
+                               terminal_active)
+
+    def _shifted(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The previous solution advanced by the N steps applied since, padded with its end."""
+        if self._previous is None:
+            return None
+        N = self.config.reference_steps
+        states, inputs = self._previous
+        states = np.vstack([states[N:], np.repeat(states[-1:], N, axis=0)])
+        inputs = np.vstack([inputs[N:], np.repeat(inputs[-1:], N, axis=0)])
+        return states, inputs
+
+    def _initial_guess(self, z0, last_input, ref_matrix) -> np.ndarray:
+        shifted = self._shifted()
+        if shifted is not None:
+            _, inputs = shifted
+        else:
+            inputs = self._feedforward_inputs(ref_matrix, last_input)
+        inputs = self._respect_limits(inputs, last_input)
+        states = self._simulate(z0, inputs, ref_matrix)
+        return np.concatenate([states.ravel(), inputs.ravel()])
+
+    def _feedforward_inputs(self, ref_matrix, last_input) -> np.ndarray:
+        """Cold-start guess: the inputs whose steady state is the reference at each step."""
+        n2 = 2 * self.config.integrator_substeps
+        inputs = []
+        for k in range(self.config.prediction_steps):
+            height, temperature = ref_matrix[0, n2 * (k + 1)], ref_matrix[2, n2 * (k + 1)]
+            inverse = inverse_steady_state(height, temperature, self.params, self.tightened_box)
+            if inverse.feasible:
+                inputs.append([inverse.power_W / self.params.power_max_W,
+                               inverse.speed_m_per_s / self.params.speed_max_m_per_s])
+            else:
+                inputs.append(inputs[-1] if inputs else list(last_input))
+        return np.clip(np.array(inputs), self.input_low, self.input_high)
+
+    def _respect_limits(self, inputs: np.ndarray, last_input: np.ndarray) -> np.ndarray:
+        """Clip an input sequence into V and the rate limits, from the last applied input."""
+        out = np.empty_like(inputs)
+        previous = last_input
+        for k, gamma in enumerate(inputs):
+            gamma = np.clip(gamma, previous - self.rate_limit, previous + self.rate_limit)
+            gamma = np.clip(gamma, self.input_low, self.input_high)
+            out[k] = previous = gamma
+        return out
+
+    def _fallback_inputs(self, last_input: np.ndarray) -> np.ndarray:
+        shifted = self._shifted()
+        if shifted is None:
+            inputs = np.tile(last_input, (self.config.prediction_steps, 1))
+        else:
+            inputs = shifted[1]
+        return self._respect_limits(np.nan_to_num(inputs, nan=0.5), last_input)
+
+    def _simulate(self, z0, inputs, ref_matrix) -> np.ndarray:
+        """Nominal states z_1..z_Np under ``inputs`` (the shooting integrator)."""
+        n2 = 2 * self.config.integrator_substeps
+        states, z = [], z0
+        for k, gamma in enumerate(inputs):
+            z = np.asarray(self._interval(z, gamma, ref_matrix[:, n2 * k: n2 * (k + 1) + 1])).ravel()
+            states.append(z)
+        states = np.array(states)
+        return np.nan_to_num(states, nan=0.0, posinf=0.0, neginf=0.0)
+
+    def _make_plan(self, s0, z0, states, inputs, ref_matrix, success, elapsed, stats, terminal_active):
+        c, p = self.config, self.params
+        n2 = 2 * c.integrator_substeps
+        N = len(inputs)
+        nodes = ref_matrix[:, :: n2][:, : N + 1]
+        errors = np.vstack([z0, states])
+        height, temperature = state_from_errors(errors[:, 0], errors[:, 1], ReferencePoint(*nodes), p)
+        return NominalPlan(
+            s_m=s0 + np.arange(N + 1) * c.step_m,
+            errors=errors,
+            inputs=inputs.copy(),
+            height_m=np.asarray(height, dtype=float),
+            temperature_K=np.asarray(temperature, dtype=float),
+            power_W=inputs[:, 0] * p.power_max_W,
+            speed_m_per_s=inputs[:, 1] * p.speed_max_m_per_s,
+            solved=success,
+            solve_time_s=elapsed,
+            iterations=int(stats.get("iter_count", stats.get("iterations", {}).get("iter", [0])[-1]
+                                     if isinstance(stats.get("iterations"), dict) else 0)),
+            status=str(stats.get("return_status", "")),
+            terminal_active=terminal_active,
+        )

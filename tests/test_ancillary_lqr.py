@@ -1,0 +1,308 @@
+"""Ancillary LQR feedback (paper Sec. 3.2, Eqs. 22-29): linearisation, ZOH, gains, control."""
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from lapd_model.model import (
+    InputBox,
+    ReferencePoint,
+    normalised_from_inputs,
+    state_from_errors,
+    tracking_error_dynamics,
+)
+from lapd_model.parameters import load_model_parameters
+from lapd_model.plan import NominalPlan
+from lapd_model.steady_state import inverse_steady_state
+from lapd_model.validation import ConfigError
+
+from lapd_ancillary.config import AncillaryConfig, ancillary_config_from_mapping
+from lapd_ancillary.lqr_tube import AncillaryController, discretise, lqr_gain
+
+STEP_M = 0.25e-3  # Delta s of the case study
+FLAT = ReferencePoint(0.8e-3, 0.0, 2100.0, 0.0)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return load_model_parameters()
+
+
+def make_plan(params, steps=4, start_errors=(0.05, -0.01), step_m=STEP_M, s0=0.0, reference=FLAT):
+    """NominalPlan holding the inverse-steady-state inputs of a flat reference (no NMPC)."""
+    inverse = inverse_steady_state(reference.height_m, reference.temperature_K, params)
+    assert inverse.feasible, inverse.reason
+    gamma = np.array(normalised_from_inputs(inverse.power_W, inverse.speed_m_per_s, params))
+    errors = [np.asarray(start_errors, dtype=float)]
+    h = step_m / 20
+    for _ in range(steps):
+        z = errors[-1].copy()
+        for _ in range(20):
+            f = lambda e: np.array(tracking_error_dynamics(e[0], e[1], gamma[0], gamma[1], reference, params))
+            k1 = f(z)
+            k2 = f(z + 0.5 * h * k1)
+            k3 = f(z + 0.5 * h * k2)
+            k4 = f(z + h * k3)
+            z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        errors.append(z)
+    errors = np.array(errors)
+    inputs = np.tile(gamma, (steps, 1))
+    height, temperature = state_from_errors(errors[:, 0], errors[:, 1], reference, params)
+    return NominalPlan(
+        s_m=s0 + step_m * np.arange(steps + 1),
+        errors=errors,
+        inputs=inputs,
+        height_m=height,
+        temperature_K=temperature,
+        power_W=inputs[:, 0] * params.power_max_W,
+        speed_m_per_s=inputs[:, 1] * params.speed_max_m_per_s,
+    )
+
+
+def controller_with_plan(params, config=None, **plan_kwargs):
+    controller = AncillaryController(params, config or AncillaryConfig(), STEP_M)
+    plan = make_plan(params, **plan_kwargs)
+    controller.set_plan(plan, reference_at=lambda s: FLAT)
+    return controller, plan
+
+
+def linear_point(params, q=880.0, v=5e-3):
+    controller = AncillaryController(params, AncillaryConfig(), STEP_M)
+    gamma = np.array(normalised_from_inputs(q, v, params))
+    return controller.linearise(np.zeros(2), gamma, FLAT)
+
+
+# --------------------------------------------------------------------------- #
+# Pure helpers                                                                 #
+# --------------------------------------------------------------------------- #
+def test_lqr_gain_is_the_dare_formula_and_solves_riccati(params):
+    _, A, B = linear_point(params)
+    A_d, B_d, _ = discretise(A, B, np.zeros(2), STEP_M / 4)
+    Q, R = np.diag([100.0, 10.0]), np.diag([1.0, 0.1])
+    K, P = lqr_gain(A_d, B_d, Q, R)
+    P_ref = scipy.linalg.solve_discrete_are(A_d, B_d, Q, R)
+    np.testing.assert_allclose(P, P_ref, rtol=1e-12)
+    np.testing.assert_allclose(K, -np.linalg.solve(R + B_d.T @ P_ref @ B_d, B_d.T @ P_ref @ A_d), rtol=1e-12)
+    residual = A_d.T @ P @ A_d - P - A_d.T @ P @ B_d @ np.linalg.solve(R + B_d.T @ P @ B_d, B_d.T @ P @ A_d) + Q
+    assert np.max(np.abs(residual)) < 1e-8 * np.max(np.abs(P))
+    assert max(abs(np.linalg.eigvals(A_d + B_d @ K))) < 1.0
+
+
+def test_zoh_matches_expm_and_euler_for_small_steps(params):
+    F, A, B = linear_point(params)
+    c = np.array([3.0, -2.0])
+    step = STEP_M
+    A_d, B_d, c_d = discretise(A, B, c, step)
+    np.testing.assert_allclose(A_d, scipy.linalg.expm(A * step), rtol=1e-10, atol=1e-14)
+    # A invertible: B_d = A^-1 (A_d - I) B, c_d = A^-1 (A_d - I) c.
+    np.testing.assert_allclose(B_d, np.linalg.solve(A, (A_d - np.eye(2)) @ B), rtol=1e-8, atol=1e-14)
+    np.testing.assert_allclose(c_d, np.linalg.solve(A, (A_d - np.eye(2)) @ c), rtol=1e-8, atol=1e-14)
+    small = 1e-8
+    A_s, B_s, c_s = discretise(A, B, c, small)
+    np.testing.assert_allclose(A_s, np.eye(2) + A * small, atol=1e-9)
+    np.testing.assert_allclose(B_s, B * small, atol=1e-9)
+    np.testing.assert_allclose(c_s, c * small, atol=1e-12)
+    with pytest.raises(ValueError):
+        discretise(A, B, c, 0.0)
+
+
+def test_linearisation_matches_finite_differences(params):
+    rng = np.random.default_rng(3)
+    controller = AncillaryController(params, AncillaryConfig(), STEP_M)
+    for _ in range(5):
+        z = rng.uniform(-0.1, 0.1, 2)
+        u = np.array([rng.uniform(0.45, 0.85), rng.uniform(0.35, 0.8)])
+        ref = ReferencePoint(rng.uniform(0.6e-3, 1.0e-3), rng.uniform(-0.2, 0.2), rng.uniform(1950, 2200), rng.uniform(-1e4, 1e4))
+        F, A, B = controller.linearise(z, u, ref)
+
+        def f(zz, uu):
+            return np.array(tracking_error_dynamics(zz[0], zz[1], uu[0], uu[1], ref, params))
+
+        np.testing.assert_allclose(F, f(z, u), rtol=1e-12)
+        for j in range(2):
+            d = np.zeros(2)
+            d[j] = 1e-6
+            np.testing.assert_allclose(A[:, j], (f(z + d, u) - f(z - d, u)) / 2e-6, rtol=1e-5, atol=1e-3)
+            np.testing.assert_allclose(B[:, j], (f(z, u + d) - f(z, u - d)) / 2e-6, rtol=1e-5, atol=1e-3)
+        assert B[0, 0] == 0.0  # the height does not depend on the power (structure of Eq. 22)
+
+
+# --------------------------------------------------------------------------- #
+# Gains along a plan                                                           #
+# --------------------------------------------------------------------------- #
+@pytest.mark.parametrize("substeps", [1, 4])
+def test_closed_loop_is_stable_along_plan(params, substeps):
+    controller, plan = controller_with_plan(params, AncillaryConfig(substeps=substeps))
+    assert controller.gain_ok.all()
+    for k in range(plan.steps):
+        assert max(abs(np.linalg.eigvals(controller.step_closed_loop(k)))) < 1.0
+    # and at the brief's operating point with q = 880 W, v = 5 mm/s
+    _, A, B = linear_point(params, 880.0, 5e-3)
+    A_d, B_d, _ = discretise(A, B, np.zeros(2), STEP_M / substeps)
+    K, _ = lqr_gain(A_d, B_d, np.diag([100.0, 10.0]), np.diag([1.0, 0.1]))
+    assert max(abs(np.linalg.eigvals(A_d + B_d @ K))) < 1.0
+    # the nominal samples reproduce the plan's own integration
+    assert controller.end_mismatch.max() < 1e-6  # RK4 truncation only
+
+
+def test_larger_state_weight_gives_larger_gain(params):
+    _, A, B = linear_point(params)
+    A_d, B_d, _ = discretise(A, B, np.zeros(2), STEP_M)
+    R = np.diag([1.0, 0.1])
+    norms = [np.linalg.norm(lqr_gain(A_d, B_d, scale * np.diag([100.0, 10.0]), R)[0]) for scale in (0.1, 1.0, 10.0)]
+    assert norms[0] < norms[1] < norms[2]
+
+
+def test_ancillary_1_is_more_aggressive_than_ancillary_2(params):
+    c1, plan = controller_with_plan(params, AncillaryConfig(substeps=1))
+    c2, _ = controller_with_plan(params, AncillaryConfig(Q_K=(1.0, 1.0), R_K=(1.0, 1.0), substeps=1))
+    for k in range(plan.steps):
+        K1, K2 = c1.step_gain(k), c2.step_gain(k)
+        assert not np.allclose(K1, K2)
+        assert np.linalg.norm(K1) > np.linalg.norm(K2)
+        rho1 = max(abs(np.linalg.eigvals(c1.step_closed_loop(k))))
+        rho2 = max(abs(np.linalg.eigvals(c2.step_closed_loop(k))))
+        assert rho1 < rho2
+    # ... and so its tube is narrower.
+    assert c1.tube_half_width(plan.steps)[0] < c2.tube_half_width(plan.steps)[0]
+
+
+# --------------------------------------------------------------------------- #
+# control()                                                                    #
+# --------------------------------------------------------------------------- #
+def test_control_at_nominal_state_is_exactly_nominal_input(params):
+    controller, plan = controller_with_plan(params)
+    samples = controller.plan_samples()
+    delta = controller.sample_step_m
+    for i in range(controller.samples):
+        for frac in (0.0, 0.5, 0.999):
+            out = controller.control(samples.s_m[i] + frac * delta, samples.nominal_height_m[i], samples.nominal_temperature_K[i])
+            assert out.sample_index == i
+            assert out.step_index == i // controller.substeps
+            assert out.power_W == out.nominal_power_W == plan.inputs[i // 4, 0] * params.power_max_W
+            assert out.speed_m_per_s == out.nominal_speed_m_per_s
+            assert np.all(out.eps == 0.0)
+            assert not out.saturated and not out.fallback
+    np.testing.assert_allclose(samples.nominal_height_m[::4], plan.height_m, rtol=1e-12)
+
+
+def test_sample_index_is_floor_and_clamped(params):
+    controller, plan = controller_with_plan(params)
+    delta = controller.sample_step_m
+    assert controller.sample_index(-1.0) == 0
+    assert controller.sample_index(0.0) == 0
+    assert controller.sample_index(delta * 0.999) == 0
+    assert controller.sample_index(delta) == 1
+    assert controller.sample_index(3 * delta + 1e-12) == 3
+    assert controller.sample_index(plan.s_m[-1]) == controller.samples - 1
+    assert controller.sample_index(1.0) == controller.samples - 1
+
+
+def test_feedback_direction_is_physical(params):
+    """Too high and too hot: the ancillary speeds up and lowers the power (Sec. 4)."""
+    controller, _ = controller_with_plan(params)
+    samples = controller.plan_samples()
+    out = controller.control(0.0, samples.nominal_height_m[0] + 0.02e-3, samples.nominal_temperature_K[0] + 10.0)
+    assert out.speed_m_per_s > out.nominal_speed_m_per_s
+    assert out.power_W < out.nominal_power_W
+    assert out.eps[0] == pytest.approx(0.02, rel=1e-6)
+    assert out.eps[1] == pytest.approx(10.0 / params.melting_temperature_K, rel=1e-6)
+
+
+def test_control_is_finite_and_inside_U(params):
+    controller, _ = controller_with_plan(params)
+    box = InputBox.actuator(params)
+    rng = np.random.default_rng(11)
+    cases = [(rng.uniform(0, 0.002), rng.uniform(0.0, 3e-3), rng.uniform(300, 4000)) for _ in range(300)]
+    cases += [(0.0, 1.0, 1e6), (0.0, -1.0, -1e6), (0.0, 0.8e-3, 0.0)]
+    for s, h, t in cases:
+        out = controller.control(s, h, t)
+        assert math.isfinite(out.power_W) and math.isfinite(out.speed_m_per_s)
+        assert box.contains(out.power_W, out.speed_m_per_s, tolerance=0.0)
+        assert np.all(np.isfinite(out.eps))
+    assert controller.control(0.0, 1.0, 1e6).saturated
+    for s, h, t in [(0.0, float("nan"), 2100.0), (0.0, 0.8e-3, float("inf")), (float("nan"), 0.8e-3, 2100.0), (0.0, None, 2100.0)]:
+        out = controller.control(s, h, t)
+        assert out.fallback
+        assert out.power_W == out.nominal_power_W and out.speed_m_per_s == out.nominal_speed_m_per_s
+        assert all(math.isfinite(x) for x in (out.power_W, out.speed_m_per_s, out.nominal_height_m, out.nominal_temperature_K))
+        assert np.all(out.eps == 0.0)
+
+
+def test_without_saturation_input_may_leave_U(params):
+    controller, _ = controller_with_plan(params, AncillaryConfig(saturate=False))
+    out = controller.control(0.0, 1.0, 1e6)
+    assert not out.saturated
+    assert not InputBox.actuator(params).contains(out.power_W, out.speed_m_per_s)
+
+
+def test_set_plan_refuses_bad_plans(params):
+    controller = AncillaryController(params, AncillaryConfig(), STEP_M)
+    with pytest.raises(RuntimeError):
+        controller.control(0.0, 0.8e-3, 2100.0)
+    plan = make_plan(params)
+    with pytest.raises(ValueError):
+        controller.set_plan(plan)  # no reference
+    with pytest.raises(ValueError):
+        AncillaryController(params, AncillaryConfig(), 2 * STEP_M).set_plan(plan, reference_at=lambda s: FLAT)
+    with pytest.raises(ValueError):
+        controller.set_plan(plan, reference_points=[FLAT] * 3)
+    bad = NominalPlan(plan.s_m, plan.errors * np.nan, plan.inputs, plan.height_m, plan.temperature_K, plan.power_W, plan.speed_m_per_s)
+    with pytest.raises(ValueError):
+        controller.set_plan(bad, reference_at=lambda s: FLAT)
+
+
+def test_reference_points_alone_extend_linearly(params):
+    """Without reference_at the reference of each step is extended by its slope."""
+    sloped = ReferencePoint(0.8e-3, 0.05, 2100.0, 0.0)
+    plan = make_plan(params, reference=sloped)
+    with_callable = AncillaryController(params, AncillaryConfig(), STEP_M)
+    with_callable.set_plan(plan, reference_at=lambda s: ReferencePoint(0.8e-3 + 0.05 * s, 0.05, 2100.0, 0.0))
+    with_points = AncillaryController(params, AncillaryConfig(), STEP_M)
+    with_points.set_plan(plan, [ReferencePoint(0.8e-3 + 0.05 * s, 0.05, 2100.0, 0.0) for s in plan.s_m[:-1]])
+    a, b = with_callable.plan_samples(), with_points.plan_samples()
+    np.testing.assert_allclose(a.nominal_height_m, b.nominal_height_m, rtol=1e-12)
+    np.testing.assert_allclose(a.gains, b.gains, rtol=1e-12)
+
+
+# --------------------------------------------------------------------------- #
+# Configuration                                                                #
+# --------------------------------------------------------------------------- #
+def test_config_defaults_and_mapping():
+    config = ancillary_config_from_mapping(None)
+    assert config == AncillaryConfig()
+    assert config.Q_K == (100.0, 10.0) and config.R_K == (1.0, 0.1)
+    assert config.substeps == 4 and config.saturate is True
+    assert config.disturbance_height_m == 0.2e-3 and config.disturbance_temperature_K == 100.0
+    config = ancillary_config_from_mapping({"Q_K": [1, 1], "R_K": [1, 1], "substeps": 1, "saturate": False})
+    assert config.Q_K == (1.0, 1.0) and config.substeps == 1 and not config.saturate
+
+
+@pytest.mark.parametrize(
+    "mapping, field",
+    [
+        ({"Q_K": [100.0, 0.0]}, "ancillary.Q_K[1]"),
+        ({"R_K": [-1.0, 0.1]}, "ancillary.R_K[0]"),
+        ({"R_K": [1.0]}, "ancillary.R_K"),
+        ({"Q_K": "big"}, "ancillary.Q_K"),
+        ({"substeps": 0}, "ancillary.substeps"),
+        ({"substeps": 2.5}, "ancillary.substeps"),
+        ({"substeps": True}, "ancillary.substeps"),
+        ({"disturbance_height_m": -1.0}, "ancillary.disturbance_height_m"),
+        ({"disturbance_temperature_K": "hot"}, "ancillary.disturbance_temperature_K"),
+        ({"saturate": "yes"}, "ancillary.saturate"),
+        ({"gain": 1.0}, "gain"),
+    ],
+)
+def test_config_errors_name_the_field(mapping, field):
+    with pytest.raises(ConfigError, match=field.replace("[", r"\[").replace("]", r"\]").replace(".", r"\.")):
+        ancillary_config_from_mapping(mapping)
+
+
+def test_config_where_prefix():
+    with pytest.raises(ConfigError, match=r"tube_mpc\.substeps"):
+        ancillary_config_from_mapping({"substeps": -2}, where="tube_mpc.")
+    with pytest.raises(ConfigError, match="must be a mapping"):
+        ancillary_config_from_mapping([1, 2])

@@ -1,0 +1,162 @@
+"""Nominal NMPC (Eqs. 16-21): construction checks, constraints, fallback, solvers."""
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from lapd_model.model import InputBox, ReferencePoint, time_derivatives
+from lapd_model.parameters import load_model_parameters
+from lapd_model.stability import StabilityConditionError, terminal_constraint
+from lapd_model.validation import ConfigError
+from lapd_nmpc.config import NmpcConfig, nmpc_config_from_mapping
+from lapd_nmpc.nominal_mpc import NominalMPC
+
+
+@pytest.fixture(scope="module")
+def params():
+    return load_model_parameters()
+
+
+def sine_reference(s):
+    """The paper case study's height sine and a flat 2100 K temperature."""
+    s = np.asarray(s, dtype=float)
+    k = 2.0 * np.pi / 25e-3
+    return ReferencePoint(0.8e-3 + 0.2e-3 * np.sin(k * s), 0.2e-3 * k * np.cos(k * s),
+                          np.full_like(s, 2100.0), np.zeros_like(s))
+
+
+def run_nominal_loop(mpc, params, plans=20):
+    """Apply each plan open loop to the nominal model (exact plant): returns errors [m], [K]."""
+    H, T, q, v, s = 0.75e-3, 2080.0, 880.0, 5e-3, 0.0
+    height_errors, temperature_errors = [], []
+    for _ in range(plans):
+        plan = mpc.plan(s, H, T, q, v, sine_reference)
+        for k in range(plan.steps):
+            q, v = plan.power_W[k], plan.speed_m_per_s[k]
+            dt = mpc.config.step_m / v / 50
+            for _ in range(50):  # Euler on a fine time grid, independent of the NMPC's RK4
+                dH, dT = time_derivatives(H, T, q, v, params)
+                H, T = H + dt * dH, T + dt * dT
+            s += mpc.config.step_m
+            ref = sine_reference(np.array([s]))
+            height_errors.append(H - ref.height_m[0])
+            temperature_errors.append(T - ref.temperature_K[0])
+    return np.array(height_errors), np.array(temperature_errors)
+
+
+def test_paper_weights_pass_eq20(params):
+    mpc = NominalMPC(params)
+    assert_allclose(mpc.conditions.height_condition, -15.6, atol=0.05)
+    assert_allclose(mpc.conditions.temperature_condition, -65.1, atol=0.05)
+
+
+@pytest.mark.parametrize("change", [{"q11": 2000.0}, {"q22": 600.0}, {"K2": 0.9}])
+def test_refuses_weights_violating_eq20(params, change):
+    with pytest.raises(StabilityConditionError, match="Eq. \\(20\\)"):
+        NominalMPC(params, NmpcConfig(**change))
+
+
+def test_tightened_box_is_papers_V(params):
+    mpc = NominalMPC(params)
+    assert_allclose(mpc.input_low, [0.32142857, 0.24], rtol=1e-6)
+    assert_allclose(mpc.input_high, [0.96428571, 0.96], rtol=1e-6)
+
+
+@pytest.mark.parametrize("solver", ["sqp", "ipopt"])
+def test_plan_respects_V_and_rate_limits(params, solver):
+    mpc = NominalMPC(params, NmpcConfig(solver=solver))
+    last = (500.0, 9.0e-3)  # far from what the reference needs, so the rate limits bind
+    plan = mpc.plan(0.0, 0.7e-3, 2000.0, *last, sine_reference)
+    assert plan.solved
+    assert plan.inputs.shape == (4, 2) and plan.errors.shape == (5, 2)
+    assert np.all(np.isfinite(plan.inputs)) and np.all(np.isfinite(plan.errors))
+    assert np.all(plan.inputs >= mpc.input_low - 1e-7) and np.all(plan.inputs <= mpc.input_high + 1e-7)
+    previous = np.array([last[0] / params.power_max_W, last[1] / params.speed_max_m_per_s])
+    for gamma in plan.inputs:
+        assert np.all(np.abs(gamma - previous) <= mpc.rate_limit + 1e-7)
+        previous = gamma
+    assert_allclose(plan.s_m, np.arange(5) * 0.25e-3)
+    assert_allclose(plan.height_m[0], 0.7e-3)
+    assert_allclose(plan.temperature_K[0], 2000.0)
+
+
+def test_sqp_and_ipopt_agree(params):
+    plans = [NominalMPC(params, NmpcConfig(solver=name)).plan(2e-3, 0.8e-3, 2090.0, 880.0, 5e-3, sine_reference)
+             for name in ("sqp", "ipopt")]
+    assert_allclose(plans[0].inputs, plans[1].inputs, atol=1e-5)
+
+
+def test_nominal_plant_tracks_reference(params):
+    """Without model mismatch the NMPC alone tracks the sine closely (Fig. 7 without disturbance)."""
+    mpc = NominalMPC(params)
+    height_errors, temperature_errors = run_nominal_loop(mpc, params)
+    settled = slice(8, None)  # after the first 2 mm the initial error has gone
+    assert np.max(np.abs(height_errors[settled])) < 0.01e-3
+    assert np.mean(np.abs(temperature_errors[settled])) < 1.0
+    assert mpc.statistics.failures == 0
+
+
+def test_terminal_constraint_on_is_satisfied(params):
+    mpc = NominalMPC(params, NmpcConfig(terminal_constraint=True))
+    plan = mpc.plan(0.0, 0.78e-3, 2095.0, 880.0, 5e-3, sine_reference)
+    assert plan.solved
+    # Re-evaluate Eq. (21) at the solver's terminal state.
+    x = mpc._previous
+    terminal_state, inputs = x[0][-1], x[1]
+    s_end = 8 * 0.25e-3
+    ref = sine_reference(np.array([s_end]))
+    value = terminal_constraint(terminal_state[0], terminal_state[1], inputs[-1, 0],
+                                ReferencePoint(*(a[0] for a in (ref.height_m, ref.dheight_ds,
+                                                                  ref.temperature_K, ref.dtemperature_ds))),
+                                0.0013, 0.6, params)
+    assert value <= 1e-6
+    assert mpc.statistics.terminal_active + mpc.statistics.terminal_infeasible >= 0
+
+
+def test_terminal_constraint_off_and_on_both_track(params):
+    for flag in (False, True):
+        mpc = NominalMPC(params, NmpcConfig(terminal_constraint=flag))
+        height_errors, _ = run_nominal_loop(mpc, params, plans=10)
+        assert np.max(np.abs(height_errors[8:])) < 0.02e-3
+
+
+def test_failed_solve_keeps_shifted_plan(params):
+    mpc = NominalMPC(params)
+    first = mpc.plan(0.0, 0.8e-3, 2100.0, 880.0, 5e-3, sine_reference)
+    previous_inputs = mpc._previous[1].copy()
+    real_solver = mpc._solver
+
+    def failing_solver(**kwargs):
+        out = real_solver(**kwargs)
+        out["x"] = out["x"] * np.nan
+        return out
+
+    mpc._solver = failing_solver
+    mpc._solver.stats = real_solver.stats
+    second = mpc.plan(1e-3, 0.8e-3, 2100.0, first.power_W[-1], first.speed_m_per_s[-1], sine_reference)
+    assert not second.solved
+    assert mpc.statistics.failures == 1
+    assert np.all(np.isfinite(second.inputs)) and np.all(np.isfinite(second.errors))
+    # The shifted previous solution: steps N.. of the last plan.
+    assert_allclose(second.inputs, previous_inputs[4:8], atol=1e-12)
+
+
+def test_config_from_mapping_refuses_bad_values():
+    assert nmpc_config_from_mapping({"prediction_steps": 10}).prediction_steps == 10
+    with pytest.raises(ConfigError, match="nmpc.solver"):
+        nmpc_config_from_mapping({"solver": "magic"})
+    with pytest.raises(ConfigError, match="unknown key nmpc.'horizon'"):
+        nmpc_config_from_mapping({"horizon": 3})
+    with pytest.raises(ConfigError, match="nmpc.step_m"):
+        nmpc_config_from_mapping({"step_m": -1.0})
+    with pytest.raises(ConfigError, match="nmpc.reference_steps"):
+        nmpc_config_from_mapping({"reference_steps": 9})
+    with pytest.raises(ConfigError, match="nmpc.prediction_steps"):
+        nmpc_config_from_mapping({"prediction_steps": 2.5})
+
+
+def test_default_controller_file_matches_defaults(config_dir):
+    import yaml
+
+    data = yaml.safe_load((config_dir / "controller.yaml").read_text())
+    assert nmpc_config_from_mapping(data["nmpc"]) == NmpcConfig()
