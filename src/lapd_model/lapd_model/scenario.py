@@ -1,0 +1,297 @@
+"""Closed-loop scenarios: track, desired profiles, initial state, plant mismatch, metrics.
+
+A scenario file is YAML in millimetres (see ``docs/scenarios.md`` and
+``lapd_ws/config/scenarios/paper_case_study.yaml``); :func:`load_scenario`
+validates every key (unknown keys are refused with the allowed list, values
+are range-checked, messages name the field) and converts it once to the SI
+fields of :class:`Scenario`.
+
+Plant disturbances (used by :mod:`lapd_plant.simulated_plant`):
+
+* ``plant.eta_m_scale`` / ``plant.eta_q_scale``: the true plant's eta_m0 and
+  eta_q0 are the nominal ones times these (paper Sec. 4: 1.1 each);
+* ``plant.noise``: zero-mean Gaussian measurement noise with the given
+  standard deviations, from a numpy Generator seeded with ``seed``;
+* ``plant.additive`` (optional): a bounded additive disturbance on dH/dt and
+  dT/dt, uniform in [-bound, bound] independently per channel, held constant
+  and redrawn every ``hold_s`` seconds of plant time (default 0.01 s), from a
+  numpy Generator seeded with ``seed``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from lapd_model.model import InputBox
+from lapd_model.parameters import ModelParameters, load_model_parameters
+from lapd_model.reference import ReferencePair, profile_from_mapping
+from lapd_model.steady_state import inverse_steady_state
+from lapd_model.validation import (
+    ConfigError,
+    Number,
+    check_keys,
+    load_yaml,
+    positive,
+    read_numbers,
+    require_mapping,
+)
+
+_TOP_KEYS = ("name", "track_length_mm", "reference", "initial", "plant", "metrics", "parameters")
+_REFERENCE_KEYS = ("height_mm", "temperature_K")
+_INITIAL = (
+    Number("height_mm", low=0.0, doc="initial layer height, mm"),
+    positive("temperature_K", "initial melt-pool temperature, K"),
+    Number("power_W", low=0.0, doc="laser power applied before the first control move, W"),
+    Number("speed_mm_s", low=0.0, doc="scanning speed applied before the first control move, mm/s"),
+)
+_PLANT_SCALES = (
+    positive("eta_m_scale", "true/nominal powder catch efficiency eta_m0, 1", default=1.0),
+    positive("eta_q_scale", "true/nominal laser absorptivity eta_q0, 1", default=1.0),
+)
+_NOISE = (
+    Number("height_mm", low=0.0, doc="std dev of the height measurement noise, mm", default=0.0),
+    Number("temperature_K", low=0.0, doc="std dev of the temperature measurement noise, K", default=0.0),
+)
+_ADDITIVE = (
+    Number("height_mm_per_s", low=0.0, doc="bound of the additive disturbance on dH/dt, mm/s", default=0.0),
+    Number("temperature_K_per_s", low=0.0, doc="bound of the additive disturbance on dT/dt, K/s", default=0.0),
+    positive("hold_s", "time between redraws of the additive disturbance, s", default=0.01),
+)
+_METRICS = (Number("skip_mm", low=0.0, doc="start transient excluded from the metrics, mm", default=0.0),)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One validated scenario, SI units.
+
+    Attributes
+    ----------
+    name : str
+    track_length_m : float
+        Length of the deposited track [m]; the run goes from s = 0 to this.
+    reference : ReferencePair
+        Desired height [m] and temperature [K] profiles of s [m].
+    initial_height_m, initial_temperature_K : float
+        Plant state at s = 0.
+    initial_power_W, initial_speed_m_per_s : float
+        Inputs applied before the first control move.
+    eta_m_scale, eta_q_scale : float
+        True plant's eta_m0, eta_q0 relative to the nominal model.
+    noise_height_m, noise_temperature_K : float
+        Measurement noise standard deviations; ``noise_seed`` seeds its generator.
+    additive_height_m_per_s, additive_temperature_K_per_s : float
+        Bounds of the uniform additive disturbance on dH/dt [m/s] and dT/dt [K/s];
+        redrawn every ``additive_hold_s`` [s]; ``additive_seed`` seeds its generator.
+    metrics_skip_m : float
+        Start transient excluded from the metrics [m].
+    parameter_file : Path or None
+        Model parameter file of the controllers' nominal model (None: the default file).
+    source : str
+        Where the scenario came from (file path), for messages.
+    """
+
+    name: str
+    track_length_m: float
+    reference: ReferencePair
+    initial_height_m: float
+    initial_temperature_K: float
+    initial_power_W: float
+    initial_speed_m_per_s: float
+    eta_m_scale: float = 1.0
+    eta_q_scale: float = 1.0
+    noise_height_m: float = 0.0
+    noise_temperature_K: float = 0.0
+    noise_seed: int = 0
+    additive_height_m_per_s: float = 0.0
+    additive_temperature_K_per_s: float = 0.0
+    additive_seed: int = 0
+    additive_hold_s: float = 0.01
+    metrics_skip_m: float = 0.0
+    parameter_file: Path | None = None
+    source: str = ""
+
+    @property
+    def has_additive(self) -> bool:
+        """Whether the additive disturbance is switched on (a bound > 0)."""
+        return self.additive_height_m_per_s > 0.0 or self.additive_temperature_K_per_s > 0.0
+
+    def nominal_parameters(self) -> ModelParameters:
+        """The controllers' nominal model: ``parameter_file`` or the default file."""
+        return load_model_parameters(self.parameter_file)
+
+    def feasibility_warnings(self, params: ModelParameters, box: InputBox, step_m: float = 1e-4) -> list[str]:
+        """Where the desired profiles cannot be held in steady state inside ``box``.
+
+        The desired (H_d, T_d) is checked on the grid s = 0, step_m, ..., track
+        length (end included) with :func:`~lapd_model.steady_state.inverse_steady_state`;
+        the slopes of the profiles are not taken into account.  One message per
+        contiguous infeasible range, ``"s = 12.0-14.5 mm: <reason>"`` with the
+        reason at the first infeasible grid point of that range.
+        """
+        if not step_m > 0.0:
+            raise ValueError(f"step_m = {step_m!r}: must be > 0")
+        count = int(np.floor(self.track_length_m / step_m + 1e-9))
+        s_grid = np.arange(count + 1) * step_m
+        if s_grid[-1] < self.track_length_m - 1e-12:
+            s_grid = np.append(s_grid, self.track_length_m)
+        ref = self.reference.at(s_grid)
+        heights = np.broadcast_to(ref.height_m, s_grid.shape)
+        temperatures = np.broadcast_to(ref.temperature_K, s_grid.shape)
+        digits = 1 if step_m >= 1e-4 - 1e-15 else 3
+        warnings: list[str] = []
+        start = None
+        reason = ""
+        for i, s in enumerate(s_grid):
+            result = inverse_steady_state(float(heights[i]), float(temperatures[i]), params, box)
+            if not result.feasible and start is None:
+                start, reason = s, result.reason
+            if start is not None and (result.feasible or i == len(s_grid) - 1):
+                end = s_grid[i] if not result.feasible else s_grid[i - 1]
+                span = (
+                    f"{start * 1e3:.{digits}f} mm"
+                    if end == start
+                    else f"{start * 1e3:.{digits}f}-{end * 1e3:.{digits}f} mm"
+                )
+                warnings.append(f"s = {span}: {reason}")
+                start = None
+        return warnings
+
+
+def _seed(section: Mapping[str, Any], where: str) -> int:
+    value = section.get("seed", 0)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ConfigError(f"{where}seed = {value!r}: must be an integer >= 0")
+    return int(value)
+
+
+def _numbers_and_seed(section: Any, fields, where: str) -> tuple[dict[str, float], int]:
+    section = require_mapping(section, where.rstrip("."))
+    check_keys(section, [f.name for f in fields] + ["seed"], where)
+    rest = {k: v for k, v in section.items() if k != "seed"}
+    return read_numbers(rest, fields, where), _seed(section, where)
+
+
+def _check_profile_range(reference: ReferencePair, track_length_m: float) -> None:
+    """Desired height > 0 and temperature > 0 along the track (grid + breakpoints)."""
+    for attr, key, scale, unit in (
+        ("height", "height_mm", 1e3, "mm"),
+        ("temperature", "temperature_K", 1.0, "K"),
+    ):
+        profile = getattr(reference, attr)
+        s = np.linspace(0.0, track_length_m, 2001)
+        breaks = getattr(profile, "breakpoints_m", lambda: np.empty(0))()
+        s = np.sort(np.concatenate([s, breaks[(breaks >= 0.0) & (breaks <= track_length_m)]]))
+        values = np.asarray(profile.value(s))
+        if not np.all(np.isfinite(values)):
+            raise ConfigError(f"reference.{key}: not finite along the track")
+        i = int(np.argmin(values))
+        if values[i] <= 0.0:
+            raise ConfigError(
+                f"reference.{key}: value {values[i] * scale:g} {unit} at s = {s[i] * 1e3:g} mm: must be > 0"
+            )
+
+
+def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | None = None) -> Scenario:
+    """Validate a scenario mapping (the parsed YAML) and convert it to SI.
+
+    Parameters
+    ----------
+    data : mapping
+        The parsed scenario file.
+    source : str
+        Name used as the prefix of error messages (the file path).
+    base_dir : path-like, optional
+        Folder that relative ``parameters`` and csv profile paths are taken from.
+
+    Raises
+    ------
+    ConfigError
+        On a missing or unknown key, a non-number or a value out of range; the
+        message names the field.
+    """
+    prefix = f"{source}: " if source else ""
+    try:
+        data = require_mapping(data, "scenario file")
+        check_keys(data, _TOP_KEYS, "")
+        for key in ("name", "track_length_mm", "reference", "initial"):
+            if key not in data:
+                raise ConfigError(f"missing key {key}")
+        name = data["name"]
+        if not isinstance(name, str) or not name.strip():
+            raise ConfigError(f"name = {name!r}: must be a non-empty string")
+        track_length_m = positive("track_length_mm", "track length, mm").check(data["track_length_mm"], "") * 1e-3
+
+        reference_section = require_mapping(data["reference"], "reference")
+        check_keys(reference_section, _REFERENCE_KEYS, "reference.")
+        for key in _REFERENCE_KEYS:
+            if key not in reference_section:
+                raise ConfigError(f"missing key reference.{key}")
+        reference = ReferencePair(
+            height=profile_from_mapping(reference_section["height_mm"], 1e-3, "reference.height_mm", base_dir),
+            temperature=profile_from_mapping(
+                reference_section["temperature_K"], 1.0, "reference.temperature_K", base_dir
+            ),
+        )
+        _check_profile_range(reference, track_length_m)
+
+        initial = read_numbers(data["initial"], _INITIAL, "initial.")
+
+        plant = require_mapping(data.get("plant", {}) or {}, "plant")
+        check_keys(plant, [f.name for f in _PLANT_SCALES] + ["noise", "additive"], "plant.")
+        scales = read_numbers({k: v for k, v in plant.items() if k not in ("noise", "additive")},
+                              _PLANT_SCALES, "plant.")
+        noise, noise_seed = _numbers_and_seed(plant.get("noise", {}) or {}, _NOISE, "plant.noise.")
+        additive, additive_seed = _numbers_and_seed(plant.get("additive", {}) or {}, _ADDITIVE, "plant.additive.")
+
+        metrics = read_numbers(data.get("metrics", {}) or {}, _METRICS, "metrics.")
+        skip_m = metrics["skip_mm"] * 1e-3
+        if skip_m >= track_length_m:
+            raise ConfigError(
+                f"metrics.skip_mm = {metrics['skip_mm']!r}: must be below track_length_mm = "
+                f"{track_length_m * 1e3!r}"
+            )
+
+        parameter_file = None
+        if data.get("parameters") is not None:
+            value = data["parameters"]
+            if not isinstance(value, str) or not value.strip():
+                raise ConfigError(f"parameters = {value!r}: must be a file name (relative to the scenario file)")
+            parameter_file = Path(value)
+            if not parameter_file.is_absolute() and base_dir is not None:
+                parameter_file = Path(base_dir) / parameter_file
+            if not parameter_file.is_file():
+                raise ConfigError(f"parameters = {value!r}: file not found ({parameter_file})")
+
+        return Scenario(
+            name=name,
+            track_length_m=track_length_m,
+            reference=reference,
+            initial_height_m=initial["height_mm"] * 1e-3,
+            initial_temperature_K=initial["temperature_K"],
+            initial_power_W=initial["power_W"],
+            initial_speed_m_per_s=initial["speed_mm_s"] * 1e-3,
+            eta_m_scale=scales["eta_m_scale"],
+            eta_q_scale=scales["eta_q_scale"],
+            noise_height_m=noise["height_mm"] * 1e-3,
+            noise_temperature_K=noise["temperature_K"],
+            noise_seed=noise_seed,
+            additive_height_m_per_s=additive["height_mm_per_s"] * 1e-3,
+            additive_temperature_K_per_s=additive["temperature_K_per_s"],
+            additive_seed=additive_seed,
+            additive_hold_s=additive["hold_s"],
+            metrics_skip_m=skip_m,
+            parameter_file=parameter_file,
+            source=source,
+        )
+    except ConfigError as exc:
+        raise ConfigError(prefix + str(exc)) from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Load and validate a scenario file (relative paths inside it are taken from its folder)."""
+    path = Path(path)
+    return scenario_from_mapping(load_yaml(path), str(path), path.parent)
