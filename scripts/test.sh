@@ -21,8 +21,16 @@ source lapd_ws/env.sh
 export ROS_PYTHON_CHECK_FIELDS=1
 
 echo "lapd test: ROS_DOMAIN_ID=${ROS_DOMAIN_ID} ROS_AUTOMATIC_DISCOVERY_RANGE=${ROS_AUTOMATIC_DISCOVERY_RANGE}"
+# Run the whole suite, or only the test files/node ids given as arguments.
+targets=(tests)
+for arg in "$@"; do
+    case "$arg" in
+        -*) ;;
+        *) [ -e "${arg%%::*}" ] && targets=() ;;
+    esac
+done
 rc=0
-python -m pytest tests -q -ra "$@" || rc=$?
+python -m pytest "${targets[@]}" -q -ra "$@" || rc=$?
 if [ "$rc" -eq 5 ]; then
     echo "lapd test: no tests were collected (pytest exit 5) - treating as failure" >&2
 fi
