@@ -37,5 +37,7 @@ out="${out:-${LAPD_WS}/runs/demo}"
 mkdir -p "$out"
 out="$(cd "$out" && pwd -P)"
 
-lapd-model map --out "${out}/maps"
-echo "lapd demo: maps written to ${out}/maps"
+lapd-model map --out "${out}/maps" >/dev/null
+echo "lapd demo: operating-window maps written to ${out}/maps"
+echo "lapd demo: offline case study (tube vs non-tube MPC, ancillary 1 vs 2, M = 1 vs fast) ..."
+lapd-sim --case-study "${out}/case_study"

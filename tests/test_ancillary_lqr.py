@@ -274,7 +274,7 @@ def test_config_defaults_and_mapping():
     config = ancillary_config_from_mapping(None)
     assert config == AncillaryConfig()
     assert config.Q_K == (100.0, 10.0) and config.R_K == (1.0, 0.1)
-    assert config.substeps == 4 and config.saturate is True
+    assert config.substeps == 8 and config.saturate is True
     assert config.disturbance_height_m == 0.2e-3 and config.disturbance_temperature_K == 100.0
     config = ancillary_config_from_mapping({"Q_K": [1, 1], "R_K": [1, 1], "substeps": 1, "saturate": False})
     assert config.Q_K == (1.0, 1.0) and config.substeps == 1 and not config.saturate

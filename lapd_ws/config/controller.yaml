@@ -26,7 +26,7 @@ nmpc:
 ancillary:
   Q_K: [100.0, 10.0]          # ancillary 1 of the paper
   R_K: [1.0, 0.1]
-  substeps: 4                 # M: ancillary step = Delta s / M (M = 1 is the paper)
+  substeps: 8                 # M: ancillary step = Delta s / M (M = 1 is the paper; 8 is the fast default)
   disturbance_height_m: 2.0e-4       # W: |w_H| <= 0.2 mm per Delta s
   disturbance_temperature_K: 100.0   # W: |w_T| <= 100 K per Delta s
   saturate: true              # saturate the applied input to U

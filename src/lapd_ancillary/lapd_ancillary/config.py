@@ -76,7 +76,7 @@ class AncillaryConfig:
 
     Q_K: tuple[float, float] = (100.0, 10.0)
     R_K: tuple[float, float] = (1.0, 0.1)
-    substeps: int = 4
+    substeps: int = 8
     disturbance_height_m: float = 0.2e-3
     disturbance_temperature_K: float = 100.0
     saturate: bool = True

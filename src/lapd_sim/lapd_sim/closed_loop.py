@@ -70,6 +70,7 @@ class RunResult:
     warnings: list[str]
     mode: str
     substeps: int
+    solve_times_s: list[float] = field(default_factory=list)
 
 
 class TraceRecorder:
@@ -133,7 +134,10 @@ def run_closed_loop(
             power, speed = out.power_W, out.speed_m_per_s
         else:
             power, speed = actuator.clip(out.nominal_power_W, out.nominal_speed_m_per_s)
-        tube_height, tube_temperature = ancillary.tube_half_width(out.sample_index)
+        # The tube of Eq. (30) assumes the ancillary feedback; the non-tube MPC has none.
+        tube_height, tube_temperature = (
+            ancillary.tube_half_width(out.sample_index) if mode == "tube" else (math.nan, math.nan)
+        )
         ref = reference_at(np.array([s]))
         recorder.add(
             s_m=s, time_s=plant.time_s, height_m=height, temperature_K=temperature,
@@ -163,4 +167,4 @@ def run_closed_loop(
         terminal_active=mpc.statistics.terminal_active,
         scenario=scenario.name,
     )
-    return RunResult(trace, metrics, warnings, mode, substeps)
+    return RunResult(trace, metrics, warnings, mode, substeps, list(mpc.statistics.solve_times_s))

@@ -39,22 +39,41 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _tube(ax, s, low, high) -> None:
+    """Draw the tube of Eq. (30) as a band.
+
+    The reachable set restarts from {0} at every re-plan (the nominal state is
+    reset to the measurement, Table 2), so the band is a saw tooth; its
+    dashed outline is the widest set of each plan, an envelope that holds for
+    the whole reference segment.
+    """
+    if not (_finite(low) and _finite(high)):
+        return
+    ax.fill_between(s, low, high, color="r", alpha=0.12, linewidth=0.0, label="tube (reachable sets)")
+    width = high - low
+    # A plan starts where the width falls back (to zero without noise).
+    starts = np.flatnonzero(np.r_[True, np.diff(width) < -1e-12 * np.nanmax(np.abs(width))])
+    envelope_low, envelope_high = np.empty_like(low), np.empty_like(high)
+    for begin, end in zip(starts, np.r_[starts[1:], len(s)]):
+        half = np.nanmax(width[begin:end]) / 2.0
+        centre = (low[begin:end] + high[begin:end]) / 2.0
+        envelope_low[begin:end], envelope_high[begin:end] = centre - half, centre + half
+    ax.plot(s, envelope_low, "r--", linewidth=0.8, label="tube boundary (per plan)")
+    ax.plot(s, envelope_high, "r--", linewidth=0.8)
+
+
 def _outputs_figure(trace: Trace, title: str, path: Path) -> Path:
     s = trace.s_m * 1e3
     fig, (ax_h, ax_t) = plt.subplots(2, 1, figsize=_SIZE_TWO, sharex=True)
     ax_h.plot(s, trace.height_m * 1e3, color="C0", label="actual")
     ax_h.plot(s, trace.height_ref_m * 1e3, color="k", linewidth=1.0, label="desired")
-    if _finite(trace.tube_height_low_m) or _finite(trace.tube_height_high_m):
-        ax_h.plot(s, trace.tube_height_low_m * 1e3, "r--", linewidth=0.9, label="tube boundary")
-        ax_h.plot(s, trace.tube_height_high_m * 1e3, "r--", linewidth=0.9)
+    _tube(ax_h, s, trace.tube_height_low_m * 1e3, trace.tube_height_high_m * 1e3)
     ax_h.set_ylabel("layer height H [mm]")
     ax_h.legend(loc="best", fontsize=8)
     ax_h.grid(alpha=0.3)
     ax_t.plot(s, trace.temperature_K, color="C1", label="actual")
     ax_t.plot(s, trace.temperature_ref_K, color="k", linewidth=1.0, label="desired")
-    if _finite(trace.tube_temperature_low_K) or _finite(trace.tube_temperature_high_K):
-        ax_t.plot(s, trace.tube_temperature_low_K, "r--", linewidth=0.9, label="tube boundary")
-        ax_t.plot(s, trace.tube_temperature_high_K, "r--", linewidth=0.9)
+    _tube(ax_t, s, trace.tube_temperature_low_K, trace.tube_temperature_high_K)
     ax_t.set_ylabel("melt-pool temperature T [K]")
     ax_t.set_xlabel("track position s [mm]")
     ax_t.legend(loc="best", fontsize=8)

@@ -1,0 +1,100 @@
+"""``lapd-sim``: the offline closed loop and the paper's case study.
+
+Examples
+--------
+``lapd-sim --scenario lapd_ws/config/scenarios/paper_case_study.yaml --out out/run``
+``lapd-sim --scenario ... --out out/nominal --controller nominal --ancillary-substeps 1``
+``lapd-sim --case-study out/case_study``
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from lapd_model.parameters import config_dir, load_model_parameters
+from lapd_model.scenario import load_scenario
+from lapd_model.stability import StabilityConditionError
+from lapd_model.validation import ConfigError
+from lapd_nmpc.config import SOLVERS
+from lapd_sim.case_study import format_table, run_case_study, write_run
+from lapd_sim.closed_loop import MODES, ControllerConfig, load_controller_config, run_closed_loop
+
+DEFAULT_SCENARIO = "scenarios/paper_case_study.yaml"
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lapd-sim",
+        description="Run the tube-based NMPC against the simulated plant offline (no ROS).",
+    )
+    parser.add_argument("--scenario", type=Path, help=f"scenario YAML (default: {DEFAULT_SCENARIO} in the config folder)")
+    parser.add_argument("--out", type=Path, help="output folder of a single run")
+    parser.add_argument("--case-study", type=Path, metavar="DIR",
+                        help="run the paper's comparisons into DIR and print the table")
+    parser.add_argument("--controller", choices=MODES, default="tube",
+                        help="tube: NMPC + ancillary; nominal: the NMPC alone (the paper's non-tube MPC)")
+    parser.add_argument("--ancillary-substeps", type=int, metavar="M",
+                        help="ancillary samples per NMPC step (1 is the paper; default from the controller file)")
+    parser.add_argument("--solver", choices=SOLVERS, help="NMPC solver (default from the controller file)")
+    parser.add_argument("--terminal-constraint", choices=("on", "off"), help="impose Eq. (21)")
+    parser.add_argument("--params", type=Path, help="model parameter file of the controllers' nominal model")
+    parser.add_argument("--controller-config", type=Path, help="controller settings (default controller.yaml)")
+    return parser
+
+
+def _controller(args: argparse.Namespace) -> ControllerConfig:
+    controller = load_controller_config(args.controller_config)
+    nmpc, ancillary = controller.nmpc, controller.ancillary
+    if args.solver:
+        nmpc = dataclasses.replace(nmpc, solver=args.solver)
+    if args.terminal_constraint:
+        nmpc = dataclasses.replace(nmpc, terminal_constraint=args.terminal_constraint == "on")
+    if args.ancillary_substeps is not None:
+        if args.ancillary_substeps < 1:
+            raise ConfigError(f"--ancillary-substeps = {args.ancillary_substeps}: must be an integer >= 1")
+        ancillary = dataclasses.replace(ancillary, substeps=args.ancillary_substeps)
+    return ControllerConfig(nmpc, ancillary)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if (args.out is None) == (args.case_study is None):
+        _parser().error("give exactly one of --out DIR or --case-study DIR")
+    try:
+        scenario = load_scenario(args.scenario or config_dir() / DEFAULT_SCENARIO)
+        params = load_model_parameters(args.params) if args.params else scenario.nominal_parameters()
+        controller = _controller(args)
+        if args.case_study is not None:
+            summary = run_case_study(scenario, params, controller, args.case_study)
+            print(f"case study on scenario {scenario.name!r} (metrics over s >= "
+                  f"{scenario.metrics_skip_m * 1e3:g} mm):\n")
+            print(format_table(summary))
+            print(f"\nwrote runs, figures and case_study.json to {args.case_study}")
+            return 0 if all(summary["checks"].values()) else 1
+        result = run_closed_loop(scenario, params, controller, args.controller)
+    except (ConfigError, StabilityConditionError) as exc:
+        print(f"lapd-sim: {exc}", file=sys.stderr)
+        return 2
+    for warning in result.warnings:
+        print(f"lapd-sim: warning: desired profile cannot be held in V at {warning}", file=sys.stderr)
+    write_run(result, args.out, f"{args.controller} MPC, M = {result.substeps}")
+    m = result.metrics
+    print(f"{scenario.name}: controller={args.controller} M={result.substeps} solver={controller.nmpc.solver}")
+    print(f"  height error     max {m['max_abs_height_error_mm']:.4f} mm   mean {m['mean_abs_height_error_mm']:.4f} mm"
+          f"   rms {m['rms_height_error_mm']:.4f} mm")
+    print(f"  temperature err  max {m['max_abs_temperature_error_K']:.2f} K   mean {m['mean_abs_temperature_error_K']:.2f} K"
+          f"   rms {m['rms_temperature_error_K']:.2f} K")
+    tube = m["tube_containment_fraction"]
+    print(f"  tube containment {'-' if tube is None else f'{100 * tube:.1f} %'}   inputs in U {m['inputs_within_bounds']}"
+          f"   NMPC failures {m['nmpc_failures']}")
+    print(f"  NMPC solve ms    median {m['nmpc_solve_ms']['median']:.3f}  p99 {m['nmpc_solve_ms']['p99']:.3f}"
+          f"  max {m['nmpc_solve_ms']['max']:.3f}   real-time factor {m['realtime_factor']:.2f}")
+    print(f"wrote {args.out}/metrics.json, trace.csv and figures")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
