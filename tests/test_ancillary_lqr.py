@@ -181,11 +181,11 @@ def test_control_at_nominal_state_is_exactly_nominal_input(params):
             out = controller.control(samples.s_m[i] + frac * delta, samples.nominal_height_m[i], samples.nominal_temperature_K[i])
             assert out.sample_index == i
             assert out.step_index == i // controller.substeps
-            assert out.power_W == out.nominal_power_W == plan.inputs[i // 4, 0] * params.power_max_W
+            assert out.power_W == out.nominal_power_W == plan.inputs[i // controller.substeps, 0] * params.power_max_W
             assert out.speed_m_per_s == out.nominal_speed_m_per_s
             assert np.all(out.eps == 0.0)
             assert not out.saturated and not out.fallback
-    np.testing.assert_allclose(samples.nominal_height_m[::4], plan.height_m, rtol=1e-12)
+    np.testing.assert_allclose(samples.nominal_height_m[::controller.substeps], plan.height_m, rtol=1e-12)
 
 
 def test_sample_index_is_floor_and_clamped(params):

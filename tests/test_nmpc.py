@@ -31,7 +31,7 @@ def run_nominal_loop(mpc, params, plans=20):
     height_errors, temperature_errors = [], []
     for _ in range(plans):
         plan = mpc.plan(s, H, T, q, v, sine_reference)
-        for k in range(plan.steps):
+        for k in range(mpc.config.reference_steps):
             q, v = plan.power_W[k], plan.speed_m_per_s[k]
             dt = mpc.config.step_m / v / 50
             for _ in range(50):  # Euler on a fine time grid, independent of the NMPC's RK4
@@ -68,14 +68,16 @@ def test_plan_respects_V_and_rate_limits(params, solver):
     last = (500.0, 9.0e-3)  # far from what the reference needs, so the rate limits bind
     plan = mpc.plan(0.0, 0.7e-3, 2000.0, *last, sine_reference)
     assert plan.solved
-    assert plan.inputs.shape == (4, 2) and plan.errors.shape == (5, 2)
+    # The whole N_p = 8 prediction; its first N = 4 steps are the reference.
+    assert plan.inputs.shape == (8, 2) and plan.errors.shape == (9, 2)
+    assert plan.head(4).inputs.shape == (4, 2) and plan.head(4).errors.shape == (5, 2)
     assert np.all(np.isfinite(plan.inputs)) and np.all(np.isfinite(plan.errors))
     assert np.all(plan.inputs >= mpc.input_low - 1e-7) and np.all(plan.inputs <= mpc.input_high + 1e-7)
     previous = np.array([last[0] / params.power_max_W, last[1] / params.speed_max_m_per_s])
     for gamma in plan.inputs:
         assert np.all(np.abs(gamma - previous) <= mpc.rate_limit + 1e-7)
         previous = gamma
-    assert_allclose(plan.s_m, np.arange(5) * 0.25e-3)
+    assert_allclose(plan.s_m, np.arange(9) * 0.25e-3)
     assert_allclose(plan.height_m[0], 0.7e-3)
     assert_allclose(plan.temperature_K[0], 2000.0)
 
@@ -137,8 +139,9 @@ def test_failed_solve_keeps_shifted_plan(params):
     assert not second.solved
     assert mpc.statistics.failures == 1
     assert np.all(np.isfinite(second.inputs)) and np.all(np.isfinite(second.errors))
-    # The shifted previous solution: steps N.. of the last plan.
-    assert_allclose(second.inputs, previous_inputs[4:8], atol=1e-12)
+    # The shifted previous solution: steps N.. of the last plan, padded with its last input.
+    assert_allclose(second.inputs[:4], previous_inputs[4:8], atol=1e-12)
+    assert_allclose(second.inputs[4:], np.repeat(previous_inputs[-1:], 4, axis=0), atol=1e-12)
 
 
 def test_config_from_mapping_refuses_bad_values():

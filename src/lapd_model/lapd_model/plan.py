@@ -1,13 +1,16 @@
 """The nominal plan: what the NMPC hands to the ancillary loop (paper Sec. 3.1, Table 2).
 
-An N-step reference trajectory ``(z^N*, gamma^N*)`` on its own s grid.  It is
+The NMPC's whole N_p-step prediction on its own s grid; its first N steps are
+the reference trajectory ``(z^N*, gamma^N*)`` (:meth:`NominalPlan.head`), the
+rest is what the ancillary loop falls back on when the next solve is late.  It is
 a plain data object so that it can cross a process boundary (a ROS topic)
 and be rebuilt on the other side.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -40,6 +43,8 @@ class NominalPlan:
         Solver return status.
     terminal_active : bool
         Whether the terminal inequality (21) was active (within tolerance).
+    source_stamp_s : float
+        Time stamp of the measurement the plan started from (NaN offline).
     """
 
     s_m: np.ndarray
@@ -54,7 +59,7 @@ class NominalPlan:
     iterations: int = 0
     status: str = ""
     terminal_active: bool = False
-    extra: dict = field(default_factory=dict)
+    source_stamp_s: float = float("nan")
 
     @property
     def steps(self) -> int:
@@ -65,6 +70,28 @@ class NominalPlan:
     def step_m(self) -> float:
         """Spatial sampling length Delta s [m]."""
         return float(self.s_m[1] - self.s_m[0])
+
+    def head(self, steps: int) -> "NominalPlan":
+        """The first ``steps`` steps: the N-step reference out of the N_p-step prediction."""
+        if not 1 <= steps <= self.steps:
+            raise ValueError(f"steps = {steps}: must be in [1, {self.steps}]")
+        return dataclasses.replace(
+            self,
+            s_m=self.s_m[: steps + 1], errors=self.errors[: steps + 1], inputs=self.inputs[:steps],
+            height_m=self.height_m[: steps + 1], temperature_K=self.temperature_K[: steps + 1],
+            power_W=self.power_W[:steps], speed_m_per_s=self.speed_m_per_s[:steps],
+        )
+
+    def tail(self, first: int) -> "NominalPlan":
+        """Steps ``first`` to the end: the shifted plan used while a new solve is late."""
+        if not 0 <= first < self.steps:
+            raise ValueError(f"first = {first}: must be in [0, {self.steps - 1}]")
+        return dataclasses.replace(
+            self,
+            s_m=self.s_m[first:], errors=self.errors[first:], inputs=self.inputs[first:],
+            height_m=self.height_m[first:], temperature_K=self.temperature_K[first:],
+            power_W=self.power_W[first:], speed_m_per_s=self.speed_m_per_s[first:],
+        )
 
     def step_index(self, s_m: float) -> int:
         """Index i of the step [s_i, s_{i+1}) holding ``s_m``, clamped to [0, N - 1]."""

@@ -267,8 +267,12 @@ class NominalMPC:
 
     def plan(self, s0_m: float, height_m: float, temperature_K: float,
              last_power_W: float, last_speed_m_per_s: float,
-             reference_at: ReferenceFunction) -> NominalPlan:
-        """Solve Eq. (19) from the measured state and return the N-step reference.
+             reference_at: ReferenceFunction, source_stamp_s: float = float("nan")) -> NominalPlan:
+        """Solve Eq. (19) from the measured state and return the whole prediction.
+
+        The first N steps (``plan.head(config.reference_steps)``) are the
+        reference handed to the ancillary loop; the remaining N_p - N steps are
+        the shifted plan it may fall back on.
 
         Parameters
         ----------
@@ -280,9 +284,11 @@ class NominalMPC:
             The last applied input, origin of the rate limits Delta V.
         reference_at : callable
             Desired profile at an array of positions [m].
+        source_stamp_s : float, optional
+            Stamp of the measurement, carried in the plan.
         """
         c, p = self.config, self.params
-        Np, N = c.prediction_steps, c.reference_steps
+        Np = c.prediction_steps
         offsets = self.reference_offsets_m
         ref = reference_at(s0_m + offsets)
         ref_matrix = np.vstack([
@@ -326,8 +332,8 @@ class NominalMPC:
         elif terminal_active:
             self.statistics.terminal_active += 1
         self._previous = (states, inputs)
-        return self._make_plan(s0_m, z0, states[:N], inputs[:N], ref_matrix, success, elapsed, stats,
-                               terminal_active)
+        return self._make_plan(s0_m, z0, states, inputs, ref_matrix, success, elapsed, stats,
+                               terminal_active, source_stamp_s)
 
     def _shifted(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The previous solution advanced by the N steps applied since, padded with its end."""
@@ -391,7 +397,8 @@ class NominalMPC:
         states = np.array(states)
         return np.nan_to_num(states, nan=0.0, posinf=0.0, neginf=0.0)
 
-    def _make_plan(self, s0, z0, states, inputs, ref_matrix, success, elapsed, stats, terminal_active):
+    def _make_plan(self, s0, z0, states, inputs, ref_matrix, success, elapsed, stats, terminal_active,
+                   source_stamp_s):
         c, p = self.config, self.params
         n2 = 2 * c.integrator_substeps
         N = len(inputs)
@@ -412,4 +419,5 @@ class NominalMPC:
                                      if isinstance(stats.get("iterations"), dict) else 0)),
             status=str(stats.get("return_status", "")),
             terminal_active=terminal_active,
+            source_stamp_s=float(source_stamp_s),
         )

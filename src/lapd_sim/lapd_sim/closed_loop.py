@@ -128,7 +128,7 @@ def run_closed_loop(
         height, temperature = plant.measure()
         if i % samples_per_plan == 0:
             plan = mpc.plan(s, height, temperature, power, speed, reference_at)
-            ancillary.set_plan(plan, reference_at=reference_at)
+            ancillary.set_plan(plan.head(nmpc_config.reference_steps), reference_at=reference_at)
         out = ancillary.control(s, height, temperature)
         if mode == "tube":
             power, speed = out.power_W, out.speed_m_per_s

@@ -1,0 +1,95 @@
+"""QoS profile of every lapd topic (docs/interfaces.md, "QoS").
+
+Sensor topics are best effort on *both* ends: a reliable subscription never
+matches a best-effort publisher (DDS "requested incompatible QoS").
+Each function returns a profile (``sensor_qos`` returns rclpy's shared
+``qos_profile_sensor_data``; do not mutate it).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+
+from lapd_msgs_py import topics as t
+
+
+def sensor_qos() -> QoSProfile:
+    """Sensor data: best effort, volatile, keep last 5 (``qos_profile_sensor_data``)."""
+    return qos_profile_sensor_data
+
+
+def command_qos() -> QoSProfile:
+    """Commands: reliable, volatile, keep last 10."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=10,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def latched_qos() -> QoSProfile:
+    """Latched state: reliable, transient local, keep last 1 (late joiners get the last value)."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=1,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
+
+
+def sample_qos() -> QoSProfile:
+    """Trace samples: reliable, volatile, keep last 100."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=100,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def diagnostics_qos() -> QoSProfile:
+    """Diagnostics: reliable, volatile, keep last 10 (the ROS default)."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=10,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def clock_qos() -> QoSProfile:
+    """``/clock``: best effort, keep last 1 (what rclpy's TimeSource subscribes with)."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=1,
+        reliability=ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+#: Topic -> function returning its QoS profile (every topic of :mod:`lapd_msgs_py.topics`).
+TOPIC_QOS: dict[str, Callable[[], QoSProfile]] = {
+    t.PYROMETER_TOPIC: sensor_qos,
+    t.CCD_TOPIC: sensor_qos,
+    t.STAGE_TOPIC: sensor_qos,
+    t.POWER_CMD_TOPIC: command_qos,
+    t.LASER_ENABLE_TOPIC: latched_qos,
+    t.SPEED_CMD_TOPIC: command_qos,
+    t.DIAGNOSTICS_TOPIC: diagnostics_qos,
+    t.NMPC_REFERENCE_TOPIC: latched_qos,
+    t.ANCILLARY_PROPOSAL_TOPIC: command_qos,
+    t.ANCILLARY_SAMPLE_TOPIC: sample_qos,
+    t.TUBE_TOPIC: latched_qos,
+    t.SUPERVISOR_STATE_TOPIC: latched_qos,
+    t.STEP_DONE_TOPIC: command_qos,
+    t.CLOCK_TOPIC: clock_qos,
+}
