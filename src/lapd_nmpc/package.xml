@@ -9,6 +9,13 @@
 
   <exec_depend>lapd_model</exec_depend>
 
+  <exec_depend>lapd_ancillary</exec_depend>
+  <exec_depend>lapd_msgs_py</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
   <test_depend>python3-pytest</test_depend>
 
   <export>

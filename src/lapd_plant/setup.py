@@ -19,6 +19,7 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
+            'lapd-plant-node = lapd_plant.plant_node:main',
         ],
     },
 )

@@ -141,6 +141,17 @@ class SimulatedPlant:
         """Current additive disturbance (w_H [m/s], w_T [K/s])."""
         return self._disturbance
 
+    def reset_state(self, height_m: float, temperature_K: float) -> None:
+        """Set the true state (H [m], T [K]); time, travel and disturbance are kept.
+
+        Used by :class:`lapd_plant.cell.Cell` when the laser ignites (the melt
+        pool forms at the scenario's initial state) and for a cold start.
+        """
+        if not (math.isfinite(height_m) and math.isfinite(temperature_K)):
+            raise ValueError("state must be finite")
+        self._height = max(float(height_m), 0.0)
+        self._temperature = float(temperature_K)
+
     # ------------------------------------------------------------------ #
     def _draw(self) -> None:
         a = self._additive

@@ -24,9 +24,10 @@ import numpy as np
 from lapd_ancillary.config import AncillaryConfig, ancillary_config_from_mapping
 from lapd_ancillary.lqr_tube import AncillaryController
 from lapd_model.model import InputBox
-from lapd_model.parameters import ModelParameters, config_dir
+from lapd_model.config_files import DEFAULT_CONTROLLER_FILE, load_controller_sections
+from lapd_model.parameters import ModelParameters
 from lapd_model.scenario import Scenario
-from lapd_model.validation import ConfigError, check_keys, load_yaml, require_mapping
+from lapd_model.validation import ConfigError
 from lapd_nmpc.config import NmpcConfig, nmpc_config_from_mapping
 from lapd_nmpc.nominal_mpc import NominalMPC
 from lapd_plant.simulated_plant import plant_from_scenario
@@ -35,8 +36,6 @@ from lapd_sim.metrics import Trace, compute_metrics
 #: Controller modes: the tube MPC, or the NMPC alone ("non-tube MPC").
 MODES = ("tube", "nominal")
 
-#: File name of the default controller settings in the configuration folder.
-DEFAULT_CONTROLLER_FILE = "controller.yaml"
 
 
 @dataclass(frozen=True)
@@ -49,16 +48,15 @@ class ControllerConfig:
 
 def load_controller_config(path: str | Path | None = None) -> ControllerConfig:
     """Read and validate a controller settings file (default: the workspace's)."""
-    path = Path(path) if path is not None else config_dir() / DEFAULT_CONTROLLER_FILE
-    data = require_mapping(load_yaml(path) or {}, str(path))
+    sections = load_controller_sections(path or "")
+    where = f"{path or DEFAULT_CONTROLLER_FILE}: "
     try:
-        check_keys(data, ("nmpc", "ancillary"), "")
         return ControllerConfig(
-            nmpc_config_from_mapping(data.get("nmpc")),
-            ancillary_config_from_mapping(data.get("ancillary")),
+            nmpc_config_from_mapping(sections["nmpc"]),
+            ancillary_config_from_mapping(sections["ancillary"]),
         )
     except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
+        raise ConfigError(where + str(exc)) from None
 
 
 @dataclass

@@ -1,0 +1,458 @@
+"""The simulated laser-cladding cell around the melt pool (pure Python, no ROS).
+
+A :class:`Cell` is what the plant node (``lapd_plant.plant_node``) simulates:
+
+* the **melt pool**: the true process of the scenario,
+  :func:`~lapd_plant.simulated_plant.plant_from_scenario` (Eq. 7 with the
+  plant's own eta_m0, eta_q0), driven with the *actual* stage speed and the
+  *actual* laser state;
+* the **stage**: one linear axis that follows the speed command under an
+  acceleration limit (:class:`Stage`, exact piecewise-constant-acceleration
+  integration);
+* the **laser** (the model below);
+* three **sensor channels** (:class:`SensorChannel`): pyrometer (T), CCD
+  camera (H at the current stage position) and stage encoder (position,
+  velocity), each with its rate, Gaussian noise, latency and dropout.
+
+Laser model (also in ``docs/plant_model.md``):
+
+* The laser follows the enable command after ``laser_response_s`` (a pure
+  delay; 0 = obeyed at once).  The power command is used only while the
+  laser is on.
+* **Laser off**: nothing is deposited and the pool cools toward ambient,
+  i.e. :class:`~lapd_plant.simulated_plant.SimulatedPlant` with
+  ``laser_on=False`` (dH/dt = -H/tau_H, dT/dt = (T_0 - T)/tau_T).  The cell
+  starts cold and off: H = 0, T = T_0.
+* **Ignition** (off -> on): the melt pool forms at the scenario's initial
+  state (``initial.height_mm``, ``initial.temperature_K``), the pre-heated
+  start of a track that the offline case study assumes; from there it follows
+  Eq. (7) with the applied power and the actual stage speed (a stationary
+  stage gives the stationary-pool rule of ``SimulatedPlant``).
+
+Speed commands must be >= 0 (the track is scanned in +s only), so the stage
+velocity is never negative.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from lapd_model.parameters import ModelParameters
+from lapd_model.validation import ConfigError, Number, check_keys, load_yaml, positive, read_numbers, require_mapping
+from lapd_plant.simulated_plant import plant_from_scenario
+
+#: Sensor channel names, in publishing order.
+SENSORS = ("pyrometer", "ccd", "stage")
+
+_EPS = 1e-12
+
+
+# --------------------------------------------------------------------------- stage
+
+
+class Stage:
+    """One linear axis following a speed command under an acceleration limit.
+
+    Within :meth:`advance` the acceleration is piecewise constant (+a_max,
+    -a_max or 0), so the velocity reaches the command exactly (in particular
+    0 at the end of a track) and the position is integrated exactly.
+    """
+
+    def __init__(self, position_m: float, max_acceleration_m_per_s2: float = 0.5) -> None:
+        if not math.isfinite(position_m):
+            raise ValueError(f"position_m = {position_m!r}: must be finite")
+        if not (math.isfinite(max_acceleration_m_per_s2) and max_acceleration_m_per_s2 > 0.0):
+            raise ValueError(f"max_acceleration_m_per_s2 = {max_acceleration_m_per_s2!r}: must be > 0")
+        self.position_m = float(position_m)
+        self.velocity_m_per_s = 0.0
+        self.max_acceleration_m_per_s2 = float(max_acceleration_m_per_s2)
+
+    def segments(self, dt_s: float, speed_cmd_m_per_s: float) -> list[tuple[float, float, float]]:
+        """The motion over the next ``dt_s`` without applying it: ``[(duration, v_start, v_end), ...]``.
+
+        One segment of constant acceleration toward the command, then (if the
+        command is reached within ``dt_s``) one of constant speed.
+        """
+        dt, cmd = float(dt_s), float(speed_cmd_m_per_s)
+        if not (math.isfinite(dt) and dt >= 0.0):
+            raise ValueError(f"dt_s = {dt_s!r}: must be finite and >= 0")
+        if not math.isfinite(cmd):
+            raise ValueError(f"speed_cmd_m_per_s = {speed_cmd_m_per_s!r}: must be finite")
+        v, a = self.velocity_m_per_s, self.max_acceleration_m_per_s2
+        dv = cmd - v
+        t_reach = abs(dv) / a
+        if t_reach >= dt:
+            return [(dt, v, v + math.copysign(a * dt, dv))] if dt > 0.0 else []
+        out = []
+        if t_reach > 0.0:
+            out.append((t_reach, v, cmd))
+        out.append((dt - t_reach, cmd, cmd))
+        return out
+
+    def advance(self, dt_s: float, speed_cmd_m_per_s: float) -> list[tuple[float, float, float]]:
+        """Move for ``dt_s`` under ``speed_cmd_m_per_s``; return the segments of :meth:`segments`."""
+        segs = self.segments(dt_s, speed_cmd_m_per_s)
+        for duration, v0, v1 in segs:
+            self.position_m += 0.5 * (v0 + v1) * duration  # exact for constant acceleration
+            self.velocity_m_per_s = v1
+        return segs
+
+
+# --------------------------------------------------------------------------- sensors
+
+
+class SensorChannel:
+    """Sampling, noise, dropout and latency of one sensor.
+
+    A sample is *due* every ``1/rate_hz`` of the time passed to :meth:`due`
+    (the first call samples at once; a late call keeps the schedule, so a
+    caller ticking faster than the rate on average keeps the rate exactly; if
+    it falls behind by more than a period, the schedule restarts from now
+    instead of bursting).  A sample
+    is ``value_fn()`` plus zero-mean Gaussian noise of std ``noise_std`` on
+    its first component (a float, or the first element of a tuple; further
+    elements, e.g. the position of a CCD sample, are passed through), stamped
+    with the measurement time ``now_s``.  It is dropped with probability
+    ``dropout_probability``; otherwise it is queued for publication at
+    ``now_s + latency_s``, and :meth:`ready` hands out the queued samples whose
+    publication time has come, in order.
+
+    Every sample draws one normal and one uniform from ``rng`` whatever the
+    settings, so a seeded run is reproducible.
+    """
+
+    def __init__(
+        self,
+        rate_hz: float,
+        noise_std: float = 0.0,
+        latency_s: float = 0.0,
+        dropout_probability: float = 0.0,
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0.0):
+            raise ValueError(f"rate_hz = {rate_hz!r}: must be > 0")
+        if not (math.isfinite(noise_std) and noise_std >= 0.0):
+            raise ValueError(f"noise_std = {noise_std!r}: must be >= 0")
+        if not (math.isfinite(latency_s) and latency_s >= 0.0):
+            raise ValueError(f"latency_s = {latency_s!r}: must be >= 0")
+        if not (0.0 <= dropout_probability < 1.0):
+            raise ValueError(f"dropout_probability = {dropout_probability!r}: must be in [0, 1)")
+        self.rate_hz = float(rate_hz)
+        self.period_s = 1.0 / self.rate_hz
+        self.noise_std = float(noise_std)
+        self.latency_s = float(latency_s)
+        self.dropout_probability = float(dropout_probability)
+        self._rng = rng if rng is not None else np.random.default_rng(0)
+        self._next_due_s: float | None = None
+        self._queue: deque[tuple[float, float, Any]] = deque()
+        self.sampled = 0
+        self.dropped = 0
+
+    def measure(self, value: Any) -> Any:
+        """``value`` plus the channel's noise on its first component (no dropout, no delay)."""
+        noise = self.noise_std * float(self._rng.standard_normal())
+        if isinstance(value, tuple):
+            return (float(value[0]) + noise,) + tuple(float(v) for v in value[1:])
+        return float(value) + noise
+
+    def due(self, now_s: float, value_fn: Callable[[], Any]) -> bool:
+        """Take a sample if one is due at ``now_s``; return whether one was taken.
+
+        A taken sample is measured (:meth:`measure`), then dropped or queued.
+        """
+        if self._next_due_s is not None and now_s < self._next_due_s - 1e-9:
+            return False
+        value = self.measure(value_fn())
+        lost = float(self._rng.uniform()) < self.dropout_probability
+        self.sampled += 1
+        if lost:
+            self.dropped += 1
+        else:
+            self._queue.append((now_s + self.latency_s, now_s, value))
+        nxt = (now_s if self._next_due_s is None else self._next_due_s) + self.period_s
+        # a late caller catches up by at most one sample; further behind, restart from now
+        self._next_due_s = nxt if nxt > now_s - self.period_s else now_s + self.period_s
+        return True
+
+    def ready(self, now_s: float) -> list[tuple[float, Any]]:
+        """Queued samples whose publication time is <= ``now_s``: ``[(stamp_s, value), ...]``, oldest first."""
+        out = []
+        while self._queue and self._queue[0][0] <= now_s + 1e-9:
+            _, stamp, value = self._queue.popleft()
+            out.append((stamp, value))
+        return out
+
+    @property
+    def pending(self) -> int:
+        """Number of samples waiting for their publication time."""
+        return len(self._queue)
+
+
+# --------------------------------------------------------------------------- config
+
+
+@dataclass(frozen=True)
+class ChannelConfig:
+    """One sensor channel: rate [Hz], noise std (None = the scenario's), latency [s], dropout probability."""
+
+    rate_hz: float = 250.0
+    noise: float | None = None
+    latency_s: float = 0.0
+    dropout_probability: float = 0.0
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """Settings of the simulated cell (``lapd_ws/config/cell.yaml``), SI units.
+
+    Attributes
+    ----------
+    stage_start_m : float
+        Stage position at start [m]; it starts at rest before the start point s = 0.
+    max_acceleration_m_per_s2 : float
+        Stage acceleration limit [m/s^2].
+    laser_response_s : float
+        Delay between the enable command and the laser state [s].
+    pyrometer, ccd, stage : ChannelConfig
+        Sensor channels; noise in K (pyrometer), m (ccd height, stage position).
+        ``noise=None`` takes the scenario's ``plant.noise`` (pyrometer, ccd);
+        the stage position noise defaults to 0.
+    seed : int or None
+        Seed of the sensor noise/dropout generators (None: the scenario's noise seed).
+    """
+
+    stage_start_m: float = -2e-3
+    max_acceleration_m_per_s2: float = 0.5
+    laser_response_s: float = 0.0
+    pyrometer: ChannelConfig = field(default_factory=ChannelConfig)
+    ccd: ChannelConfig = field(default_factory=ChannelConfig)
+    stage: ChannelConfig = field(default_factory=lambda: ChannelConfig(noise=0.0))
+    seed: int | None = None
+
+
+_TOP = (
+    Number("stage_start_m", doc="stage position at start, m", default=-2e-3),
+    positive("max_acceleration_m_per_s2", "stage acceleration limit, m/s^2", default=0.5),
+    Number("laser_response_s", low=0.0, doc="delay of the laser after the enable command, s", default=0.0),
+)
+_NOISE_UNIT = {"pyrometer": "K", "ccd": "m", "stage": "m"}
+
+
+def _channel_fields(name: str) -> tuple[Number, ...]:
+    return (
+        positive("rate_hz", "sample rate, Hz", default=250.0),
+        Number("noise", low=0.0, doc=f"noise standard deviation, {_NOISE_UNIT[name]}", default=-1.0),
+        Number("latency_s", low=0.0, doc="delay from measurement to publication, s", default=0.0),
+        Number("dropout_probability", low=0.0, high=1.0, high_open=True,
+               doc="probability that a sample is lost, 1", default=0.0),
+    )
+
+
+def cell_config_from_mapping(data: Any, source: str = "") -> CellConfig:
+    """Validate a cell mapping (the parsed YAML; None or {} = all defaults).
+
+    Raises
+    ------
+    ConfigError
+        On an unknown key, a non-number or a value out of range; the message names the field.
+    """
+    prefix = f"{source}: " if source else ""
+    try:
+        data = {} if data is None else require_mapping(data, "cell file")
+        check_keys(data, [f.name for f in _TOP] + list(SENSORS) + ["seed"], "")
+        top = read_numbers({k: v for k, v in data.items() if k not in SENSORS + ("seed",)}, _TOP, "")
+        channels = {}
+        for name in SENSORS:
+            section = data.get(name)
+            section = {} if section is None else require_mapping(section, name)
+            values = read_numbers(section, _channel_fields(name), f"{name}.")
+            if "noise" not in section:
+                values["noise"] = 0.0 if name == "stage" else None
+            channels[name] = ChannelConfig(**values)
+        seed = data.get("seed")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+            raise ConfigError(f"seed = {seed!r}: must be an integer >= 0 (or absent: the scenario's noise seed)")
+        return CellConfig(**top, **channels, seed=seed)
+    except ConfigError as exc:
+        raise ConfigError(prefix + str(exc)) from None
+
+
+def load_cell_config(path: str | Path | None = None) -> CellConfig:
+    """Load and validate a cell file (None: all defaults)."""
+    if path is None or str(path) == "":
+        return CellConfig()
+    path = Path(path)
+    return cell_config_from_mapping(load_yaml(path), str(path))
+
+
+# --------------------------------------------------------------------------- cell
+
+
+@dataclass(frozen=True)
+class CellState:
+    """Snapshot of the true cell state (SI)."""
+
+    time_s: float
+    position_m: float
+    velocity_m_per_s: float
+    height_m: float
+    temperature_K: float
+    laser_on: bool
+
+
+class Cell:
+    """Stage + laser + melt pool + sensors (see the module docstring for the laser model).
+
+    Parameters
+    ----------
+    scenario : lapd_model.scenario.Scenario
+        True plant (mismatch, disturbance), initial melt-pool state, default noise.
+    params : ModelParameters
+        Nominal model parameters (the true plant scales them per the scenario).
+    config : CellConfig, optional
+        Cell settings (defaults if omitted).
+    """
+
+    def __init__(self, scenario, params: ModelParameters, config: CellConfig | None = None) -> None:
+        self.config = config = config if config is not None else CellConfig()
+        self.scenario = scenario
+        self.plant = plant_from_scenario(scenario, params)
+        self._ambient_K = self.plant.params.ambient_temperature_K
+        self.plant.reset_state(0.0, self._ambient_K)  # cold start, laser off
+        self.stage = Stage(config.stage_start_m, config.max_acceleration_m_per_s2)
+        self._time = 0.0
+        self._laser_on = False
+        self._laser_cmd = False
+        self._laser_events: deque[tuple[float, bool]] = deque()
+        self.ignitions = 0
+        seed = scenario.noise_seed if config.seed is None else config.seed
+        rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(SENSORS))]
+        default_noise = {"pyrometer": scenario.noise_temperature_K, "ccd": scenario.noise_height_m, "stage": 0.0}
+        self.channels: dict[str, SensorChannel] = {}
+        for name, rng in zip(SENSORS, rngs):
+            ch = getattr(config, name)
+            noise = default_noise[name] if ch.noise is None else ch.noise
+            self.channels[name] = SensorChannel(ch.rate_hz, noise, ch.latency_s, ch.dropout_probability, rng)
+        self._values: dict[str, Callable[[], Any]] = {
+            "pyrometer": lambda: self.plant.state[1],
+            "ccd": lambda: (self.plant.state[0], self.stage.position_m),
+            "stage": lambda: (self.stage.position_m, self.stage.velocity_m_per_s),
+        }
+
+    # ------------------------------------------------------------------ #
+    @property
+    def time_s(self) -> float:
+        """Cell time [s] since construction."""
+        return self._time
+
+    @property
+    def laser_on(self) -> bool:
+        """Actual laser state (the enable command after ``laser_response_s``)."""
+        return self._laser_on
+
+    @property
+    def state(self) -> CellState:
+        """True state: position, velocity, height, temperature, laser, time."""
+        height, temperature = self.plant.state
+        return CellState(
+            self._time, self.stage.position_m, self.stage.velocity_m_per_s, height, temperature, self._laser_on
+        )
+
+    # ------------------------------------------------------------------ #
+    def _apply_laser_events(self, t: float) -> None:
+        while self._laser_events and self._laser_events[0][0] <= t + _EPS:
+            _, on = self._laser_events.popleft()
+            if on and not self._laser_on:
+                self.plant.reset_state(self.scenario.initial_height_m, self.scenario.initial_temperature_K)
+                self.ignitions += 1
+            self._laser_on = on
+
+    def advance(self, dt_s: float, power_W: float, speed_cmd_m_per_s: float, laser_on: bool) -> CellState:
+        """Advance the cell by ``dt_s`` with the given commands; return the new state.
+
+        The stage moves under its acceleration limit; the melt pool advances
+        with the actual stage velocity (mean velocity of sub-steps no longer
+        than the plant's RK4 step while accelerating) and the actual laser
+        state, switching exactly at the laser's response time.
+        """
+        dt, power, cmd = float(dt_s), float(power_W), float(speed_cmd_m_per_s)
+        for label, value in (("dt_s", dt), ("power_W", power), ("speed_cmd_m_per_s", cmd)):
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{label} = {value!r}: must be finite and >= 0")
+        t0 = self._time
+        if bool(laser_on) != self._laser_cmd:
+            self._laser_cmd = bool(laser_on)
+            self._laser_events.append((t0 + self.config.laser_response_s, self._laser_cmd))
+        self._apply_laser_events(t0)
+        max_piece = self.plant.max_step_s
+        t = t0
+        for duration, v0, v1 in self.stage.advance(dt, cmd):
+            seg_start, seg_end = t, t + duration
+            accel = (v1 - v0) / duration if duration > 0.0 else 0.0
+            while t < seg_end - _EPS:
+                self._apply_laser_events(t)
+                nxt = seg_end
+                if self._laser_events and self._laser_events[0][0] > t + _EPS:
+                    nxt = min(nxt, self._laser_events[0][0])
+                if accel != 0.0:
+                    nxt = min(nxt, t + max_piece)
+                mean_v = v0 + accel * (0.5 * (t + nxt) - seg_start)
+                self.plant.advance(power, max(mean_v, 0.0), nxt - t, laser_on=self._laser_on)
+                t = nxt
+            t = seg_end
+        self._time = t0 + dt
+        self._apply_laser_events(self._time)
+        return self.state
+
+    # ------------------------------------------------------------------ #
+    def true_value(self, sensor: str) -> Any:
+        """Noise-free value of a sensor: T [K]; (H [m], s [m]); (s [m], v [m/s])."""
+        return self._values[sensor]()
+
+    def poll_sensors(self, now_s: float) -> dict[str, list[tuple[float, Any]]]:
+        """Sample every channel that is due at ``now_s`` and return what is ready to publish.
+
+        ``{sensor: [(stamp_s, value), ...]}`` (see :class:`SensorChannel`); ``now_s``
+        is the caller's clock (the node clock in realtime mode).
+        """
+        out = {}
+        for name, channel in self.channels.items():
+            channel.due(now_s, self._values[name])
+            out[name] = channel.ready(now_s)
+        return out
+
+    def sample_all(self) -> dict[str, Any]:
+        """One noisy sample of every sensor now (lockstep: no rate, latency or dropout)."""
+        return {name: ch.measure(self._values[name]()) for name, ch in self.channels.items()}
+
+
+def lockstep_step_duration(velocity_m_per_s: float, sample_step_m: float, max_dt_s: float) -> float:
+    """Time step of the lockstep schedule: ``sample_step / v``, at most ``max_dt`` (slow stage)."""
+    if not (math.isfinite(sample_step_m) and sample_step_m > 0.0):
+        raise ValueError(f"sample_step_m = {sample_step_m!r}: must be > 0")
+    if not (math.isfinite(max_dt_s) and max_dt_s > 0.0):
+        raise ValueError(f"max_dt_s = {max_dt_s!r}: must be > 0")
+    v = abs(float(velocity_m_per_s))
+    if not math.isfinite(v) or v * max_dt_s < sample_step_m:
+        return float(max_dt_s)
+    return sample_step_m / v
+
+
+__all__ = [
+    "SENSORS",
+    "Stage",
+    "SensorChannel",
+    "ChannelConfig",
+    "CellConfig",
+    "CellState",
+    "Cell",
+    "cell_config_from_mapping",
+    "load_cell_config",
+    "lockstep_step_duration",
+]

@@ -1,0 +1,318 @@
+"""ROS 2 adapter of the simulated cell (:class:`lapd_plant.cell.Cell`): ``lapd-plant-node``.
+
+Subscribes the actuator topics (power and speed: command QoS; enable: latched
+QoS), publishes the three sensor topics (sensor-data QoS) and ``/diagnostics``
+(1 Hz wall time).  Two modes (parameter ``mode``):
+
+``realtime``
+    A wall timer at ``physics_rate_hz`` advances the cell by the measured
+    elapsed node-clock time (capped at max(0.05 s, 10 periods), so a stall
+    does not produce one huge step) and publishes each sensor sample when its
+    channel releases it (rate, noise, latency, dropout of ``cell_file``);
+    stamps are the node clock time of the measurement.
+``lockstep``
+    The node owns ``/clock`` (the other nodes run with ``use_sim_time``).  Per
+    step k: publish ``/clock`` t_k, then one sample of each sensor stamped t_k
+    (noise applies; rate, latency and dropout do not: the handshake needs
+    every sample), then wait until ``/lapd/sim/step_done`` carries stamp t_k
+    (re-publishing clock and sample every ``lockstep_timeout_s`` of wall time
+    meanwhile), then advance by
+    :func:`~lapd_plant.cell.lockstep_step_duration` with the latest commands.
+    t_k is the cell time (t_0 = 0, like ``lapd-sim``).  The loop runs in a
+    worker thread while the main thread spins the executor.
+
+Parameters: ``scenario_file`` ('' = ``scenarios/paper_case_study.yaml`` of the
+config folder), ``params_file`` ('' = the scenario's parameter file or the
+default), ``cell_file`` ('' = defaults), ``mode``, ``physics_rate_hz``,
+``sample_step_m``, ``lockstep_max_dt_s``, ``lockstep_timeout_s``.  A bad value
+or file stops the node at start with a message naming the field (exit 2).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+
+import rclpy
+import rclpy.logging
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
+from sensor_msgs.msg import JointState, Temperature
+from std_msgs.msg import Bool, Float64, Header
+
+from lapd_model.parameters import config_dir, load_model_parameters
+from lapd_model.scenario import load_scenario
+from lapd_model.validation import ConfigError
+from lapd_msgs_py import packing, qos, topics
+from lapd_msgs_py.time import seconds_to_stamp
+from lapd_plant.cell import Cell, load_cell_config, lockstep_step_duration
+
+MODES = ("realtime", "lockstep")
+DEFAULT_SAMPLE_STEP_M = 0.25e-3 / 8
+
+_PARAMETERS = (
+    ("scenario_file", "", "scenario YAML ('' = scenarios/paper_case_study.yaml of the config folder)"),
+    ("params_file", "", "model parameter YAML ('' = the scenario's or the default file)"),
+    ("cell_file", "", "cell YAML ('' = defaults; keys of lapd_ws/config/cell.yaml)"),
+    ("mode", "realtime", "realtime | lockstep"),
+    ("physics_rate_hz", 1000.0, "realtime: physics timer rate, Hz"),
+    ("sample_step_m", DEFAULT_SAMPLE_STEP_M, "lockstep: spatial sample step delta s, m"),
+    ("lockstep_max_dt_s", 0.02, "lockstep: longest time step (slow stage), s"),
+    ("lockstep_timeout_s", 1.0, "lockstep: wall time before a sample is re-published, s"),
+)
+
+
+def _ns(stamp_s: float) -> int:
+    stamp = seconds_to_stamp(stamp_s)
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+class PlantNode(Node):
+    """The simulated cell on the ROS graph (see the module docstring)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("lapd_plant", **kwargs)
+        for name, default, doc in _PARAMETERS:
+            self.declare_parameter(name, default, ParameterDescriptor(description=doc, dynamic_typing=True))
+        self._read_parameters()
+
+        self._lock = threading.Lock()
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._power_W = 0.0
+        self._speed_m_per_s = 0.0
+        self._enable = False
+        self._answered: set[int] = set()
+        self.steps = 0
+        self.resends = 0
+        self.failed = False
+        self.ticks = 0
+        self.published = {"pyrometer": 0, "ccd": 0, "stage": 0}
+
+        self._pub_T = self.create_publisher(Temperature, topics.PYROMETER_TOPIC, qos.sensor_qos())
+        self._pub_H = self.create_publisher(PointStamped, topics.CCD_TOPIC, qos.sensor_qos())
+        self._pub_s = self.create_publisher(JointState, topics.STAGE_TOPIC, qos.sensor_qos())
+        self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, qos.diagnostics_qos())
+        self.create_subscription(Float64, topics.POWER_CMD_TOPIC, self._on_power, qos.command_qos())
+        self.create_subscription(Float64, topics.SPEED_CMD_TOPIC, self._on_speed, qos.command_qos())
+        self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
+        self.create_timer(1.0, self._publish_diagnostics)
+
+        self._thread = None
+        if self.mode == "realtime":
+            self._cap_s = max(0.05, 10.0 / self.physics_rate_hz)
+            self._last_s = None
+            self.create_timer(1.0 / self.physics_rate_hz, self._on_physics)
+        else:
+            self._pub_clock = self.create_publisher(
+                Clock, topics.CLOCK_TOPIC,
+                QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE),
+            )
+            self.create_subscription(Header, topics.STEP_DONE_TOPIC, self._on_step_done, qos.command_qos())
+            self._thread = threading.Thread(target=self._lockstep_loop, name="lapd_lockstep", daemon=True)
+        self.get_logger().info(
+            f"{self.mode} plant: scenario {self.scenario.name!r}, stage at {self.cell.stage.position_m * 1e3:g} mm"
+        )
+        if self._thread is not None:
+            self._thread.start()
+
+    # ------------------------------------------------------------------ parameters
+    def _read_parameters(self) -> None:
+        p = {name: self.get_parameter(name).value for name, _, _ in _PARAMETERS}
+        for name in ("scenario_file", "params_file", "cell_file", "mode"):
+            if not isinstance(p[name], str):
+                raise ConfigError(f"parameter {name} = {p[name]!r}: must be a string")
+        if p["mode"] not in MODES:
+            raise ConfigError(f"parameter mode = {p['mode']!r}: must be one of {', '.join(MODES)}")
+        for name in ("physics_rate_hz", "sample_step_m", "lockstep_max_dt_s", "lockstep_timeout_s"):
+            value = p[name]
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                math.isfinite(value) and value > 0.0
+            ):
+                raise ConfigError(f"parameter {name} = {value!r}: must be a number > 0")
+            p[name] = float(value)
+        self.mode = p["mode"]
+        self.physics_rate_hz = p["physics_rate_hz"]
+        self.sample_step_m = p["sample_step_m"]
+        self.lockstep_max_dt_s = p["lockstep_max_dt_s"]
+        self.lockstep_timeout_s = p["lockstep_timeout_s"]
+        for name in ("scenario_file", "params_file", "cell_file"):
+            if p[name] and not Path(p[name]).is_file():
+                raise ConfigError(f"parameter {name} = {p[name]!r}: file not found")
+        scenario_file = p["scenario_file"] or str(config_dir() / "scenarios" / "paper_case_study.yaml")
+        self.scenario = load_scenario(scenario_file)
+        params = load_model_parameters(p["params_file"]) if p["params_file"] else self.scenario.nominal_parameters()
+        self.cell = Cell(self.scenario, params, load_cell_config(p["cell_file"] or None))
+
+    # ------------------------------------------------------------------ commands
+    def _command(self, msg, label: str):
+        value = packing.float_from_msg(msg)
+        if not (math.isfinite(value) and value >= 0.0):
+            self.get_logger().warning(f"ignoring {label} command {value!r} (must be finite and >= 0)",
+                                      throttle_duration_sec=1.0)
+            return None
+        return value
+
+    def _on_power(self, msg: Float64) -> None:
+        value = self._command(msg, "power")
+        if value is not None:
+            with self._lock:
+                self._power_W = value
+
+    def _on_speed(self, msg: Float64) -> None:
+        value = self._command(msg, "speed")
+        if value is not None:
+            with self._lock:
+                self._speed_m_per_s = value
+
+    def _on_enable(self, msg: Bool) -> None:
+        with self._lock:
+            self._enable = bool(msg.data)
+
+    # ------------------------------------------------------------------ publishing
+    def _publish(self, sensor: str, stamp_s: float, value) -> None:
+        if sensor == "pyrometer":
+            self._pub_T.publish(packing.temperature_msg(value, stamp_s))
+        elif sensor == "ccd":
+            self._pub_H.publish(packing.height_msg(value[0], value[1], stamp_s))
+        else:
+            self._pub_s.publish(packing.stage_msg(value[0], value[1], stamp_s))
+        self.published[sensor] += 1
+
+    def _publish_diagnostics(self) -> None:
+        with self._lock:
+            st = self.cell.state
+            cmd = (self._power_W, self._speed_m_per_s, self._enable)
+        stamp_s = st.time_s if self.mode == "lockstep" else self.get_clock().now().nanoseconds * 1e-9
+        values = {
+            "mode": self.mode,
+            "sim_time_s": st.time_s,
+            "position_m": st.position_m,
+            "velocity_m_per_s": st.velocity_m_per_s,
+            "laser_on": st.laser_on,
+            "height_m": st.height_m,
+            "temperature_K": st.temperature_K,
+            "power_cmd_W": cmd[0],
+            "speed_cmd_m_per_s": cmd[1],
+            "enable_cmd": cmd[2],
+        }
+        if self.mode == "lockstep":
+            values.update(steps=self.steps, resends=self.resends)
+        else:
+            values.update(physics_ticks=self.ticks)
+        values.update({f"published_{k}": v for k, v in self.published.items()})
+        status = packing.diagnostic_status("lapd_plant", "OK", f"{self.mode}, laser {'on' if st.laser_on else 'off'}",
+                                           values)
+        self._pub_diag.publish(packing.diagnostic_array([status], stamp_s))
+
+    # ------------------------------------------------------------------ realtime
+    def _on_physics(self) -> None:
+        now_s = self.get_clock().now().nanoseconds * 1e-9
+        self.ticks += 1
+        dt = 0.0 if self._last_s is None else min(max(now_s - self._last_s, 0.0), self._cap_s)
+        self._last_s = now_s
+        with self._lock:
+            self.cell.advance(dt, self._power_W, self._speed_m_per_s, self._enable)
+            ready = self.cell.poll_sensors(now_s)
+        for sensor, samples in ready.items():
+            for stamp_s, value in samples:
+                self._publish(sensor, stamp_s, value)
+
+    # ------------------------------------------------------------------ lockstep
+    def _on_step_done(self, msg: Header) -> None:
+        stamp_ns = int(round(packing.step_done_from_msg(msg) * 1e9))
+        with self._cond:
+            self._answered.add(stamp_ns)
+            self._cond.notify_all()
+
+    def _publish_step(self, stamp_s: float, samples: dict) -> None:
+        self._pub_clock.publish(Clock(clock=seconds_to_stamp(stamp_s)))
+        for sensor, value in samples.items():
+            self._publish(sensor, stamp_s, value)
+
+    def _lockstep_loop(self) -> None:
+        try:
+            while not self._stop.is_set():
+                with self._lock:
+                    stamp_s = self.cell.time_s
+                    samples = self.cell.sample_all()
+                stamp_ns = _ns(stamp_s)
+                self._publish_step(stamp_s, samples)
+                deadline = time.monotonic() + self.lockstep_timeout_s
+                while not self._stop.is_set():
+                    with self._cond:
+                        if stamp_ns in self._answered:
+                            self._answered = {s for s in self._answered if s > stamp_ns}
+                            break
+                        remaining = deadline - time.monotonic()
+                        if remaining > 0.0:
+                            self._cond.wait(remaining)
+                            continue
+                    self.resends += 1
+                    self._publish_step(stamp_s, samples)
+                    deadline = time.monotonic() + self.lockstep_timeout_s
+                if self._stop.is_set():
+                    break
+                with self._lock:
+                    dt = lockstep_step_duration(self.cell.stage.velocity_m_per_s, self.sample_step_m,
+                                                self.lockstep_max_dt_s)
+                    self.cell.advance(dt, self._power_W, self._speed_m_per_s, self._enable)
+                    self.steps += 1
+        except Exception as exc:  # noqa: BLE001 - a dead loop must not go unnoticed: end the process
+            if not self._stop.is_set():
+                self.failed = True
+                self.get_logger().fatal(f"lockstep loop failed: {type(exc).__name__}: {exc}")
+                rclpy.try_shutdown(context=self.context)
+
+    # ------------------------------------------------------------------ shutdown
+    def stop(self) -> None:
+        """Stop the lockstep loop (if any) and log the final state."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        st = self.cell.state
+        # Not the node logger: after SIGINT the context (and /rosout) is gone.
+        rclpy.logging.get_logger("lapd_plant").info(
+            f"final state: t = {st.time_s:.6f} s, s = {st.position_m * 1e3:.4f} mm, "
+            f"v = {st.velocity_m_per_s * 1e3:.4f} mm/s, laser {'on' if st.laser_on else 'off'}, "
+            f"H = {st.height_m * 1e3:.4f} mm, T = {st.temperature_K:.2f} K"
+            + (f", {self.steps} steps, {self.resends} re-sends" if self.mode == "lockstep" else "")
+        )
+
+
+def main(args=None) -> int:
+    """Entry point of ``lapd-plant-node``; returns the exit code (2 on a bad parameter or file)."""
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        try:
+            node = PlantNode()
+        except (ConfigError, ValueError) as exc:
+            print(f"lapd-plant-node: {exc}", file=sys.stderr, flush=True)
+            return 2
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.stop()
+            code = 1 if node.failed else code
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Supervisor of the lapd laser cladding cell: state machine, interlocks, actuator commands."""

@@ -1,0 +1,461 @@
+"""ROS 2 adapter of the supervisor state machine (``lapd-supervisor-node``).
+
+The only publisher of the actuator topics (laser enable, laser power, stage
+speed).  Feeds :class:`~lapd_supervisor.state_machine.Supervisor` from the
+sensor topics, the ancillary proposals and the NMPC plans, steps it from a
+timer at ``watchdog_rate_hz`` (and, in lockstep, once per pyrometer sample
+after its proposal, then answers ``/lapd/sim/step_done``), and publishes the
+commands, the state (latched) and ``/diagnostics`` at 1 Hz.
+
+Parameters (validated at start; a bad one stops the node with a message naming it):
+``scenario_file`` (''= the paper case study in the config folder),
+``params_file`` ('' = the scenario's ``parameters`` or the default file),
+``auto_start``, ``lockstep``, ``watchdog_rate_hz`` and the
+:class:`~lapd_supervisor.state_machine.SupervisorConfig` timeouts and limits.
+
+On shutdown (SIGINT, SIGTERM, external shutdown) the node publishes laser
+off, power 0 and speed 0 before it is destroyed.
+"""
+
+from __future__ import annotations
+
+import collections
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import rclpy
+import rclpy.executors
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped, Vector3Stamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import JointState, Temperature
+from std_msgs.msg import Bool, Float64, Float64MultiArray, Header, String
+from std_srvs.srv import Trigger
+
+from lapd_model.parameters import config_dir, load_model_parameters
+from lapd_model.scenario import load_scenario
+from lapd_model.validation import ConfigError
+from lapd_msgs_py import packing, qos, topics
+from lapd_supervisor.state_machine import (
+    SAFE_COMMAND,
+    Command,
+    State,
+    Supervisor,
+    SupervisorConfig,
+    supervisor_config_from_mapping,
+)
+
+NODE_NAME = "lapd_supervisor"
+DEFAULT_SCENARIO = Path("scenarios") / "paper_case_study.yaml"
+#: Lockstep: wall time the supervisor waits for the stage sample and proposal answering a sample.
+LOCKSTEP_ANSWER_TIMEOUT_S = 5.0
+#: Stamps closer than this are the same sample [s].
+STAMP_TOLERANCE_S = 1e-7
+#: How often the NMPC publisher count is queried [s of node clock].
+NMPC_LIVENESS_PERIOD_S = 0.05
+
+_DEFAULTS = {f: SupervisorConfig.__dataclass_fields__[f].default for f in (
+    "max_power_rate_W_per_s", "max_speed_rate_m_per_s2", "stop_lookahead_m", "sensor_timeout_s",
+    "startup_timeout_s", "proposal_timeout_s", "nmpc_timeout_s", "temperature_limit_K",
+    "temperature_range_K", "height_range_m", "position_range_m")}
+_DOCS = {
+    "max_power_rate_W_per_s": "laser power rate limit in DEPOSIT, W/s",
+    "max_speed_rate_m_per_s2": "stage speed command rate limit in DEPOSIT, m/s^2",
+    "stop_lookahead_m": "laser off at the first sample with position + lookahead > track length, m",
+    "sensor_timeout_s": "largest sensor sample age in RUN_UP/DEPOSIT/RUN_OUT, s",
+    "startup_timeout_s": "how long IDLE tolerates a sensor never seen, s",
+    "proposal_timeout_s": "largest gap between ancillary proposals in DEPOSIT, s",
+    "nmpc_timeout_s": "largest gap between NMPC plans in DEPOSIT, s",
+    "temperature_limit_K": "over-temperature interlock, K",
+    "temperature_range_K": "plausible pyrometer range [low, high], K (low applies in DEPOSIT only)",
+    "height_range_m": "plausible layer height range [low, high], m",
+    "position_range_m": "plausible stage position range [low, high], m",
+}
+
+
+def _same(a: float, b: float) -> bool:
+    return abs(a - b) < STAMP_TOLERANCE_S
+
+
+class SupervisorNode(Node):
+    """State machine + interlocks; the only publisher of the actuator commands."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        try:
+            self._configure()
+        except ConfigError:
+            self.destroy_node()
+            raise
+
+    # ------------------------------------------------------------ configuration
+    def _declare(self, name: str, default: Any, doc: str) -> Any:
+        descriptor = ParameterDescriptor(description=doc, dynamic_typing=True)
+        value = self.declare_parameter(name, default, descriptor).value
+        if isinstance(value, (list, tuple)) or type(value).__name__ == "array":
+            value = list(value)
+        return value
+
+    @staticmethod
+    def _check_type(name: str, value: Any, kind: type) -> Any:
+        if kind is bool and not isinstance(value, bool):
+            raise ConfigError(f"parameter {name} = {value!r}: must be true or false")
+        if kind is str and not isinstance(value, str):
+            raise ConfigError(f"parameter {name} = {value!r}: must be a string")
+        return value
+
+    def _configure(self) -> None:
+        scenario_file = self._check_type("scenario_file", self._declare(
+            "scenario_file", "", "scenario YAML (track length, initial power and speed); '' = paper case study"), str)
+        params_file = self._check_type("params_file", self._declare(
+            "params_file", "", "model parameter YAML (actuator box U); '' = scenario's or default"), str)
+        self._auto_start = self._check_type("auto_start", self._declare(
+            "auto_start", False, "start once all three sensors have been seen"), bool)
+        self._lockstep = self._check_type("lockstep", self._declare(
+            "lockstep", False, "answer every pyrometer sample on /lapd/sim/step_done"), bool)
+        rate = self._declare("watchdog_rate_hz", 400.0, "rate of the watchdog/command timer, Hz")
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.0 < rate <= 10000.0:
+            raise ConfigError(f"parameter watchdog_rate_hz = {rate!r}: must be a number in (0, 10000] Hz")
+        self._rate_hz = float(rate)
+        limits = {name: self._declare(name, list(default) if isinstance(default, tuple) else default, _DOCS[name])
+                  for name, default in _DEFAULTS.items()}
+
+        path = Path(scenario_file) if scenario_file else config_dir() / DEFAULT_SCENARIO
+        try:
+            scenario = load_scenario(path)
+        except ConfigError as exc:
+            raise ConfigError(f"parameter scenario_file = {str(path)!r}: {exc}") from None
+        try:
+            params = load_model_parameters(params_file) if params_file else scenario.nominal_parameters()
+        except ConfigError as exc:
+            raise ConfigError(f"parameter params_file = {params_file!r}: {exc}") from None
+        mapping = dict(
+            track_length_m=scenario.track_length_m,
+            run_up_speed_m_per_s=scenario.initial_speed_m_per_s,
+            initial_power_W=scenario.initial_power_W,
+            power_min_W=params.power_min_W,
+            power_max_W=params.power_max_W,
+            speed_min_m_per_s=params.speed_min_m_per_s,
+            speed_max_m_per_s=params.speed_max_m_per_s,
+        )
+        try:
+            config = supervisor_config_from_mapping({**mapping, **limits})
+        except ConfigError as exc:
+            name = str(exc).split(" ", 1)[0].split("[", 1)[0]
+            where = "parameter " if name in limits else f"scenario {path} / model parameters: "
+            raise ConfigError(f"{where}{exc}") from None
+        self.config = config
+        self.supervisor = Supervisor(config)
+
+        # Publishers (laser enable latched: a late joiner learns the laser state).
+        self._enable_pub = self.create_publisher(Bool, topics.LASER_ENABLE_TOPIC, qos.latched_qos())
+        self._power_pub = self.create_publisher(Float64, topics.POWER_CMD_TOPIC, qos.command_qos())
+        self._speed_pub = self.create_publisher(Float64, topics.SPEED_CMD_TOPIC, qos.command_qos())
+        self._state_pub = self.create_publisher(String, topics.SUPERVISOR_STATE_TOPIC, qos.latched_qos())
+        self._diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, qos.diagnostics_qos())
+        self._step_done_pub = self.create_publisher(Header, topics.STEP_DONE_TOPIC, qos.command_qos())
+
+        self.create_subscription(Temperature, topics.PYROMETER_TOPIC, self._on_temperature, qos.sensor_qos())
+        self.create_subscription(PointStamped, topics.CCD_TOPIC, self._on_height, qos.sensor_qos())
+        self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, qos.sensor_qos())
+        self.create_subscription(Vector3Stamped, topics.ANCILLARY_PROPOSAL_TOPIC, self._on_proposal,
+                                 qos.command_qos())
+        self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.latched_qos())
+
+        for name, handler in ((topics.START_SERVICE, self.supervisor.start), (topics.STOP_SERVICE, self.supervisor.stop),
+                              (topics.ABORT_SERVICE, self.supervisor.abort),
+                              (topics.RESET_SERVICE, self.supervisor.reset)):
+            self.create_service(Trigger, name, self._service(handler))
+
+        self._last_enable: bool | None = None
+        self._last_power: float | None = None
+        self._last_speed: float | None = None
+        self._published_state: State | None = None
+        self._reported_transitions = 0
+        self._plan_seen = False
+        self._next_liveness_s = 0.0
+        self._auto_started = False
+        self._auto_start_refusal = ""
+        self._bad_messages = 0
+        self.publish_counts = collections.Counter()
+        # Lockstep bookkeeping.
+        self._pending_stamp: float | None = None
+        self._pending_since = 0.0
+        self._stage_stamp: float | None = None
+        self._proposal_stamps: collections.deque[float] = collections.deque(maxlen=64)
+        self._done_stamps: collections.deque[float] = collections.deque(maxlen=64)
+
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(1.0 / self._rate_hz, self._on_timer)
+        self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
+        if self._lockstep:
+            self.create_timer(0.05, self._lockstep_watchdog, clock=self._steady)
+        self._tick()
+        self.get_logger().info(
+            f"supervisor ready: track {config.track_length_m * 1e3:g} mm, U = [{config.power_min_W:g}, "
+            f"{config.power_max_W:g}] W x [{config.speed_min_m_per_s * 1e3:g}, {config.speed_max_m_per_s * 1e3:g}] "
+            f"mm/s, run-up {config.run_up_speed_m_per_s * 1e3:g} mm/s, lockstep={self._lockstep}, "
+            f"auto_start={self._auto_start}")
+
+    # ------------------------------------------------------------ helpers
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _service(self, handler):
+        def callback(request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+            ok, message = handler(self._now())
+            self.get_logger().info(f"{handler.__name__}: {'accepted' if ok else 'refused'}: {message}")
+            self._tick()
+            response.success, response.message = bool(ok), str(message)
+            return response
+        return callback
+
+    def _publish_command(self, command: Command, force: bool = False) -> None:
+        """Publish what changed (power/speed every call in DEPOSIT or when forced); laser off first."""
+        in_deposit = self.supervisor.state is State.DEPOSIT
+        enable_changed = command.laser_enable != self._last_enable
+        if enable_changed and not command.laser_enable:
+            self._publish_enable(False)
+        if force or in_deposit or command.power_W != self._last_power:
+            self._power_pub.publish(packing.power_cmd_msg(command.power_W))
+            self._last_power = command.power_W
+            self.publish_counts["power"] += 1
+        if force or in_deposit or command.speed_m_per_s != self._last_speed:
+            self._speed_pub.publish(packing.speed_cmd_msg(command.speed_m_per_s))
+            self._last_speed = command.speed_m_per_s
+            self.publish_counts["speed"] += 1
+        if enable_changed and command.laser_enable:
+            self._publish_enable(True)
+
+    def _publish_enable(self, on: bool) -> None:
+        self._enable_pub.publish(packing.enable_msg(on))
+        self._last_enable = on
+        self.publish_counts["enable"] += 1
+
+    def _publish_state(self) -> None:
+        sup = self.supervisor
+        transitions = sup.transitions
+        for when, old, new, reason in transitions[self._reported_transitions:]:
+            text = f"{old.value} -> {new.value} at t = {when:.4f} s: {reason}"
+            if new is State.FAULT:
+                self.get_logger().error(text)
+            else:
+                self.get_logger().info(text)
+        self._reported_transitions = len(transitions)
+        if sup.state is not self._published_state:
+            self._state_pub.publish(packing.state_msg(sup.state.value))
+            self._published_state = sup.state
+
+    def _tick(self, force: bool = False) -> Command:
+        """Step the state machine now and publish the command and the state."""
+        now = self._now()
+        sup = self.supervisor
+        if self._plan_seen and now >= self._next_liveness_s:
+            sup.set_nmpc_alive(self.count_publishers(topics.NMPC_REFERENCE_TOPIC) > 0)
+            self._next_liveness_s = now + NMPC_LIVENESS_PERIOD_S
+        if self._auto_start and not self._auto_started and sup.state is State.IDLE and sup.sensors_seen():
+            ok, message = sup.start(now)
+            if ok:
+                self._auto_started = True
+                self.get_logger().info("auto_start: started")
+            elif message != self._auto_start_refusal:
+                self._auto_start_refusal = message
+                self.get_logger().warn(f"auto_start: {message}")
+        command = sup.step(now)
+        self._publish_command(command, force)
+        self._publish_state()
+        return command
+
+    # ------------------------------------------------------------ callbacks
+    def _bad(self, topic: str, exc: Exception) -> None:
+        self._bad_messages += 1
+        self.supervisor.fault(self._now(), f"malformed message on {topic}: {exc}")
+        self._tick()
+
+    def _on_temperature(self, msg: Temperature) -> None:
+        try:
+            kelvin, stamp = packing.temperature_from_msg(msg)
+        except (ValueError, TypeError) as exc:
+            self._bad(topics.PYROMETER_TOPIC, exc)
+            return
+        self.supervisor.on_temperature(kelvin, self._now())
+        if self._lockstep:
+            if any(_same(stamp, done) for done in self._done_stamps):
+                # A re-published sample (the plant missed our answer): answer again, do not re-run.
+                self._step_done_pub.publish(packing.step_done_msg(stamp))
+                return
+            if self._pending_stamp is None or not _same(stamp, self._pending_stamp):
+                self._pending_stamp = stamp
+                self._pending_since = time.monotonic()
+            self._try_answer()
+
+    def _on_height(self, msg: PointStamped) -> None:
+        try:
+            height, _position, _stamp = packing.height_from_msg(msg)
+        except (ValueError, TypeError) as exc:
+            self._bad(topics.CCD_TOPIC, exc)
+            return
+        self.supervisor.on_height(height, self._now())
+
+    def _on_stage(self, msg: JointState) -> None:
+        try:
+            position, velocity, stamp = packing.stage_from_msg(msg)
+        except (ValueError, TypeError) as exc:
+            self._bad(topics.STAGE_TOPIC, exc)
+            return
+        self.supervisor.on_stage(position, velocity, self._now())
+        self._stage_stamp = stamp
+        if self._lockstep:
+            self._try_answer()
+
+    def _on_proposal(self, msg: Vector3Stamped) -> None:
+        try:
+            power, speed, _s, stamp = packing.proposal_from_msg(msg)
+        except (ValueError, TypeError) as exc:
+            self._bad(topics.ANCILLARY_PROPOSAL_TOPIC, exc)
+            return
+        self.supervisor.on_proposal(power, speed, self._now())
+        self._proposal_stamps.append(stamp)
+        if self._lockstep:
+            self._try_answer()
+
+    def _on_plan(self, _msg: Float64MultiArray) -> None:
+        self._plan_seen = True
+        self.supervisor.on_plan(self._now())
+
+    def _on_timer(self) -> None:
+        self._tick()
+
+    # ------------------------------------------------------------ lockstep
+    def _try_answer(self) -> None:
+        """Answer the pending pyrometer sample once its stage sample (and, in DEPOSIT, proposal) are in."""
+        stamp = self._pending_stamp
+        if stamp is None:
+            return
+        if self._stage_stamp is None or self._stage_stamp < stamp - STAMP_TOLERANCE_S:
+            return
+        sup = self.supervisor
+        now = self._now()
+        sup.step(now)  # transitions first: whether a proposal is needed depends on the state
+        if sup.state is State.DEPOSIT and not any(_same(stamp, p) for p in self._proposal_stamps):
+            return
+        self._finish_answer(stamp)
+
+    def _finish_answer(self, stamp: float) -> None:
+        self._tick(force=True)
+        self._step_done_pub.publish(packing.step_done_msg(stamp))
+        self._done_stamps.append(stamp)
+        self._pending_stamp = None
+
+    def _lockstep_watchdog(self) -> None:
+        stamp = self._pending_stamp
+        if stamp is None or time.monotonic() - self._pending_since < LOCKSTEP_ANSWER_TIMEOUT_S:
+            return
+        missing = "stage sample" if self._stage_stamp is None or self._stage_stamp < stamp - STAMP_TOLERANCE_S \
+            else "ancillary proposal"
+        self.supervisor.fault(self._now(), f"lockstep: no {missing} answering the sample stamped {stamp:.6f} s "
+                                           f"within {LOCKSTEP_ANSWER_TIMEOUT_S:g} s wall time")
+        self._finish_answer(stamp)
+
+    # ------------------------------------------------------------ diagnostics
+    def _publish_diagnostics(self) -> None:
+        sup = self.supervisor
+        state = sup.state
+        level = "ERROR" if state is State.FAULT else "OK"
+        message = f"FAULT: {sup.fault_reason}" if state is State.FAULT else state.value
+        command = sup.command
+        values = {
+            "state": state.value,
+            "fault_reason": sup.fault_reason,
+            "laser_enable": command.laser_enable,
+            "power_cmd_W": command.power_W,
+            "speed_cmd_m_per_s": command.speed_m_per_s,
+            "position_m": sup.position_m if sup.position_m is not None else "",
+            "transitions": len(sup.transitions),
+            "bad_messages": self._bad_messages,
+            "lockstep": self._lockstep,
+        }
+        values.update({f"{k}_count": v for k, v in sup.counters.items()})
+        values.update({f"published_{k}": v for k, v in self.publish_counts.items()})
+        status = packing.diagnostic_status(NODE_NAME, level, message, values)
+        self._diag_pub.publish(packing.diagnostic_array([status], max(self._now(), 0.0)))
+
+    # ------------------------------------------------------------ shutdown
+    def publish_safe(self) -> None:
+        """Laser off, power 0, speed 0 (laser first), and wait briefly for delivery."""
+        self._enable_pub.publish(packing.enable_msg(False))
+        self._power_pub.publish(packing.power_cmd_msg(SAFE_COMMAND.power_W))
+        self._speed_pub.publish(packing.speed_cmd_msg(SAFE_COMMAND.speed_m_per_s))
+        self._last_enable, self._last_power, self._last_speed = False, 0.0, 0.0
+        for pub in (self._enable_pub, self._power_pub, self._speed_pub):
+            pub.wait_for_all_acked(Duration(seconds=0.3))
+
+
+class _ShutdownRequest:
+    """SIGINT/SIGTERM handler: records the signal; the spin loop then raises KeyboardInterrupt.
+
+    Raising straight from the handler could land inside a pybind11 call of the
+    executor and surface as a RuntimeError instead; raising from the loop keeps
+    the laser-off path deterministic.
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def __call__(self, signum, _frame) -> None:
+        self.signum = signum
+
+
+def _spin(node: Node, request: _ShutdownRequest) -> None:
+    executor = rclpy.executors.SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    try:
+        while request.signum is None:
+            if not node.context.ok():
+                raise ExternalShutdownException()
+            executor.spin_once(timeout_sec=0.05)
+        raise KeyboardInterrupt(f"signal {request.signum}")
+    finally:
+        executor.remove_node(node)
+        executor.shutdown(timeout_sec=0.5)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``lapd-supervisor-node``; exit 2 on a bad parameter."""
+    # Own signal handling: rclpy's would shut the context down before the laser-off publish.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    request = _ShutdownRequest()
+    signal.signal(signal.SIGTERM, request)
+    signal.signal(signal.SIGINT, request)
+    node = None
+    rc = 0
+    try:
+        node = SupervisorNode()
+        _spin(node, request)
+    except ConfigError as exc:
+        print(f"lapd-supervisor-node: invalid configuration: {exc}", file=sys.stderr, flush=True)
+        rc = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            try:
+                node.publish_safe()
+                node.get_logger().info("shutdown: laser off, power 0, speed 0")
+            except Exception as exc:  # noqa: BLE001 - context may already be shut down
+                print(f"lapd-supervisor-node: could not publish the safe command: {exc}", file=sys.stderr)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,274 @@
+"""lapd-supervisor-node over real rclpy/DDS: a fake cell (250 Hz sensors), a fake ancillary and NMPC.
+
+The supervisor runs as its console script in a subprocess; the fakes run in this
+process on their own rclpy context and executor thread.
+"""
+import os
+import shutil
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import PointStamped, Vector3Stamped  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.signals import SignalHandlerOptions  # noqa: E402
+from sensor_msgs.msg import JointState, Temperature  # noqa: E402
+from std_msgs.msg import Bool, Float64, Float64MultiArray, Header, String  # noqa: E402
+
+from lapd_msgs_py import packing, qos, topics  # noqa: E402
+
+SCENARIO = Path(__file__).resolve().parent.parent / "lapd_ws" / "config" / "scenarios" / "paper_case_study.yaml"
+RATE_HZ = 250.0
+SPEED = 5e-3
+
+
+class FakeCell(Node):
+    """Publishes the three sensors at 250 Hz (stage from -1 mm at 5 mm/s once moving), proposals and plans."""
+
+    def __init__(self, context, auto=True):
+        super().__init__("fake_cell", context=context)
+        self.lock = threading.Lock()
+        self.pyro_pub = self.create_publisher(Temperature, topics.PYROMETER_TOPIC, qos.sensor_qos())
+        self.ccd_pub = self.create_publisher(PointStamped, topics.CCD_TOPIC, qos.sensor_qos())
+        self.stage_pub = self.create_publisher(JointState, topics.STAGE_TOPIC, qos.sensor_qos())
+        self.proposal_pub = self.create_publisher(Vector3Stamped, topics.ANCILLARY_PROPOSAL_TOPIC, qos.command_qos())
+        self.plan_pub = self.create_publisher(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, qos.latched_qos())
+        self.received = {"enable": [], "power": [], "speed": [], "state": [], "diagnostics": []}
+        self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._rx("enable"), qos.latched_qos())
+        self.create_subscription(Float64, topics.POWER_CMD_TOPIC, self._rx("power"), qos.command_qos())
+        self.create_subscription(Float64, topics.SPEED_CMD_TOPIC, self._rx("speed"), qos.command_qos())
+        self.create_subscription(String, topics.SUPERVISOR_STATE_TOPIC, self._rx("state"), qos.latched_qos())
+        self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, self._on_diag, qos.diagnostics_qos())
+        self.moving = False
+        self.move_start = 0.0
+        self.pyrometer_on = True
+        self.last_pyrometer_wall = None
+        self.position = -1e-3
+        self.proposal_power = 2000.0
+        self.order = []  # (topic, value) in arrival order, for the shutdown test
+        self.sent = {}  # topic -> [(source timestamp s, value)]
+        self.last_pyrometer_system = None
+        self.received["step_done"] = []
+        self.create_subscription(Header, topics.STEP_DONE_TOPIC, self._on_step_done, qos.command_qos())
+        if auto:
+            self.create_timer(1.0 / RATE_HZ, self._sample)
+            self.create_timer(0.2, self._plan)
+
+    def _on_step_done(self, msg):
+        with self.lock:
+            self.received["step_done"].append((time.monotonic(), packing.step_done_from_msg(msg), self.position))
+
+    def _rx(self, key):
+        def callback(msg, info):
+            with self.lock:
+                value = msg.data
+                self.received[key].append((time.monotonic(), value, self.position))
+                self.order.append((key, value))
+                # When the supervisor published it (DDS source timestamp, system clock) [s].
+                self.sent.setdefault(key, []).append((info["source_timestamp"] * 1e-9, value))
+        return callback
+
+    def _on_diag(self, msg):
+        for status in msg.status:
+            if status.name == "lapd_supervisor":
+                with self.lock:
+                    self.received["diagnostics"].append((time.monotonic(), packing.diagnostic_values(status)))
+
+    def _plan(self):
+        self.plan_pub.publish(Float64MultiArray(data=[1.0]))
+
+    def _sample(self):
+        now = self.get_clock().now().nanoseconds * 1e-9
+        with self.lock:
+            if self.moving:
+                self.position = -1e-3 + SPEED * (time.monotonic() - self.move_start)
+            position, velocity = self.position, (SPEED if self.moving else 0.0)
+            pyrometer_on = self.pyrometer_on
+        if pyrometer_on:
+            self.pyro_pub.publish(packing.temperature_msg(2000.0, now))
+            self.last_pyrometer_wall = time.monotonic()
+            self.last_pyrometer_system = time.time()
+        self.ccd_pub.publish(packing.height_msg(7e-4, position, now))
+        self.stage_pub.publish(packing.stage_msg(position, velocity, now))
+        self.proposal_pub.publish(packing.proposal_msg(self.proposal_power, SPEED, position, now))
+
+    def wait_for(self, predicate, timeout, what):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                result = predicate(self.received)
+            if result:
+                return result
+            time.sleep(0.002)
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}; received "
+                             f"enable={[v for _, v, _ in self.received['enable']]}, "
+                             f"state={[v for _, v, _ in self.received['state']]}")
+
+
+def _supervisor(tmp_path, *params):
+    exe = shutil.which("lapd-supervisor-node")
+    assert exe, "lapd-supervisor-node not on PATH; run scripts/setup.sh"
+    log = open(tmp_path / "supervisor.log", "w+")
+    cmd = [exe, "--ros-args", "-p", f"scenario_file:={SCENARIO}", *sum((["-p", p] for p in params), [])]
+    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=os.environ.copy()), log
+
+
+def _log_text(log):
+    log.flush()
+    log.seek(0)
+    return log.read()
+
+
+@pytest.fixture
+def graph(request):
+    context = rclpy.Context()
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    cell = FakeCell(context, auto=getattr(request, "param", True))
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(cell)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    try:
+        yield cell
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        cell.destroy_node()
+        rclpy.try_shutdown(context=context)
+        thread.join(timeout=2.0)
+
+
+def _start_and_reach_deposit(cell, proc, log):
+    # Supervisor up and matched: latched laser-off and IDLE arrive, it subscribes the sensors.
+    try:
+        cell.wait_for(lambda r: r["state"] and r["enable"] and cell.stage_pub.get_subscription_count() > 0
+                      and cell.pyro_pub.get_subscription_count() > 0, 10.0, "the supervisor to come up")
+    except AssertionError:
+        raise AssertionError(f"{_log_text(log)}") from None
+    assert cell.received["enable"][0][1] is False
+    time.sleep(0.1)
+    with cell.lock:
+        cell.moving, cell.move_start = True, time.monotonic()
+    on = cell.wait_for(lambda r: [e for e in r["enable"] if e[1] is True], 3.0, "enable=True")[0]
+    # Laser on once the stage passed 0 (the position we had published when the enable arrived).
+    assert on[2] >= 0.0, f"laser on at s = {on[2] * 1e3:.3f} mm"
+    assert on[2] < 0.3e-3
+    assert cell.wait_for(lambda r: any(v == "DEPOSIT" for _, v, _ in r["state"]), 1.0, "DEPOSIT")
+    return on
+
+
+def test_auto_start_deposit_clamp_and_pyrometer_loss(graph, tmp_path):
+    cell = graph
+    proc, log = _supervisor(tmp_path, "auto_start:=true")
+    try:
+        on = _start_and_reach_deposit(cell, proc, log)
+        # 2000 W proposals are clamped to the 1400 W of U (rate-limited from 840 W on the way).
+        cell.wait_for(lambda r: [p for p in r["power"] if p[1] == pytest.approx(1400.0)], 2.0, "power 1400 W")
+        with cell.lock:
+            powers = [v for t, v, _ in cell.received["power"] if t >= on[0] - 0.1]
+        assert max(powers) <= 1400.0 and min(powers) >= 400.0
+        # Pyrometer stops: laser off within 50 ms of the last sample.
+        with cell.lock:
+            cell.pyrometer_on = False
+        time.sleep(0.01)
+        last, last_system = cell.last_pyrometer_wall, cell.last_pyrometer_system
+        off = cell.wait_for(lambda r: [e for e in r["enable"] if e[1] is False and e[0] > on[0]], 1.0,
+                            "enable=False")[0]
+        with cell.lock:
+            sent_on = [t for t, v in cell.sent["enable"] if v is True][0]
+            sent_off = [t for t, v in cell.sent["enable"] if v is False and t > sent_on][0]
+        # The supervisor published laser off within 50 ms of the last sample (source timestamp;
+        # this process's own executor may deliver it a little later under load).
+        assert sent_off - last_system <= 0.05, f"laser off {1e3 * (sent_off - last_system):.1f} ms after the last sample"
+        assert off[0] - last <= 0.5
+        diag = cell.wait_for(lambda r: [d for _, d in r["diagnostics"] if d.get("state") == "FAULT"], 3.0,
+                             "FAULT on /diagnostics")[-1]
+        assert "pyrometer temperature stale" in diag["fault_reason"]
+        assert cell.wait_for(lambda r: r["state"][-1][1] == "FAULT", 1.0, "FAULT state")
+        with cell.lock:
+            assert cell.received["power"][-1][1] == 0.0 and cell.received["speed"][-1][1] == 0.0
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=10)
+    assert rc == 0, _log_text(log)
+
+
+def test_sigterm_in_deposit_switches_laser_off(graph, tmp_path):
+    cell = graph
+    proc, log = _supervisor(tmp_path, "auto_start:=true")
+    try:
+        _start_and_reach_deposit(cell, proc, log)
+        with cell.lock:
+            mark = len(cell.order)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=10)
+    assert rc == 0, _log_text(log)
+    tail = cell.wait_for(lambda r: [o for o in cell.order[mark:] if o == ("enable", False)], 2.0, "laser off")
+    assert tail
+    with cell.lock:
+        after = cell.order[mark:]
+    # Topics are separate DDS writers, so only presence (not cross-topic order) is checked here.
+    assert ("power", 0.0) in after and ("speed", 0.0) in after
+    assert "shutdown: laser off" in _log_text(log)
+
+
+def test_bad_parameter_exits_naming_it(tmp_path):
+    proc, log = _supervisor(tmp_path, "sensor_timeout_s:=-1.0")
+    rc = proc.wait(timeout=15)
+    text = _log_text(log)
+    assert rc == 2, text
+    assert "sensor_timeout_s = -1.0" in text and "parameter" in text
+
+
+@pytest.mark.parametrize("graph", [False], indirect=True)
+def test_lockstep_answers_each_sample_after_its_proposal(graph, tmp_path):
+    cell = graph
+    proc, log = _supervisor(tmp_path, "auto_start:=true", "lockstep:=true", "sensor_timeout_s:=10.0",
+                            "proposal_timeout_s:=10.0", "nmpc_timeout_s:=10.0")
+
+    def sample(stamp, position):
+        cell.pyro_pub.publish(packing.temperature_msg(2000.0, stamp))
+        cell.ccd_pub.publish(packing.height_msg(7e-4, position, stamp))
+        cell.stage_pub.publish(packing.stage_msg(position, SPEED, stamp))
+
+    def done(stamp):
+        return lambda r: [d for d in r["step_done"] if d[1] == pytest.approx(stamp, abs=1e-9)]
+
+    try:
+        cell.wait_for(lambda r: r["state"] and cell.stage_pub.get_subscription_count() > 0
+                      and cell.pyro_pub.get_subscription_count() > 0
+                      and cell.proposal_pub.get_subscription_count() > 0, 10.0, "the supervisor to come up")
+        time.sleep(0.2)
+        # Outside DEPOSIT no proposal is needed: the sample is answered at once (and auto_start runs).
+        sample(100.0, -0.5e-3)
+        cell.wait_for(done(100.0), 2.0, "step_done 100.0")
+        cell.wait_for(lambda r: r["state"][-1][1] == "RUN_UP", 1.0, "RUN_UP")
+        # First sample on the track: DEPOSIT, answered only once the matching proposal is in.
+        cell.plan_pub.publish(Float64MultiArray(data=[1.0]))
+        sample(100.004, 0.02e-3)
+        time.sleep(0.3)
+        with cell.lock:
+            assert not done(100.004)(cell.received), "answered before the proposal"
+        cell.proposal_pub.publish(packing.proposal_msg(2000.0, SPEED, 0.02e-3, 99.0))  # stale stamp: ignored
+        time.sleep(0.1)
+        with cell.lock:
+            assert not done(100.004)(cell.received), "answered a proposal for another sample"
+        cell.proposal_pub.publish(packing.proposal_msg(2000.0, SPEED, 0.02e-3, 100.004))
+        cell.wait_for(done(100.004), 2.0, "step_done 100.004")
+        cell.wait_for(lambda r: [e for e in r["enable"] if e[1] is True], 1.0, "enable=True")
+        cell.wait_for(lambda r: [p for p in r["power"] if 840.0 < p[1] <= 1400.0], 1.0, "power above 840 W")
+        # A re-published sample (lost answer) is answered again, not re-run.
+        sample(100.004, 0.02e-3)
+        cell.wait_for(lambda r: len(done(100.004)(r)) >= 2, 2.0, "second step_done 100.004")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=10)
+    assert rc == 0, _log_text(log)
