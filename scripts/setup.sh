@@ -66,12 +66,27 @@ fi
 
 pipq=()
 if [ "$quiet" -eq 1 ]; then pipq=(-q); fi
+# pip's own output goes to a log; in quiet mode it is shown only when pip fails.
+PIP_LOG="${VENV}/lapd-setup.log"
+: > "$PIP_LOG"
+pip_install() {
+    if [ "$quiet" -eq 1 ]; then
+        if ! "${VENV}/bin/python" -m pip install "${pipq[@]}" "$@" >>"$PIP_LOG" 2>&1; then
+            cat "$PIP_LOG" >&2
+            echo "lapd setup: pip install failed (log: $PIP_LOG)" >&2
+            exit 1
+        fi
+    else
+        "${VENV}/bin/python" -m pip install "$@" 2>&1 | tee -a "$PIP_LOG"
+        [ "${PIPESTATUS[0]}" -eq 0 ] || { echo "lapd setup: pip install failed (log: $PIP_LOG)" >&2; exit 1; }
+    fi
+}
 
 log "installing requirements.txt (constraints.txt)"
 if [ -f constraints.txt ]; then
-    "${VENV}/bin/python" -m pip install "${pipq[@]}" -r requirements.txt -c constraints.txt
+    pip_install -r requirements.txt -c constraints.txt
 else
-    "${VENV}/bin/python" -m pip install "${pipq[@]}" -r requirements.txt
+    pip_install -r requirements.txt
 fi
 
 pkgs=()
@@ -80,7 +95,7 @@ for d in src/*/; do
 done
 if [ "${#pkgs[@]}" -gt 0 ]; then
     log "installing lapd packages (editable): ${pkgs[*]}"
-    "${VENV}/bin/python" -m pip install "${pipq[@]}" --no-deps --no-build-isolation "${pkgs[@]}"
+    pip_install --no-deps --no-build-isolation "${pkgs[@]}"
 fi
 
 printf '%s\n' "$want_stamp" > "$STAMP"

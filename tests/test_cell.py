@@ -203,7 +203,8 @@ def test_channel_dropout_fraction():
 
 
 def test_cell_poll_sensors(scenario, params):
-    cell = Cell(scenario, params, CellConfig(ccd=ChannelConfig(rate_hz=250.0)))
+    cell = Cell(scenario, params, CellConfig(pyrometer=ChannelConfig(rate_hz=500.0), ccd=ChannelConfig(rate_hz=250.0),
+                                             stage=ChannelConfig(rate_hz=500.0)))
     counts = {"pyrometer": 0, "ccd": 0, "stage": 0}
     for k in range(100):
         cell.advance(1e-3, 0.0, 5e-3, False)
@@ -240,7 +241,7 @@ def test_cell_config_defaults_and_file(config_dir):
     assert load_cell_config(None) == CellConfig()
     cfg = load_cell_config(config_dir / "cell.yaml")
     assert cfg.stage_start_m == -2e-3 and cfg.max_acceleration_m_per_s2 == 0.5
-    assert cfg.pyrometer.rate_hz == 500.0 and cfg.ccd.rate_hz == 500.0 and cfg.stage.rate_hz == 500.0
+    assert cfg.pyrometer.rate_hz == 250.0 and cfg.ccd.rate_hz == 250.0 and cfg.stage.rate_hz == 250.0
     assert cfg.stage.noise == 0.0
 
 
@@ -267,11 +268,33 @@ def test_cell_config_errors_name_the_field(data, field):
 
 def test_lockstep_step_duration():
     step = 0.25e-3 / 8
-    assert lockstep_step_duration(10e-3, step, 0.004) == pytest.approx(step / 10e-3)
-    assert lockstep_step_duration(5e-3, step, 0.02) == pytest.approx(step / 5e-3)
-    assert lockstep_step_duration(5e-3, step, 0.004) == 0.004  # 5 mm/s is "slow" for a 4 ms cap
-    assert lockstep_step_duration(0.0, step, 0.004) == 0.004
-    assert lockstep_step_duration(step / 0.004 * 0.999, step, 0.004) == 0.004
-    assert lockstep_step_duration(step / 0.004 * 1.001, step, 0.004) == pytest.approx(0.004 / 1.001)
-    with pytest.raises(ValueError):
-        lockstep_step_duration(1e-3, 0.0, 0.004)
+
+    def cruising(v):
+        stage = Stage(0.0)
+        stage.velocity_m_per_s = v
+        return stage
+
+    assert lockstep_step_duration(cruising(10e-3), 10e-3, step, 0.004) == pytest.approx(step / 10e-3)
+    assert lockstep_step_duration(cruising(5e-3), 5e-3, step, 0.02) == pytest.approx(step / 5e-3)
+    assert lockstep_step_duration(cruising(5e-3), 5e-3, step, 0.004) == 0.004  # capped
+    assert lockstep_step_duration(Stage(0.0), 0.0, step, 0.004) == 0.004  # at rest, no command
+    with pytest.raises(ValueError, match="sample_step_m"):
+        lockstep_step_duration(Stage(0.0), 1e-3, 0.0, 0.004)
+
+
+@pytest.mark.parametrize("v0, cmd", [(0.0, 5e-3), (5e-3, 7e-3), (7e-3, 5e-3), (2e-3, 2e-3), (5e-3, 1e-3)])
+def test_lockstep_step_lands_on_the_spatial_grid(v0, cmd):
+    """Accelerating, cruising or braking, one step moves the stage exactly one sample step."""
+    step = 0.25e-3 / 8
+    stage = Stage(0.0, max_acceleration_m_per_s2=0.5)
+    stage.velocity_m_per_s = v0
+    dt = lockstep_step_duration(stage, cmd, step, 0.5)
+    stage.advance(dt, cmd)
+    assert stage.position_m == pytest.approx(step, rel=1e-12)
+
+
+def test_lockstep_step_of_a_stopping_stage_is_capped():
+    """Braking to rest within less than a sample step: the step is the cap, the stage stops."""
+    stage = Stage(0.0, max_acceleration_m_per_s2=0.5)
+    stage.velocity_m_per_s = 5e-3  # stops within v^2 / 2a = 25 um < 31.25 um
+    assert lockstep_step_duration(stage, 0.0, 0.25e-3 / 8, 0.02) == 0.02

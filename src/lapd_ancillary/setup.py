@@ -19,6 +19,7 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
+            'lapd-ancillary-node = lapd_ancillary.ancillary_node:main',
         ],
     },
 )

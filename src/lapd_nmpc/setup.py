@@ -19,6 +19,7 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
+            'lapd-nmpc-node = lapd_nmpc.nmpc_node:main',
         ],
     },
 )

@@ -13,6 +13,11 @@
   <exec_depend>lapd_plant</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
 
+  <exec_depend>lapd_msgs_py</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
   <test_depend>python3-pytest</test_depend>
 
   <export>

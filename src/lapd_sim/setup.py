@@ -19,6 +19,7 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
+            'lapd-monitor-node = lapd_sim.monitor_node:main',
             'lapd-sim = lapd_sim.cli:main',
         ],
     },

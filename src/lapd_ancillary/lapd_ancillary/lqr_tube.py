@@ -56,6 +56,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
+from lapd_model.integrators import build_error_integrator, reference_matrix, reference_nodes
 from lapd_model.model import (
     InputBox,
     ReferencePoint,
@@ -175,27 +176,6 @@ def build_linearisation(params: ModelParameters) -> ca.Function:
         "lapd_ancillary_linearisation", [z, u, r],
         [F, ca.jacobian(F, z), ca.jacobian(F, u)],
         ["z", "u", "r"], ["F", "A", "B"],
-    )
-
-
-def _build_rk4_step(linearisation: ca.Function) -> ca.Function:
-    """One RK4 step ``(z, u, r_start, r_mid, r_end, h) -> z_next`` of the nominal model."""
-    z = ca.SX.sym("z", 2)
-    u = ca.SX.sym("u", 2)
-    r0 = ca.SX.sym("r0", 4)
-    rm = ca.SX.sym("rm", 4)
-    r1 = ca.SX.sym("r1", 4)
-    h = ca.SX.sym("h")
-
-    def f(state, ref):
-        return linearisation(state, u, ref)[0]
-
-    k1 = f(z, r0)
-    k2 = f(z + 0.5 * h * k1, rm)
-    k3 = f(z + 0.5 * h * k2, rm)
-    k4 = f(z + h * k3, r1)
-    return ca.Function(
-        "lapd_ancillary_rk4", [z, u, r0, rm, r1, h], [z + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)]
     )
 
 
@@ -321,7 +301,8 @@ class AncillaryController:
         self.Q = np.diag(self.config.Q_K)
         self.R = np.diag(self.config.R_K)
         self._linearisation = build_linearisation(params)
-        self._rk4 = _build_rk4_step(self._linearisation)
+        self._sample_integrator = build_error_integrator(
+            params, self.sample_step_m, self.integration_steps, "lapd_ancillary_sample")
         # Disturbance set per ancillary sample, normalised (Eq. 12), as generators.
         self.disturbance_generators = np.diag(
             [
@@ -405,30 +386,25 @@ class AncillaryController:
         M = self.substeps
         delta = self.sample_step_m
         s0 = float(s_grid[0])
-
-        def reference_vector(s: float, k: int) -> np.ndarray:
-            if reference_at is not None:
-                vector = _reference_vector(reference_at(float(s)))
-            else:
-                vector = step_refs[k].copy()
-                offset = float(s) - float(s_grid[k])
-                vector[0] += vector[1] * offset
-                vector[2] += vector[3] * offset
-            if not np.all(np.isfinite(vector)):
-                raise ValueError(f"non-finite reference at s = {s!r} m")
-            return vector
-
         P = steps * M
+        n = self.integration_steps
         sample_s = s0 + delta * np.arange(P + 1)
         sample_s[::M] = s_grid  # exact step starts
+        # The reference at every RK4 node of every sample, in one vectorised evaluation.
+        node_s = (sample_s[:-1, None] + reference_nodes(delta, n)[None, :]).ravel()
+        node_step = np.repeat(np.arange(P) // M, 2 * n + 1)
+        node_refs = self._references(node_s, node_step, s_grid, step_refs, reference_at)
+        node_refs = node_refs.reshape(4, P, 2 * n + 1)
         sample_refs = np.zeros((P + 1, 4))
+        sample_refs[:P] = node_refs[:, :, 0].T
+        sample_refs[P] = self._references(sample_s[P:], np.array([steps - 1]), s_grid, step_refs,
+                                          reference_at)[:, 0]
         nominal = np.zeros((P + 1, 2))
         gains = np.zeros((steps, 2, 2))
         closed = np.zeros((steps, 2, 2))
         discrete = []
         gain_ok = np.ones(steps, dtype=bool)
         end_mismatch = np.zeros(steps)
-        h = delta / self.integration_steps
         for k in range(steps):
             # Linearisation, ZOH at delta s, LQR (once per reference step).
             F, A, B = self.linearise(errors[k], inputs[k], _reference_from_vector(step_refs[k]))
@@ -446,21 +422,10 @@ class AncillaryController:
             state = errors[k].copy()
             for j in range(M):
                 i = k * M + j
-                s_i = float(sample_s[i])
-                sample_refs[i] = reference_vector(s_i, k)
                 nominal[i] = state
-                for n in range(self.integration_steps):
-                    s_a = s_i + n * h
-                    r_start = sample_refs[i] if n == 0 else reference_vector(s_a, k)
-                    state = np.asarray(
-                        self._rk4(
-                            state, inputs[k], r_start,
-                            reference_vector(s_a + 0.5 * h, k), reference_vector(s_a + h, k), h,
-                        )
-                    ).reshape(2)
+                state = np.asarray(self._sample_integrator(state, inputs[k], node_refs[:, i, :])).reshape(2)
             end_mismatch[k] = float(np.max(np.abs(state - errors[k + 1])))
         nominal[P] = errors[steps]
-        sample_refs[P] = reference_vector(float(sample_s[P]), steps - 1)
         if not np.all(np.isfinite(nominal)):
             raise ValueError("nominal trajectory is not finite (model integration failed)")
 
@@ -492,6 +457,24 @@ class AncillaryController:
         self.gain_ok = gain_ok
         #: max |integrated end of step k - plan.errors[k+1]| (normalised): plan consistency.
         self.end_mismatch = end_mismatch
+
+    @staticmethod
+    def _references(s_m, step, s_grid, step_refs, reference_at) -> np.ndarray:
+        """(4, len(s_m)) reference at positions ``s_m`` (in plan steps ``step``).
+
+        From ``reference_at`` when given, else the step's reference point
+        extended linearly with its slopes.
+        """
+        if reference_at is not None:
+            refs = reference_matrix(reference_at(np.asarray(s_m, dtype=float)), len(s_m))
+        else:
+            refs = step_refs[step].T.copy()
+            offset = np.asarray(s_m) - s_grid[step]
+            refs[0] += refs[1] * offset
+            refs[2] += refs[3] * offset
+        if not np.all(np.isfinite(refs)):
+            raise ValueError("non-finite reference along the plan")
+        return refs
 
     def _require_plan(self) -> None:
         if self._plan is None:

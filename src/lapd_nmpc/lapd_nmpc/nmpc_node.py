@@ -36,6 +36,7 @@ from std_msgs.msg import Bool, Float64, Float64MultiArray
 from lapd_model.sampling import MeasurementAssembler, ReplanSchedule
 from lapd_model.stability import StabilityConditionError
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.executors import spin
 from lapd_msgs_py import packing, qos, topics
 from lapd_model.config_files import load_controller_sections, load_scenario_and_parameters
 from lapd_msgs_py.node_params import declare_run_parameters
@@ -161,7 +162,7 @@ def main(args=None) -> int:
     node = None
     try:
         node = NmpcNode()
-        rclpy.spin(node)
+        spin(node)
     except (ConfigError, StabilityConditionError) as exc:
         print(f"lapd-nmpc-node: {exc}", file=sys.stderr)
         return 2

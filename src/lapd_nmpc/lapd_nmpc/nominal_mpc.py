@@ -34,13 +34,8 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from lapd_model.model import (
-    InputBox,
-    ReferencePoint,
-    errors_from_state,
-    state_from_errors,
-    tracking_error_dynamics,
-)
+from lapd_model.integrators import build_error_integrator, reference_matrix, reference_nodes
+from lapd_model.model import InputBox, ReferencePoint, errors_from_state, state_from_errors
 from lapd_model.parameters import ModelParameters
 from lapd_model.plan import NominalPlan
 from lapd_model.stability import require_parameter_conditions, terminal_constraint
@@ -49,15 +44,6 @@ from lapd_nmpc.config import NmpcConfig
 
 #: Callable giving the desired profile at an array of track positions [m].
 ReferenceFunction = Callable[[np.ndarray], ReferencePoint]
-
-
-def _rk4_step(dynamics, z, u, refs, h):
-    """One RK4 step of ``z' = dynamics(z, u, ref)`` with refs at (start, middle, end)."""
-    k1 = dynamics(z, u, refs[0])
-    k2 = dynamics(z + 0.5 * h * k1, u, refs[1])
-    k3 = dynamics(z + 0.5 * h * k2, u, refs[1])
-    k4 = dynamics(z + h * k3, u, refs[2])
-    return z + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
 def cache_dir() -> Path:
@@ -122,29 +108,15 @@ class NominalMPC:
     def reference_offsets_m(self) -> np.ndarray:
         """Positions, relative to s_0, where the reference is sampled (RK4 nodes)."""
         c = self.config
-        return np.arange(2 * c.integrator_substeps * c.prediction_steps + 1) * (
-            c.step_m / (2 * c.integrator_substeps)
-        )
+        return reference_nodes(c.step_m, c.integrator_substeps, c.prediction_steps)
 
     def _build(self) -> None:
         c, p = self.config, self.params
         n_sub = c.integrator_substeps
         n_ref = len(self.reference_offsets_m)
 
-        def dynamics(z, u, ref):
-            f1, f2 = tracking_error_dynamics(z[0], z[1], u[0], u[1], ref, p)
-            return ca.vertcat(f1, f2)
-
         # One shooting interval as a CasADi function, built once and reused.
-        z = ca.SX.sym("z", 2)
-        u = ca.SX.sym("u", 2)
-        ref = ca.SX.sym("ref", 4, 2 * n_sub + 1)
-        h = c.step_m / n_sub
-        zk = z
-        for j in range(n_sub):
-            nodes = [ReferencePoint(*ca.vertsplit(ref[:, 2 * j + i])) for i in range(3)]
-            zk = _rk4_step(dynamics, zk, u, nodes, h)
-        self._interval = ca.Function("interval", [z, u, ref], [zk])
+        self._interval = build_error_integrator(p, c.step_m, n_sub, "lapd_nmpc_interval")
 
         Np = c.prediction_steps
         states = ca.SX.sym("z", 2, Np)  # z_1 .. z_Np
@@ -290,11 +262,7 @@ class NominalMPC:
         c, p = self.config, self.params
         Np = c.prediction_steps
         offsets = self.reference_offsets_m
-        ref = reference_at(s0_m + offsets)
-        ref_matrix = np.vstack([
-            np.broadcast_to(np.asarray(v, dtype=float), offsets.shape)
-            for v in (ref.height_m, ref.dheight_ds, ref.temperature_K, ref.dtemperature_ds)
-        ])
+        ref_matrix = reference_matrix(reference_at(s0_m + offsets), offsets.size)
         start = ReferencePoint(*ref_matrix[:, 0])
         z0 = np.array(errors_from_state(height_m, temperature_K, start, p), dtype=float)
         last_input = np.array([last_power_W / p.power_max_W, last_speed_m_per_s / p.speed_max_m_per_s])

@@ -95,6 +95,27 @@ class Stage:
         out.append((dt - t_reach, cmd, cmd))
         return out
 
+    def time_to_travel(self, distance_m: float, speed_cmd_m_per_s: float, max_dt_s: float) -> float:
+        """Time [s] to move ``distance_m`` (> 0) forward under the command, at most ``max_dt_s``.
+
+        Exact for the piecewise-constant acceleration of :meth:`segments`, so a
+        lockstep plant lands its samples on the controllers' spatial grid even
+        while the stage speeds up or slows down.
+        """
+        v, a, cmd, d = self.velocity_m_per_s, self.max_acceleration_m_per_s2, float(speed_cmd_m_per_s), float(distance_m)
+        t_reach = abs(cmd - v) / a
+        d_reach = 0.5 * (v + cmd) * t_reach
+        if t_reach > 0.0 and d_reach >= d:
+            acceleration = math.copysign(a, cmd - v)
+            discriminant = v * v + 2.0 * acceleration * d
+            if discriminant < 0.0 or v + math.sqrt(max(discriminant, 0.0)) <= 0.0:
+                return max_dt_s  # it stops before covering the distance
+            # Smallest positive root of v t + a t^2 / 2 = d, in the cancellation-free form.
+            return min(2.0 * d / (v + math.sqrt(discriminant)), max_dt_s)
+        if cmd <= 0.0:
+            return max_dt_s
+        return min(t_reach + (d - d_reach) / cmd, max_dt_s)
+
     def advance(self, dt_s: float, speed_cmd_m_per_s: float) -> list[tuple[float, float, float]]:
         """Move for ``dt_s`` under ``speed_cmd_m_per_s``; return the segments of :meth:`segments`."""
         segs = self.segments(dt_s, speed_cmd_m_per_s)
@@ -432,16 +453,16 @@ class Cell:
         return {name: ch.measure(self._values[name]()) for name, ch in self.channels.items()}
 
 
-def lockstep_step_duration(velocity_m_per_s: float, sample_step_m: float, max_dt_s: float) -> float:
-    """Time step of the lockstep schedule: ``sample_step / v``, at most ``max_dt`` (slow stage)."""
+def lockstep_step_duration(stage: Stage, speed_cmd_m_per_s: float, sample_step_m: float,
+                           max_dt_s: float) -> float:
+    """Time step of the lockstep schedule: the time the stage takes to travel one spatial
+    sample step ``delta s`` under the command (so samples land where ``lapd-sim`` takes
+    them), at most ``max_dt`` (stage at rest or slow)."""
     if not (math.isfinite(sample_step_m) and sample_step_m > 0.0):
         raise ValueError(f"sample_step_m = {sample_step_m!r}: must be > 0")
     if not (math.isfinite(max_dt_s) and max_dt_s > 0.0):
         raise ValueError(f"max_dt_s = {max_dt_s!r}: must be > 0")
-    v = abs(float(velocity_m_per_s))
-    if not math.isfinite(v) or v * max_dt_s < sample_step_m:
-        return float(max_dt_s)
-    return sample_step_m / v
+    return stage.time_to_travel(sample_step_m, speed_cmd_m_per_s, max_dt_s)
 
 
 __all__ = [

@@ -51,6 +51,7 @@ from std_msgs.msg import Bool, Float64, Header
 from lapd_model.parameters import config_dir, load_model_parameters
 from lapd_model.scenario import load_scenario
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.executors import make_executor
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.time import seconds_to_stamp
 from lapd_plant.cell import Cell, load_cell_config, lockstep_step_duration
@@ -262,7 +263,7 @@ class PlantNode(Node):
                 if self._stop.is_set():
                     break
                 with self._lock:
-                    dt = lockstep_step_duration(self.cell.stage.velocity_m_per_s, self.sample_step_m,
+                    dt = lockstep_step_duration(self.cell.stage, self._speed_m_per_s, self.sample_step_m,
                                                 self.lockstep_max_dt_s)
                     self.cell.advance(dt, self._power_W, self._speed_m_per_s, self._enable)
                     self.steps += 1
@@ -301,7 +302,7 @@ def main(args=None) -> int:
         except (ConfigError, ValueError) as exc:
             print(f"lapd-plant-node: {exc}", file=sys.stderr, flush=True)
             return 2
-        executor = SingleThreadedExecutor()
+        executor = make_executor(node.context)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

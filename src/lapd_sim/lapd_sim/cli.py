@@ -21,6 +21,7 @@ from lapd_model.validation import ConfigError
 from lapd_nmpc.config import SOLVERS
 from lapd_sim.case_study import format_table, run_case_study, write_run
 from lapd_sim.closed_loop import MODES, ControllerConfig, load_controller_config, run_closed_loop
+from lapd_sim.metrics import format_summary
 
 DEFAULT_SCENARIO = "scenarios/paper_case_study.yaml"
 
@@ -81,17 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     for warning in result.warnings:
         print(f"lapd-sim: warning: desired profile cannot be held in V at {warning}", file=sys.stderr)
     write_run(result, args.out, f"{args.controller} MPC, M = {result.substeps}")
-    m = result.metrics
     print(f"{scenario.name}: controller={args.controller} M={result.substeps} solver={controller.nmpc.solver}")
-    print(f"  height error     max {m['max_abs_height_error_mm']:.4f} mm   mean {m['mean_abs_height_error_mm']:.4f} mm"
-          f"   rms {m['rms_height_error_mm']:.4f} mm")
-    print(f"  temperature err  max {m['max_abs_temperature_error_K']:.2f} K   mean {m['mean_abs_temperature_error_K']:.2f} K"
-          f"   rms {m['rms_temperature_error_K']:.2f} K")
-    tube = m["tube_containment_fraction"]
-    print(f"  tube containment {'-' if tube is None else f'{100 * tube:.1f} %'}   inputs in U {m['inputs_within_bounds']}"
-          f"   NMPC failures {m['nmpc_failures']}")
-    print(f"  NMPC solve ms    median {m['nmpc_solve_ms']['median']:.3f}  p99 {m['nmpc_solve_ms']['p99']:.3f}"
-          f"  max {m['nmpc_solve_ms']['max']:.3f}   real-time factor {m['realtime_factor']:.2f}")
+    print(format_summary(result.metrics))
     print(f"wrote {args.out}/metrics.json, trace.csv and figures")
     return 0
 

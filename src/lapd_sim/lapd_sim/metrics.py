@@ -288,3 +288,26 @@ def write_metrics_json(metrics: Mapping[str, Any], path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(_json_safe(metrics), indent=2, allow_nan=False) + "\n")
     return path
+
+
+def format_summary(m: Mapping[str, Any]) -> str:
+    """The metrics table printed by ``lapd-sim`` and the launch scripts."""
+    tube = m.get("tube_containment_fraction")
+    solve = m.get("nmpc_solve_ms") or {}
+
+    def number(value, pattern):
+        return "-" if value is None or (isinstance(value, float) and not math.isfinite(value)) else pattern.format(value)
+
+    return "\n".join([
+        f"  height error     max {number(m['max_abs_height_error_mm'], '{:.4f}')} mm"
+        f"   mean {number(m['mean_abs_height_error_mm'], '{:.4f}')} mm"
+        f"   rms {number(m['rms_height_error_mm'], '{:.4f}')} mm",
+        f"  temperature err  max {number(m['max_abs_temperature_error_K'], '{:.2f}')} K"
+        f"   mean {number(m['mean_abs_temperature_error_K'], '{:.2f}')} K"
+        f"   rms {number(m['rms_temperature_error_K'], '{:.2f}')} K",
+        f"  tube containment {number(None if tube is None else 100 * tube, '{:.1f} %')}"
+        f"   inputs in U {m['inputs_within_bounds']}   NMPC failures {m['nmpc_failures']}",
+        f"  NMPC solve ms    median {number(solve.get('median'), '{:.3f}')}  p99 {number(solve.get('p99'), '{:.3f}')}"
+        f"  max {number(solve.get('max'), '{:.3f}')}   real-time factor {number(m.get('realtime_factor'), '{:.2f}')}"
+        f"   samples {m.get('samples')}",
+    ])

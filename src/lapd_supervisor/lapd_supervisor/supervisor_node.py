@@ -43,6 +43,7 @@ from std_srvs.srv import Trigger
 from lapd_model.parameters import config_dir, load_model_parameters
 from lapd_model.scenario import load_scenario
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.executors import make_executor
 from lapd_msgs_py import packing, qos, topics
 from lapd_supervisor.state_machine import (
     SAFE_COMMAND,
@@ -219,8 +220,12 @@ class SupervisorNode(Node):
         return callback
 
     def _publish_command(self, command: Command, force: bool = False) -> None:
-        """Publish what changed (power/speed every call in DEPOSIT or when forced); laser off first."""
-        in_deposit = self.supervisor.state is State.DEPOSIT
+        """Publish what changed (power/speed every call in DEPOSIT or when forced); laser off first.
+
+        In lockstep the answer to each sample is forced and the watchdog
+        publishes only changes: one command per sample, as in lapd-sim.
+        """
+        in_deposit = self.supervisor.state is State.DEPOSIT and not self._lockstep
         enable_changed = command.laser_enable != self._last_enable
         if enable_changed and not command.laser_enable:
             self._publish_enable(False)
@@ -415,7 +420,7 @@ class _ShutdownRequest:
 
 
 def _spin(node: Node, request: _ShutdownRequest) -> None:
-    executor = rclpy.executors.SingleThreadedExecutor(context=node.context)
+    executor = make_executor(node.context)
     executor.add_node(node)
     try:
         while request.signum is None:

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Start the whole simulated cell: plant, supervisor (starts the track by itself), NMPC,
+# ancillary loop and run monitor; one process and one log per node in the run folder.
+# Exits 0 with metrics.json in the run folder when the track is done; non-zero if a node died.
+# Ctrl-C / TERM: laser off first, then every process stopped within 5 s.
+set -euo pipefail
+: "${ROS_AUTOMATIC_DISCOVERY_RANGE:=LOCALHOST}"
+export ROS_AUTOMATIC_DISCOVERY_RANGE
+REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd -P)"
+LAUNCH_EXTRA_USAGE=" [--cell FILE]"
+# shellcheck source=lib/graph.sh
+source "$REPO/scripts/lib/graph.sh"
+parse_args "$@"
+bash "$REPO/scripts/setup.sh" --quiet
+# shellcheck source=../lapd_ws/env.sh
+source "$REPO/lapd_ws/env.sh"
+prepare_run
+trap 'on_signal INT 130' INT
+trap 'on_signal TERM 143' TERM
+
+echo "lapd: cell in ${mode} mode, controller ${controller}, run folder ${out}"
+start_node monitor lapd-monitor-node "${common[@]}" "${sim[@]}" -p "out_dir:=${out}"
+start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p auto_start:=true \
+    -p "stop_lookahead_m:=${sample_step_m}"
+start_node nmpc lapd-nmpc-node "${common[@]}" "${sim[@]}" -p "controller_file:=${controller_config:-''}"
+start_node ancillary lapd-ancillary-node "${common[@]}" "${sim[@]}" -p "controller_file:=${controller_config:-''}" \
+    -p "controller:=${controller}"
+# The plant starts the track clock: start it only when the controllers and the monitor are up.
+wait_for_nodes
+start_node plant lapd-plant-node "${common[@]}" -p "mode:=${mode}" -p "cell_file:=${cell_file:-''}" \
+    -p "sample_step_m:=${sample_step_m}"
+
+rc=0
+wait_for_track || rc=$?
+finish "$rc"

@@ -1,0 +1,158 @@
+# shellcheck shell=bash
+# Shared by launch_cell.sh and launch_controllers.sh: argument parsing, starting the node
+# processes (one process and one log per node), waiting for the track, and the
+# laser-first shutdown.  Only processes this script started are signalled, by PID.
+
+usage() {
+    cat <<USAGE
+usage: $(basename "$0") [--scenario FILE] [--params FILE] [--mode realtime|lockstep] [--out DIR]
+                        [--controller tube|nominal] [--controller-config FILE] [--timeout S]${LAUNCH_EXTRA_USAGE:-}
+  --scenario FILE           scenario YAML (default: lapd_ws/config/scenarios/paper_case_study.yaml)
+  --params FILE             model parameter YAML of the controllers (default: the scenario's or the default)
+  --mode MODE               realtime (wall clock) or lockstep (the plant owns /clock; simulation only)
+  --out DIR                 run folder: logs/, metrics.json, trace.csv, figures (default lapd_ws/runs/<time>)
+  --controller KIND         tube (NMPC + ancillary) or nominal (the NMPC alone)
+  --controller-config FILE  controller settings (default lapd_ws/config/controller.yaml)
+  --timeout S               give up after S seconds of wall time (default 600)
+USAGE
+}
+
+scenario="" params="" mode="realtime" out="" controller="tube" controller_config="" timeout_s=600
+cell_file="" auto_start=0
+
+parse_args() {
+    while [ "$#" -gt 0 ]; do
+        case "$1" in
+            --scenario) scenario="${2:?--scenario needs a file}"; shift 2 ;;
+            --params) params="${2:?--params needs a file}"; shift 2 ;;
+            --mode) mode="${2:?--mode needs realtime or lockstep}"; shift 2 ;;
+            --out) out="${2:?--out needs a directory}"; shift 2 ;;
+            --controller) controller="${2:?--controller needs tube or nominal}"; shift 2 ;;
+            --controller-config) controller_config="${2:?--controller-config needs a file}"; shift 2 ;;
+            --timeout) timeout_s="${2:?--timeout needs seconds}"; shift 2 ;;
+            --cell) cell_file="${2:?--cell needs a file}"; shift 2 ;;
+            --auto-start) auto_start=1; shift ;;
+            -h|--help) usage; exit 0 ;;
+            *) echo "$(basename "$0"): unknown argument: $1" >&2; usage >&2; exit 2 ;;
+        esac
+    done
+    case "$mode" in realtime|lockstep) ;; *) echo "$(basename "$0"): --mode must be realtime or lockstep, got '$mode'" >&2; exit 2 ;; esac
+    case "$controller" in tube|nominal) ;; *) echo "$(basename "$0"): --controller must be tube or nominal, got '$controller'" >&2; exit 2 ;; esac
+    for f in "$scenario" "$params" "$controller_config" "$cell_file"; do
+        if [ -n "$f" ] && [ ! -f "$f" ]; then echo "$(basename "$0"): file not found: $f" >&2; exit 2; fi
+    done
+    case "$timeout_s" in ''|*[!0-9]*) echo "$(basename "$0"): --timeout must be whole seconds" >&2; exit 2 ;; esac
+}
+
+abspath() { [ -z "$1" ] && return 0; (cd "$(dirname "$1")" && printf '%s/%s\n' "$(pwd -P)" "$(basename "$1")"); }
+
+prepare_run() {
+    scenario="$(abspath "$scenario")"; params="$(abspath "$params")"
+    controller_config="$(abspath "$controller_config")"; cell_file="$(abspath "$cell_file")"
+    out="${out:-${LAPD_WS}/runs/$(date +%Y%m%d-%H%M%S)-$$}"
+    mkdir -p "$out/logs"
+    out="$(cd "$out" && pwd -P)"
+    export ROS_LOG_DIR="$out/logs/ros"
+    # The spatial sample step the controllers run on (Delta s / M): the lockstep plant steps by
+    # it and the supervisor switches the laser off one step before the stop point.
+    sample_step_m="$(python -m lapd_sim.launch_info sample-step --controller-config "${controller_config}")"
+    # An empty value is passed as '' (rcl refuses 'name:=').
+    common=(-p "scenario_file:=${scenario:-''}" -p "params_file:=${params:-''}")
+    if [ "$mode" = lockstep ]; then sim=(-p use_sim_time:=true -p lockstep:=true); else sim=(-p lockstep:=false); fi
+}
+
+declare -A PIDS=()
+ORDER=()
+
+start_node() {  # start_node NAME EXECUTABLE ROS_ARGS...
+    local name="$1" exe="$2"; shift 2
+    "$exe" --ros-args -r "__node:=lapd_${name}" "$@" >"$out/logs/${name}.log" 2>&1 &
+    PIDS[$name]=$!
+    ORDER+=("$name")
+    echo "lapd: started ${name} (pid ${PIDS[$name]}), log ${out}/logs/${name}.log"
+}
+
+alive() { kill -0 "$1" 2>/dev/null; }
+
+wait_for_nodes() {  # until every node started so far is in the ROS graph (they load slowly)
+    local names=() name
+    for name in "${ORDER[@]}"; do names+=("lapd_${name}"); done
+    python -m lapd_sim.launch_info wait-nodes "${names[@]}" --timeout 60 || return 0
+}
+
+stopping=0
+shutdown_graph() {  # laser first: the supervisor publishes laser off before it exits
+    stopping=1
+    local deadline=$((SECONDS + 5)) name pid
+    if [ -n "${PIDS[supervisor]:-}" ] && alive "${PIDS[supervisor]}"; then
+        kill -INT "${PIDS[supervisor]}" 2>/dev/null || true
+        while alive "${PIDS[supervisor]}" && [ "$SECONDS" -lt $((deadline - 3)) ]; do sleep 0.05; done
+    fi
+    for name in "${ORDER[@]}"; do
+        pid="${PIDS[$name]}"
+        if alive "$pid"; then kill -INT "$pid" 2>/dev/null || true; fi
+    done
+    while [ "$SECONDS" -lt "$deadline" ]; do
+        local any=0
+        for name in "${ORDER[@]}"; do alive "${PIDS[$name]}" && any=1; done
+        [ "$any" -eq 0 ] && break
+        sleep 0.05
+    done
+    for name in "${ORDER[@]}"; do
+        pid="${PIDS[$name]}"
+        if alive "$pid"; then
+            echo "lapd: ${name} (pid ${pid}) did not stop; killing it" >&2
+            kill -KILL "$pid" 2>/dev/null || true
+        fi
+    done
+    for name in "${ORDER[@]}"; do wait "${PIDS[$name]}" 2>/dev/null || true; done
+}
+
+on_signal() {
+    trap - INT TERM
+    echo "lapd: $1 received: laser off, stopping the graph" >&2
+    shutdown_graph
+    exit "$2"
+}
+
+# Wait until the monitor reports the track done (its exit code), a node dies, or the timeout.
+wait_for_track() {
+    local start=$SECONDS name pid rc
+    while :; do
+        if ! alive "${PIDS[monitor]}"; then
+            rc=0; wait "${PIDS[monitor]}" || rc=$?
+            unset 'PIDS[monitor]'
+            ORDER=("${ORDER[@]/monitor}")
+            return "$rc"
+        fi
+        for name in "${ORDER[@]}"; do
+            [ -z "$name" ] && continue
+            pid="${PIDS[$name]}"
+            if ! alive "$pid"; then
+                rc=0; wait "$pid" || rc=$?
+                echo "lapd: ${name} (pid ${pid}) died with exit code ${rc}; see ${out}/logs/${name}.log" >&2
+                return 10
+            fi
+        done
+        if [ $((SECONDS - start)) -ge "$timeout_s" ]; then
+            echo "lapd: the track did not finish within ${timeout_s} s" >&2
+            return 11
+        fi
+        sleep 0.1
+    done
+}
+
+finish() {  # finish RC
+    local rc="$1" kept=()
+    for name in "${ORDER[@]}"; do [ -n "$name" ] && kept+=("$name"); done
+    ORDER=("${kept[@]}")
+    shutdown_graph
+    if [ "$rc" -eq 0 ] && [ -f "$out/metrics.json" ]; then
+        python -m lapd_sim.launch_info summary "$out/metrics.json"
+        echo "lapd: run folder ${out}"
+    else
+        echo "lapd: run failed (code ${rc}); logs in ${out}/logs" >&2
+        [ "$rc" -eq 0 ] && rc=1
+    fi
+    exit "$rc"
+}

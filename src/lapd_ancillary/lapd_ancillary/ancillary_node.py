@@ -1,0 +1,233 @@
+"""ROS 2 adapter of the ancillary loop (``lapd-ancillary-node``).
+
+Event-driven on sensor samples: each joint measurement (every stage sample in
+real time; every lockstep step) gives one call of
+:meth:`~lapd_ancillary.lqr_tube.AncillaryController.control`, u = gamma + K eps
+(Eqs. 26-27) with gains precomputed once per reference step when a plan is
+adopted, and one proposal to the supervisor on ``/lapd/ancillary/proposal``
+(stamped with the measurement it answers).  It also publishes the tube of the
+current plan (latched) and one trace row per sample on
+``/lapd/ancillary/sample`` for the run monitor and the bags.
+
+Plans: a plan starts where :class:`~lapd_model.sampling.ReplanSchedule` says,
+from the same measurement the NMPC planned from.  In lockstep the node waits
+for that plan (matched by its source stamp) before it answers; in real time
+it keeps the current plan and, past its N steps, falls back on the rest of the
+NMPC's prediction (the shifted plan) until the new one arrives, counting a
+late plan.  Without any plan it proposes the scenario's initial input.
+
+Parameters: ``scenario_file``, ``params_file``, ``controller_file``,
+``lockstep``, ``controller`` ('tube' or 'nominal': the NMPC alone).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped, Vector3Stamped
+from sensor_msgs.msg import JointState, Temperature
+from std_msgs.msg import Bool, Float64MultiArray
+
+from lapd_ancillary.config import ancillary_config_from_mapping
+from lapd_ancillary.lqr_tube import AncillaryController
+from lapd_model.config_files import load_controller_sections, load_scenario_and_parameters
+from lapd_model.model import InputBox
+from lapd_model.plan import NominalPlan
+from lapd_model.sampling import Measurement, MeasurementAssembler, ReplanSchedule
+from lapd_model.validation import ConfigError
+from lapd_msgs_py.executors import spin
+from lapd_msgs_py import packing, qos, topics
+from lapd_msgs_py.node_params import declare_run_parameters
+from lapd_nmpc.config import nmpc_config_from_mapping
+
+NODE_NAME = "lapd_ancillary"
+MODES = ("tube", "nominal")
+#: Plans kept while waiting to be matched to a measurement.
+_PLAN_MEMORY = 8
+
+
+class AncillaryNode(Node):
+    """The ancillary LQR loop as a node: measurement in, one control call, proposal out."""
+
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        files = declare_run_parameters(self)
+        self.lockstep = bool(self.declare_parameter("lockstep", False).value)
+        self.mode = self.declare_parameter("controller", "tube").value
+        if self.mode not in MODES:
+            raise ConfigError(f"parameter controller = {self.mode!r}: must be one of {', '.join(MODES)}")
+        self.scenario, self.params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
+        sections = load_controller_sections(files["controller_file"])
+        nmpc = nmpc_config_from_mapping(sections["nmpc"])
+        config = ancillary_config_from_mapping(sections["ancillary"])
+        self.reference_steps = nmpc.reference_steps
+        self.controller = AncillaryController(self.params, config, nmpc.step_m)
+        self.sample_step_m = nmpc.step_m / config.substeps
+        self.schedule = ReplanSchedule(nmpc.step_m, nmpc.reference_steps, self.params.melting_temperature_K,
+                                       self.sample_step_m)
+        self.assembler = MeasurementAssembler(by_stamp=self.lockstep)
+        self.actuator = InputBox.actuator(self.params)
+        self.plans: dict[float, NominalPlan] = {}
+        self.active: NominalPlan | None = None  # the whole prediction the controller's plan came from
+        self.active_end_m = -math.inf
+        self.fell_back = False
+        self.pending: Measurement | None = None
+        self.counters = {"samples": 0, "plans": 0, "late_plans": 0, "shifted_plans": 0, "no_plan": 0,
+                         "saturated": 0, "fallback": 0}
+
+        self.proposal_pub = self.create_publisher(Vector3Stamped, topics.ANCILLARY_PROPOSAL_TOPIC, qos.command_qos())
+        self.sample_pub = self.create_publisher(Float64MultiArray, topics.ANCILLARY_SAMPLE_TOPIC, qos.sample_qos())
+        self.tube_pub = self.create_publisher(Float64MultiArray, topics.TUBE_TOPIC, qos.latched_qos())
+        self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, qos.diagnostics_qos())
+        sensor = qos.sensor_qos()
+        self.create_subscription(Temperature, topics.PYROMETER_TOPIC, self._on_temperature, sensor)
+        self.create_subscription(PointStamped, topics.CCD_TOPIC, self._on_height, sensor)
+        self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, sensor)
+        self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.latched_qos())
+        self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(
+            f"ancillary ready: {self.mode}, M = {config.substeps}, Q_K = {config.Q_K}, R_K = {config.R_K}"
+        )
+
+    # ---------------------------------------------------------------- inputs
+    def _on_temperature(self, msg: Temperature) -> None:
+        temperature_K, stamp = packing.temperature_from_msg(msg)
+        self._handle(self.assembler.add_temperature(temperature_K, stamp))
+
+    def _on_height(self, msg: PointStamped) -> None:
+        height_m, _, stamp = packing.height_from_msg(msg)
+        self._handle(self.assembler.add_height(height_m, stamp))
+
+    def _on_stage(self, msg: JointState) -> None:
+        try:
+            position, velocity, stamp = packing.stage_from_msg(msg)
+        except ValueError as exc:
+            self.get_logger().warning(str(exc), throttle_duration_sec=1.0)
+            return
+        self._handle(self.assembler.add_stage(position, velocity, stamp))
+
+    def _on_plan(self, msg: Float64MultiArray) -> None:
+        try:
+            plan = packing.plan_from_msg(msg)
+        except ValueError as exc:
+            self.get_logger().error(f"refusing plan: {exc}")
+            return
+        self.plans[plan.source_stamp_s] = plan
+        for old in sorted(self.plans)[:-_PLAN_MEMORY]:
+            del self.plans[old]
+        if self.pending is not None and self.pending.stamp_s in self.plans:
+            pending, self.pending = self.pending, None
+            self._handle(pending)
+
+    def _on_enable(self, msg: Bool) -> None:
+        if not msg.data:
+            # Laser off ends the track (or a fault): the next plan is the first of a new track.
+            self.schedule.reset()
+            self.active, self.active_end_m, self.pending = None, -math.inf, None
+
+    # ---------------------------------------------------------------- the one call
+    def _handle(self, m: Measurement | None) -> None:
+        if m is None:
+            return
+        if self.schedule.due(m.position_m, m.temperature_K):
+            plan = self.plans.get(m.stamp_s)
+            if plan is not None:
+                self._adopt(plan, plan)
+            elif self.lockstep:
+                self.pending = m  # answered when the NMPC's plan from this measurement arrives
+                return
+            else:
+                self.counters["late_plans"] += 1
+        if self.active is not None and m.position_m >= self.active_end_m and not self.fell_back:
+            self._fall_back()
+        if self.active is None or not math.isfinite(m.position_m):
+            self.counters["no_plan"] += 1
+            self._propose(m, self.scenario.initial_power_W, self.scenario.initial_speed_m_per_s)
+            return
+        out = self.controller.control(m.position_m, m.height_m, m.temperature_K)
+        if self.mode == "tube":
+            power, speed = out.power_W, out.speed_m_per_s
+            tube_height, tube_temperature = self.controller.tube_half_width(out.sample_index)
+        else:
+            power, speed = self.actuator.clip(out.nominal_power_W, out.nominal_speed_m_per_s)
+            tube_height = tube_temperature = math.nan  # the non-tube MPC has no tube
+        self.counters["samples"] += 1
+        self.counters["saturated"] += int(out.saturated)
+        self.counters["fallback"] += int(out.fallback)
+        self._propose(m, float(power), float(speed))
+        ref = self.scenario.reference.at(np.array([m.position_m]))
+        self.sample_pub.publish(packing.sample_msg({
+            "stamp_s": m.stamp_s, "s_m": m.position_m, "time_s": m.stamp_s,
+            "height_m": m.height_m, "temperature_K": m.temperature_K,
+            "height_ref_m": float(ref.height_m[0]), "temperature_ref_K": float(ref.temperature_K[0]),
+            "nominal_power_W": out.nominal_power_W, "nominal_speed_m_per_s": out.nominal_speed_m_per_s,
+            "applied_power_W": float(power), "applied_speed_m_per_s": float(speed),
+            "nominal_height_m": out.nominal_height_m, "nominal_temperature_K": out.nominal_temperature_K,
+            "tube_height_low_m": out.nominal_height_m - tube_height,
+            "tube_height_high_m": out.nominal_height_m + tube_height,
+            "tube_temperature_low_K": out.nominal_temperature_K - tube_temperature,
+            "tube_temperature_high_K": out.nominal_temperature_K + tube_temperature,
+        }))
+
+    def _adopt(self, plan: NominalPlan, source: NominalPlan) -> None:
+        """Precompute gains and tube for a plan's first N steps (once per reference step)."""
+        steps = min(self.reference_steps, plan.steps)
+        self.controller.set_plan(plan.head(steps), reference_at=self.scenario.reference.at)
+        self.active, self.active_end_m, self.fell_back = source, float(plan.s_m[steps]), False
+        if plan is source:
+            self.schedule.planned(float(plan.s_m[0]))
+            self.counters["plans"] += 1
+        samples = self.controller.plan_samples()
+        self.tube_pub.publish(packing.tube_msg(samples.s_m, samples.nominal_height_m, samples.nominal_temperature_K,
+                                               samples.tube_height_m, samples.tube_temperature_K))
+
+    def _fall_back(self) -> None:
+        """Past the plan's N steps without a new plan: use the rest of the prediction."""
+        first = self.reference_steps
+        self.fell_back = True
+        if self.active is None or first >= self.active.steps:
+            return
+        self.counters["shifted_plans"] += 1
+        self._adopt(self.active.tail(first), self.active)
+        self.fell_back = True
+
+    def _propose(self, m: Measurement, power_W: float, speed_m_per_s: float) -> None:
+        self.proposal_pub.publish(packing.proposal_msg(power_W, speed_m_per_s, m.position_m, m.stamp_s))
+
+    # ---------------------------------------------------------------- diagnostics
+    def _publish_diagnostics(self) -> None:
+        late = self.counters["late_plans"] + self.counters["shifted_plans"]
+        level = "OK" if late == 0 and self.counters["fallback"] == 0 else "WARN"
+        message = f"{self.counters['samples']} samples, {self.counters['plans']} plans, {late} late"
+        status = packing.diagnostic_status(f"{NODE_NAME}: ancillary loop", level, message, dict(self.counters))
+        self.diag_pub.publish(packing.diagnostic_array([status], self.get_clock().now().nanoseconds * 1e-9))
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = AncillaryNode()
+        spin(node)
+    except ConfigError as exc:
+        print(f"lapd-ancillary-node: {exc}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,219 @@
+"""Run monitor (``lapd-monitor-node``): the metrics of a graph run, from what the graph saw.
+
+Collects the ancillary loop's per-sample rows (``/lapd/ancillary/sample``),
+the plans' solve statistics, the NMPC's diagnostics, the actuator commands
+and the stage samples with the laser state in force when each arrived.  When
+the supervisor reports DONE it writes ``metrics.json`` (the keys and
+definitions of ``lapd-sim``, plus graph-only figures), ``trace.csv``, the
+Figs. 7-9 and ``laser_samples.csv``, then exits 0.  On FAULT it writes the same
+with the fault reason and exits 3.
+
+Parameters: ``scenario_file``, ``params_file``, ``out_dir`` (required).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+from diagnostic_msgs.msg import DiagnosticArray
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float64, Float64MultiArray, String
+
+from lapd_model.config_files import load_scenario_and_parameters
+from lapd_model.model import InputBox
+from lapd_model.validation import ConfigError
+from lapd_msgs_py.executors import spin
+from lapd_msgs_py import packing, qos, topics
+from lapd_msgs_py.node_params import declare_run_parameters
+from lapd_sim.figures import write_figures
+from lapd_sim.metrics import CSV_COLUMNS, Trace, compute_metrics, write_metrics_json, write_trace_csv
+
+NODE_NAME = "lapd_monitor"
+EXIT_FAULT = 3
+
+
+class RunFinished(Exception):
+    """Raised from a callback to end the spin once the outputs are written."""
+
+    def __init__(self, code: int) -> None:
+        super().__init__(code)
+        self.code = code
+
+
+class MonitorNode(Node):
+    """Collects samples; writes the run's metrics when the track is done."""
+
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME)
+        files = declare_run_parameters(self, names=("scenario_file", "params_file"))
+        out_dir = self.declare_parameter("out_dir", "").value
+        if not isinstance(out_dir, str) or not out_dir:
+            raise ConfigError(f"parameter out_dir = {out_dir!r}: must name the run folder")
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.scenario, self.params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
+        self.actuator = InputBox.actuator(self.params)
+        self.rows: list[dict[str, float]] = []
+        self.solve_times_s: list[float] = []
+        self.plan_failures = 0
+        self.nmpc_values: dict[str, str] = {}
+        self.ancillary_values: dict[str, str] = {}
+        # Laser state at each stage sample, ordered by the DDS source timestamps (the
+        # publishers' clock): callbacks of different topics may run out of order.
+        self.enable_events: list[tuple[int, bool]] = []  # (source timestamp ns, laser on)
+        self.stage_events: list[tuple[int, float, float]] = []  # (source timestamp ns, stamp, position)
+        self.commands_in_U = True
+        self.non_finite_commands = 0
+        self.state = ""
+        self.fault_reason = ""
+        self.deposit_wall_s = math.nan
+        self.last_power_W = 0.0
+
+        self.create_subscription(Float64MultiArray, topics.ANCILLARY_SAMPLE_TOPIC, self._on_sample, qos.sample_qos())
+        self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.latched_qos())
+        self.create_subscription(String, topics.SUPERVISOR_STATE_TOPIC, self._on_state, qos.latched_qos())
+        self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
+        self.create_subscription(Float64, topics.POWER_CMD_TOPIC, self._on_power, qos.command_qos())
+        self.create_subscription(Float64, topics.SPEED_CMD_TOPIC, self._on_speed, qos.command_qos())
+        self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, qos.sensor_qos())
+        self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, self._on_diagnostics,
+                                 qos.diagnostics_qos())
+
+    # ---------------------------------------------------------------- inputs
+    def _on_sample(self, msg: Float64MultiArray) -> None:
+        self.rows.append(packing.sample_from_msg(msg))
+
+    def _on_plan(self, msg: Float64MultiArray) -> None:
+        plan = packing.plan_from_msg(msg)
+        self.solve_times_s.append(plan.solve_time_s)
+        self.plan_failures += int(not plan.solved)
+
+    def _on_enable(self, msg: Bool, info) -> None:
+        self.enable_events.append((int(info["source_timestamp"]), bool(msg.data)))
+
+    def _on_power(self, msg: Float64) -> None:
+        self._check_command(msg.data, self.actuator.power_min_W, self.actuator.power_max_W, allow_zero=True)
+
+    def _on_speed(self, msg: Float64) -> None:
+        self._check_command(msg.data, self.actuator.speed_min_m_per_s, self.actuator.speed_max_m_per_s,
+                            allow_zero=True)
+
+    def _check_command(self, value: float, low: float, high: float, allow_zero: bool) -> None:
+        if not math.isfinite(value):
+            self.non_finite_commands += 1
+            self.commands_in_U = False
+        elif not (low - 1e-9 * high <= value <= high * (1 + 1e-9) or (allow_zero and value == 0.0)):
+            self.commands_in_U = False
+
+    def _on_stage(self, msg: JointState, info) -> None:
+        position, _, stamp = packing.stage_from_msg(msg)
+        self.stage_events.append((int(info["source_timestamp"]), stamp, position))
+
+    def laser_samples(self) -> list[tuple[float, float, bool]]:
+        """(stamp, position, laser on) of every stage sample received."""
+        enable = sorted(self.enable_events)
+        out, j, on = [], 0, False
+        for source, stamp, position in sorted(self.stage_events):
+            while j < len(enable) and enable[j][0] < source:
+                on = enable[j][1]
+                j += 1
+            out.append((stamp, position, on))
+        return out
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name.startswith("lapd_nmpc"):
+                self.nmpc_values = packing.diagnostic_values(status)
+            elif status.name.startswith("lapd_ancillary"):
+                self.ancillary_values = packing.diagnostic_values(status)
+
+    def _on_state(self, msg: String) -> None:
+        self.state = msg.data
+        if self.state == "DEPOSIT" and math.isnan(self.deposit_wall_s):
+            self.deposit_wall_s = time.perf_counter()
+        if self.state == "DONE":
+            self._finish(0)
+        elif self.state == "FAULT":
+            self.fault_reason = "supervisor reported FAULT"
+            self._finish(EXIT_FAULT)
+
+    # ---------------------------------------------------------------- outputs
+    def metrics(self) -> dict:
+        """lapd-sim's metrics over the samples seen, plus what only a graph run has."""
+        columns = {name: np.array([row.get(name, math.nan) for row in self.rows]) for name in CSV_COLUMNS}
+        trace = Trace(**columns)
+        wall = time.perf_counter() - self.deposit_wall_s if math.isfinite(self.deposit_wall_s) else math.nan
+        sim_time = float(trace.time_s[-1] - trace.time_s[0]) if len(trace) > 1 else math.nan
+        metrics = compute_metrics(trace, self.scenario.metrics_skip_m, self.actuator, self.solve_times_s,
+                                  self.plan_failures, wall, sim_time)
+        laser_samples = self.laser_samples()
+        on = [position for _, position, laser in laser_samples if laser]
+        metrics.update(
+            scenario=self.scenario.name,
+            final_state=self.state,
+            fault_reason=self.fault_reason,
+            actuator_commands_within_bounds=self.commands_in_U and self.non_finite_commands == 0,
+            laser_on_min_position_mm=min(on) * 1e3 if on else None,
+            laser_on_max_position_mm=max(on) * 1e3 if on else None,
+            stage_samples=len(laser_samples),
+            nmpc_deadline_misses=_int(self.nmpc_values.get("deadline_misses")),
+            nmpc_solves=len(self.solve_times_s),
+            ancillary_late_plans=_int(self.ancillary_values.get("late_plans")),
+            ancillary_rate_hz=len(trace) / sim_time if sim_time and math.isfinite(sim_time) else None,
+        )
+        return metrics, trace, laser_samples
+
+    def _finish(self, code: int) -> None:
+        if not self.rows:
+            self.get_logger().error("the track ended before any controlled sample arrived")
+            raise RunFinished(EXIT_FAULT)
+        metrics, trace, laser_samples = self.metrics()
+        write_metrics_json(metrics, self.out_dir / "metrics.json")
+        write_trace_csv(trace, self.out_dir / "trace.csv")
+        write_figures(trace, self.out_dir, f"graph run: {self.scenario.name}")
+        with open(self.out_dir / "laser_samples.csv", "w") as f:
+            f.write("stamp_s,position_mm,laser_on\n")
+            for stamp, position, laser in laser_samples:
+                f.write(f"{stamp!r},{position * 1e3!r},{int(laser)}\n")
+        self.get_logger().info(f"run {self.state}: wrote {self.out_dir / 'metrics.json'}")
+        raise RunFinished(code)
+
+
+def _int(value) -> int | None:
+    try:
+        return int(float(value))
+    except (TypeError, ValueError):
+        return None
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = MonitorNode()
+        spin(node)
+    except RunFinished as finished:
+        code = finished.code
+    except ConfigError as exc:
+        print(f"lapd-monitor-node: {exc}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 130
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
