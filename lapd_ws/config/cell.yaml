@@ -15,18 +15,18 @@ laser_response_s: 0.0
 # noise: std of zero-mean Gaussian noise (absent = the scenario's plant.noise for pyrometer/ccd);
 # latency_s: delay from measurement to publication [s] (the stamp stays the measurement time);
 # dropout_probability: probability that a sample is lost, in [0, 1).
-pyrometer:            # melt-pool temperature; noise in K
+pyrometer:            # melt-pool temperature; noise in K; the ancillary loop runs on its samples
   rate_hz: 250.0
   # noise: 0.0
   latency_s: 0.0
   dropout_probability: 0.0
 ccd:                  # layer height at the current stage position; noise in m
-  rate_hz: 250.0
+  rate_hz: 100.0
   # noise: 0.0
   latency_s: 0.0
   dropout_probability: 0.0
 stage:                # stage position and velocity; noise (position) in m
-  rate_hz: 250.0
+  rate_hz: 100.0
   noise: 0.0
   latency_s: 0.0
   dropout_probability: 0.0

@@ -9,12 +9,15 @@ adopted, and one proposal to the supervisor on ``/lapd/ancillary/proposal``
 current plan (latched) and one trace row per sample on
 ``/lapd/ancillary/sample`` for the run monitor and the bags.
 
-Plans: a plan starts where :class:`~lapd_model.sampling.ReplanSchedule` says,
-from the same measurement the NMPC planned from.  In lockstep the node waits
-for that plan (matched by its source stamp) before it answers; in real time
-it keeps the current plan and, past its N steps, falls back on the rest of the
-NMPC's prediction (the shifted plan) until the new one arrives, counting a
-late plan.  Without any plan it proposes the scenario's initial input.
+Plans: when the stage reaches a re-planning point
+(:class:`~lapd_model.sampling.ReplanSchedule`: the first sample past the start
+point with a melt pool, then every N Delta s) the node sends that measurement
+and the last applied input to the NMPC on ``/lapd/nmpc/request``.  In
+lockstep it waits for the plan (matched by its source stamp) before it
+answers, as ``lapd-sim`` does; in real time it keeps the current plan, adopts
+the new one the moment it arrives and, past its N steps, falls back on the
+rest of the NMPC's prediction (the shifted plan), counting a late plan.
+Without any plan it proposes the scenario's initial input.
 
 Parameters: ``scenario_file``, ``params_file``, ``controller_file``,
 ``lockstep``, ``controller`` ('tube' or 'nominal': the NMPC alone).
@@ -42,9 +45,8 @@ from lapd_model.model import InputBox
 from lapd_model.plan import NominalPlan
 from lapd_model.sampling import Measurement, MeasurementAssembler, ReplanSchedule
 from lapd_model.validation import ConfigError
-from lapd_msgs_py.executors import spin
 from lapd_msgs_py import packing, qos, topics
-from lapd_msgs_py.node_params import declare_run_parameters
+from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters
 from lapd_nmpc.config import nmpc_config_from_mapping
 
 NODE_NAME = "lapd_ancillary"
@@ -57,7 +59,7 @@ class AncillaryNode(Node):
     """The ancillary LQR loop as a node: measurement in, one control call, proposal out."""
 
     def __init__(self) -> None:
-        super().__init__(NODE_NAME)
+        super().__init__(NODE_NAME, **NODE_OPTIONS)
         files = declare_run_parameters(self)
         self.lockstep = bool(self.declare_parameter("lockstep", False).value)
         self.mode = self.declare_parameter("controller", "tube").value
@@ -79,9 +81,16 @@ class AncillaryNode(Node):
         self.active_end_m = -math.inf
         self.fell_back = False
         self.pending: Measurement | None = None
+        self._late_segment = math.nan
+        self._requested_for = math.nan  # next_due_m of the segment whose plan was requested
+        self._request_stamp = math.nan
+        # The last applied input, origin of the NMPC's rate limits (as lapd-sim's loop).
+        self.last_power_W = self.scenario.initial_power_W
+        self.last_speed_m_per_s = self.scenario.initial_speed_m_per_s
         self.counters = {"samples": 0, "plans": 0, "late_plans": 0, "shifted_plans": 0, "no_plan": 0,
                          "saturated": 0, "fallback": 0}
 
+        self.request_pub = self.create_publisher(Float64MultiArray, topics.PLAN_REQUEST_TOPIC, qos.command_qos())
         self.proposal_pub = self.create_publisher(Vector3Stamped, topics.ANCILLARY_PROPOSAL_TOPIC, qos.command_qos())
         self.sample_pub = self.create_publisher(Float64MultiArray, topics.ANCILLARY_SAMPLE_TOPIC, qos.sample_qos())
         self.tube_pub = self.create_publisher(Float64MultiArray, topics.TUBE_TOPIC, qos.latched_qos())
@@ -93,9 +102,30 @@ class AncillaryNode(Node):
         self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.latched_qos())
         self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
         self.create_timer(1.0, self._publish_diagnostics)
+        self._warm_up(nmpc)
         self.get_logger().info(
             f"ancillary ready: {self.mode}, M = {config.substeps}, Q_K = {config.Q_K}, R_K = {config.R_K}"
         )
+
+    def _warm_up(self, nmpc) -> None:
+        """One throw-away set_plan and control, so that the first real sample does not pay
+        for first calls (CasADi, SciPy's DARE and expm) inside the control loop."""
+        from lapd_model.steady_state import inverse_steady_state
+
+        ref = self.scenario.reference.at(np.array([0.0]))
+        height, temperature = float(ref.height_m[0]), float(ref.temperature_K[0])
+        inverse = inverse_steady_state(height, temperature, self.params)
+        power = inverse.power_W if inverse.feasible else self.scenario.initial_power_W
+        speed = inverse.speed_m_per_s if inverse.feasible else self.scenario.initial_speed_m_per_s
+        n = self.reference_steps
+        gamma = np.tile([power / self.params.power_max_W, speed / self.params.speed_max_m_per_s], (n, 1))
+        plan = NominalPlan(
+            s_m=np.arange(n + 1) * nmpc.step_m, errors=np.zeros((n + 1, 2)), inputs=gamma,
+            height_m=np.full(n + 1, height), temperature_K=np.full(n + 1, temperature),
+            power_W=gamma[:, 0] * self.params.power_max_W, speed_m_per_s=gamma[:, 1] * self.params.speed_max_m_per_s,
+        )
+        self.controller.set_plan(plan, reference_at=self.scenario.reference.at)
+        self.controller.control(0.0, height, temperature)
 
     # ---------------------------------------------------------------- inputs
     def _on_temperature(self, msg: Temperature) -> None:
@@ -123,28 +153,38 @@ class AncillaryNode(Node):
         self.plans[plan.source_stamp_s] = plan
         for old in sorted(self.plans)[:-_PLAN_MEMORY]:
             del self.plans[old]
-        if self.pending is not None and self.pending.stamp_s in self.plans:
+        if plan.source_stamp_s != self._request_stamp:
+            return
+        if self.pending is not None:  # lockstep: answer the sample that asked for it
             pending, self.pending = self.pending, None
             self._handle(pending)
+        elif self._requested_for == self.schedule.next_due_m:  # real time: adopt it at once
+            self._adopt(plan, plan)
 
     def _on_enable(self, msg: Bool) -> None:
         if not msg.data:
             # Laser off ends the track (or a fault): the next plan is the first of a new track.
             self.schedule.reset()
             self.active, self.active_end_m, self.pending = None, -math.inf, None
+            self._requested_for = self._request_stamp = math.nan
+            self.last_power_W = self.scenario.initial_power_W
+            self.last_speed_m_per_s = self.scenario.initial_speed_m_per_s
 
     # ---------------------------------------------------------------- the one call
     def _handle(self, m: Measurement | None) -> None:
         if m is None:
             return
         if self.schedule.due(m.position_m, m.temperature_K):
-            plan = self.plans.get(m.stamp_s)
+            if self._requested_for != self.schedule.next_due_m:
+                self._request_plan(m)
+            plan = self.plans.get(self._request_stamp)
             if plan is not None:
                 self._adopt(plan, plan)
             elif self.lockstep:
                 self.pending = m  # answered when the NMPC's plan from this measurement arrives
                 return
-            else:
+            elif self._late_segment != self.schedule.next_due_m:
+                self._late_segment = self.schedule.next_due_m  # count each late plan once
                 self.counters["late_plans"] += 1
         if self.active is not None and m.position_m >= self.active_end_m and not self.fell_back:
             self._fall_back()
@@ -177,6 +217,15 @@ class AncillaryNode(Node):
             "tube_temperature_high_K": out.nominal_temperature_K + tube_temperature,
         }))
 
+    def _request_plan(self, m: Measurement) -> None:
+        """Ask the NMPC for a plan from this measurement (Table 2, step 1)."""
+        self._requested_for = self.schedule.next_due_m
+        self._request_stamp = m.stamp_s
+        self.request_pub.publish(packing.plan_request_msg(
+            m.stamp_s, m.position_m, m.velocity_m_per_s, m.height_m, m.temperature_K,
+            self.last_power_W, self.last_speed_m_per_s, first_of_track=self.schedule.next_due_m == 0.0,
+        ))
+
     def _adopt(self, plan: NominalPlan, source: NominalPlan) -> None:
         """Precompute gains and tube for a plan's first N steps (once per reference step)."""
         steps = min(self.reference_steps, plan.steps)
@@ -200,6 +249,7 @@ class AncillaryNode(Node):
         self.fell_back = True
 
     def _propose(self, m: Measurement, power_W: float, speed_m_per_s: float) -> None:
+        self.last_power_W, self.last_speed_m_per_s = power_W, speed_m_per_s
         self.proposal_pub.publish(packing.proposal_msg(power_W, speed_m_per_s, m.position_m, m.stamp_s))
 
     # ---------------------------------------------------------------- diagnostics
@@ -216,7 +266,7 @@ def main(args=None) -> int:
     node = None
     try:
         node = AncillaryNode()
-        spin(node)
+        rclpy.spin(node)
     except ConfigError as exc:
         print(f"lapd-ancillary-node: {exc}", file=sys.stderr)
         return 2

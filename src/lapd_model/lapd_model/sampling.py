@@ -10,7 +10,9 @@ so that in lockstep they agree without talking to each other:
 
 :class:`MeasurementAssembler` joins the three sensor streams into one
 measurement: by equal stamps in lockstep (the plant stamps the three samples
-of a step alike), or as the latest of each stream in real time.
+of a step alike), or, in real time, at every pyrometer sample (the fastest
+stream, the one the melt pool is controlled by) with the latest height and
+the stage position extrapolated to the pyrometer's stamp.
 """
 
 from __future__ import annotations
@@ -76,8 +78,9 @@ class MeasurementAssembler:
     by_stamp : bool
         True (lockstep): a measurement is complete when all three streams
         have delivered a sample with the same stamp; each stamp completes at
-        most once.  False (real time): every stage sample completes a
-        measurement with the latest temperature and height.
+        most once.  False (real time): every temperature sample completes a
+        measurement with the latest height and the latest stage sample
+        moved on by its velocity to the temperature's stamp.
     """
 
     _CHANNELS = ("temperature", "height", "stage")
@@ -105,9 +108,11 @@ class MeasurementAssembler:
     def _add(self, channel: str, stamp_s: float, values: tuple) -> Measurement | None:
         self._latest[channel] = (stamp_s, *values)
         if not self.by_stamp:
-            if channel != "stage" or len(self._latest) < 3:
+            if channel != "temperature" or len(self._latest) < 3:
                 return None
-            return self._measurement(stamp_s, self._latest)
+            stage_stamp, position, velocity = self._latest["stage"]
+            moved = dict(self._latest, stage=(stamp_s, position + velocity * (stamp_s - stage_stamp), velocity))
+            return self._measurement(stamp_s, moved)
         if stamp_s <= self._last_completed:
             return None  # a re-published or late duplicate of a completed step
         slot = self._pending.setdefault(stamp_s, {})

@@ -6,6 +6,12 @@ from rcl_interfaces.msg import ParameterDescriptor
 
 from lapd_model.validation import ConfigError
 
+#: Keyword arguments of every lapd node.  Parameters come from files and the command
+#: line at start and are not changed at run time, so the six parameter services per
+#: node are not started: on a 2-core machine their share of each executor wake-up is
+#: what keeps a lockstep graph from running faster than real time.
+NODE_OPTIONS = {"start_parameter_services": False}
+
 #: (name, description) of the file parameters; '' means the default file.
 RUN_FILE_PARAMETERS = (
     ("scenario_file", "scenario YAML ('' = scenarios/paper_case_study.yaml of the config folder)"),

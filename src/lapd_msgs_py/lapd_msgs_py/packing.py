@@ -379,6 +379,35 @@ SAMPLE_FIELDS = (
 )
 
 
+#: Fields of a plan request, in order (SI units).
+PLAN_REQUEST_FIELDS = ("stamp_s", "position_m", "velocity_m_per_s", "height_m", "temperature_K",
+                       "last_power_W", "last_speed_m_per_s", "first_of_track")
+
+
+def plan_request_msg(stamp_s: float, position_m: float, velocity_m_per_s: float, height_m: float,
+                     temperature_K: float, last_power_W: float, last_speed_m_per_s: float,
+                     first_of_track: bool) -> Float64MultiArray:
+    """Ask the NMPC for a plan from this measurement (one dim ``"field"``, :data:`PLAN_REQUEST_FIELDS`).
+
+    Sent by the ancillary loop when the stage reaches a re-planning point;
+    ``last_*`` is the last applied input (origin of the rate limits) and
+    ``first_of_track`` starts a new track (no warm start).
+    """
+    values = np.array([stamp_s, position_m, velocity_m_per_s, height_m, temperature_K,
+                       last_power_W, last_speed_m_per_s, float(bool(first_of_track))], dtype=np.float64)
+    return _multiarray(values, ("field",))
+
+
+def plan_request_from_msg(msg: Float64MultiArray) -> dict[str, float]:
+    """A plan request as ``{field: value}`` (``first_of_track`` as bool)."""
+    values = _from_multiarray(msg, ("field",), topics.PLAN_REQUEST_TOPIC)
+    if values.size != len(PLAN_REQUEST_FIELDS):
+        raise ValueError(f"{topics.PLAN_REQUEST_TOPIC}: {values.size} fields, expected {len(PLAN_REQUEST_FIELDS)}")
+    out = {name: float(v) for name, v in zip(PLAN_REQUEST_FIELDS, values)}
+    out["first_of_track"] = bool(out["first_of_track"])
+    return out
+
+
 def sample_msg(row: Mapping[str, float]) -> Float64MultiArray:
     """One trace row.
 

@@ -86,6 +86,7 @@ TOPIC_QOS: dict[str, Callable[[], QoSProfile]] = {
     t.SPEED_CMD_TOPIC: command_qos,
     t.DIAGNOSTICS_TOPIC: diagnostics_qos,
     t.NMPC_REFERENCE_TOPIC: latched_qos,
+    t.PLAN_REQUEST_TOPIC: command_qos,
     t.ANCILLARY_PROPOSAL_TOPIC: command_qos,
     t.ANCILLARY_SAMPLE_TOPIC: sample_qos,
     t.TUBE_TOPIC: latched_qos,

@@ -15,6 +15,7 @@ SPEED_CMD_TOPIC = "/lapd/stage/speed_cmd"
 # Internal.
 DIAGNOSTICS_TOPIC = "/diagnostics"
 NMPC_REFERENCE_TOPIC = "/lapd/nmpc/reference"
+PLAN_REQUEST_TOPIC = "/lapd/nmpc/request"
 ANCILLARY_PROPOSAL_TOPIC = "/lapd/ancillary/proposal"
 ANCILLARY_SAMPLE_TOPIC = "/lapd/ancillary/sample"
 TUBE_TOPIC = "/lapd/ancillary/tube"
@@ -38,6 +39,7 @@ ACTUATOR_TOPICS = (POWER_CMD_TOPIC, LASER_ENABLE_TOPIC, SPEED_CMD_TOPIC)
 INTERNAL_TOPICS = (
     DIAGNOSTICS_TOPIC,
     NMPC_REFERENCE_TOPIC,
+    PLAN_REQUEST_TOPIC,
     ANCILLARY_PROPOSAL_TOPIC,
     ANCILLARY_SAMPLE_TOPIC,
     TUBE_TOPIC,
@@ -58,6 +60,7 @@ TOPIC_TYPES: dict[str, str] = {
     SPEED_CMD_TOPIC: "std_msgs/msg/Float64",
     DIAGNOSTICS_TOPIC: "diagnostic_msgs/msg/DiagnosticArray",
     NMPC_REFERENCE_TOPIC: "std_msgs/msg/Float64MultiArray",
+    PLAN_REQUEST_TOPIC: "std_msgs/msg/Float64MultiArray",
     ANCILLARY_PROPOSAL_TOPIC: "geometry_msgs/msg/Vector3Stamped",
     ANCILLARY_SAMPLE_TOPIC: "std_msgs/msg/Float64MultiArray",
     TUBE_TOPIC: "std_msgs/msg/Float64MultiArray",

@@ -218,11 +218,16 @@ class SensorChannel:
 # --------------------------------------------------------------------------- config
 
 
+#: Default sample rates [Hz]: the pyrometer (the ancillary loop's clock) and the CCD and stage.
+DEFAULT_PYROMETER_RATE_HZ = 250.0
+DEFAULT_SLOW_RATE_HZ = 100.0
+
+
 @dataclass(frozen=True)
 class ChannelConfig:
     """One sensor channel: rate [Hz], noise std (None = the scenario's), latency [s], dropout probability."""
 
-    rate_hz: float = 250.0
+    rate_hz: float = DEFAULT_PYROMETER_RATE_HZ
     noise: float | None = None
     latency_s: float = 0.0
     dropout_probability: float = 0.0
@@ -252,8 +257,10 @@ class CellConfig:
     max_acceleration_m_per_s2: float = 0.5
     laser_response_s: float = 0.0
     pyrometer: ChannelConfig = field(default_factory=ChannelConfig)
-    ccd: ChannelConfig = field(default_factory=ChannelConfig)
-    stage: ChannelConfig = field(default_factory=lambda: ChannelConfig(noise=0.0))
+    # The CCD and the stage encoder report at a camera's frame rate; the pyrometer, which the
+    # ancillary loop runs on, is faster.
+    ccd: ChannelConfig = field(default_factory=lambda: ChannelConfig(rate_hz=DEFAULT_SLOW_RATE_HZ))
+    stage: ChannelConfig = field(default_factory=lambda: ChannelConfig(rate_hz=DEFAULT_SLOW_RATE_HZ, noise=0.0))
     seed: int | None = None
 
 
@@ -267,7 +274,8 @@ _NOISE_UNIT = {"pyrometer": "K", "ccd": "m", "stage": "m"}
 
 def _channel_fields(name: str) -> tuple[Number, ...]:
     return (
-        positive("rate_hz", "sample rate, Hz", default=250.0),
+        positive("rate_hz", "sample rate, Hz",
+                 default=DEFAULT_PYROMETER_RATE_HZ if name == "pyrometer" else DEFAULT_SLOW_RATE_HZ),
         Number("noise", low=0.0, doc=f"noise standard deviation, {_NOISE_UNIT[name]}", default=-1.0),
         Number("latency_s", low=0.0, doc="delay from measurement to publication, s", default=0.0),
         Number("dropout_probability", low=0.0, high=1.0, high_open=True,

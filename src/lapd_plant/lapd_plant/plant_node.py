@@ -51,7 +51,7 @@ from std_msgs.msg import Bool, Float64, Header
 from lapd_model.parameters import config_dir, load_model_parameters
 from lapd_model.scenario import load_scenario
 from lapd_model.validation import ConfigError
-from lapd_msgs_py.executors import make_executor
+from lapd_msgs_py.node_params import NODE_OPTIONS
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.time import seconds_to_stamp
 from lapd_plant.cell import Cell, load_cell_config, lockstep_step_duration
@@ -64,7 +64,7 @@ _PARAMETERS = (
     ("params_file", "", "model parameter YAML ('' = the scenario's or the default file)"),
     ("cell_file", "", "cell YAML ('' = defaults; keys of lapd_ws/config/cell.yaml)"),
     ("mode", "realtime", "realtime | lockstep"),
-    ("physics_rate_hz", 1000.0, "realtime: physics timer rate, Hz"),
+    ("physics_rate_hz", 500.0, "realtime: physics timer rate, Hz"),
     ("sample_step_m", DEFAULT_SAMPLE_STEP_M, "lockstep: spatial sample step delta s, m"),
     ("lockstep_max_dt_s", 0.02, "lockstep: longest time step (slow stage), s"),
     ("lockstep_timeout_s", 1.0, "lockstep: wall time before a sample is re-published, s"),
@@ -80,7 +80,7 @@ class PlantNode(Node):
     """The simulated cell on the ROS graph (see the module docstring)."""
 
     def __init__(self, **kwargs) -> None:
-        super().__init__("lapd_plant", **kwargs)
+        super().__init__("lapd_plant", **{**NODE_OPTIONS, **kwargs})
         for name, default, doc in _PARAMETERS:
             self.declare_parameter(name, default, ParameterDescriptor(description=doc, dynamic_typing=True))
         self._read_parameters()
@@ -302,7 +302,7 @@ def main(args=None) -> int:
         except (ConfigError, ValueError) as exc:
             print(f"lapd-plant-node: {exc}", file=sys.stderr, flush=True)
             return 2
-        executor = make_executor(node.context)
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -1,8 +1,8 @@
 """Run monitor (``lapd-monitor-node``): the metrics of a graph run, from what the graph saw.
 
 Collects the ancillary loop's per-sample rows (``/lapd/ancillary/sample``),
-the plans' solve statistics, the NMPC's diagnostics, the actuator commands
-and the stage samples with the laser state in force when each arrived.  When
+the plans' solve statistics, the NMPC's diagnostics and the stage samples
+with the laser state in force when each was published.  When
 the supervisor reports DONE it writes ``metrics.json`` (the keys and
 definitions of ``lapd-sim``, plus graph-only figures), ``trace.csv``, the
 Figs. 7-9 and ``laser_samples.csv``, then exits 0.  On FAULT it writes the same
@@ -25,14 +25,13 @@ from rclpy.node import Node
 
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Bool, Float64, Float64MultiArray, String
+from std_msgs.msg import Bool, Float64MultiArray, String
 
 from lapd_model.config_files import load_scenario_and_parameters
 from lapd_model.model import InputBox
 from lapd_model.validation import ConfigError
-from lapd_msgs_py.executors import spin
 from lapd_msgs_py import packing, qos, topics
-from lapd_msgs_py.node_params import declare_run_parameters
+from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters
 from lapd_sim.figures import write_figures
 from lapd_sim.metrics import CSV_COLUMNS, Trace, compute_metrics, write_metrics_json, write_trace_csv
 
@@ -52,7 +51,7 @@ class MonitorNode(Node):
     """Collects samples; writes the run's metrics when the track is done."""
 
     def __init__(self) -> None:
-        super().__init__(NODE_NAME)
+        super().__init__(NODE_NAME, **NODE_OPTIONS)
         files = declare_run_parameters(self, names=("scenario_file", "params_file"))
         out_dir = self.declare_parameter("out_dir", "").value
         if not isinstance(out_dir, str) or not out_dir:
@@ -70,19 +69,14 @@ class MonitorNode(Node):
         # publishers' clock): callbacks of different topics may run out of order.
         self.enable_events: list[tuple[int, bool]] = []  # (source timestamp ns, laser on)
         self.stage_events: list[tuple[int, float, float]] = []  # (source timestamp ns, stamp, position)
-        self.commands_in_U = True
-        self.non_finite_commands = 0
         self.state = ""
         self.fault_reason = ""
         self.deposit_wall_s = math.nan
-        self.last_power_W = 0.0
 
         self.create_subscription(Float64MultiArray, topics.ANCILLARY_SAMPLE_TOPIC, self._on_sample, qos.sample_qos())
         self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.latched_qos())
         self.create_subscription(String, topics.SUPERVISOR_STATE_TOPIC, self._on_state, qos.latched_qos())
         self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
-        self.create_subscription(Float64, topics.POWER_CMD_TOPIC, self._on_power, qos.command_qos())
-        self.create_subscription(Float64, topics.SPEED_CMD_TOPIC, self._on_speed, qos.command_qos())
         self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, qos.sensor_qos())
         self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, self._on_diagnostics,
                                  qos.diagnostics_qos())
@@ -98,20 +92,6 @@ class MonitorNode(Node):
 
     def _on_enable(self, msg: Bool, info) -> None:
         self.enable_events.append((int(info["source_timestamp"]), bool(msg.data)))
-
-    def _on_power(self, msg: Float64) -> None:
-        self._check_command(msg.data, self.actuator.power_min_W, self.actuator.power_max_W, allow_zero=True)
-
-    def _on_speed(self, msg: Float64) -> None:
-        self._check_command(msg.data, self.actuator.speed_min_m_per_s, self.actuator.speed_max_m_per_s,
-                            allow_zero=True)
-
-    def _check_command(self, value: float, low: float, high: float, allow_zero: bool) -> None:
-        if not math.isfinite(value):
-            self.non_finite_commands += 1
-            self.commands_in_U = False
-        elif not (low - 1e-9 * high <= value <= high * (1 + 1e-9) or (allow_zero and value == 0.0)):
-            self.commands_in_U = False
 
     def _on_stage(self, msg: JointState, info) -> None:
         position, _, stamp = packing.stage_from_msg(msg)
@@ -160,7 +140,6 @@ class MonitorNode(Node):
             scenario=self.scenario.name,
             final_state=self.state,
             fault_reason=self.fault_reason,
-            actuator_commands_within_bounds=self.commands_in_U and self.non_finite_commands == 0,
             laser_on_min_position_mm=min(on) * 1e3 if on else None,
             laser_on_max_position_mm=max(on) * 1e3 if on else None,
             stage_samples=len(laser_samples),
@@ -200,7 +179,7 @@ def main(args=None) -> int:
     code = 0
     try:
         node = MonitorNode()
-        spin(node)
+        rclpy.spin(node)
     except RunFinished as finished:
         code = finished.code
     except ConfigError as exc:

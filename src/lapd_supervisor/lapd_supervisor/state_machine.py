@@ -110,9 +110,9 @@ class SupervisorConfig:
     max_power_rate_W_per_s: float = 20000.0
     max_speed_rate_m_per_s2: float = 0.5
     stop_lookahead_m: float = 0.0
-    sensor_timeout_s: float = 0.025
+    sensor_timeout_s: float = 0.035
     startup_timeout_s: float = 10.0
-    proposal_timeout_s: float = 0.05
+    proposal_timeout_s: float = 0.1
     nmpc_timeout_s: float = 0.6
     temperature_limit_K: float = 3000.0
     temperature_range_K: tuple[float, float] = (200.0, 3500.0)

@@ -20,6 +20,7 @@ off, power 0 and speed 0 before it is destroyed.
 from __future__ import annotations
 
 import collections
+import math
 import signal
 import sys
 import time
@@ -43,7 +44,7 @@ from std_srvs.srv import Trigger
 from lapd_model.parameters import config_dir, load_model_parameters
 from lapd_model.scenario import load_scenario
 from lapd_model.validation import ConfigError
-from lapd_msgs_py.executors import make_executor
+from lapd_msgs_py.node_params import NODE_OPTIONS
 from lapd_msgs_py import packing, qos, topics
 from lapd_supervisor.state_machine import (
     SAFE_COMMAND,
@@ -56,6 +57,8 @@ from lapd_supervisor.state_machine import (
 
 NODE_NAME = "lapd_supervisor"
 DEFAULT_SCENARIO = Path("scenarios") / "paper_case_study.yaml"
+#: Real time: held actuator commands are re-sent at least this often [s].
+COMMAND_REFRESH_S = 0.05
 #: Lockstep: wall time the supervisor waits for the stage sample and proposal answering a sample.
 LOCKSTEP_ANSWER_TIMEOUT_S = 5.0
 #: Stamps closer than this are the same sample [s].
@@ -90,7 +93,7 @@ class SupervisorNode(Node):
     """State machine + interlocks; the only publisher of the actuator commands."""
 
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__(NODE_NAME, **kwargs)
+        super().__init__(NODE_NAME, **{**NODE_OPTIONS, **kwargs})
         try:
             self._configure()
         except ConfigError:
@@ -122,7 +125,7 @@ class SupervisorNode(Node):
             "auto_start", False, "start once all three sensors have been seen"), bool)
         self._lockstep = self._check_type("lockstep", self._declare(
             "lockstep", False, "answer every pyrometer sample on /lapd/sim/step_done"), bool)
-        rate = self._declare("watchdog_rate_hz", 400.0, "rate of the watchdog/command timer, Hz")
+        rate = self._declare("watchdog_rate_hz", 200.0, "rate of the watchdog/command timer, Hz")
         if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.0 < rate <= 10000.0:
             raise ConfigError(f"parameter watchdog_rate_hz = {rate!r}: must be a number in (0, 10000] Hz")
         self._rate_hz = float(rate)
@@ -194,8 +197,13 @@ class SupervisorNode(Node):
         self._proposal_stamps: collections.deque[float] = collections.deque(maxlen=64)
         self._done_stamps: collections.deque[float] = collections.deque(maxlen=64)
 
+        self._last_command_wall = -math.inf
+        self._last_timer_wall = time.monotonic()
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(1.0 / self._rate_hz, self._on_timer)
+        if not self._lockstep:
+            # In lockstep every sample's answer steps the state machine (on the simulated
+            # clock), so a fast sim-time watchdog would only repeat that work.
+            self.create_timer(1.0 / self._rate_hz, self._on_timer)
         self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
         if self._lockstep:
             self.create_timer(0.05, self._lockstep_watchdog, clock=self._steady)
@@ -220,23 +228,29 @@ class SupervisorNode(Node):
         return callback
 
     def _publish_command(self, command: Command, force: bool = False) -> None:
-        """Publish what changed (power/speed every call in DEPOSIT or when forced); laser off first.
+        """Publish what changed, what is forced, and a periodic refresh; laser off first.
 
-        In lockstep the answer to each sample is forced and the watchdog
-        publishes only changes: one command per sample, as in lapd-sim.
+        Only changes go out at the watchdog rate, so a new proposal reaches the
+        actuators at once without flooding every subscriber of the command
+        topics; in lockstep the answer to each sample is forced: one command
+        per sample, as in lapd-sim.
         """
-        in_deposit = self.supervisor.state is State.DEPOSIT and not self._lockstep
+        now = time.monotonic()
+        # Held commands are repeated at COMMAND_REFRESH_S so a late-joining driver gets them.
+        refresh = not self._lockstep and now - self._last_command_wall >= COMMAND_REFRESH_S
         enable_changed = command.laser_enable != self._last_enable
         if enable_changed and not command.laser_enable:
             self._publish_enable(False)
-        if force or in_deposit or command.power_W != self._last_power:
+        if force or refresh or command.power_W != self._last_power:
             self._power_pub.publish(packing.power_cmd_msg(command.power_W))
             self._last_power = command.power_W
             self.publish_counts["power"] += 1
-        if force or in_deposit or command.speed_m_per_s != self._last_speed:
+            self._last_command_wall = now
+        if force or refresh or command.speed_m_per_s != self._last_speed:
             self._speed_pub.publish(packing.speed_cmd_msg(command.speed_m_per_s))
             self._last_speed = command.speed_m_per_s
             self.publish_counts["speed"] += 1
+            self._last_command_wall = now
         if enable_changed and command.laser_enable:
             self._publish_enable(True)
 
@@ -337,6 +351,14 @@ class SupervisorNode(Node):
         self.supervisor.on_plan(self._now())
 
     def _on_timer(self) -> None:
+        # A timer that fires late means this process was not scheduled: the executor runs
+        # timers before the messages queued meanwhile, so judge staleness on the next tick,
+        # once those samples are in (otherwise a CPU stall reads as a dead sensor).
+        now = time.monotonic()
+        starved = now - self._last_timer_wall > 2.0 / self._rate_hz
+        self._last_timer_wall = now
+        if starved:
+            return
         self._tick()
 
     # ------------------------------------------------------------ lockstep
@@ -363,6 +385,7 @@ class SupervisorNode(Node):
     def _lockstep_watchdog(self) -> None:
         stamp = self._pending_stamp
         if stamp is None or time.monotonic() - self._pending_since < LOCKSTEP_ANSWER_TIMEOUT_S:
+            self._tick()  # liveness and requests while the simulated clock waits for the graph
             return
         missing = "stage sample" if self._stage_stamp is None or self._stage_stamp < stamp - STAMP_TOLERANCE_S \
             else "ancillary proposal"
@@ -420,7 +443,7 @@ class _ShutdownRequest:
 
 
 def _spin(node: Node, request: _ShutdownRequest) -> None:
-    executor = make_executor(node.context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
     try:
         while request.signum is None:
