@@ -12,7 +12,8 @@ usage: $(basename "$0") [--scenario FILE] [--params FILE] [--mode realtime|locks
   --mode MODE               realtime (wall clock) or lockstep (the plant owns /clock; simulation only)
   --out DIR                 run folder: logs/, metrics.json, trace.csv, figures (default lapd_ws/runs/<time>)
   --controller KIND         tube (NMPC + ancillary) or nominal (the NMPC alone)
-  --controller-config FILE  controller settings (default lapd_ws/config/controller.yaml)
+  --controller-config FILE  controller settings (default lapd_ws/config/controller.yaml in lockstep,
+                            controller_realtime.yaml in real time)
   --timeout S               give up after S seconds of wall time (default 600)
 USAGE
 }
@@ -47,6 +48,10 @@ parse_args() {
 abspath() { [ -z "$1" ] && return 0; (cd "$(dirname "$1")" && printf '%s/%s\n' "$(pwd -P)" "$(basename "$1")"); }
 
 prepare_run() {
+    if [ -z "$controller_config" ] && [ "$mode" = realtime ]; then
+        # Real time has loop delay; see the header of controller_realtime.yaml.
+        controller_config="${LAPD_CONFIG_DIR}/controller_realtime.yaml"
+    fi
     scenario="$(abspath "$scenario")"; params="$(abspath "$params")"
     controller_config="$(abspath "$controller_config")"; cell_file="$(abspath "$cell_file")"
     out="${out:-${LAPD_WS}/runs/$(date +%Y%m%d-%H%M%S)-$$}"
@@ -131,6 +136,9 @@ wait_for_track() {
             if ! alive "$pid"; then
                 rc=0; wait "$pid" || rc=$?
                 echo "lapd: ${name} (pid ${pid}) died with exit code ${rc}; see ${out}/logs/${name}.log" >&2
+                # Give the supervisor's interlocks a moment to act on it (FAULT, laser off)
+                # and the monitor to record it, before the graph is stopped.
+                sleep 1
                 return 10
             fi
         done

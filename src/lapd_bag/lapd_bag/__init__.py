@@ -1,0 +1,1 @@
+"""rosbag2 recording, playback, export and run reports for the lapd graph."""

@@ -1,0 +1,230 @@
+"""The ROS 2 graph, started through the real launch scripts (issue: the node graph).
+
+Each test runs real node processes on this test session's own ROS_DOMAIN_ID
+(conftest) with discovery on loopback, and checks what a user of the cell
+checks: the metrics of a track, when the laser was on, faults, shutdown.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from lapd_model.config_files import load_scenario_and_parameters
+from lapd_sim.closed_loop import load_controller_config, run_closed_loop
+
+REPO = Path(__file__).resolve().parents[1]
+LAUNCH_CELL = REPO / "scripts" / "launch_cell.sh"
+LAUNCH_CONTROLLERS = REPO / "scripts" / "launch_controllers.sh"
+TRACK_MM = 50.0
+
+
+def started_pids(output: str) -> dict[str, int]:
+    """Node name -> PID, from the launch script's 'started NAME (pid N)' lines."""
+    return {m.group(1): int(m.group(2)) for m in re.finditer(r"started (\w+) \(pid (\d+)\)", output)}
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is gone for our purposes
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def assert_all_gone(pids: dict[str, int], within_s: float = 5.0) -> None:
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline and any(alive(p) for p in pids.values()):
+        time.sleep(0.1)
+    left = {name: pid for name, pid in pids.items() if alive(pid)}
+    assert not left, f"processes left behind: {left}"
+
+
+def laser_positions_mm(run: Path) -> list[float]:
+    """Stage positions [mm] of the recorded stage samples taken while the laser was on."""
+    with open(run / "laser_samples.csv") as f:
+        return [float(row["position_mm"]) for row in csv.DictReader(f) if row["laser_on"] == "1"]
+
+
+def launch(script: Path, *args: str, timeout: float = 300.0) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", str(script), *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=REPO, start_new_session=True)
+
+
+def offline(controller_file: Path):
+    scenario, params = load_scenario_and_parameters()
+    return run_closed_loop(scenario, params, load_controller_config(controller_file)).metrics
+
+
+def assert_close(graph: dict, sim: dict, key: str, rel: float) -> None:
+    assert abs(graph[key] - sim[key]) <= rel * sim[key], f"{key}: graph {graph[key]:.5g} vs lapd-sim {sim[key]:.5g}"
+
+
+def test_lockstep_graph_reproduces_lapd_sim(tmp_path, config_dir):
+    """Same controller code, same spatial sample schedule: within 5 % of lapd-sim."""
+    run = tmp_path / "lockstep"
+    started = time.monotonic()
+    result = launch(LAUNCH_CELL, "--mode", "lockstep", "--out", str(run))
+    wall = time.monotonic() - started
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    graph = json.loads((run / "metrics.json").read_text())
+    sim = offline(config_dir / "controller.yaml")
+    assert_close(graph, sim, "max_abs_height_error_mm", 0.05)
+    assert_close(graph, sim, "mean_abs_temperature_error_K", 0.05)
+    assert graph["final_state"] == "DONE" and graph["nmpc_failures"] == 0
+    assert graph["tube_containment_fraction"] >= 0.99 and graph["inputs_within_bounds"]
+    positions = laser_positions_mm(run)
+    assert positions and min(positions) >= 0.0 and max(positions) <= TRACK_MM + 1e-6
+    # Samples outside the track exist (run-up and run-out), all with the laser off.
+    with open(run / "laser_samples.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert any(float(r["position_mm"]) < 0.0 for r in rows) and any(float(r["position_mm"]) > TRACK_MM for r in rows)
+    assert_all_gone(started_pids(result.stdout))
+    for name in ("plant", "supervisor", "nmpc", "ancillary", "monitor"):
+        assert (run / "logs" / f"{name}.log").exists()
+    print(f"lockstep graph wall time {wall:.1f} s")  # measured by bench.sh; reported, not asserted
+
+
+def test_realtime_graph_close_to_lapd_sim(tmp_path, config_dir):
+    run = tmp_path / "realtime"
+    result = launch(LAUNCH_CELL, "--mode", "realtime", "--out", str(run))
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    graph = json.loads((run / "metrics.json").read_text())
+    sim = offline(config_dir / "controller_realtime.yaml")  # what launch_cell.sh uses in real time
+    assert_close(graph, sim, "max_abs_height_error_mm", 0.30)
+    assert_close(graph, sim, "mean_abs_temperature_error_K", 0.30)
+    assert graph["nmpc_deadline_misses"] is not None  # counted and reported
+    assert graph["ancillary_rate_hz"] >= 150.0
+    positions = laser_positions_mm(run)
+    assert min(positions) >= 0.0 and max(positions) <= TRACK_MM + 0.05  # one sample of travel at most
+    assert_all_gone(started_pids(result.stdout))
+
+
+def fake_cell(report: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(REPO / "tests" / "fake_cell.py"), "--report", str(report), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_controllers_close_the_loop_on_a_cell_that_speaks_only_the_contract(tmp_path):
+    report = tmp_path / "cell.json"
+    cell = fake_cell(report, "--duration", "60")
+    try:
+        result = launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--auto-start", "--out", str(tmp_path / "run"))
+    finally:
+        cell.send_signal(signal.SIGINT)
+        cell.wait(timeout=10)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["final_state"] == "DONE"
+    # The cell's eta_m and eta_q are 10 % off the model: the tube MPC still holds the profile.
+    assert metrics["max_abs_height_error_mm"] < 0.1 and metrics["mean_abs_temperature_error_K"] < 15.0
+    laser = json.loads(report.read_text())["laser_on_positions_mm"]
+    assert laser and min(laser) >= 0.0 and max(laser) <= TRACK_MM + 0.1
+    assert_all_gone(started_pids(result.stdout))
+
+
+def test_controllers_wait_for_the_start_service(tmp_path):
+    """Without --auto-start nothing moves: the laser stays off, the stage at rest."""
+    report = tmp_path / "cell.json"
+    cell = fake_cell(report, "--duration", "20")
+    proc = subprocess.Popen(["bash", str(LAUNCH_CONTROLLERS), "--mode", "realtime", "--out", str(tmp_path / "run")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+                            start_new_session=True)
+    try:
+        time.sleep(12)
+        assert proc.poll() is None  # still waiting for /lapd/supervisor/start
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+        cell.send_signal(signal.SIGINT)
+        cell.wait(timeout=10)
+    assert json.loads(report.read_text())["laser_on_positions_mm"] == []
+    assert "waiting for the start service" in out
+    assert_all_gone(started_pids(out))
+
+
+def test_pyrometer_loss_turns_the_laser_off_within_50_ms(tmp_path):
+    report = tmp_path / "cell.json"
+    cell = fake_cell(report, "--duration", "25", "--stop-pyrometer-at-mm", "5.0")
+    try:
+        result = launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--auto-start", "--out", str(tmp_path / "run"),
+                        timeout=120)
+    finally:
+        cell.send_signal(signal.SIGINT)
+        cell.wait(timeout=10)
+    assert result.returncode != 0  # the track did not complete
+    data = json.loads(report.read_text())
+    assert data["laser_off_wall_s"] is not None, "the laser was never switched off"
+    delay_ms = (data["laser_off_wall_s"] - data["last_pyrometer_wall_s"]) * 1e3
+    assert 0.0 < delay_ms <= 50.0, f"laser off {delay_ms:.1f} ms after the last pyrometer sample"
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["final_state"] == "FAULT"
+    supervisor_log = (tmp_path / "run" / "logs" / "supervisor.log").read_text()
+    assert "FAULT" in supervisor_log and "pyrometer" in supervisor_log
+    assert_all_gone(started_pids(result.stdout))
+
+
+def test_killing_the_nmpc_mid_track_faults_with_the_laser_off(tmp_path):
+    run = tmp_path / "run"
+    proc = subprocess.Popen(["bash", str(LAUNCH_CELL), "--mode", "realtime", "--out", str(run)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+                            start_new_session=True)
+    lines = []
+    pids: dict[str, int] = {}
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        pids.update(started_pids(line))
+        if "plant" in pids:
+            break
+    assert "nmpc" in pids, "".join(lines)
+    # Wait until the track is being deposited, then kill the NMPC without warning.
+    supervisor_log = run / "logs" / "supervisor.log"
+    while time.monotonic() < deadline and "DEPOSIT" not in supervisor_log.read_text():
+        time.sleep(0.1)
+    time.sleep(1.0)
+    os.kill(pids["nmpc"], signal.SIGKILL)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode != 0  # a node died
+    log = supervisor_log.read_text()
+    assert "-> FAULT" in log and ("NMPC" in log or "lockstep" in log), log[-2000:]
+    assert "shutdown: laser off" in log
+    assert_all_gone(pids)
+
+
+def test_sigint_stops_everything_laser_first(tmp_path):
+    run = tmp_path / "run"
+    proc = subprocess.Popen(["bash", str(LAUNCH_CELL), "--mode", "realtime", "--out", str(run)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+                            start_new_session=True)
+    pids: dict[str, int] = {}
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and "plant" not in pids:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        pids.update(started_pids(line))
+    time.sleep(4.0)  # mid-track
+    proc.send_signal(signal.SIGINT)
+    sent = time.monotonic()
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 130
+    assert time.monotonic() - sent <= 6.0
+    assert_all_gone(pids, within_s=0.5)
+    log = (run / "logs" / "supervisor.log").read_text()
+    assert "shutdown: laser off" in log
