@@ -18,13 +18,15 @@ while [ "$#" -gt 0 ]; do
     esac
 done
 
+child=""
 on_signal() {
     trap - INT TERM
     echo "lapd demo: interrupted" >&2
-    # Stop our own children (if any), then re-raise.
-    local pids
-    pids="$(jobs -p)"
-    if [ -n "$pids" ]; then kill $pids 2>/dev/null || true; fi
+    # Hand the signal to the running launch script (it stops the graph laser first), then wait.
+    if [ -n "$child" ] && kill -0 "$child" 2>/dev/null; then
+        kill -TERM "$child" 2>/dev/null || true
+        wait "$child" 2>/dev/null || true
+    fi
     exit 130
 }
 trap on_signal INT TERM
@@ -40,4 +42,14 @@ out="$(cd "$out" && pwd -P)"
 lapd-model map --out "${out}/maps" >/dev/null
 echo "lapd demo: operating-window maps written to ${out}/maps"
 echo "lapd demo: offline case study (tube vs non-tube MPC, ancillary 1 vs 2, M = 1 vs fast) ..."
-lapd-sim --case-study "${out}/case_study"
+lapd-sim --case-study "${out}/case_study" || echo "lapd demo: some case-study checks failed (see the table)" >&2
+echo
+echo "lapd demo: the paper case study on the ROS 2 graph in real time (plant, supervisor, NMPC,"
+echo "           ancillary loop, monitor; one process each) ..."
+bash scripts/launch_cell.sh --mode realtime --out "${out}/graph_realtime" &
+child=$!
+rc=0
+wait "$child" || rc=$?
+child=""
+[ "$rc" -eq 0 ] || { echo "lapd demo: the graph run failed (exit ${rc}); logs in ${out}/graph_realtime/logs" >&2; exit "$rc"; }
+echo "lapd demo: graph run metrics, trace and Figs. 7-9 in ${out}/graph_realtime"

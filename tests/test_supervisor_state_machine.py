@@ -184,7 +184,7 @@ def test_repeated_step_at_same_time_uses_same_rate_base():
 
 def _stale_pyrometer(rig):
     rig.sensors.discard("temperature")
-    for _ in range(int(0.035 / DT) + 2):
+    for _ in range(int(0.04 / DT) + 2):
         rig.advance()
 
 
@@ -287,7 +287,7 @@ def test_stale_sensor_timing():
     rig.sensors.discard("stage")
     rig.run_to(State.FAULT)
     assert "stage joint state stale" in rig.sup.fault_reason
-    assert 0.035 < rig.t - last <= 0.035 + DT + 1e-9
+    assert 0.04 < rig.t - last <= 0.04 + DT + 1e-9
 
 
 def test_startup_timeout_in_idle():
@@ -378,7 +378,7 @@ def test_config_errors_name_the_field(key, value, words):
 def test_config_defaults_and_missing_key():
     config = supervisor_config_from_mapping(BASE)
     assert isinstance(config, SupervisorConfig)
-    assert config.sensor_timeout_s == 0.035 and config.temperature_range_K == (200.0, 3500.0)
+    assert config.sensor_timeout_s == 0.04 and config.temperature_range_K == (200.0, 3500.0)
     assert config.max_power_rate_W_per_s == 20000.0 and config.stop_lookahead_m == 0.0
     with pytest.raises(ConfigError, match="missing key track_length_m"):
         supervisor_config_from_mapping({k: v for k, v in BASE.items() if k != "track_length_m"})

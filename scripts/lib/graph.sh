@@ -69,9 +69,20 @@ prepare_run() {
 declare -A PIDS=()
 ORDER=()
 
+# Scheduling priority (nice) per node: the interlock and the simulated sensors first, then the
+# fast control loop; on a busy 2-core machine this keeps CPU stalls from reading as dead sensors.
+# Raising priority needs privileges; without them the nodes run at the default priority.
+declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5)
+nice_prefix() {
+    local n="${NICENESS[$1]:-0}"
+    if [ "$n" -ne 0 ] && nice -n "$n" true 2>/dev/null; then printf 'nice\n-n\n%s\n' "$n"; fi
+}
+
 start_node() {  # start_node NAME EXECUTABLE ROS_ARGS...
     local name="$1" exe="$2"; shift 2
-    "$exe" --ros-args -r "__node:=lapd_${name}" "$@" >"$out/logs/${name}.log" 2>&1 &
+    local prefix=()
+    mapfile -t prefix < <(nice_prefix "$name")
+    "${prefix[@]}" "$exe" --ros-args -r "__node:=lapd_${name}" "$@" >"$out/logs/${name}.log" 2>&1 &
     PIDS[$name]=$!
     ORDER+=("$name")
     echo "lapd: started ${name} (pid ${PIDS[$name]}), log ${out}/logs/${name}.log"

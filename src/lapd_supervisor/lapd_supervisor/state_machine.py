@@ -110,7 +110,7 @@ class SupervisorConfig:
     max_power_rate_W_per_s: float = 20000.0
     max_speed_rate_m_per_s2: float = 0.5
     stop_lookahead_m: float = 0.0
-    sensor_timeout_s: float = 0.035
+    sensor_timeout_s: float = 0.04
     startup_timeout_s: float = 10.0
     proposal_timeout_s: float = 0.25
     nmpc_timeout_s: float = 0.6

@@ -125,7 +125,7 @@ class SupervisorNode(Node):
             "auto_start", False, "start once all three sensors have been seen"), bool)
         self._lockstep = self._check_type("lockstep", self._declare(
             "lockstep", False, "answer every pyrometer sample on /lapd/sim/step_done"), bool)
-        rate = self._declare("watchdog_rate_hz", 200.0, "rate of the watchdog/command timer, Hz")
+        rate = self._declare("watchdog_rate_hz", 250.0, "rate of the watchdog/command timer, Hz")
         if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.0 < rate <= 10000.0:
             raise ConfigError(f"parameter watchdog_rate_hz = {rate!r}: must be a number in (0, 10000] Hz")
         self._rate_hz = float(rate)
@@ -345,6 +345,8 @@ class SupervisorNode(Node):
         self._proposal_stamps.append(stamp)
         if self._lockstep:
             self._try_answer()
+        else:
+            self._tick()  # forward at once: the watchdog period is no part of the loop delay
 
     def _on_plan(self, _msg: Float64MultiArray) -> None:
         self._plan_seen = True

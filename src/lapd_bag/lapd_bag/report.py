@@ -1,0 +1,146 @@
+"""Run report from a bag alone (``lapd-report BAG --out DIR``).
+
+Rebuilds what the run monitor computes, from the recorded messages:
+
+* the trace: the ``/lapd/ancillary/sample`` rows (``lapd_msgs_py.packing.sample_from_msg``
+  on the decoded Float64MultiArray, field order ``SAMPLE_FIELDS``) in receive order
+  (log time, then the recorder's write order), up to the supervisor's first DONE/FAULT
+  after the run started -- where the monitor stops collecting;
+* NMPC solve times and failures from the ``/lapd/nmpc/reference`` plan metadata rows;
+* ``wall_s`` = publisher wall-clock time (MCAP publish time) from the DEPOSIT state
+  message to the DONE/FAULT one; simulated time = last - first ``time_s`` of the trace;
+* the laser check: every ``/lapd/stage/joint_states`` sample with the laser enable in
+  force at its log time (ties: write order), ``laser_on_min/max_position_mm``.
+
+Writes ``metrics.json`` (the keys of ``lapd-sim`` plus the monitor's graph keys),
+``trace.csv``, ``laser_samples.csv`` and Figs. 7-9.  ``--scenario``/``--params`` give
+the files of the run (skip length and actuator box; default files otherwise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from lapd_bag.bag_reader import iter_decoded, read_metadata, stamp_seconds
+from lapd_msgs_py import packing, topics
+
+
+def _int(value):
+    try:
+        return int(float(value))
+    except (TypeError, ValueError):
+        return None
+
+
+def collect(bag) -> dict:
+    """The run's raw material from the bag (rows, plans, states, laser samples)."""
+    wanted = [topics.ANCILLARY_SAMPLE_TOPIC, topics.NMPC_REFERENCE_TOPIC, topics.SUPERVISOR_STATE_TOPIC,
+              topics.LASER_ENABLE_TOPIC, topics.STAGE_TOPIC, topics.DIAGNOSTICS_TOPIC]
+    rows, solve_times, failures = [], [], 0
+    state, deposit_wall, end_wall, finished = "", math.nan, math.nan, False
+    laser_on, laser_samples = False, []
+    nmpc_values, ancillary_values = {}, {}
+    for record, msg in iter_decoded(bag, wanted):
+        wall = record.publish_time or record.log_time
+        if record.topic == topics.SUPERVISOR_STATE_TOPIC:
+            if finished:
+                continue
+            state = str(msg.data)
+            if state == "DEPOSIT" and math.isnan(deposit_wall):
+                deposit_wall = wall
+            if state in ("DONE", "FAULT") and rows:
+                end_wall, finished = wall, True
+        elif record.topic == topics.LASER_ENABLE_TOPIC:
+            laser_on = bool(msg.data)
+        elif record.topic == topics.STAGE_TOPIC:
+            position, _, stamp = packing.stage_from_msg(msg)
+            laser_samples.append((stamp, position, laser_on))
+        elif finished:
+            continue
+        elif record.topic == topics.ANCILLARY_SAMPLE_TOPIC:
+            rows.append(packing.sample_from_msg(msg))
+        elif record.topic == topics.NMPC_REFERENCE_TOPIC:
+            plan = packing.plan_from_msg(msg)
+            solve_times.append(plan.solve_time_s)
+            failures += int(not plan.solved)
+        elif record.topic == topics.DIAGNOSTICS_TOPIC:
+            for status in msg.status:
+                values = {kv.key: kv.value for kv in status.values}
+                if status.name.startswith("lapd_nmpc"):
+                    nmpc_values = values
+                elif status.name.startswith("lapd_ancillary"):
+                    ancillary_values = values
+    wall_s = (end_wall - deposit_wall) * 1e-9 if math.isfinite(deposit_wall) and math.isfinite(end_wall) else math.nan
+    return dict(rows=rows, solve_times=solve_times, failures=failures, state=state, wall_s=wall_s,
+                laser_samples=laser_samples, nmpc_values=nmpc_values, ancillary_values=ancillary_values)
+
+
+def build_report(bag, out_dir, scenario_file: str = "", params_file: str = "") -> dict:
+    """Write metrics.json, trace.csv, laser_samples.csv and Figs. 7-9 of a bag; return the metrics."""
+    from lapd_model.config_files import load_scenario_and_parameters
+    from lapd_model.model import InputBox
+    from lapd_sim.figures import write_figures
+    from lapd_sim.metrics import CSV_COLUMNS, Trace, compute_metrics, write_metrics_json, write_trace_csv
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    scenario, params = load_scenario_and_parameters(scenario_file, params_file)
+    got = collect(bag)
+    rows = got["rows"]
+    if not rows:
+        raise ValueError(f"{bag}: no {topics.ANCILLARY_SAMPLE_TOPIC} messages")
+    trace = Trace(**{name: np.array([row.get(name, math.nan) for row in rows]) for name in CSV_COLUMNS})
+    sim_time = float(trace.time_s[-1] - trace.time_s[0]) if len(trace) > 1 else math.nan
+    metrics = compute_metrics(trace, scenario.metrics_skip_m, InputBox.actuator(params), got["solve_times"],
+                              got["failures"], got["wall_s"], sim_time)
+    on = [position for _, position, laser in got["laser_samples"] if laser]
+    metrics.update(
+        scenario=scenario.name,
+        final_state=got["state"],
+        fault_reason="supervisor reported FAULT" if got["state"] == "FAULT" else "",
+        laser_on_min_position_mm=min(on) * 1e3 if on else None,
+        laser_on_max_position_mm=max(on) * 1e3 if on else None,
+        stage_samples=len(got["laser_samples"]),
+        nmpc_deadline_misses=_int(got["nmpc_values"].get("deadline_misses")),
+        nmpc_solves=len(got["solve_times"]),
+        ancillary_late_plans=_int(got["ancillary_values"].get("late_plans")),
+        ancillary_rate_hz=len(trace) / sim_time if sim_time and math.isfinite(sim_time) else None,
+        bag=str(Path(bag).resolve()),
+        bag_duration_s=read_metadata(bag)["duration"]["nanoseconds"] * 1e-9,
+    )
+    write_metrics_json(metrics, out / "metrics.json")
+    write_trace_csv(trace, out / "trace.csv")
+    write_figures(trace, out, f"bag: {Path(bag).name}")
+    with open(out / "laser_samples.csv", "w") as handle:
+        handle.write("stamp_s,position_mm,laser_on\n")
+        for stamp, position, laser in got["laser_samples"]:
+            handle.write(f"{stamp!r},{position * 1e3!r},{int(laser)}\n")
+    return metrics
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="lapd-report", description="metrics, trace and Figs. 7-9 of a recorded run")
+    parser.add_argument("bag", help="bag folder (metadata.yaml + .mcap files)")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--scenario", default="", help="scenario YAML of the run (default: the default scenario)")
+    parser.add_argument("--params", default="", help="model parameter YAML (default: the scenario's or the default)")
+    args = parser.parse_args(argv)
+    try:
+        metrics = build_report(args.bag, args.out, args.scenario, args.params)
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"lapd-report: {exc}", file=sys.stderr)
+        return 2
+    from lapd_sim.metrics import format_summary
+
+    print(format_summary(metrics))
+    print(f"lapd-report: wrote {Path(args.out) / 'metrics.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

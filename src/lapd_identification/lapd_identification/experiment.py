@@ -1,0 +1,308 @@
+"""The open-loop identification experiment (paper Sec. 2.3, Fig. 4) and its identifiability (pure).
+
+The experiment is a sequence of steps of laser power q and stage speed v inside the
+actuator box U (:data:`DEFAULT_SEGMENTS`, 12 segments of 0.6-0.9 s, 8.8 s).  It is built so
+that every direction of Theta = [tau_H, tau_T, D, E, eta_m0, k_T, eta_q0, k_q, k_v] is
+excited:
+
+* power steps at fixed speed and speed steps at fixed power (each input alone), and
+  joint steps of both (segments 6, 8, 10, 11), so the q-v coupling D q v of the aspect
+  ratio is separated from E v and from the absorptivity's exp(-k_v v);
+* power over nearly all of U (450-1300 W): the curvature of 1 - exp(-k_q q) is what
+  separates k_q from eta_q0 (k_q q is only 0.06-0.18, so these two are the most
+  correlated pair);
+* three segments with a small superheat T - T_m (60-100 K: low power, high speed), where
+  eta_m = eta_m0 (1 - exp(-k_T (T - T_m))) is not saturated, so k_T is seen apart from
+  eta_m0;
+* every segment lasts 2-3 tau_T (>= 5 tau_H), so both time constants show in every step;
+* the top corner of U, where the aspect-ratio guard is active (NOTES.md), is avoided:
+  the raw aspect ratio stays >= 0.44 for Table 1 and >= 0.3 for any Theta within 20 % of it.
+
+:func:`identifiability` returns the relative sensitivity matrix of the outputs with
+respect to ln Theta along the experiment, its rank and condition number, and the
+standard errors the noise level implies.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from lapd_model.model import InputBox
+from lapd_model.parameters import THETA_NAMES, ModelParameters
+from lapd_model.steady_state import coupled_steady_state
+from lapd_model.validation import ConfigError, load_yaml, require_mapping
+
+#: Default sensor noise of the identification experiment (``--noise default``): cell.yaml and
+#: the case-study scenario have none, so the experiment defines a realistic level: the
+#: CCD's height noise 5 um, the pyrometer's temperature noise 5 K (one standard deviation).
+DEFAULT_NOISE_HEIGHT_M = 5e-6
+DEFAULT_NOISE_TEMPERATURE_K = 5.0
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One step of the experiment: hold (q, v) for ``duration_s``."""
+
+    duration_s: float
+    power_W: float
+    speed_m_per_s: float
+
+
+#: (duration s, power W, speed mm/s) of the default experiment; see the module docstring.
+_DEFAULT_TABLE = (
+    (0.9, 800.0, 5.0),    # start: mid box
+    (0.7, 1100.0, 5.0),   # power up
+    (0.7, 1100.0, 8.0),   # speed up
+    (0.8, 650.0, 8.0),    # power down: small superheat (k_T)
+    (0.7, 650.0, 3.0),    # speed down
+    (0.7, 1000.0, 2.5),   # power up at low speed
+    (0.7, 1300.0, 4.0),   # both up: high power
+    (0.7, 900.0, 7.0),    # power down, speed up
+    (0.8, 450.0, 2.0),    # low power, lowest speed
+    (0.7, 600.0, 10.0),   # both: highest speed, small superheat (k_T, k_v)
+    (0.7, 1200.0, 6.0),   # both
+    (0.8, 700.0, 4.0),    # both down
+)
+DEFAULT_SEGMENTS = tuple(Segment(d, q, v * 1e-3) for d, q, v in _DEFAULT_TABLE)
+
+
+@dataclass(frozen=True)
+class StepExperiment:
+    """A sequence of (q, v) steps, starting at t = 0 (the laser is on throughout)."""
+
+    segments: tuple[Segment, ...] = DEFAULT_SEGMENTS
+
+    def __post_init__(self) -> None:
+        if not self.segments:
+            raise ConfigError("experiment: at least one segment is needed")
+        for i, seg in enumerate(self.segments):
+            for name in ("duration_s", "power_W", "speed_m_per_s"):
+                value = getattr(seg, name)
+                if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
+                    raise ConfigError(f"experiment: segments[{i}].{name} = {value!r}: must be a number > 0")
+
+    @property
+    def duration_s(self) -> float:
+        """Total duration [s]."""
+        return float(sum(seg.duration_s for seg in self.segments))
+
+    @property
+    def boundaries_s(self) -> np.ndarray:
+        """Segment start times and the end time [s], (n + 1,)."""
+        return np.concatenate([[0.0], np.cumsum([seg.duration_s for seg in self.segments])])
+
+    def inputs_at(self, time_s) -> tuple[np.ndarray, np.ndarray]:
+        """(q [W], v [m/s]) at times from the start (vectorised); the last segment holds after the end."""
+        t = np.asarray(time_s, dtype=float)
+        index = np.clip(np.searchsorted(self.boundaries_s, t, side="right") - 1, 0, len(self.segments) - 1)
+        power = np.array([seg.power_W for seg in self.segments])[index]
+        speed = np.array([seg.speed_m_per_s for seg in self.segments])[index]
+        return power, speed
+
+    def interval_means(self, start_s: float, dt_s: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Exact means of (q, v) over the grid intervals [start + k dt, start + (k+1) dt)."""
+        edges = start_s + dt_s * np.arange(steps + 1)
+        return tuple(_interval_means_of_steps(self.boundaries_s, values, edges)  # type: ignore[return-value]
+                     for values in (np.array([s.power_W for s in self.segments]),
+                                    np.array([s.speed_m_per_s for s in self.segments])))
+
+    def check(self, params: ModelParameters, min_raw_aspect_ratio: float = 0.3) -> list[str]:
+        """Problems of the experiment for ``params``: inputs outside U, or the aspect-ratio guard near."""
+        box = InputBox.actuator(params)
+        problems = []
+        for i, seg in enumerate(self.segments):
+            if not bool(box.contains(seg.power_W, seg.speed_m_per_s)):
+                problems.append(f"segment {i}: (q, v) = ({seg.power_W:g} W, {seg.speed_m_per_s * 1e3:g} mm/s) "
+                                f"outside U")
+            raw = 1.0 + (params.D_s_per_m_W * seg.power_W + params.E_s_per_m) * seg.speed_m_per_s
+            if raw < min_raw_aspect_ratio:
+                problems.append(f"segment {i}: aspect ratio {raw:.3f} < {min_raw_aspect_ratio} (guard region)")
+        return problems
+
+    def to_mapping(self) -> dict[str, Any]:
+        """The experiment as a YAML-able mapping (``load_experiment`` reads it back)."""
+        return {"segments": [
+            {"duration_s": float(s.duration_s), "power_W": float(s.power_W), "speed_m_per_s": float(s.speed_m_per_s)}
+            for s in self.segments
+        ]}
+
+
+def _interval_means_of_steps(boundaries: np.ndarray, values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Means over [edges[k], edges[k+1]) of the step function ``values`` on ``boundaries`` (held at the ends)."""
+    # Integral of the step function from boundaries[0] to x, held constant outside.
+    cum = np.concatenate([[0.0], np.cumsum(np.diff(boundaries) * values)])
+
+    def integral(x):
+        x = np.asarray(x, dtype=float)
+        inside = np.clip(x, boundaries[0], boundaries[-1])
+        i = np.clip(np.searchsorted(boundaries, inside, side="right") - 1, 0, len(values) - 1)
+        val = cum[i] + (inside - boundaries[i]) * values[i]
+        return val + np.minimum(x - boundaries[0], 0.0) * values[0] + np.maximum(x - boundaries[-1], 0.0) * values[-1]
+
+    return np.diff(integral(edges)) / np.diff(edges)
+
+
+def default_experiment() -> StepExperiment:
+    """The default identification experiment (:data:`DEFAULT_SEGMENTS`)."""
+    return StepExperiment(DEFAULT_SEGMENTS)
+
+
+def experiment_from_mapping(data: Any, source: str = "") -> StepExperiment:
+    """Validate ``{"segments": [{"duration_s", "power_W", "speed_m_per_s"}, ...]}``."""
+    prefix = f"{source}: " if source else ""
+    try:
+        data = require_mapping(data, "experiment file")
+        if set(data) != {"segments"}:
+            raise ConfigError(f"experiment file: keys {sorted(data)}, expected ['segments']")
+        segments = []
+        for i, seg in enumerate(data["segments"] or []):
+            seg = require_mapping(seg, f"segments[{i}]")
+            if set(seg) != {"duration_s", "power_W", "speed_m_per_s"}:
+                raise ConfigError(f"segments[{i}]: keys {sorted(seg)}, expected duration_s, power_W, speed_m_per_s")
+            segments.append(Segment(seg["duration_s"], seg["power_W"], seg["speed_m_per_s"]))
+        return StepExperiment(tuple(segments))
+    except ConfigError as exc:
+        raise ConfigError(prefix + str(exc)) from None
+
+
+def load_experiment(path: str | Path | None) -> StepExperiment:
+    """Load an experiment file (None or '': the default experiment)."""
+    if path is None or str(path) == "":
+        return default_experiment()
+    return experiment_from_mapping(load_yaml(Path(path)), str(path))
+
+
+def write_experiment(experiment: StepExperiment, path: str | Path) -> None:
+    """Write an experiment file that :func:`load_experiment` reads."""
+    import yaml
+
+    Path(path).write_text("# lapd identification experiment: steps of laser power and stage speed\n"
+                          + yaml.safe_dump(experiment.to_mapping(), sort_keys=False))
+
+
+# --------------------------------------------------------------------------- true plant
+
+
+def perturbed_parameters(params: ModelParameters, max_relative: float = 0.2, seed: int = 0) -> ModelParameters:
+    """A "true plant": every Theta component multiplied by 1 + u, u uniform in [-max, max] (seeded).
+
+    Signs are kept (D and E stay negative); eta_m0 and eta_q0 are kept <= 1.
+    """
+    if not (0.0 <= max_relative < 1.0):
+        raise ValueError(f"max_relative = {max_relative!r}: must be in [0, 1)")
+    rng = np.random.default_rng(seed)
+    factors = 1.0 + rng.uniform(-max_relative, max_relative, size=len(THETA_NAMES))
+    changes = {name: float(getattr(params, name) * f) for name, f in zip(THETA_NAMES, factors)}
+    for name in ("eta_m0", "eta_q0"):
+        changes[name] = min(changes[name], 1.0)
+    return params.replace(**changes)
+
+
+def with_theta(params: ModelParameters, theta: Sequence[float]) -> ModelParameters:
+    """``params`` with Theta replaced (THETA_NAMES order)."""
+    return dataclasses.replace(params, **{name: float(v) for name, v in zip(THETA_NAMES, theta)})
+
+
+def start_state(experiment: StepExperiment, params: ModelParameters) -> tuple[float, float]:
+    """Steady (H [m], T [K]) of the first segment: a sensible ignition state for the plant."""
+    seg = experiment.segments[0]
+    ss = coupled_steady_state(seg.power_W, seg.speed_m_per_s, params)
+    return float(ss.height_m), float(ss.temperature_K)
+
+
+# --------------------------------------------------------------------------- synthetic data
+
+
+@dataclass(frozen=True)
+class SyntheticRun:
+    """Noise-free model response to an experiment on a grid, and noisy samples of it."""
+
+    time_s: np.ndarray           # grid, (n + 1,)
+    power_W: np.ndarray          # interval means, (n,)
+    speed_m_per_s: np.ndarray    # interval means, (n,)
+    height_m: np.ndarray         # true, (n + 1,)
+    temperature_K: np.ndarray    # true, (n + 1,)
+
+
+def simulate_experiment(experiment: StepExperiment, params: ModelParameters, dt_s: float = 1e-3,
+                        initial_state: tuple[float, float] | None = None) -> SyntheticRun:
+    """The model's response to ``experiment`` on a grid of step ``dt_s`` (inputs: exact interval means)."""
+    from lapd_identification.simulation import GridSimulator
+
+    steps = int(round(experiment.duration_s / dt_s))
+    power, speed = experiment.interval_means(0.0, dt_s, steps)
+    h0, t0 = initial_state if initial_state is not None else start_state(experiment, params)
+    traj = GridSimulator(params, dt_s, steps).simulate(params.theta(), h0, t0, power, speed)
+    return SyntheticRun(dt_s * np.arange(steps + 1), power, speed, traj[0], traj[1])
+
+
+# --------------------------------------------------------------------------- identifiability
+
+
+@dataclass(frozen=True)
+class Identifiability:
+    """Local identifiability of Theta along an experiment.
+
+    ``sensitivity`` is the (2 (n + 1), 9) matrix of d y / d ln theta_j with the height rows
+    scaled by sqrt(alpha_H dt) and the temperature rows by sqrt(alpha_T dt) (the weights of
+    the objective), so its singular values are those of the Gauss-Newton approximation of
+    the objective's Hessian in relative parameter changes.
+    """
+
+    singular_values: np.ndarray
+    rank: int
+    condition_number: float
+    weakest_direction: dict[str, float]         # right singular vector of the smallest singular value
+    relative_std_error: dict[str, float]        # 1-sigma relative error of each theta at the noise level
+    names: tuple[str, ...] = THETA_NAMES
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "singular_values": [float(s) for s in self.singular_values],
+            "rank": int(self.rank),
+            "condition_number": float(self.condition_number),
+            "weakest_direction": self.weakest_direction,
+            "relative_std_error_at_noise": self.relative_std_error,
+        }
+
+
+def identifiability(experiment: StepExperiment, params: ModelParameters, dt_s: float = 2e-3,
+                    noise_height_m: float = DEFAULT_NOISE_HEIGHT_M,
+                    noise_temperature_K: float = DEFAULT_NOISE_TEMPERATURE_K,
+                    sample_period_s: tuple[float, float] = (0.01, 0.004)) -> Identifiability:
+    """Rank and condition number of the output sensitivity to ln Theta along ``experiment``.
+
+    The weights are those of :func:`lapd_identification.identify.output_weights` (1 /
+    variance of each output over the run).  The standard errors assume independent
+    Gaussian noise of the given levels on CCD and pyrometer samples taken every
+    ``sample_period_s`` = (CCD, pyrometer) seconds (the cell's 100 Hz and 250 Hz).
+    """
+    from lapd_identification.identify import output_weights
+    from lapd_identification.simulation import GridSimulator
+
+    run = simulate_experiment(experiment, params, dt_s)
+    sim = GridSimulator(params, dt_s, len(run.power_W))
+    d_h, d_t = sim.sensitivity(params.theta(), run.height_m[0], run.temperature_K[0], run.power_W, run.speed_m_per_s)
+    alpha_h, alpha_t = output_weights(run.height_m, run.temperature_K)
+    matrix = np.vstack([d_h * math.sqrt(alpha_h * dt_s), d_t * math.sqrt(alpha_t * dt_s)])
+    u, s, vt = np.linalg.svd(matrix, full_matrices=False)
+    tol = s.max() * max(matrix.shape) * np.finfo(float).eps
+    rank = int((s > tol).sum())
+    weakest = vt[-1] * np.sign(vt[-1][np.argmax(np.abs(vt[-1]))])
+    # Fisher information of ln theta from the raw samples: sum over samples of J^T J / sigma^2.
+    fisher = (d_h.T @ d_h) * (dt_s / sample_period_s[0]) / noise_height_m**2 \
+        + (d_t.T @ d_t) * (dt_s / sample_period_s[1]) / noise_temperature_K**2
+    cov = np.linalg.pinv(fisher)
+    return Identifiability(
+        singular_values=s,
+        rank=rank,
+        condition_number=float(s[0] / s[-1]) if s[-1] > 0 else math.inf,
+        weakest_direction={n: float(w) for n, w in zip(THETA_NAMES, weakest)},
+        relative_std_error={n: float(math.sqrt(max(c, 0.0))) for n, c in zip(THETA_NAMES, np.diag(cov))},
+    )
