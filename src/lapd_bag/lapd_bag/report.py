@@ -9,8 +9,9 @@ Rebuilds what the run monitor computes, from the recorded messages:
 * NMPC solve times and failures from the ``/lapd/nmpc/reference`` plan metadata rows;
 * ``wall_s`` = publisher wall-clock time (MCAP publish time) from the DEPOSIT state
   message to the DONE/FAULT one; simulated time = last - first ``time_s`` of the trace;
-* the laser check: every ``/lapd/stage/joint_states`` sample with the laser enable in
-  force at its log time (ties: write order), ``laser_on_min/max_position_mm``.
+* the laser check over the whole bag: every ``/lapd/stage/joint_states`` sample with the
+  laser enable in force at its log time (ties: write order), ``laser_on_min/max_position_mm``
+  (the monitor orders by DDS source timestamps instead, and stops at DONE).
 
 Writes ``metrics.json`` (the keys of ``lapd-sim`` plus the monitor's graph keys),
 ``trace.csv``, ``laser_samples.csv`` and Figs. 7-9.  ``--scenario``/``--params`` give
@@ -26,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lapd_bag.bag_reader import iter_decoded, read_metadata, stamp_seconds
+from lapd_bag.bag_reader import iter_decoded, read_metadata
 from lapd_msgs_py import packing, topics
 
 
@@ -47,21 +48,19 @@ def collect(bag) -> dict:
     nmpc_values, ancillary_values = {}, {}
     for record, msg in iter_decoded(bag, wanted):
         wall = record.publish_time or record.log_time
-        if record.topic == topics.SUPERVISOR_STATE_TOPIC:
-            if finished:
-                continue
+        if record.topic == topics.LASER_ENABLE_TOPIC:
+            laser_on = bool(msg.data)
+        elif record.topic == topics.STAGE_TOPIC:  # the laser check covers the whole bag
+            position, _, stamp = packing.stage_from_msg(msg)
+            laser_samples.append((stamp, position, laser_on))
+        elif finished:
+            continue
+        elif record.topic == topics.SUPERVISOR_STATE_TOPIC:
             state = str(msg.data)
             if state == "DEPOSIT" and math.isnan(deposit_wall):
                 deposit_wall = wall
             if state in ("DONE", "FAULT") and rows:
                 end_wall, finished = wall, True
-        elif record.topic == topics.LASER_ENABLE_TOPIC:
-            laser_on = bool(msg.data)
-        elif record.topic == topics.STAGE_TOPIC:
-            position, _, stamp = packing.stage_from_msg(msg)
-            laser_samples.append((stamp, position, laser_on))
-        elif finished:
-            continue
         elif record.topic == topics.ANCILLARY_SAMPLE_TOPIC:
             rows.append(packing.sample_from_msg(msg))
         elif record.topic == topics.NMPC_REFERENCE_TOPIC:

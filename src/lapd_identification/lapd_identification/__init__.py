@@ -1,0 +1,1 @@
+"""Parameter identification (paper Sec. 2.3) for the lapd laser cladding cell."""

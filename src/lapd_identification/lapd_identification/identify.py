@@ -1,0 +1,376 @@
+"""Identification of Theta from recorded data: objective (9) minimised by Nelder-Mead (pure, no ROS).
+
+Pipeline (paper Sec. 2.3):
+
+1. :class:`Recording`: the raw signals of one experiment: the actuator commands as the
+   cell received them (power, speed, enable; at their receipt times), the measured
+   layer height and melt-pool temperature (at their measurement stamps), and the
+   measured stage velocity if it was recorded.
+2. :func:`prepare`: the **fit window** and a uniform time grid over it.  Rule: data are
+   used only while the laser is on (latest enable ``true`` and latest power command
+   > 0) **and** the stage moves inside U (applied speed >= ``speed_min_m_per_s`` of the
+   parameter file, 2 mm/s): the model needs v > 0 (Remark 3) and describes a melt pool
+   only while the laser is on.  The window is the longest contiguous interval where the
+   rule holds.  The applied speed is the measured stage velocity (it follows the command
+   under the stage's acceleration limit), or the speed command when the stage topic is
+   absent.  Inputs are the exact means over each grid interval; the measurements are
+   linearly interpolated to the grid points.
+3. :func:`objective`: Eq. (9) on the grid, J = (1/t_w) sum_k dt [alpha_H (H_k - H_p,k)^2 +
+   alpha_T (T_k - T_p,k)^2], the model simulated by fixed-step RK4 of
+   :func:`lapd_model.model.time_derivatives` from the first measured state
+   (:class:`~lapd_identification.simulation.GridSimulator`).  The weights normalise the
+   two outputs by their variation over the window: alpha = 1 / variance of the measured
+   output (:func:`output_weights`), so J is dimensionless, neither output dominates by its
+   unit, and J = 1 for a model that predicts only the means.
+4. :func:`fit`: scipy's Nelder-Mead on z_j = ln(theta_j / theta_j,initial): every
+   parameter scaled to its initial value (z = 0 at the start, a unit change of z is the
+   same relative change for every parameter) and each theta keeps the sign of its initial
+   value (D, E < 0; the others > 0).  Bounds theta_j / theta_j,initial in [1/4, 4] and
+   eta_m0, eta_q0 <= 1 are kept by a penalty (J of the nearest point in the box plus the
+   squared distance to it, without simulating outside).  Nelder-Mead is restarted from
+   its best point with a fresh simplex until a restart no longer improves J (it stalls
+   on this ill-conditioned 9-D problem otherwise).
+5. :func:`relative_rms_errors`: the paper's figure of merit, RMS(model - plant) / max(plant)
+   in %, at the raw samples inside the window.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+from scipy.optimize import minimize
+
+from lapd_model.parameters import THETA_NAMES, ModelParameters
+from lapd_identification.simulation import GridSimulator
+
+#: Default grid step of the fit [s]: half the pyrometer period, below tau/50.
+DEFAULT_DT_S = 2e-3
+#: Bounds of theta / theta_initial kept during the fit.
+RATIO_BOUND = 4.0
+#: Parameters that are fractions (upper bound 1).
+FRACTIONS = ("eta_m0", "eta_q0")
+
+
+class IdentificationError(ValueError):
+    """The data cannot be used for identification (missing signals, no fit window)."""
+
+
+# --------------------------------------------------------------------------- data
+
+
+def _series(times, values, what: str) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(times, dtype=float).ravel()
+    v = np.asarray(values, dtype=float).ravel()
+    if t.shape != v.shape:
+        raise IdentificationError(f"{what}: {t.size} times but {v.size} values")
+    order = np.argsort(t, kind="stable")
+    t, v = t[order], v[order]
+    keep = np.isfinite(t) & np.isfinite(v)
+    return t[keep], v[keep]
+
+
+@dataclass(frozen=True)
+class Recording:
+    """Raw signals of one identification experiment, SI units, times in s on one clock.
+
+    Commands carry their receipt times (they have no stamp); sensor samples their
+    measurement stamps.  ``stage_*`` (measured stage velocity) may be empty.
+    """
+
+    power_time_s: np.ndarray
+    power_W: np.ndarray
+    speed_time_s: np.ndarray
+    speed_cmd_m_per_s: np.ndarray
+    enable_time_s: np.ndarray
+    enable: np.ndarray
+    height_time_s: np.ndarray
+    height_m: np.ndarray
+    temperature_time_s: np.ndarray
+    temperature_K: np.ndarray
+    stage_time_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    stage_velocity_m_per_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @classmethod
+    def from_arrays(cls, **kw) -> "Recording":
+        """Sort every series by time and drop non-finite samples."""
+        pairs = (("power_time_s", "power_W"), ("speed_time_s", "speed_cmd_m_per_s"), ("enable_time_s", "enable"),
+                 ("height_time_s", "height_m"), ("temperature_time_s", "temperature_K"),
+                 ("stage_time_s", "stage_velocity_m_per_s"))
+        out = {}
+        for tk, vk in pairs:
+            t, v = _series(kw.get(tk, []), kw.get(vk, []), vk)
+            out[tk], out[vk] = t, v
+        return cls(**out)
+
+
+def _zoh(times: np.ndarray, values: np.ndarray, at: np.ndarray, before: float = 0.0) -> np.ndarray:
+    """Zero-order hold of a command: the latest value at or before ``at`` (``before`` earlier)."""
+    if times.size == 0:
+        return np.full(np.shape(at), before, dtype=float)
+    i = np.searchsorted(times, at, side="right") - 1
+    return np.where(i >= 0, values[np.clip(i, 0, None)], before)
+
+
+def _applied_speed(rec: Recording, at: np.ndarray) -> np.ndarray:
+    if rec.stage_time_s.size >= 2:
+        return np.interp(at, rec.stage_time_s, rec.stage_velocity_m_per_s)
+    return _zoh(rec.speed_time_s, rec.speed_cmd_m_per_s, at)
+
+
+def _laser_on(rec: Recording, at: np.ndarray) -> np.ndarray:
+    return (_zoh(rec.enable_time_s, rec.enable, at) > 0.5) & (_zoh(rec.power_time_s, rec.power_W, at) > 0.0)
+
+
+@dataclass(frozen=True)
+class FitData:
+    """One experiment on the fit grid, ready for :func:`objective`."""
+
+    dt_s: float
+    time_s: np.ndarray            # grid points, (n + 1,)
+    power_W: np.ndarray           # interval means, (n,)
+    speed_m_per_s: np.ndarray     # interval means, (n,)
+    height_m: np.ndarray          # measured, interpolated to the grid, (n + 1,)
+    temperature_K: np.ndarray     # measured, interpolated to the grid, (n + 1,)
+    window_s: tuple[float, float]  # the fit window
+    # raw samples inside the grid span, for the paper's error figures
+    height_samples: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
+    temperature_samples: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
+
+    @property
+    def steps(self) -> int:
+        return int(self.power_W.size)
+
+    @property
+    def initial_state(self) -> tuple[float, float]:
+        """First measured state (H [m], T [K]): where every simulation starts."""
+        return float(self.height_m[0]), float(self.temperature_K[0])
+
+
+def fit_window(rec: Recording, params: ModelParameters, resolution_s: float = 5e-4) -> tuple[float, float]:
+    """Longest interval with the laser on and the stage moving inside U (see the module docstring)."""
+    starts = [a[0] for a in (rec.height_time_s, rec.temperature_time_s) if a.size]
+    ends = [a[-1] for a in (rec.height_time_s, rec.temperature_time_s) if a.size]
+    if len(starts) < 2:
+        raise IdentificationError("no height or no temperature samples")
+    t0, t1 = max(starts), min(ends)
+    if t1 <= t0:
+        raise IdentificationError("height and temperature samples do not overlap in time")
+    t = np.arange(t0, t1 + 0.5 * resolution_s, resolution_s)
+    ok = _laser_on(rec, t) & (_applied_speed(rec, t) >= params.speed_min_m_per_s * (1.0 - 1e-9))
+    if not ok.any():
+        raise IdentificationError(
+            "no fit window: the laser is never on while the stage moves at >= "
+            f"{params.speed_min_m_per_s * 1e3:g} mm/s (lower speed bound of U)")
+    # longest run of True
+    padded = np.concatenate([[False], ok, [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(int)))
+    runs = edges.reshape(-1, 2)
+    best = runs[np.argmax(runs[:, 1] - runs[:, 0])]
+    return float(t[best[0]]), float(t[best[1] - 1])
+
+
+def _subsampled_means(fn: Callable[[np.ndarray], np.ndarray], edges: np.ndarray, per_interval: int = 20) -> np.ndarray:
+    """Mean of ``fn`` over each [edges[k], edges[k+1]) by the midpoint rule on sub-intervals."""
+    frac = (np.arange(per_interval) + 0.5) / per_interval
+    at = edges[:-1, None] + np.diff(edges)[:, None] * frac[None, :]
+    return fn(at.ravel()).reshape(at.shape).mean(axis=1)
+
+
+def prepare(rec: Recording, params: ModelParameters, dt_s: float = DEFAULT_DT_S,
+            window: tuple[float, float] | None = None) -> FitData:
+    """The fit grid over the fit window (see the module docstring for the rule)."""
+    if not (math.isfinite(dt_s) and dt_s > 0.0):
+        raise IdentificationError(f"dt = {dt_s!r}: must be > 0")
+    lo, hi = window if window is not None else fit_window(rec, params)
+    steps = int(math.floor((hi - lo) / dt_s + 1e-9))
+    if steps < 10:
+        raise IdentificationError(f"fit window [{lo:.3f}, {hi:.3f}] s is shorter than 10 grid steps of {dt_s} s")
+    grid = lo + dt_s * np.arange(steps + 1)
+    power = _subsampled_means(lambda t: _zoh(rec.power_time_s, rec.power_W, t), grid)
+    speed = _subsampled_means(lambda t: _applied_speed(rec, t), grid)
+    height = np.interp(grid, rec.height_time_s, rec.height_m)
+    temperature = np.interp(grid, rec.temperature_time_s, rec.temperature_K)
+
+    def inside(t, v):
+        m = (t >= grid[0]) & (t <= grid[-1])
+        return t[m], v[m]
+
+    return FitData(dt_s, grid, power, speed, height, temperature, (lo, hi),
+                   inside(rec.height_time_s, rec.height_m), inside(rec.temperature_time_s, rec.temperature_K))
+
+
+def fit_data_from_arrays(time_s, power_W, speed_m_per_s, height_m, temperature_K) -> FitData:
+    """FitData straight from grid arrays (synthetic tests): inputs (n,), outputs (n + 1,)."""
+    t = np.asarray(time_s, dtype=float)
+    dt = float(np.mean(np.diff(t)))
+    h, tk = np.asarray(height_m, dtype=float), np.asarray(temperature_K, dtype=float)
+    return FitData(dt, t, np.asarray(power_W, dtype=float), np.asarray(speed_m_per_s, dtype=float), h, tk,
+                   (float(t[0]), float(t[-1])), (t, h), (t, tk))
+
+
+# --------------------------------------------------------------------------- objective
+
+
+def output_weights(height_m, temperature_K) -> tuple[float, float]:
+    """alpha_H, alpha_T of Eq. (9): 1 / variance of each measured output (see the module docstring)."""
+    var_h = float(np.var(np.asarray(height_m, dtype=float)))
+    var_t = float(np.var(np.asarray(temperature_K, dtype=float)))
+    if not (var_h > 0.0 and var_t > 0.0):
+        raise IdentificationError("a measured output is constant over the fit window: nothing to fit")
+    return 1.0 / var_h, 1.0 / var_t
+
+
+class Objective:
+    """J(Theta) of Eq. (9) for one :class:`FitData` (callable; counts its evaluations)."""
+
+    def __init__(self, data: FitData, params: ModelParameters) -> None:
+        self.data = data
+        self.sim = GridSimulator(params, data.dt_s, data.steps)
+        self.alpha = output_weights(data.height_m, data.temperature_K)
+        self.duration_s = data.dt_s * data.steps
+        self.evaluations = 0
+
+    def trajectory(self, theta) -> np.ndarray:
+        """Model (H, T) on the grid, (2, n + 1)."""
+        h0, t0 = self.data.initial_state
+        return self.sim.simulate(theta, h0, t0, self.data.power_W, self.data.speed_m_per_s)
+
+    def __call__(self, theta) -> float:
+        self.evaluations += 1
+        traj = self.trajectory(theta)
+        eh = traj[0] - self.data.height_m
+        et = traj[1] - self.data.temperature_K
+        j = self.data.dt_s * float(self.alpha[0] * eh @ eh + self.alpha[1] * et @ et) / self.duration_s
+        return j if math.isfinite(j) else math.inf
+
+
+def objective(data: FitData, params: ModelParameters, theta=None) -> float:
+    """J of Eq. (9) for ``theta`` (default: ``params.theta()``)."""
+    return Objective(data, params)(params.theta() if theta is None else theta)
+
+
+# --------------------------------------------------------------------------- fit
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Outcome of :func:`fit`."""
+
+    params: ModelParameters               # initial parameters with the fitted Theta
+    initial: ModelParameters
+    objective_initial: float
+    objective_final: float
+    iterations: int                       # Nelder-Mead iterations, all restarts
+    evaluations: int                      # objective evaluations
+    restarts: int
+    seconds: float
+    converged: bool                       # the last restart met the tolerances
+    message: str
+
+    @property
+    def theta(self) -> dict[str, float]:
+        return dict(zip(THETA_NAMES, self.params.theta()))
+
+
+def _bounds(theta0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Box of z = ln(theta / theta0)."""
+    lo = np.full(theta0.size, -math.log(RATIO_BOUND))
+    hi = np.full(theta0.size, math.log(RATIO_BOUND))
+    for name in FRACTIONS:
+        i = THETA_NAMES.index(name)
+        hi[i] = min(hi[i], math.log(1.0 / abs(theta0[i])))
+    return lo, hi
+
+
+def fit(data: FitData, initial: ModelParameters, max_iter: int = 6000, *,
+        simplex_step: float = 0.1, xatol: float = 1e-7, fatol: float = 1e-15,
+        progress: Callable[[int, float], None] | None = None, progress_every: int = 100,
+        max_restarts: int = 30) -> FitResult:
+    """Fit Theta by Nelder-Mead on objective (9) (see the module docstring).
+
+    Parameters
+    ----------
+    data : FitData
+    initial : ModelParameters
+        Start of the search; also supplies the process constants.
+    max_iter : int
+        Budget of Nelder-Mead iterations over all restarts.
+    simplex_step : float
+        Edge of the initial simplex in z = ln(theta / theta_initial) (0.1 = 10 %).
+    progress : callable(iteration, objective), optional
+        Called every ``progress_every`` iterations and at the end.
+    """
+    if max_iter < 1:
+        raise ValueError(f"max_iter = {max_iter!r}: must be >= 1")
+    theta0 = np.asarray(initial.theta(), dtype=float)
+    if np.any(theta0 == 0.0):
+        zero = [n for n, v in zip(THETA_NAMES, theta0) if v == 0.0]
+        raise IdentificationError(f"initial value 0 for {', '.join(zero)}: cannot scale to it")
+    obj = Objective(data, initial)
+    lo, hi = _bounds(theta0)
+
+    def cost(z: np.ndarray) -> float:
+        zc = np.clip(z, lo, hi)
+        violation = float(np.sum((z - zc) ** 2))
+        value = obj(theta0 * np.exp(zc))
+        return value + (1.0 + value) * 1e2 * violation if violation > 0.0 else value
+
+    started = time.monotonic()
+    j_initial = obj(theta0)
+    state = {"iterations": 0, "best": j_initial}
+
+    def callback(intermediate):
+        state["iterations"] += 1
+        state["best"] = min(state["best"], float(intermediate.fun))
+        if progress is not None and state["iterations"] % progress_every == 0:
+            progress(state["iterations"], state["best"])
+
+    z = np.zeros(theta0.size)
+    best = j_initial
+    restarts = 0
+    converged = False
+    message = ""
+    while state["iterations"] < max_iter and restarts <= max_restarts:
+        simplex = np.vstack([z, z + simplex_step * np.eye(z.size)])
+        res = minimize(cost, z, method="Nelder-Mead", callback=callback, options={
+            "maxiter": max_iter - state["iterations"], "initial_simplex": simplex, "adaptive": True,
+            "xatol": xatol, "fatol": fatol})
+        converged = bool(res.success)
+        message = str(res.message)
+        improved = float(res.fun) < best * (1.0 - 1e-9) - 1e-300
+        if float(res.fun) <= best:
+            z, best = np.clip(res.x, lo, hi), float(res.fun)
+        restarts += 1
+        if not improved:
+            break
+        # a fresh, smaller simplex around the best point: NM stalls on long narrow valleys
+        simplex_step = max(simplex_step * 0.5, 1e-3)
+    theta = theta0 * np.exp(z)
+    if progress is not None:
+        progress(state["iterations"], best)
+    fitted = dataclasses.replace(initial, **{n: float(v) for n, v in zip(THETA_NAMES, theta)})
+    return FitResult(fitted, initial, j_initial, best, state["iterations"], obj.evaluations, restarts,
+                     time.monotonic() - started, converged, message)
+
+
+# --------------------------------------------------------------------------- report
+
+
+def relative_rms_errors(data: FitData, params: ModelParameters, theta=None) -> dict[str, float]:
+    """The paper's errors: RMS(model - plant) / max(plant) in %, at the raw samples in the window."""
+    traj = Objective(data, params).trajectory(params.theta() if theta is None else theta)
+    out = {}
+    for key, row, (t, v) in (("height", 0, data.height_samples), ("temperature", 1, data.temperature_samples)):
+        model = np.interp(t, data.time_s, traj[row])
+        out[f"relative_rms_{key}_percent"] = float(100.0 * np.sqrt(np.mean((model - v) ** 2)) / np.max(np.abs(v)))
+    return out
+
+
+def recovery_errors(fitted: Sequence[float], true: Sequence[float]) -> dict[str, float]:
+    """|fitted / true - 1| of every Theta component."""
+    return {n: float(abs(f / t - 1.0)) for n, f, t in zip(THETA_NAMES, fitted, true)}
