@@ -29,7 +29,7 @@ def _type(name):
 # --------------------------------------------------------------------------- names, types, QoS
 
 def test_topic_tables_cover_every_topic():
-    assert len(set(topics.ALL_TOPICS)) == len(topics.ALL_TOPICS) == 14
+    assert len(set(topics.ALL_TOPICS)) == len(topics.ALL_TOPICS) == 15
     assert set(topics.SENSOR_TOPICS) | set(topics.ACTUATOR_TOPICS) <= set(topics.ALL_TOPICS)
     assert set(topics.TOPIC_TYPES) == set(topics.ALL_TOPICS) == set(qos.TOPIC_QOS)
     assert topics.STAGE_JOINT_NAME == 'track'
@@ -358,3 +358,14 @@ def test_reliable_subscriber_never_connects_to_best_effort_publisher(ros_graph):
     assert incompatible[0].last_policy_kind == rclpy.qos.QoSPolicyKind.RELIABILITY
     _spin_until(executor, lambda: False, 1.0, each=publish)
     assert received == []
+
+
+def test_plan_request_round_trip():
+    msg = pk.plan_request_msg(1.25, 3e-3, 5e-3, 0.8e-3, 2100.0, 880.0, 5e-3, first_of_track=True)
+    back = pk.plan_request_from_msg(msg)
+    assert back == {"stamp_s": 1.25, "position_m": 3e-3, "velocity_m_per_s": 5e-3, "height_m": 0.8e-3,
+                    "temperature_K": 2100.0, "last_power_W": 880.0, "last_speed_m_per_s": 5e-3,
+                    "first_of_track": True}
+    bad = pk.sample_msg({"s_m": 1.0})
+    with pytest.raises(ValueError, match="/lapd/nmpc/request"):
+        pk.plan_request_from_msg(bad)

@@ -193,8 +193,9 @@ def test_lockstep_one_step_per_step_done(tester, tmp_path):
     for a, b in zip(cruise, cruise[1:]):
         assert b[1] - a[1] == pytest.approx(SAMPLE_STEP_M, abs=1e-12)
         assert b[0] - a[0] == pytest.approx(SAMPLE_STEP_M / speed_mps, abs=2e-9)
-    for a, b in zip(steps, steps[1:]):  # one step per answer: consecutive stamps, no gaps
-        assert b[0] - a[0] <= 0.004 + 1e-9
+    for a, b in zip(steps, steps[1:]):  # one step per answer: one sample step of travel (or the cap)
+        assert b[0] - a[0] <= 0.02 + 1e-9
+        assert b[1] - a[1] == pytest.approx(SAMPLE_STEP_M, abs=1e-12) or b[0] - a[0] == pytest.approx(0.02)
 
 
 # --------------------------------------------------------------------------- bad parameters

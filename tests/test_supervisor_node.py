@@ -172,7 +172,9 @@ def test_auto_start_deposit_clamp_and_pyrometer_loss(graph, tmp_path):
         # 2000 W proposals are clamped to the 1400 W of U (rate-limited from 840 W on the way).
         cell.wait_for(lambda r: [p for p in r["power"] if p[1] == pytest.approx(1400.0)], 2.0, "power 1400 W")
         with cell.lock:
-            powers = [v for t, v, _ in cell.received["power"] if t >= on[0] - 0.1]
+            # From the command sent with the laser-on (just before the enable) onwards; the
+            # power-0 refreshes of RUN_UP before it do not count.
+            powers = [v for t, v, _ in cell.received["power"] if t >= on[0] - 0.1 and not (v == 0.0 and t < on[0])]
         assert max(powers) <= 1400.0 and min(powers) >= 400.0
         # Pyrometer stops: laser off within 50 ms of the last sample.
         with cell.lock:
