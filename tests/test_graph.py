@@ -17,7 +17,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
 
 from lapd_model.config_files import load_scenario_and_parameters
 from lapd_sim.closed_loop import load_controller_config, run_closed_loop

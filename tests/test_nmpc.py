@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from lapd_model.model import InputBox, ReferencePoint, time_derivatives
+from lapd_model.model import ReferencePoint, time_derivatives
 from lapd_model.parameters import load_model_parameters
 from lapd_model.stability import StabilityConditionError, terminal_constraint
 from lapd_model.validation import ConfigError

@@ -3,48 +3,17 @@
 import numpy as np
 import pytest
 
-from lapd_model.model import ReferencePoint, normalised_from_inputs, state_from_errors, tracking_error_dynamics
 from lapd_model.parameters import load_model_parameters
-from lapd_model.plan import NominalPlan
-from lapd_model.steady_state import inverse_steady_state
 
 from lapd_ancillary.config import AncillaryConfig
 from lapd_ancillary.lqr_tube import AncillaryController, reduce_generators
+from plans import FLAT, STEP_M, make_plan
 
-STEP_M = 0.25e-3
-FLAT = ReferencePoint(0.8e-3, 0.0, 2100.0, 0.0)
 
 
 @pytest.fixture(scope="module")
 def params():
     return load_model_parameters()
-
-
-def make_plan(params, steps=4, start_errors=(0.05, -0.01)):
-    """NominalPlan holding the inverse-steady-state inputs of the flat reference (no NMPC)."""
-    inverse = inverse_steady_state(FLAT.height_m, FLAT.temperature_K, params)
-    assert inverse.feasible, inverse.reason
-    gamma = np.array(normalised_from_inputs(inverse.power_W, inverse.speed_m_per_s, params))
-    f = lambda e: np.array(tracking_error_dynamics(e[0], e[1], gamma[0], gamma[1], FLAT, params))
-    errors = [np.asarray(start_errors, dtype=float)]
-    h = STEP_M / 20
-    for _ in range(steps):
-        z = errors[-1].copy()
-        for _ in range(20):
-            k1 = f(z)
-            k2 = f(z + 0.5 * h * k1)
-            k3 = f(z + 0.5 * h * k2)
-            k4 = f(z + h * k3)
-            z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        errors.append(z)
-    errors = np.array(errors)
-    inputs = np.tile(gamma, (steps, 1))
-    height, temperature = state_from_errors(errors[:, 0], errors[:, 1], FLAT, params)
-    return NominalPlan(
-        s_m=STEP_M * np.arange(steps + 1), errors=errors, inputs=inputs, height_m=height,
-        temperature_K=temperature, power_W=inputs[:, 0] * params.power_max_W,
-        speed_m_per_s=inputs[:, 1] * params.speed_max_m_per_s,
-    )
 
 
 def tube(params, steps=4, max_generators=32, **config):
