@@ -19,6 +19,7 @@ trap 'on_signal INT 130' INT
 trap 'on_signal TERM 143' TERM
 
 echo "lapd: cell in ${mode} mode, controller ${controller}, run folder ${out}"
+start_recorder
 start_node monitor lapd-monitor-node "${common[@]}" -p "out_dir:=${out}"
 start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p auto_start:=true \
     -p "stop_lookahead_m:=${sample_step_m}"

@@ -22,6 +22,7 @@ trap 'on_signal TERM 143' TERM
 start_flag=false
 [ "$auto_start" -eq 1 ] && start_flag=true
 echo "lapd: controllers in ${mode} mode, controller ${controller}, auto start ${start_flag}, run folder ${out}"
+start_recorder
 start_node monitor lapd-monitor-node "${common[@]}" -p "out_dir:=${out}"
 start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p "auto_start:=${start_flag}" \
     -p "stop_lookahead_m:=${sample_step_m}"

@@ -23,7 +23,7 @@ nmpc:
   integrator_substeps: 2      # RK4 steps per Delta s
   solver: sqp                 # sqp (sqpmethod + qrqp, fast) or ipopt
   max_iterations: 50
-  tolerance: 1.0e-8
+  tolerance: 1.0e-6           # primal and dual; tighter costs p99 time, not accuracy
   compile: false              # compile the NLP to C (cached); ~25 s once per NLP
 
 # Ancillary LQR loop and its tube, Eqs. (22)-(30).

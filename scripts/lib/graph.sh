@@ -66,6 +66,28 @@ prepare_run() {
     if [ "$mode" = lockstep ]; then sim=(-p use_sim_time:=true -p lockstep:=true); else sim=(-p lockstep:=false); fi
 }
 
+# The recorder is not one of the graph's nodes: it starts before them and stops after them
+# (on an EXIT trap), so the bag holds the whole run, shutdown included.
+REC_PID=""
+start_recorder() {
+    local rec_args=(-p "output_dir:=${out}/bag")
+    [ "$mode" = lockstep ] && rec_args+=(-p use_sim_time:=true)
+    lapd-recorder-node --ros-args "${rec_args[@]}" >"$out/logs/recorder.log" 2>&1 &
+    REC_PID=$!
+    echo "lapd: started recorder (pid ${REC_PID}), bag ${out}/bag"
+    trap stop_recorder EXIT
+}
+stop_recorder() {
+    if [ -n "$REC_PID" ] && alive "$REC_PID"; then
+        kill -INT "$REC_PID" 2>/dev/null || true
+        local deadline=$((SECONDS + 5))
+        while alive "$REC_PID" && [ "$SECONDS" -lt "$deadline" ]; do sleep 0.05; done
+        alive "$REC_PID" && kill -KILL "$REC_PID" 2>/dev/null
+        wait "$REC_PID" 2>/dev/null || true
+    fi
+    REC_PID=""
+}
+
 declare -A PIDS=()
 ORDER=()
 

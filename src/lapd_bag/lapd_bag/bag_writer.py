@@ -245,22 +245,22 @@ class BagWriter:
     # ------------------------------------------------------------ topics
     def add_topic(self, name: str, msgtype: str, offered_qos: Iterable[Qos] = (), *,
                   type_hash: str | None = None, serialization_format: str = "cdr") -> None:
-        """Declare a topic (its schema and channel are written at once)."""
+        """Declare a topic (its schema and channel are written at once).
+
+        The offered profiles are fixed here, as rosbag2 fixes them when it subscribes:
+        channel metadata and metadata.yaml must agree (readers match them), so a second
+        call for a known topic changes nothing.
+        """
         self._check_open()
         if name in self.topics:
-            if self.topics[name].msgtype != msgtype:
+            if self.topics[name].msgtype != _full_type(msgtype):
                 raise BagWriterError(f"{name}: type {msgtype} differs from recorded {self.topics[name].msgtype}")
-            self.set_offered_qos(name, offered_qos)
             return
         msgtype = _full_type(msgtype)
         topic = _Topic(name, msgtype, type_hash or msgdefs.type_hash(msgtype), list(offered_qos),
                        serialization_format)
         self.topics[name] = topic
         self._register(self._file, topic)
-
-    def set_offered_qos(self, name: str, offered_qos: Iterable[Qos]) -> None:
-        """Replace the offered profiles of a topic (metadata.yaml and the next files' channels)."""
-        self.topics[name].offered = list(offered_qos)
 
     def _register(self, file: _File, topic: _Topic) -> None:
         if topic.msgtype not in file.schema_ids:

@@ -8,7 +8,8 @@ A thin rclpy adapter over :class:`lapd_bag.bag_writer.BagWriter`, recording like
   with the QoS adapted to the offers (:func:`~lapd_bag.bag_writer.adapt_request_qos`:
   reliable only if all publishers are, transient local only if all are); when a new
   publisher changes that outcome the subscription is re-created;
-* the offered QoS profiles of every publisher seen go into the channel and metadata.yaml;
+* the offered QoS profiles of the publishers present when a topic is first subscribed go
+  into its channel and metadata.yaml (as rosbag2; both must agree for readers);
 * log time = receive time on the node clock (simulated time under ``use_sim_time``, as
   ``ros2 bag record`` does; 0 before the first ``/clock``); publish time = the DDS source
   timestamp (the publisher's wall clock);

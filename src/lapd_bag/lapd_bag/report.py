@@ -4,8 +4,9 @@ Rebuilds what the run monitor computes, from the recorded messages:
 
 * the trace: the ``/lapd/ancillary/sample`` rows (``lapd_msgs_py.packing.sample_from_msg``
   on the decoded Float64MultiArray, field order ``SAMPLE_FIELDS``) in receive order
-  (log time, then the recorder's write order), up to the supervisor's first DONE/FAULT
-  after the run started -- where the monitor stops collecting;
+  (log time, then the recorder's write order), those published (MCAP publish time =
+  publisher wall clock) before the supervisor's first DONE/FAULT -- where the monitor
+  stops collecting;
 * NMPC solve times and failures from the ``/lapd/nmpc/reference`` plan metadata rows;
 * ``wall_s`` = publisher wall-clock time (MCAP publish time) from the DEPOSIT state
   message to the DONE/FAULT one; simulated time = last - first ``time_s`` of the trace;
@@ -46,6 +47,7 @@ def collect(bag) -> dict:
     state, deposit_wall, end_wall, finished = "", math.nan, math.nan, False
     laser_on, laser_samples = False, []
     nmpc_values, ancillary_values = {}, {}
+    late_samples = []
     for record, msg in iter_decoded(bag, wanted):
         wall = record.publish_time or record.log_time
         if record.topic == topics.LASER_ENABLE_TOPIC:
@@ -54,6 +56,8 @@ def collect(bag) -> dict:
             position, _, stamp = packing.stage_from_msg(msg)
             laser_samples.append((stamp, position, laser_on))
         elif finished:
+            if record.topic == topics.ANCILLARY_SAMPLE_TOPIC:
+                late_samples.append((record, msg))
             continue
         elif record.topic == topics.SUPERVISOR_STATE_TOPIC:
             state = str(msg.data)
@@ -62,7 +66,7 @@ def collect(bag) -> dict:
             if state in ("DONE", "FAULT") and rows:
                 end_wall, finished = wall, True
         elif record.topic == topics.ANCILLARY_SAMPLE_TOPIC:
-            rows.append(packing.sample_from_msg(msg))
+            rows.append((wall, packing.sample_from_msg(msg)))
         elif record.topic == topics.NMPC_REFERENCE_TOPIC:
             plan = packing.plan_from_msg(msg)
             solve_times.append(plan.solve_time_s)
@@ -74,6 +78,13 @@ def collect(bag) -> dict:
                     nmpc_values = values
                 elif status.name.startswith("lapd_ancillary"):
                     ancillary_values = values
+    if math.isfinite(end_wall):
+        # Samples published before the DONE/FAULT state (publisher wall clock): the
+        # receive order of the two topics can differ by a message or two near the end.
+        rows += [(w, packing.sample_from_msg(m)) for r, m in late_samples if (w := r.publish_time or r.log_time) < end_wall]
+        rows = [row for w, row in rows if w < end_wall]
+    else:
+        rows = [row for _, row in rows]
     wall_s = (end_wall - deposit_wall) * 1e-9 if math.isfinite(deposit_wall) and math.isfinite(end_wall) else math.nan
     return dict(rows=rows, solve_times=solve_times, failures=failures, state=state, wall_s=wall_s,
                 laser_samples=laser_samples, nmpc_values=nmpc_values, ancillary_values=ancillary_values)

@@ -79,7 +79,7 @@ class NmpcConfig:
     integrator_substeps: int = 2
     solver: str = "sqp"
     max_iterations: int = 50
-    tolerance: float = 1e-8
+    tolerance: float = 1e-6
     compile: bool = False
 
     def __post_init__(self) -> None:

@@ -113,10 +113,9 @@ class PlantNode(Node):
             self._last_s = None
             self.create_timer(1.0 / self.physics_rate_hz, self._on_physics)
         else:
-            self._pub_clock = self.create_publisher(
-                Clock, topics.CLOCK_TOPIC,
-                QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE),
-            )
+            # Reliable, so that no simulated tick is lost; rclpy's TimeSource subscribes best
+            # effort, which a reliable publisher serves.
+            self._pub_clock = self.create_publisher(Clock, topics.CLOCK_TOPIC, qos.command_qos())
             self.create_subscription(Header, topics.STEP_DONE_TOPIC, self._on_step_done, qos.command_qos())
             self._thread = threading.Thread(target=self._lockstep_loop, name="lapd_lockstep", daemon=True)
         self.get_logger().info(

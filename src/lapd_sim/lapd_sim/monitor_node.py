@@ -74,7 +74,8 @@ class MonitorNode(Node):
         self.deposit_wall_s = math.nan
 
         self.create_subscription(Float64MultiArray, topics.ANCILLARY_SAMPLE_TOPIC, self._on_sample, qos.sample_qos())
-        self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.latched_qos())
+        # Every plan counts (solve times), so a deep history rather than the latched depth 1.
+        self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.sample_qos())
         self.create_subscription(String, topics.SUPERVISOR_STATE_TOPIC, self._on_state, qos.latched_qos())
         self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
         self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, qos.sensor_qos())

@@ -1,0 +1,151 @@
+"""lapd-recorder-node on a real lockstep graph run; lapd-report reproduces the run's metrics.
+
+One launch (~25 s) is recorded twice: ``full`` is the bag the launch script records itself
+(its recorder starts first and stops last), ``cut`` a second recorder of the test's own,
+stopped with SIGTERM in the middle of the run.
+"""
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from mcap.reader import make_reader
+
+from lapd_bag.bag_reader import read_records, schemas, typestore_from_definitions
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _recorder(out: Path, log: Path) -> subprocess.Popen:
+    return subprocess.Popen(
+        ["lapd-recorder-node", "--ros-args", "-p", f"output_dir:={out}", "-p", "use_sim_time:=true"],
+        stdout=open(log, "w"), stderr=subprocess.STDOUT)
+
+
+def _stop(proc: subprocess.Popen, sig) -> int:
+    proc.send_signal(sig)
+    return proc.wait(timeout=20)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    base = tmp_path_factory.mktemp("bag_graph")
+    cut, run_dir = base / "cut", base / "run"
+    full = run_dir / "bag"
+    recorders = {"cut": _recorder(cut, base / "cut.log")}
+    try:
+        time.sleep(1.5)
+        launch = subprocess.Popen(["bash", str(REPO / "scripts" / "launch_cell.sh"), "--mode", "lockstep",
+                                   "--out", str(run_dir), "--timeout", "120"],
+                                  stdout=open(base / "launch.log", "w"), stderr=subprocess.STDOUT)
+        # SIGTERM the second recorder once the track is running (samples are being published).
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and launch.poll() is None:
+            if (run_dir / "logs" / "plant.log").exists():
+                break
+            time.sleep(0.2)
+        time.sleep(6.0)
+        cut_rc = _stop(recorders["cut"], signal.SIGTERM)
+        launch_rc = launch.wait(timeout=150)
+        # The launch script's recorder has exited with it; its log tells how.
+        full_rc = 1 if "Traceback" in (run_dir / "logs" / "recorder.log").read_text() else 0
+    finally:
+        for proc in recorders.values():
+            if proc.poll() is None:
+                proc.kill()
+    assert launch_rc == 0, (base / "launch.log").read_text()
+    return dict(full=full, cut=cut, run=run_dir, base=base, full_rc=full_rc, cut_rc=cut_rc)
+
+
+def _check_readable(bag: Path) -> dict:
+    """Both readers open the bag and every message decodes; returns {topic: count}."""
+    from rosbags.highlevel import AnyReader
+
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["version"] == 9 and info["storage_identifier"] == "mcap"
+    store = typestore_from_definitions(schemas(bag))
+    counts: dict = {}
+    for name in info["relative_file_paths"]:
+        with open(bag / name, "rb") as handle:
+            reader = make_reader(handle)
+            for schema, channel, message in reader.iter_messages():
+                assert schema.encoding == "ros2msg"
+                store.deserialize_cdr(message.data, schema.name)
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    with AnyReader([bag]) as reader:
+        any_counts: dict = {}
+        for connection, _, raw in reader.messages():
+            reader.deserialize(raw, connection.msgtype)
+            any_counts[connection.topic] = any_counts.get(connection.topic, 0) + 1
+    assert any_counts == counts
+    meta_counts = {t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]}
+    assert {k: v for k, v in meta_counts.items() if v} == counts
+    return counts
+
+
+def test_recorder_exits_cleanly(run):
+    assert run["full_rc"] == 0 and run["cut_rc"] == 0
+
+
+def test_full_bag_has_every_reliable_message_the_graph_published(run):
+    counts = _check_readable(run["full"])
+    metrics = json.loads((run["run"] / "metrics.json").read_text())
+    trace_rows = len((run["run"] / "trace.csv").read_text().strip().splitlines()) - 1
+    # The monitor stops at DONE: the samples published before the DONE state message are its rows.
+    records = read_records(run["full"], ["/lapd/ancillary/sample", "/lapd/supervisor/state", "/lapd/nmpc/reference"])
+    store = typestore_from_definitions(schemas(run["full"]))
+    done = next(r for r in records if r.topic == "/lapd/supervisor/state"
+                and store.deserialize_cdr(r.data, r.msgtype).data == "DONE")
+    before_done = sum(r.topic == "/lapd/ancillary/sample" and r.publish_time < done.publish_time for r in records)
+    plans_before_done = sum(r.topic == "/lapd/nmpc/reference" and r.publish_time < done.publish_time for r in records)
+    assert before_done == trace_rows >= metrics["samples"] > 0
+    # The monitor's plan subscription keeps only the last plan (latched QoS, depth 1), so it may
+    # miss one; the bag has every plan the NMPC reports in its diagnostics.
+    assert plans_before_done >= metrics["nmpc_solves"] > 0
+    solves = [int(kv.value) for r in read_records(run["full"], ["/diagnostics"])
+              for st in store.deserialize_cdr(r.data, r.msgtype).status if st.name.startswith("lapd_nmpc")
+              for kv in st.values if kv.key == "solves"]
+    assert counts["/lapd/nmpc/reference"] >= max(solves) > 0
+    assert counts["/lapd/supervisor/state"] >= 5  # IDLE RUN_UP DEPOSIT RUN_OUT DONE
+    # Lockstep: every answered sample produced one step_done, one power and one speed command.
+    assert counts["/lapd/sim/step_done"] >= before_done
+    assert counts["/clock"] > 0
+
+
+def test_report_reproduces_the_run_metrics(run):
+    out = run["base"] / "report"
+    proc = subprocess.run(["lapd-report", str(run["full"]), "--out", str(out)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    ours = json.loads((out / "metrics.json").read_text())
+    theirs = json.loads((run["run"] / "metrics.json").read_text())
+    assert set(theirs) <= set(ours)
+    assert ours["max_abs_height_error_mm"] == pytest.approx(theirs["max_abs_height_error_mm"], rel=0.01)
+    assert ours["mean_abs_temperature_error_K"] == pytest.approx(theirs["mean_abs_temperature_error_K"], rel=0.01)
+    assert ours["samples"] == theirs["samples"]
+    assert ours["nmpc_solves"] >= theirs["nmpc_solves"]
+    assert ours["wall_s"] == pytest.approx(theirs["wall_s"], rel=0.1)
+    assert ours["laser_on_max_position_mm"] <= theirs["laser_on_max_position_mm"] + 1e-9
+    for name in ("fig7_outputs.png", "fig8_power.png", "fig9_speed.png", "trace.csv"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_sigterm_mid_run_leaves_a_readable_bag(run):
+    counts = _check_readable(run["cut"])
+    full = _check_readable(run["full"])
+    assert 0 < counts["/lapd/ancillary/sample"] < full["/lapd/ancillary/sample"]
+
+
+def test_cli_info_and_export(run, tmp_path):
+    info = subprocess.run(["lapd-bag", "info", str(run["full"])], capture_output=True, text=True)
+    assert info.returncode == 0, info.stderr
+    assert "/lapd/ancillary/sample" in info.stdout and "transient_local" in info.stdout
+    out = tmp_path / "csv"
+    export = subprocess.run(["lapd-bag", "export", str(run["full"]), "--csv", str(out)], capture_output=True, text=True)
+    assert export.returncode == 0, export.stderr
+    header = (out / "lapd__pyrometer__temperature.csv").read_text().splitlines()[0].split(",")
+    assert "temperature" in header and "temperature_K" in header
+    sample_header = (out / "lapd__ancillary__sample.csv").read_text().splitlines()[0].split(",")
+    assert "temperature_K" in sample_header and "height_m" in sample_header
