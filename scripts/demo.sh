@@ -53,3 +53,7 @@ wait "$child" || rc=$?
 child=""
 [ "$rc" -eq 0 ] || { echo "lapd demo: the graph run failed (exit ${rc}); logs in ${out}/graph_realtime/logs" >&2; exit "$rc"; }
 echo "lapd demo: graph run metrics, trace and Figs. 7-9 in ${out}/graph_realtime"
+echo
+echo "lapd demo: the same metrics and figures again, from the run's rosbag2 (MCAP) bag alone:"
+lapd-report "${out}/graph_realtime/bag" --out "${out}/graph_realtime/report"
+python -m lapd_sim.launch_info summary "${out}/graph_realtime/report/metrics.json"

@@ -200,7 +200,7 @@ def _over_temperature(rig):
 
 def _proposal_silent(rig):
     rig.propose = False
-    for _ in range(int(0.25 / DT) + 2):
+    for _ in range(int(0.5 / DT) + 2):
         rig.advance()
 
 
@@ -278,7 +278,7 @@ def test_no_proposal_ever_in_deposit_faults_after_grace():
     entered = rig.t
     rig.run_to(State.FAULT)
     assert "no ancillary proposal within" in rig.sup.fault_reason
-    assert rig.t - entered == pytest.approx(0.25 + 0.6, abs=2 * DT)  # proposal_timeout_s + nmpc_timeout_s
+    assert rig.t - entered == pytest.approx(0.5 + 0.6, abs=2 * DT)  # proposal_timeout_s + nmpc_timeout_s
 
 
 def test_stale_sensor_timing():

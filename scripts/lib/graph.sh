@@ -72,7 +72,9 @@ REC_PID=""
 start_recorder() {
     local rec_args=(-p "output_dir:=${out}/bag")
     [ "$mode" = lockstep ] && rec_args+=(-p use_sim_time:=true)
-    lapd-recorder-node --ros-args "${rec_args[@]}" >"$out/logs/recorder.log" 2>&1 &
+    local prefix=()
+    mapfile -t prefix < <(nice_prefix recorder)
+    "${prefix[@]}" lapd-recorder-node --ros-args "${rec_args[@]}" >"$out/logs/recorder.log" 2>&1 &
     REC_PID=$!
     echo "lapd: started recorder (pid ${REC_PID}), bag ${out}/bag"
     trap stop_recorder EXIT
@@ -94,7 +96,9 @@ ORDER=()
 # Scheduling priority (nice) per node: the interlock and the simulated sensors first, then the
 # fast control loop; on a busy 2-core machine this keeps CPU stalls from reading as dead sensors.
 # Raising priority needs privileges; without them the nodes run at the default priority.
-declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5)
+# The recorder too: a reliable reader whose process is starved delays its acknowledgements,
+# and a reliable writer with a full history then blocks (the ancillary's proposals, say).
+declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5 [recorder]=-5)
 nice_prefix() {
     local n="${NICENESS[$1]:-0}"
     if [ "$n" -ne 0 ] && nice -n "$n" true 2>/dev/null; then printf 'nice\n-n\n%s\n' "$n"; fi

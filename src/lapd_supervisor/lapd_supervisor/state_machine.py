@@ -112,7 +112,7 @@ class SupervisorConfig:
     stop_lookahead_m: float = 0.0
     sensor_timeout_s: float = 0.04
     startup_timeout_s: float = 10.0
-    proposal_timeout_s: float = 0.25
+    proposal_timeout_s: float = 0.5
     nmpc_timeout_s: float = 0.6
     temperature_limit_K: float = 3000.0
     temperature_range_K: tuple[float, float] = (200.0, 3500.0)
