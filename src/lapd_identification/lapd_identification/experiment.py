@@ -1,22 +1,23 @@
 """The open-loop identification experiment (paper Sec. 2.3, Fig. 4) and its identifiability (pure).
 
 The experiment is a sequence of steps of laser power q and stage speed v inside the
-actuator box U (:data:`DEFAULT_SEGMENTS`, 12 segments of 0.6-0.9 s, 8.8 s).  It is built so
+actuator box U (:data:`DEFAULT_SEGMENTS`, 12 segments of 0.7-0.9 s, 8.9 s).  It is built so
 that every direction of Theta = [tau_H, tau_T, D, E, eta_m0, k_T, eta_q0, k_q, k_v] is
 excited:
 
-* power steps at fixed speed and speed steps at fixed power (each input alone), and
-  joint steps of both (segments 6, 8, 10, 11), so the q-v coupling D q v of the aspect
+* power steps at fixed speed and speed steps at fixed power (each input alone: into
+  segments 2-5, 1-based), and joint steps of both (into segments 6-12), so the q-v coupling D q v of the aspect
   ratio is separated from E v and from the absorptivity's exp(-k_v v);
-* power over nearly all of U (450-1300 W): the curvature of 1 - exp(-k_q q) is what
+* power over all of U (400-1400 W): the curvature of 1 - exp(-k_q q) is what
   separates k_q from eta_q0 (k_q q is only 0.06-0.18, so these two are the most
   correlated pair);
-* three segments with a small superheat T - T_m (60-100 K: low power, high speed), where
+* five segments with a small superheat T - T_m (15-130 K: low power, high speed), where
   eta_m = eta_m0 (1 - exp(-k_T (T - T_m))) is not saturated, so k_T is seen apart from
   eta_m0;
 * every segment lasts 2-3 tau_T (>= 5 tau_H), so both time constants show in every step;
 * the top corner of U, where the aspect-ratio guard is active (NOTES.md), is avoided:
-  the raw aspect ratio stays >= 0.44 for Table 1 and >= 0.3 for any Theta within 20 % of it.
+  the raw aspect ratio 1 + (D q + E) v stays >= 0.3 for Table 1 and >= 0.1 (twice the
+  floor) for any Theta within 20 % of it (:meth:`StepExperiment.check`).
 
 :func:`identifiability` returns the relative sensitivity matrix of the outputs with
 respect to ln Theta along the experiment, its rank and condition number, and the
@@ -58,16 +59,16 @@ class Segment:
 _DEFAULT_TABLE = (
     (0.9, 800.0, 5.0),    # start: mid box
     (0.7, 1100.0, 5.0),   # power up
-    (0.7, 1100.0, 8.0),   # speed up
+    (0.7, 1100.0, 8.0),   # speed up (near the guard: E v / (L/W) largest)
     (0.8, 650.0, 8.0),    # power down: small superheat (k_T)
     (0.7, 650.0, 3.0),    # speed down
     (0.7, 1000.0, 2.5),   # power up at low speed
-    (0.7, 1300.0, 4.0),   # both up: high power
-    (0.7, 900.0, 7.0),    # power down, speed up
-    (0.8, 450.0, 2.0),    # low power, lowest speed
-    (0.7, 600.0, 10.0),   # both: highest speed, small superheat (k_T, k_v)
-    (0.7, 1200.0, 6.0),   # both
-    (0.8, 700.0, 4.0),    # both down
+    (0.7, 1400.0, 5.0),   # both up: the top of the power range (k_q)
+    (0.7, 900.0, 9.0),    # power down, speed up
+    (0.8, 400.0, 2.0),    # the bottom of the power range, lowest speed
+    (0.7, 600.0, 10.0),   # both: highest speed, superheat near 0 (k_T, k_v)
+    (0.7, 1250.0, 7.0),   # both up, near the guard
+    (0.8, 500.0, 4.0),    # both down
 )
 DEFAULT_SEGMENTS = tuple(Segment(d, q, v * 1e-3) for d, q, v in _DEFAULT_TABLE)
 
@@ -112,7 +113,7 @@ class StepExperiment:
                      for values in (np.array([s.power_W for s in self.segments]),
                                     np.array([s.speed_m_per_s for s in self.segments])))
 
-    def check(self, params: ModelParameters, min_raw_aspect_ratio: float = 0.3) -> list[str]:
+    def check(self, params: ModelParameters, min_raw_aspect_ratio: float = 0.1) -> list[str]:
         """Problems of the experiment for ``params``: inputs outside U, or the aspect-ratio guard near."""
         box = InputBox.actuator(params)
         problems = []
@@ -245,64 +246,17 @@ def simulate_experiment(experiment: StepExperiment, params: ModelParameters, dt_
 # --------------------------------------------------------------------------- identifiability
 
 
-@dataclass(frozen=True)
-class Identifiability:
-    """Local identifiability of Theta along an experiment.
-
-    ``sensitivity`` is the (2 (n + 1), 9) matrix of d y / d ln theta_j with the height rows
-    scaled by sqrt(alpha_H dt) and the temperature rows by sqrt(alpha_T dt) (the weights of
-    the objective), so its singular values are those of the Gauss-Newton approximation of
-    the objective's Hessian in relative parameter changes.
-    """
-
-    singular_values: np.ndarray
-    rank: int
-    condition_number: float
-    weakest_direction: dict[str, float]         # right singular vector of the smallest singular value
-    relative_std_error: dict[str, float]        # 1-sigma relative error of each theta at the noise level
-    names: tuple[str, ...] = THETA_NAMES
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "singular_values": [float(s) for s in self.singular_values],
-            "rank": int(self.rank),
-            "condition_number": float(self.condition_number),
-            "weakest_direction": self.weakest_direction,
-            "relative_std_error_at_noise": self.relative_std_error,
-        }
-
-
 def identifiability(experiment: StepExperiment, params: ModelParameters, dt_s: float = 2e-3,
                     noise_height_m: float = DEFAULT_NOISE_HEIGHT_M,
                     noise_temperature_K: float = DEFAULT_NOISE_TEMPERATURE_K,
-                    sample_period_s: tuple[float, float] = (0.01, 0.004)) -> Identifiability:
+                    sample_period_s: tuple[float, float] = (0.01, 0.004)):
     """Rank and condition number of the output sensitivity to ln Theta along ``experiment``.
 
-    The weights are those of :func:`lapd_identification.identify.output_weights` (1 /
-    variance of each output over the run).  The standard errors assume independent
-    Gaussian noise of the given levels on CCD and pyrometer samples taken every
-    ``sample_period_s`` = (CCD, pyrometer) seconds (the cell's 100 Hz and 250 Hz).
+    See :func:`lapd_identification.identify.identifiability_of`; the noise levels and the
+    sample periods (CCD, pyrometer: the cell's 100 Hz and 250 Hz) give the standard errors.
     """
-    from lapd_identification.identify import output_weights
-    from lapd_identification.simulation import GridSimulator
+    from lapd_identification.identify import fit_data_from_arrays, identifiability_of
 
     run = simulate_experiment(experiment, params, dt_s)
-    sim = GridSimulator(params, dt_s, len(run.power_W))
-    d_h, d_t = sim.sensitivity(params.theta(), run.height_m[0], run.temperature_K[0], run.power_W, run.speed_m_per_s)
-    alpha_h, alpha_t = output_weights(run.height_m, run.temperature_K)
-    matrix = np.vstack([d_h * math.sqrt(alpha_h * dt_s), d_t * math.sqrt(alpha_t * dt_s)])
-    u, s, vt = np.linalg.svd(matrix, full_matrices=False)
-    tol = s.max() * max(matrix.shape) * np.finfo(float).eps
-    rank = int((s > tol).sum())
-    weakest = vt[-1] * np.sign(vt[-1][np.argmax(np.abs(vt[-1]))])
-    # Fisher information of ln theta from the raw samples: sum over samples of J^T J / sigma^2.
-    fisher = (d_h.T @ d_h) * (dt_s / sample_period_s[0]) / noise_height_m**2 \
-        + (d_t.T @ d_t) * (dt_s / sample_period_s[1]) / noise_temperature_K**2
-    cov = np.linalg.pinv(fisher)
-    return Identifiability(
-        singular_values=s,
-        rank=rank,
-        condition_number=float(s[0] / s[-1]) if s[-1] > 0 else math.inf,
-        weakest_direction={n: float(w) for n, w in zip(THETA_NAMES, weakest)},
-        relative_std_error={n: float(math.sqrt(max(c, 0.0))) for n, c in zip(THETA_NAMES, np.diag(cov))},
-    )
+    data = fit_data_from_arrays(run.time_s, run.power_W, run.speed_m_per_s, run.height_m, run.temperature_K)
+    return identifiability_of(data, params, (noise_height_m, noise_temperature_K), sample_period_s)

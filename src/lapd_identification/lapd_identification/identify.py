@@ -13,8 +13,10 @@ Pipeline (paper Sec. 2.3):
    only while the laser is on.  The window is the longest contiguous interval where the
    rule holds.  The applied speed is the measured stage velocity (it follows the command
    under the stage's acceleration limit), or the speed command when the stage topic is
-   absent.  Inputs are the exact means over each grid interval; the measurements are
-   linearly interpolated to the grid points.
+   absent.  Inputs are the means over each grid interval; the measurements inside the
+   window are linearly interpolated to the grid points, and the grid starts at the first
+   instant with both a height and a temperature sample inside the window (so the first
+   measured state is never interpolated across the ignition jump).
 3. :func:`objective`: Eq. (9) on the grid, J = (1/t_w) sum_k dt [alpha_H (H_k - H_p,k)^2 +
    alpha_T (T_k - T_p,k)^2], the model simulated by fixed-step RK4 of
    :func:`lapd_model.model.time_derivatives` from the first measured state
@@ -187,21 +189,32 @@ def prepare(rec: Recording, params: ModelParameters, dt_s: float = DEFAULT_DT_S,
     if not (math.isfinite(dt_s) and dt_s > 0.0):
         raise IdentificationError(f"dt = {dt_s!r}: must be > 0")
     lo, hi = window if window is not None else fit_window(rec, params)
-    steps = int(math.floor((hi - lo) / dt_s + 1e-9))
+    # Only samples inside the window count, and the grid starts at the first instant with both
+    # a height and a temperature sample inside it: the initial state is measured, never
+    # interpolated across the ignition (where H and T jump from the cold, laser-off values).
+    def inside(t, v):
+        m = (t >= lo) & (t <= hi)
+        return t[m], v[m]
+
+    th, h = inside(rec.height_time_s, rec.height_m)
+    tt, temp = inside(rec.temperature_time_s, rec.temperature_K)
+    if th.size < 2 or tt.size < 2:
+        raise IdentificationError(f"fit window [{lo:.3f}, {hi:.3f}] s holds fewer than 2 height or temperature samples")
+    start, stop = max(th[0], tt[0]), min(th[-1], tt[-1])
+    steps = int(math.floor((stop - start) / dt_s + 1e-9))
     if steps < 10:
         raise IdentificationError(f"fit window [{lo:.3f}, {hi:.3f}] s is shorter than 10 grid steps of {dt_s} s")
-    grid = lo + dt_s * np.arange(steps + 1)
+    grid = start + dt_s * np.arange(steps + 1)
     power = _subsampled_means(lambda t: _zoh(rec.power_time_s, rec.power_W, t), grid)
     speed = _subsampled_means(lambda t: _applied_speed(rec, t), grid)
-    height = np.interp(grid, rec.height_time_s, rec.height_m)
-    temperature = np.interp(grid, rec.temperature_time_s, rec.temperature_K)
+    height = np.interp(grid, th, h)
+    temperature = np.interp(grid, tt, temp)
 
-    def inside(t, v):
+    def span(t, v):
         m = (t >= grid[0]) & (t <= grid[-1])
         return t[m], v[m]
 
-    return FitData(dt_s, grid, power, speed, height, temperature, (lo, hi),
-                   inside(rec.height_time_s, rec.height_m), inside(rec.temperature_time_s, rec.temperature_K))
+    return FitData(dt_s, grid, power, speed, height, temperature, (lo, hi), span(th, h), span(tt, temp))
 
 
 def fit_data_from_arrays(time_s, power_W, speed_m_per_s, height_m, temperature_K) -> FitData:
@@ -324,9 +337,9 @@ def fit(data: FitData, initial: ModelParameters, max_iter: int = 6000, *,
     j_initial = obj(theta0)
     state = {"iterations": 0, "best": j_initial}
 
-    def callback(intermediate):
+    def callback(intermediate_result):
         state["iterations"] += 1
-        state["best"] = min(state["best"], float(intermediate.fun))
+        state["best"] = min(state["best"], float(intermediate_result.fun))
         if progress is not None and state["iterations"] % progress_every == 0:
             progress(state["iterations"], state["best"])
 
@@ -342,7 +355,7 @@ def fit(data: FitData, initial: ModelParameters, max_iter: int = 6000, *,
             "xatol": xatol, "fatol": fatol})
         converged = bool(res.success)
         message = str(res.message)
-        improved = float(res.fun) < best * (1.0 - 1e-9) - 1e-300
+        improved = float(res.fun) < best - max(1e-6 * best, fatol)
         if float(res.fun) <= best:
             z, best = np.clip(res.x, lo, hi), float(res.fun)
         restarts += 1
@@ -369,6 +382,76 @@ def relative_rms_errors(data: FitData, params: ModelParameters, theta=None) -> d
         model = np.interp(t, data.time_s, traj[row])
         out[f"relative_rms_{key}_percent"] = float(100.0 * np.sqrt(np.mean((model - v) ** 2)) / np.max(np.abs(v)))
     return out
+
+
+@dataclass(frozen=True)
+class Identifiability:
+    """Local identifiability of Theta along one experiment.
+
+    From the sensitivity matrix S (2 (n + 1), 9) of the outputs on the grid to ln theta_j,
+    with the height rows scaled by sqrt(alpha_H dt / t_w) and the temperature rows by
+    sqrt(alpha_T dt / t_w) (the weights of the objective): its singular values are those of
+    the Gauss-Newton Hessian of J in relative parameter changes.  Full rank (9) means
+    every direction of Theta changes the outputs; the condition number says how unevenly.
+    ``relative_std_error`` is the 1-sigma relative error of each theta that independent
+    Gaussian noise of the given levels on the raw samples implies (Fisher information).
+    """
+
+    singular_values: tuple[float, ...]
+    rank: int
+    condition_number: float
+    weakest_direction: dict[str, float]     # right singular vector of the smallest singular value
+    relative_std_error: dict[str, float]
+    noise: tuple[float, float]              # (height [m], temperature [K]) used for the errors
+
+    def to_dict(self) -> dict:
+        return {
+            "rank": int(self.rank),
+            "condition_number": float(self.condition_number),
+            "singular_values": [float(v) for v in self.singular_values],
+            "weakest_direction": self.weakest_direction,
+            "relative_std_error": self.relative_std_error,
+            "noise_height_m": float(self.noise[0]),
+            "noise_temperature_K": float(self.noise[1]),
+        }
+
+
+def identifiability_of(data: FitData, params: ModelParameters, noise: tuple[float, float],
+                       sample_period_s: tuple[float, float]) -> Identifiability:
+    """:class:`Identifiability` of Theta at ``params`` for the inputs and initial state of ``data``.
+
+    ``noise`` = (height std [m], temperature std [K]) per raw sample; ``sample_period_s`` =
+    (CCD, pyrometer) sample periods [s].
+    """
+    sim = GridSimulator(params, data.dt_s, data.steps)
+    h0, t0 = data.initial_state
+    d_h, d_t = sim.sensitivity(params.theta(), h0, t0, data.power_W, data.speed_m_per_s)
+    alpha_h, alpha_t = output_weights(data.height_m, data.temperature_K)
+    scale = data.dt_s / (data.dt_s * data.steps)
+    matrix = np.vstack([d_h * math.sqrt(alpha_h * scale), d_t * math.sqrt(alpha_t * scale)])
+    _, s, vt = np.linalg.svd(matrix, full_matrices=False)
+    rank = int((s > s.max() * max(matrix.shape) * np.finfo(float).eps).sum())
+    weakest = vt[-1] * np.sign(vt[-1][np.argmax(np.abs(vt[-1]))])
+    fisher = (d_h.T @ d_h) * (data.dt_s / sample_period_s[0]) / noise[0] ** 2 \
+        + (d_t.T @ d_t) * (data.dt_s / sample_period_s[1]) / noise[1] ** 2
+    cov = np.linalg.pinv(fisher)
+    return Identifiability(
+        tuple(float(v) for v in s), rank, float(s[0] / s[-1]) if s[-1] > 0 else math.inf,
+        {n: float(w) for n, w in zip(THETA_NAMES, weakest)},
+        {n: float(math.sqrt(max(c, 0.0))) for n, c in zip(THETA_NAMES, np.diag(cov))},
+        (float(noise[0]), float(noise[1])),
+    )
+
+
+def residual_noise(data: FitData, params: ModelParameters) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(RMS residual of H [m] and T [K] at the raw samples, median sample periods [s] of CCD and pyrometer)."""
+    traj = Objective(data, params).trajectory(params.theta())
+    rms, periods = [], []
+    for row, (t, v) in ((0, data.height_samples), (1, data.temperature_samples)):
+        model = np.interp(t, data.time_s, traj[row])
+        rms.append(float(np.sqrt(np.mean((model - v) ** 2))))
+        periods.append(float(np.median(np.diff(t))) if t.size > 1 else data.dt_s)
+    return (rms[0], rms[1]), (periods[0], periods[1])
 
 
 def recovery_errors(fitted: Sequence[float], true: Sequence[float]) -> dict[str, float]:
