@@ -98,7 +98,7 @@ ORDER=()
 # Raising priority needs privileges; without them the nodes run at the default priority.
 # The recorder too: a reliable reader whose process is starved delays its acknowledgements,
 # and a reliable writer with a full history then blocks (the ancillary's proposals, say).
-declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5 [recorder]=-5)
+declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5 [nmpc]=-5 [recorder]=-5)
 nice_prefix() {
     local n="${NICENESS[$1]:-0}"
     if [ "$n" -ne 0 ] && nice -n "$n" true 2>/dev/null; then printf 'nice\n-n\n%s\n' "$n"; fi
