@@ -21,11 +21,14 @@ trap 'on_signal TERM 143' TERM
 echo "lapd: cell in ${mode} mode, controller ${controller}, run folder ${out}"
 start_recorder
 start_node monitor lapd-monitor-node "${common[@]}" -p "out_dir:=${out}"
-start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p auto_start:=true \
-    -p "stop_lookahead_m:=${sample_step_m}"
 start_node nmpc lapd-nmpc-node "${common[@]}" "${sim[@]}" -p "controller_file:=${controller_config:-''}"
 start_node ancillary lapd-ancillary-node "${common[@]}" "${sim[@]}" -p "controller_file:=${controller_config:-''}" \
     -p "controller:=${controller}"
+# The supervisor comes last but for the plant: with --auto-start (or under launch_cell.sh)
+# it starts the track as soon as it sees the sensors, so the controllers must be up.
+wait_for_nodes
+start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p auto_start:=true \
+    -p "stop_lookahead_m:=${sample_step_m}"
 # The plant starts the track clock: start it only when the controllers and the monitor are up.
 wait_for_nodes
 start_node plant lapd-plant-node "${common[@]}" -p "mode:=${mode}" -p "cell_file:=${cell_file:-''}" \

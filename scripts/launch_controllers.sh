@@ -24,11 +24,14 @@ start_flag=false
 echo "lapd: controllers in ${mode} mode, controller ${controller}, auto start ${start_flag}, run folder ${out}"
 start_recorder
 start_node monitor lapd-monitor-node "${common[@]}" -p "out_dir:=${out}"
-start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p "auto_start:=${start_flag}" \
-    -p "stop_lookahead_m:=${sample_step_m}"
 start_node nmpc lapd-nmpc-node "${common[@]}" "${sim[@]}" -p "controller_file:=${controller_config:-''}"
 start_node ancillary lapd-ancillary-node "${common[@]}" "${sim[@]}" -p "controller_file:=${controller_config:-''}" \
     -p "controller:=${controller}"
+# The supervisor comes last but for the plant: with --auto-start (or under launch_cell.sh)
+# it starts the track as soon as it sees the sensors, so the controllers must be up.
+wait_for_nodes
+start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p "auto_start:=${start_flag}" \
+    -p "stop_lookahead_m:=${sample_step_m}"
 [ "$start_flag" = false ] && echo "lapd: waiting for the start service /lapd/supervisor/start"
 
 rc=0
