@@ -29,7 +29,7 @@ from std_msgs.msg import Bool, Float64
 from lapd_model.model import time_derivatives
 from lapd_model.parameters import load_model_parameters
 
-RATE_HZ = 200.0
+RATE_HZ = 100.0
 STAGE_TIME_CONSTANT_S = 0.01
 STAGE_START_M = -1.5e-3
 

@@ -15,11 +15,13 @@ usage: $(basename "$0") [--scenario FILE] [--params FILE] [--mode realtime|locks
   --controller-config FILE  controller settings (default lapd_ws/config/controller.yaml in lockstep,
                             controller_realtime.yaml in real time)
   --timeout S               give up after S seconds of wall time (default 600)
+  --supervisor-param K:=V   a supervisor parameter (timeouts and limits, docs/graph.md); repeatable
 USAGE
 }
 
 scenario="" params="" mode="realtime" out="" controller="tube" controller_config="" timeout_s=600
 cell_file="" auto_start=0
+supervisor_params=()
 
 parse_args() {
     while [ "$#" -gt 0 ]; do
@@ -33,6 +35,7 @@ parse_args() {
             --timeout) timeout_s="${2:?--timeout needs seconds}"; shift 2 ;;
             --cell) cell_file="${2:?--cell needs a file}"; shift 2 ;;
             --auto-start) auto_start=1; shift ;;
+            --supervisor-param) supervisor_params+=(-p "${2:?--supervisor-param needs NAME:=VALUE}"); shift 2 ;;
             -h|--help) usage; exit 0 ;;
             *) echo "$(basename "$0"): unknown argument: $1" >&2; usage >&2; exit 2 ;;
         esac
@@ -173,9 +176,10 @@ wait_for_track() {
             if ! alive "$pid"; then
                 rc=0; wait "$pid" || rc=$?
                 echo "lapd: ${name} (pid ${pid}) died with exit code ${rc}; see ${out}/logs/${name}.log" >&2
-                # Give the supervisor's interlocks a moment to act on it (FAULT, laser off)
-                # and the monitor to record it, before the graph is stopped.
-                sleep 1
+                # Give the supervisor's interlocks time to act on it (FAULT, laser off; a killed
+                # NMPC shows as plan silence, nmpc_timeout_s) and the monitor to record it,
+                # before the graph is stopped.
+                sleep 2
                 return 10
             fi
         done
