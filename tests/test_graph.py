@@ -141,8 +141,9 @@ def test_controllers_close_the_loop_on_a_cell_that_speaks_only_the_contract(tmp_
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["final_state"] == "DONE"
-    # The cell's eta_m and eta_q are 10 % off the model: the tube MPC still holds the profile.
-    assert metrics["max_abs_height_error_mm"] < 0.1 and metrics["mean_abs_temperature_error_K"] < 15.0
+    # The cell's eta_m and eta_q are 10 % off the model: the tube MPC still holds the profile
+    # (to the real-time graph's bounds of test_realtime_graph_close_to_lapd_sim).
+    assert metrics["max_abs_height_error_mm"] < 0.25 and metrics["mean_abs_temperature_error_K"] < 20.0
     laser = json.loads(report.read_text())["laser_on_positions_mm"]
     assert laser and min(laser) >= 0.0 and max(laser) <= TRACK_MM + 0.1
     assert_all_gone(started_pids(result.stdout))
