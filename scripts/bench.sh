@@ -37,29 +37,38 @@ cleanup() { if [ -n "$probe_pid" ] && kill -0 "$probe_pid" 2>/dev/null; then kil
 trap 'cleanup; exit 130' INT TERM
 
 start=$(date +%s.%N)
-bash scripts/launch_cell.sh --mode lockstep --out "$out/lockstep" > "$out/lockstep.log" 2>&1
+rm -rf "$out/lockstep" "$out/realtime"
+bash scripts/launch_cell.sh --mode lockstep --out "$out/lockstep" > "$out/lockstep.log" 2>&1 || echo "bench: lockstep run failed (see $out/lockstep.log)" >&2
 lockstep_wall=$(python -c "import time; print(round(time.time() - $start, 2))")
 
 python -m lapd_sim.latency_probe --out "$out/latency.json" &
 probe_pid=$!
-bash scripts/launch_cell.sh --mode realtime --out "$out/realtime" > "$out/realtime.log" 2>&1
+# Lenient interlock timeouts: a CPU stall must not end the measurement (the graph tests check
+# the default timeouts).
+bash scripts/launch_cell.sh --mode realtime --out "$out/realtime" --supervisor-param sensor_timeout_s:=0.3 \
+    --supervisor-param proposal_timeout_s:=2.0 --supervisor-param nmpc_timeout_s:=3.0 \
+    > "$out/realtime.log" 2>&1 || echo "bench: real-time run failed (see $out/realtime.log)" >&2
 cleanup
 
 python - "$out" "$lockstep_wall" <<'PY'
 import json, sys
 from pathlib import Path
 out, wall = Path(sys.argv[1]), float(sys.argv[2])
-lockstep = json.loads((out / "lockstep" / "metrics.json").read_text())
-realtime = json.loads((out / "realtime" / "metrics.json").read_text())
+def metrics(name):
+    path = out / name / "metrics.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+lockstep, realtime = metrics("lockstep"), metrics("realtime")
 latency = json.loads((out / "latency.json").read_text())
 report = {
     "machine": latency["machine"],
-    "lockstep": {"script_wall_s": wall, "track_wall_s": lockstep["wall_s"],
-                 "realtime_factor": lockstep["realtime_factor"], "samples": lockstep["samples"]},
+    "lockstep": {"script_wall_s": wall, "track_wall_s": lockstep.get("wall_s"),
+                 "realtime_factor": lockstep.get("realtime_factor"), "samples": lockstep.get("samples")},
     "realtime": {"sensor_to_actuator_latency_ms": latency["sensor_to_actuator_latency_ms"],
                  "ancillary_rate_hz": latency["ancillary_rate_hz"],
                  "nmpc_deadline_misses": realtime.get("nmpc_deadline_misses"),
-                 "nmpc_solve_ms": realtime["nmpc_solve_ms"]},
+                 "nmpc_solve_ms": realtime.get("nmpc_solve_ms"),
+                 "max_abs_height_error_mm": realtime.get("max_abs_height_error_mm"),
+                 "mean_abs_temperature_error_K": realtime.get("mean_abs_temperature_error_K")},
 }
 (out / "bench_graph.json").write_text(json.dumps(report, indent=2) + "\n")
 print(json.dumps({k: v for k, v in report.items() if k != "machine"}, indent=2))
