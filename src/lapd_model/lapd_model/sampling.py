@@ -1,7 +1,7 @@
-"""The spatial sampling schedule shared by the NMPC and the ancillary loop (paper Table 2).
+"""The spatial sampling schedule of the tube MPC (paper Table 2).
 
-Both controllers decide *from the measurement alone* when a new plan starts,
-so that in lockstep they agree without talking to each other:
+The ancillary loop decides *from the measurement alone* when a new plan starts
+(and asks the NMPC for it), so that lockstep and ``lapd-sim`` agree:
 
 * the first plan starts at the first sample at or past the start point
   (s >= 0) that shows a melt pool (T > T_m): before it, Eq. (2) deposits
