@@ -23,6 +23,7 @@ from types import SimpleNamespace
 import casadi as ca
 import numpy as np
 
+from lapd_model.integrators import rk4_step
 from lapd_model.model import time_derivatives
 from lapd_model.parameters import THETA_NAMES, ModelParameters
 
@@ -42,16 +43,12 @@ def _compiled(process: tuple, steps: int, dt_s: float) -> tuple[ca.Function, ca.
     x = ca.SX.sym("x", 2)
     u = ca.SX.sym("u", 2)
 
-    def f(state):
-        dh, dT = time_derivatives(state[0], state[1], u[0], u[1], params)
+    def f(state, inputs, _reference):
+        dh, dT = time_derivatives(state[0], state[1], inputs[0], inputs[1], params)
         return ca.vertcat(dh, dT)
 
-    h = float(dt_s)
-    k1 = f(x)
-    k2 = f(x + 0.5 * h * k1)
-    k3 = f(x + 0.5 * h * k2)
-    k4 = f(x + h * k3)
-    nxt = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    # Eq. (7) in time: the shared RK4 step, with no reference to sample.
+    nxt = rk4_step(f, x, u, (None, None, None), float(dt_s))
     nxt = ca.vertcat(ca.fmax(nxt[0], 0.0), nxt[1])
     step = ca.Function("lapd_rk4_step", [x, u, theta], [nxt])
     # mapaccum: the state is accumulated, u is mapped over the columns, theta is shared.
