@@ -31,7 +31,7 @@ TRACK_MM = 50.0
 # processes, a CPU stall of 40 ms is not rare, and the default 40 ms sensor timeout would
 # read it as a dead sensor.  The timeouts themselves are tested with their defaults
 # (test_supervisor_node.py, test_pyrometer_loss_... below).
-LENIENT = ("--supervisor-param", "sensor_timeout_s:=0.3", "--supervisor-param", "proposal_timeout_s:=2.0",
+LENIENT = ("--supervisor-param", "sensor_timeout_s:=1.0", "--supervisor-param", "proposal_timeout_s:=2.0",
            "--supervisor-param", "nmpc_timeout_s:=3.0")
 
 
