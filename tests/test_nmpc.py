@@ -12,6 +12,11 @@ from lapd_nmpc.config import NmpcConfig, nmpc_config_from_mapping
 from lapd_nmpc.nominal_mpc import NominalMPC
 
 
+def ca_dense(matrix):
+    """A CasADi DM as a dense numpy array."""
+    return np.asarray(matrix.full())
+
+
 @pytest.fixture(scope="module")
 def params():
     return load_model_parameters()
@@ -82,10 +87,29 @@ def test_plan_respects_V_and_rate_limits(params, solver):
     assert_allclose(plan.temperature_K[0], 2000.0)
 
 
-def test_sqp_and_ipopt_agree(params):
-    plans = [NominalMPC(params, NmpcConfig(solver=name)).plan(2e-3, 0.8e-3, 2090.0, 880.0, 5e-3, sine_reference)
-             for name in ("sqp", "ipopt")]
+@pytest.mark.parametrize("hessian", ["gauss-newton", "exact"])
+def test_sqp_and_ipopt_agree(params, hessian):
+    """Both SQP Hessians reach ipopt's (exact-Hessian) optimum: the approximation changes the path only."""
+    configs = [NmpcConfig(solver="sqp", hessian=hessian), NmpcConfig(solver="ipopt")]
+    plans = [NominalMPC(params, config).plan(2e-3, 0.8e-3, 2090.0, 880.0, 5e-3, sine_reference)
+             for config in configs]
+    assert plans[0].solved and plans[1].solved
     assert_allclose(plans[0].inputs, plans[1].inputs, atol=1e-5)
+
+
+def test_gauss_newton_hessian_is_the_cost_hessian(params):
+    """Eqs. (17)-(18): diagonal Delta s Q, Delta s R and the terminal 1/2 I, times lam_f; no constraint term."""
+    config = NmpcConfig()
+    mpc = NominalMPC(params, config)
+    Np, step = config.prediction_steps, config.step_m
+    hessian_function = mpc._gauss_newton_hessian
+    x = np.random.default_rng(0).normal(size=4 * Np)
+    lam_g = np.random.default_rng(1).normal(size=hessian_function.size1_in(3))
+    hessian = np.asarray(ca_dense(hessian_function(x, np.zeros(hessian_function.size1_in(1)), 2.0, lam_g)))
+    state_weights = np.tile([2 * step * config.q11, 2 * step * config.q22], Np)
+    state_weights[-2:] = 1.0  # z_Np carries only the terminal cost 1/2 |z|^2
+    input_weights = np.tile([2 * step * config.r11, 2 * step * config.r22], Np)
+    assert_allclose(hessian, 2.0 * np.diag(np.concatenate([state_weights, input_weights])), rtol=1e-12)
 
 
 def test_nominal_plant_tracks_reference(params):
@@ -123,7 +147,7 @@ def test_terminal_constraint_off_and_on_both_track(params):
 
 
 def test_failed_solve_keeps_shifted_plan(params):
-    mpc = NominalMPC(params)
+    mpc = NominalMPC(params, NmpcConfig(rescue_solver="none"))
     first = mpc.plan(0.0, 0.8e-3, 2100.0, 880.0, 5e-3, sine_reference)
     previous_inputs = mpc._previous[1].copy()
     real_solver = mpc._solver
@@ -144,10 +168,51 @@ def test_failed_solve_keeps_shifted_plan(params):
     assert_allclose(second.inputs[4:], np.repeat(previous_inputs[-1:], 4, axis=0), atol=1e-12)
 
 
+def test_rescue_solver_takes_over_a_failed_solve(params):
+    mpc = NominalMPC(params)
+    real_solver = mpc._solver
+
+    def failing_solver(**kwargs):
+        out = real_solver(**kwargs)
+        out["x"] = out["x"] * np.nan
+        return out
+
+    failing_solver.stats = real_solver.stats
+    mpc._solver = failing_solver
+    plan = mpc.plan(0.0, 0.8e-3, 2100.0, 880.0, 5e-3, sine_reference)
+    reference = NominalMPC(params, NmpcConfig(solver="ipopt")).plan(0.0, 0.8e-3, 2100.0, 880.0, 5e-3,
+                                                                     sine_reference)
+    assert plan.solved
+    assert (mpc.statistics.rescues, mpc.statistics.rescued, mpc.statistics.failures) == (1, 1, 0)
+    assert_allclose(plan.inputs, reference.inputs, atol=1e-4)
+
+
+def test_cold_starts_far_from_the_reference_converge(params):
+    """Random measured states and last inputs over the operating range: the default solver with its
+    rescue finds ipopt's optimum every time (qrqp alone stalls on about a third of these)."""
+    rng = np.random.default_rng(0)
+    mpc = NominalMPC(params)
+    reference = NominalMPC(params, NmpcConfig(solver="ipopt"))
+    for _ in range(25):
+        mpc.reset()
+        reference.reset()
+        case = (rng.uniform(0, 40e-3), rng.uniform(0.3e-3, 1.3e-3), rng.uniform(1900.0, 2300.0),
+                rng.uniform(300.0, 1300.0), rng.uniform(2e-3, 9.5e-3))
+        plan = mpc.plan(*case, sine_reference)
+        assert plan.solved, case
+        # 1e-3 of the input range (1.4 W, 0.01 mm/s): two solvers stopping at tolerance 1e-6 on a flat optimum
+        assert_allclose(plan.inputs, reference.plan(*case, sine_reference).inputs, atol=1e-3)
+    assert mpc.statistics.failures == 0
+
+
 def test_config_from_mapping_refuses_bad_values():
     assert nmpc_config_from_mapping({"prediction_steps": 10}).prediction_steps == 10
     with pytest.raises(ConfigError, match="nmpc.solver"):
         nmpc_config_from_mapping({"solver": "magic"})
+    with pytest.raises(ConfigError, match="nmpc.hessian = 'bfgs': must be one of gauss-newton, exact"):
+        nmpc_config_from_mapping({"hessian": "bfgs"})
+    with pytest.raises(ConfigError, match="nmpc.rescue_solver = 'qrqp': must be one of ipopt, sqp-qpoases, none"):
+        nmpc_config_from_mapping({"rescue_solver": "qrqp"})
     with pytest.raises(ConfigError, match="unknown key nmpc.'horizon'"):
         nmpc_config_from_mapping({"horizon": 3})
     with pytest.raises(ConfigError, match="nmpc.step_m"):

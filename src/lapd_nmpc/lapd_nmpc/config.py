@@ -18,8 +18,20 @@ from lapd_model.validation import (
     require_mapping,
 )
 
-#: Solvers offered; ``sqp`` (sqpmethod with the qrqp QP solver) is the fast default.
-SOLVERS = ("sqp", "ipopt")
+#: Solvers offered.  ``sqp`` (sqpmethod with CasADi's qrqp QP solver) is the
+#: fast default; ``sqp-qpoases`` (sqpmethod with qpOASES) converges from poor
+#: starts where qrqp stalls, at about twice the cost; ``ipopt`` is the
+#: interior-point reference.
+SOLVERS = ("sqp", "sqp-qpoases", "ipopt")
+
+#: What may re-solve a failed solve before the shifted plan is used.
+RESCUE_SOLVERS = ("ipopt", "sqp-qpoases", "none")
+
+#: Hessians the ``sqp`` solver can use.  The cost (17)-(18) is quadratic in the
+#: decision variables, so the Gauss-Newton Hessian (the cost's, constraint
+#: curvature dropped) is constant and positive definite: no second derivatives
+#: of the integrator, no convexification.  ``exact`` is the Lagrangian's.
+HESSIANS = ("gauss-newton", "exact")
 
 
 @dataclass(frozen=True)
@@ -52,6 +64,14 @@ class NmpcConfig:
         RK4 steps per Delta s in the shooting integrator.
     solver : str
         One of :data:`SOLVERS`.
+    hessian : str
+        One of :data:`HESSIANS`, for ``sqp`` and ``sqp-qpoases`` (ipopt
+        always uses the exact one).
+    rescue_solver : str
+        One of :data:`RESCUE_SOLVERS`: the solver, with the exact Hessian,
+        that re-solves from the same guess when the primary solver fails;
+        only if it fails too is the shifted previous plan used.  Its time
+        counts in the solve time.
     max_iterations : int
         Solver iteration limit.
     tolerance : float
@@ -59,8 +79,8 @@ class NmpcConfig:
     compile : bool
         Compile the NLP to C with the system C compiler when one exists,
         cached by content hash under ``$LAPD_CACHE_DIR`` (about 25 s per new
-        NLP, then about twice as fast a solve).  Off by default: the
-        interpreted solve already meets the 2 ms budget.
+        NLP, then a faster solve).  Off by default: with the Gauss-Newton
+        Hessian the interpreted solve meets the 2 ms budget.
     """
 
     step_m: float = 0.25e-3
@@ -78,6 +98,8 @@ class NmpcConfig:
     terminal_constraint: bool = False
     integrator_substeps: int = 2
     solver: str = "sqp"
+    hessian: str = "gauss-newton"
+    rescue_solver: str = "ipopt"
     max_iterations: int = 50
     tolerance: float = 1e-6
     compile: bool = False
@@ -90,6 +112,11 @@ class NmpcConfig:
             )
         if self.solver not in SOLVERS:
             raise ConfigError(f"nmpc.solver = {self.solver!r}: must be one of {', '.join(SOLVERS)}")
+        if self.rescue_solver not in RESCUE_SOLVERS:
+            raise ConfigError(f"nmpc.rescue_solver = {self.rescue_solver!r}: must be one of "
+                              f"{', '.join(RESCUE_SOLVERS)}")
+        if self.hessian not in HESSIANS:
+            raise ConfigError(f"nmpc.hessian = {self.hessian!r}: must be one of {', '.join(HESSIANS)}")
 
 
 _NUMBERS = {
@@ -137,7 +164,7 @@ def nmpc_config_from_mapping(data: Mapping[str, Any] | None, where: str = "nmpc.
             if not isinstance(value, bool):
                 raise ConfigError(f"{where}{key} = {value!r}: must be true or false")
             values[key] = value
-        elif key == "solver":
+        elif key in ("solver", "hessian", "rescue_solver"):
             values[key] = value
     try:
         return NmpcConfig(**values)

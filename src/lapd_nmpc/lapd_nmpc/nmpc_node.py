@@ -67,7 +67,7 @@ class NmpcNode(Node):
         self.create_timer(1.0, self._publish_diagnostics)
         self._warm_up()
         self.get_logger().info(
-            f"NMPC ready: solver {config.solver}, N_p = {config.prediction_steps}, N = {config.reference_steps}, "
+            f"NMPC ready: solver {config.solver} ({config.hessian} Hessian, rescue {config.rescue_solver}), N_p = {config.prediction_steps}, N = {config.reference_steps}, "
             f"Delta s = {config.step_m * 1e3:g} mm, terminal constraint {'on' if config.terminal_constraint else 'off'}"
         )
 
@@ -113,6 +113,7 @@ class NmpcNode(Node):
         values = {
             "solves": stats.solves,
             "failures": stats.failures,
+            "rescues": stats.rescues,
             "deadline_misses": self.deadline_misses,
             "terminal_active": stats.terminal_active,
             "last_solve_ms": self.last_solve_ms,

@@ -15,9 +15,17 @@ last applied input; optionally the terminal half-space (21).
 
 The NLP is built once (with the reference samples, the measured state and the
 last input as parameters), optionally compiled to C, and each solve is warm
-started from the previous solution shifted by the N steps that elapsed.  A
-failed solve returns the shifted previous plan, re-simulated from the
-measured state, so a plan is always available and never contains NaN.
+started from the previous solution shifted by the N steps that elapsed.
+
+Solvers: the default ``sqp`` is CasADi's sqpmethod with the qrqp QP solver and
+the Gauss-Newton Hessian (the cost (17)-(18) is quadratic in the decision
+variables, so its Hessian is constant and positive definite; the integrator's
+second derivatives, the costliest part of an exact-Hessian SQP step, are never
+evaluated).  qrqp can stall from poor starts, so a failed solve is handed to a
+rescue solver (sqpmethod with qpOASES and the exact Hessian by default) from
+the same guess.  Only if that fails too is the shifted previous plan used,
+re-simulated from the measured state, so a plan is always available and never
+contains NaN.
 """
 
 from __future__ import annotations
@@ -53,10 +61,17 @@ def cache_dir() -> Path:
 
 @dataclass
 class SolverStatistics:
-    """Counters over the controller's life."""
+    """Counters over the controller's life.
+
+    ``rescues`` counts failed primary solves handed to the rescue solver,
+    ``rescued`` those it solved; ``failures`` are solves that fell back to the
+    shifted plan.
+    """
 
     solves: int = 0
     failures: int = 0
+    rescues: int = 0
+    rescued: int = 0
     terminal_active: int = 0
     terminal_infeasible: int = 0
     solve_times_s: list | None = None
@@ -161,11 +176,31 @@ class NominalMPC:
         big = 1e3  # error states are O(0.1); a loose box keeps the QP bounded
         self._lbx = np.concatenate([np.full(2 * Np, -big), np.tile(self.input_low, Np)])
         self._ubx = np.concatenate([np.full(2 * Np, big), np.tile(self.input_high, Np)])
-        self._solver = self._make_solver(nlp)
+        self._gauss_newton_hessian = self._build_gauss_newton_hessian(nlp)
+        self._solver = self._make_solver(nlp, c.solver, c.hessian, c.compile)
+        # The rescue solver is rarely called, so it is never compiled.
+        self._rescue_solver = (None if c.rescue_solver == "none"
+                               else self._make_solver(nlp, c.rescue_solver, "exact", False))
 
-    def _solver_options(self) -> tuple[str, dict]:
+    @staticmethod
+    def _build_gauss_newton_hessian(nlp: dict) -> ca.Function:
+        """Hessian of the Lagrangian without the constraints' curvature.
+
+        The cost (17)-(18) is a sum of squares of decision variables, so this
+        is the constant, positive definite ``lam_f * d2f/dx2``: the
+        Gauss-Newton approximation of the SQP Hessian for the shooting gaps.
+        """
+        x, p, g = nlp["x"], nlp["p"], nlp["g"]
+        lam_f = ca.SX.sym("lam_f")
+        lam_g = ca.SX.sym("lam_g", g.numel())
+        hessian = lam_f * ca.hessian(nlp["f"], x)[0]
+        return ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [hessian],
+                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+
+    def _solver_options(self, solver: str, hessian: str) -> tuple[str, dict]:
+        """The CasADi plugin and options of one of :data:`~lapd_nmpc.config.SOLVERS`."""
         c = self.config
-        if c.solver == "ipopt":
+        if solver == "ipopt":
             return "ipopt", {
                 "ipopt": {
                     "print_level": 0,
@@ -176,10 +211,14 @@ class NominalMPC:
                 },
                 "print_time": False,
             }
-        return "sqpmethod", {
-            "qpsol": "qrqp",
-            "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
-                              "error_on_fail": False},
+        if solver == "sqp-qpoases":
+            qpsol, qpsol_options = "qpoases", {"printLevel": "none", "error_on_fail": False}
+        else:
+            qpsol, qpsol_options = "qrqp", {"print_iter": False, "print_header": False,
+                                            "print_info": False, "error_on_fail": False}
+        options = {
+            "qpsol": qpsol,
+            "qpsol_options": qpsol_options,
             "hessian_approximation": "exact",
             "convexify_strategy": "eigen-clip",  # robust from poor starts (regularize stalls)
             "max_iter": c.max_iterations,
@@ -191,11 +230,15 @@ class NominalMPC:
             "print_time": False,
             "error_on_fail": False,
         }
+        if hessian == "gauss-newton":
+            options["hess_lag"] = self._gauss_newton_hessian
+            del options["convexify_strategy"]  # positive definite by construction
+        return "sqpmethod", options
 
-    def _make_solver(self, nlp: dict) -> ca.Function:
-        plugin, options = self._solver_options()
+    def _make_solver(self, nlp: dict, solver_name: str, hessian: str, compile_: bool) -> ca.Function:
+        plugin, options = self._solver_options(solver_name, hessian)
         solver = ca.nlpsol("nmpc", plugin, nlp, options)
-        if not self.config.compile:
+        if not compile_:
             return solver
         library = self._compiled_library(solver)
         if library is None:
@@ -271,21 +314,16 @@ class NominalMPC:
         guess = self._initial_guess(z0, last_input, ref_matrix)
         parameters = np.concatenate([z0, last_input, ref_matrix.T.ravel()])
 
+        arguments = dict(x0=guess, p=parameters, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
         started = time.perf_counter()
-        solution = self._solver(x0=guess, p=parameters, lbx=self._lbx, ubx=self._ubx,
-                                lbg=self._lbg, ubg=self._ubg)
+        x, g, stats, success = self._solve(self._solver, arguments)
+        if not success and self._rescue_solver is not None:
+            self.statistics.rescues += 1
+            x, g, stats, success = self._solve(self._rescue_solver, arguments)
+            self.statistics.rescued += int(success)
         elapsed = time.perf_counter() - started
-        stats = self._solver.stats()
-        x = np.asarray(solution["x"]).ravel()
-        g = np.asarray(solution["g"]).ravel()
         states = x[: 2 * Np].reshape(Np, 2)
         inputs = x[2 * Np:].reshape(Np, 2)
-        success = bool(stats.get("success", False)) and np.all(np.isfinite(x))
-        if success:
-            # Accept only what respects the constraints: a QP solver may return
-            # "success" on a slightly infeasible point at its iteration limit.
-            tolerance = 1e-6
-            success = bool(np.all(g >= self._lbg - tolerance) and np.all(g <= self._ubg + tolerance))
         terminal_active = False
         if self._terminal_index is not None:
             terminal_active = bool(g[self._terminal_index] > -1e-6)
@@ -302,6 +340,20 @@ class NominalMPC:
         self._previous = (states, inputs)
         return self._make_plan(s0_m, z0, states, inputs, ref_matrix, success, elapsed, stats,
                                terminal_active, source_stamp_s)
+
+    def _solve(self, solver: ca.Function, arguments: dict) -> tuple[np.ndarray, np.ndarray, dict, bool]:
+        """One NLP solve: the decision vector, the constraints, the solver's statistics, success."""
+        solution = solver(**arguments)
+        stats = solver.stats()
+        x = np.asarray(solution["x"]).ravel()
+        g = np.asarray(solution["g"]).ravel()
+        success = bool(stats.get("success", False)) and bool(np.all(np.isfinite(x)))
+        if success:
+            # Accept only what respects the constraints: a QP solver may return
+            # "success" on a slightly infeasible point at its iteration limit.
+            tolerance = 1e-6
+            success = bool(np.all(g >= self._lbg - tolerance) and np.all(g <= self._ubg + tolerance))
+        return x, g, stats, success
 
     def _shifted(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The previous solution advanced by the N steps applied since, padded with its end."""

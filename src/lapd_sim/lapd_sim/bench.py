@@ -71,15 +71,18 @@ def bench_solvers(scenario_path: Path, repeats: int, solvers: list[str]) -> dict
         controller = ControllerConfig(dataclasses.replace(base.nmpc, solver=solver), base.ancillary)
         times: list[float] = []
         factors: list[float] = []
-        failures = 0
+        failures = rescues = 0
         for _ in range(repeats):
             result = run_closed_loop(scenario, params, controller, "tube")
             times.extend(result.solve_times_s)
             factors.append(result.metrics["realtime_factor"])
             failures += result.metrics["nmpc_failures"]
+            rescues += result.metrics["nmpc_rescues"]
         results[solver] = {
             "nmpc_solve_ms": summarise_ms(times),
             "nmpc_failures": failures,
+            "nmpc_rescues": rescues,
+            "hessian": controller.nmpc.hessian,
             "offline_realtime_factor": {"median": float(np.median(factors)), "min": float(np.min(factors))},
         }
     return results
@@ -103,8 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     args.out.write_text(json.dumps(report, indent=2) + "\n")
     for solver, figures in report["solvers"].items():
         ms = figures["nmpc_solve_ms"]
-        print(f"{solver:6s} solve ms: median {ms['median']:.3f}  p99 {ms['p99']:.3f}  max {ms['max']:.3f}"
-              f"  ({ms['samples']} solves, {figures['nmpc_failures']} failures)"
+        print(f"{solver:11s} solve ms: median {ms['median']:.3f}  p99 {ms['p99']:.3f}  max {ms['max']:.3f}"
+              f"  ({ms['samples']} solves, {figures['nmpc_failures']} failures,"
+              f" {figures['nmpc_rescues']} rescued)"
               f"  offline real-time factor {figures['offline_realtime_factor']['median']:.2f}")
     print(f"wrote {args.out}")
     return 0
