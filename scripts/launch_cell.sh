@@ -29,8 +29,10 @@ start_node ancillary lapd-ancillary-node "${common[@]}" "${sim[@]}" -p "controll
 wait_for_nodes
 start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p auto_start:=true \
     -p "stop_lookahead_m:=${sample_step_m}" "${supervisor_params[@]}"
-# The plant starts the track clock: start it only when the controllers and the monitor are up.
-wait_for_nodes
+# The plant starts the track clock: start it only when the controllers and the monitor are up,
+# and the recorder listens to every topic they publish.
+mapfile -t topics_to_record < <(controller_topics)
+wait_for_nodes "${topics_to_record[@]}"
 start_node plant lapd-plant-node "${common[@]}" -p "mode:=${mode}" -p "cell_file:=${cell_file:-''}" \
     -p "sample_step_m:=${sample_step_m}"
 

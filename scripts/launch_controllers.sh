@@ -32,6 +32,11 @@ start_node ancillary lapd-ancillary-node "${common[@]}" "${sim[@]}" -p "controll
 wait_for_nodes
 start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p "auto_start:=${start_flag}" \
     -p "stop_lookahead_m:=${sample_step_m}" "${supervisor_params[@]}"
+# Tell the cell (or lapd-bag play --lockstep) when the controllers listen and the recorder
+# records everything they publish.
+mapfile -t topics_to_record < <(controller_topics)
+wait_for_nodes "${topics_to_record[@]}"
+echo "lapd: controllers ready"
 [ "$start_flag" = false ] && echo "lapd: waiting for the start service /lapd/supervisor/start"
 
 rc=0

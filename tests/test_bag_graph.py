@@ -1,4 +1,5 @@
-"""lapd-recorder-node on a real lockstep graph run; lapd-report reproduces the run's metrics.
+"""lapd-recorder-node on a real lockstep graph run; lapd-report reproduces the run's metrics;
+the controllers, fed open loop from ``lapd-bag play --lockstep`` of the bag, command it again.
 
 One launch (~25 s) is recorded twice: ``full`` is the bag the launch script records itself
 (its recorder starts first and stops last), ``cut`` a second recorder of the test's own,
@@ -15,6 +16,8 @@ import yaml
 from mcap.reader import make_reader
 
 from lapd_bag.bag_reader import read_records, schemas, typestore_from_definitions
+from lapd_bag.compare import compare_runs, track_stamps
+from lapd_model.config_files import load_scenario_and_parameters
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -149,3 +152,62 @@ def test_cli_info_and_export(run, tmp_path):
     assert "temperature" in header and "temperature_K" in header
     sample_header = (out / "lapd__ancillary__sample.csv").read_text().splitlines()[0].split(",")
     assert "temperature_K" in sample_header and "height_m" in sample_header
+
+
+def test_bag_holds_the_run_from_its_first_sample(run):
+    """The recorder subscribes the contract's topics before their publishers exist and the
+    lockstep plant starts only once every subscriber matched: t_0 is in the bag."""
+    store = typestore_from_definitions(schemas(run["full"]))
+    for topic in ("/lapd/pyrometer/temperature", "/clock", "/lapd/sim/step_done", "/lapd/ancillary/proposal"):
+        records = sorted(read_records(run["full"], [topic]), key=lambda r: r.publish_time)
+        msg = store.deserialize_cdr(records[0].data, records[0].msgtype)
+        stamp = msg.clock if topic == "/clock" else (msg.stamp if topic == "/lapd/sim/step_done" else msg.header.stamp)
+        assert (stamp.sec, stamp.nanosec) == (0, 0), topic
+
+
+def test_controllers_fed_from_the_bag_compute_the_recorded_commands(run, tmp_path):
+    """Open loop: lapd-bag play --lockstep takes the plant's place with the recorded sensor samples
+    and /clock; the real controllers (launch_controllers.sh) answer them.
+
+    Tolerance: the controllers receive the recorded CDR bytes in the recorded order (the player
+    waits for each answer where the run did), and their code is deterministic, so identical
+    commands are expected; 1e-6 of the actuator ranges (1 mW of 1000 W, 8 nm/s of 8 mm/s)
+    leaves room only for floating-point reordering, far below any laser's or stage's resolution.
+    Outside the track the proposals are not commands (the supervisor gates them) and the replay
+    ends when the controllers leave the graph, so the match is over the track's samples.
+    """
+    scenario, params = load_scenario_and_parameters()
+    power_tolerance_W = 1e-6 * (params.power_max_W - params.power_min_W)
+    speed_tolerance = 1e-6 * (params.speed_max_m_per_s - params.speed_min_m_per_s)
+    replay = tmp_path / "replay"
+    log = tmp_path / "controllers.log"
+    controllers = subprocess.Popen(
+        ["bash", str(REPO / "scripts" / "launch_controllers.sh"), "--mode", "lockstep", "--auto-start",
+         "--out", str(replay), "--timeout", "150"],
+        stdout=open(log, "w"), stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        while "lapd: controllers ready" not in log.read_text():
+            assert controllers.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.2)
+        player = subprocess.run(["lapd-bag", "play", str(run["full"]), "--lockstep"],
+                                capture_output=True, text=True, timeout=200)
+        assert player.returncode == 0, player.stdout + player.stderr
+        assert controllers.wait(timeout=60) == 0, log.read_text()
+    finally:
+        if controllers.poll() is None:
+            controllers.send_signal(signal.SIGTERM)
+            controllers.wait(timeout=20)
+    stamps = track_stamps(run["full"], scenario.track_length_m)
+    assert len(stamps) >= 1500  # 50 mm in 31.25 um steps
+    report = compare_runs(run["full"], replay / "bag", stamps)
+    print({name: c.as_dict() for name, c in report.items()})
+    for name in ("answered_commands", "proposals"):
+        stream = report[name]
+        assert stream.common == len(stamps) and not stream.only_a and not stream.only_b, name
+        assert stream.max_abs_power_W <= power_tolerance_W, name
+        assert stream.max_abs_speed_m_per_s <= speed_tolerance, name
+    assert report["answered_commands"].enable_mismatches == 0
+    plans = report["plans"]
+    assert plans.common >= 40 and not plans.only_a and not plans.only_b
+    assert plans.max_abs_power_W <= power_tolerance_W and plans.max_abs_speed_m_per_s <= speed_tolerance

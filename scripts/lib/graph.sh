@@ -119,10 +119,21 @@ start_node() {  # start_node NAME EXECUTABLE ROS_ARGS...
 
 alive() { kill -0 "$1" 2>/dev/null; }
 
-wait_for_nodes() {  # until every node started so far is in the ROS graph (they load slowly)
+wait_for_nodes() {  # wait_for_nodes [TOPIC...]: every node started so far is in the ROS graph
+    # (they load slowly) and the recorder subscribes to each TOPIC's publisher
     local names=() name
     for name in "${ORDER[@]}"; do names+=("lapd_${name}"); done
-    python -m lapd_sim.launch_info wait-nodes "${names[@]}" --timeout 60 || return 0
+    python -m lapd_sim.launch_info wait-nodes "${names[@]}" --recorded "$@" --timeout 60 || return 0
+}
+
+# What the controllers publish (the supervisor's step_done in lockstep only): the plant or a
+# real cell should start only when the recorder listens to all of it.
+controller_topics() {
+    printf '%s\n' /lapd/ancillary/proposal /lapd/ancillary/sample /lapd/ancillary/tube /lapd/nmpc/request \
+        /lapd/nmpc/reference \
+        /lapd/supervisor/state /lapd/laser/enable /lapd/laser/power_cmd /lapd/stage/speed_cmd
+    [ "$mode" = lockstep ] && echo /lapd/sim/step_done
+    return 0
 }
 
 stopping=0

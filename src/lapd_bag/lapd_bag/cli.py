@@ -5,6 +5,17 @@
   with the recorded timing (log times, scaled by 1/R) and the QoS adapted to the recorded
   offers (:func:`lapd_bag.bag_writer.adapt_offer_qos`); ``--clock`` also publishes
   ``/clock`` = bag time before each message (the recorded ``/clock`` is then not replayed);
+* ``lapd-bag play BAG --lockstep``: replay a lockstep run to live controllers in the
+  plant's place.  The messages go out in the order they were published (source
+  timestamps), the recorded ``/clock`` with them, and wherever the bag has a
+  ``/lapd/sim/step_done`` the player waits for the live supervisor's ``step_done`` of the
+  same stamp, as the lockstep plant did (re-sending that step's messages each second
+  until it comes; the nodes drop duplicates by stamp).  Default topics: the three sensors
+  and ``/clock``, i.e. what the plant published.  It ends with the bag, or when the
+  controllers leave the graph (a launch script ends when the track is done);
+* ``lapd-bag compare A B [--track-length-mm L] [--json FILE]``: what two runs of the same
+  track commanded, matched by the stamp of the sample answered (:mod:`lapd_bag.compare`):
+  counts, stamps only one run has, largest power and speed differences;
 * ``lapd-bag export BAG --csv DIR``: one CSV per topic, decoded fields flattened
   (``a.b``, ``a[i]``), SI units as on the wire, plus converted columns: ``stamp_s`` for
   headers, ``temperature_K`` beside the wire's deg C ``temperature``, the named
@@ -17,11 +28,12 @@ import argparse
 import csv
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from lapd_bag.bag_reader import open_any_reader, read_metadata
+from lapd_bag.bag_reader import open_any_reader, read_metadata, read_records
 from lapd_bag.bag_writer import Qos, adapt_offer_qos
 
 
@@ -117,6 +129,138 @@ def play(bag, rate: float, topics: list[str] | None, clock: bool) -> int:
     return code
 
 
+@dataclass
+class LockstepStep:
+    """What the player publishes before one handshake, and the stamp it then waits for.
+
+    ``answer_stamp_ns`` is None for the messages after the last recorded ``step_done``.
+    """
+
+    records: list
+    answer_stamp_ns: int | None
+
+
+def lockstep_steps(records, play_topics, handshake_topic: str, stamp_ns) -> list[LockstepStep]:
+    """Cut a lockstep bag into the player's steps (pure: no ROS).
+
+    Parameters
+    ----------
+    records : list of Record
+        Every message of the bag.
+    play_topics : collection of str
+        The topics the player publishes (the plant's).
+    handshake_topic : str
+        ``/lapd/sim/step_done``: where the recorded run waited for the controllers.
+    stamp_ns : callable
+        Record of ``handshake_topic`` -> the stamp it answers [ns].
+
+    Returns
+    -------
+    list of LockstepStep
+        In publication order (source timestamps; the log times of a lockstep bag are sim time,
+        shared by every message of a step).
+    """
+    ordered = sorted(records, key=lambda r: (r.publish_time, r.file_index, r.sequence))
+    steps, pending = [], []
+    for record in ordered:
+        if record.topic == handshake_topic:
+            steps.append(LockstepStep(pending, stamp_ns(record)))
+            pending = []
+        elif record.topic in play_topics:
+            pending.append(record)
+    if pending:
+        steps.append(LockstepStep(pending, None))
+    return steps
+
+
+def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_timeout_s: float) -> int:
+    """``lapd-bag play --lockstep``: be the lockstep plant of a recorded run (module docstring)."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.node import Node
+    from std_msgs.msg import Header
+
+    from lapd_bag.bag_reader import Decoder
+    from lapd_bag.recorder_node import message_class, qos_to_rclpy
+    from lapd_msgs_py import qos as lapd_qos
+    from lapd_msgs_py import topics as lapd_topics
+
+    play_topics = set(topics or (*lapd_topics.SENSOR_TOPICS, lapd_topics.CLOCK_TOPIC))
+    handshake = lapd_topics.STEP_DONE_TOPIC
+    decode = Decoder(bag)
+
+    def stamp_ns(record) -> int:
+        stamp = decode(record).stamp
+        return int(stamp.sec) * 10**9 + int(stamp.nanosec)
+
+    records = read_records(bag, sorted(play_topics | {handshake}))
+    steps = lockstep_steps(records, play_topics, handshake, stamp_ns)
+    if not any(step.answer_stamp_ns is not None for step in steps):
+        print(f"lapd-bag play --lockstep: {bag} has no {handshake}: not a lockstep run", file=sys.stderr)
+        return 2
+
+    rclpy.init()
+    node = Node("lapd_bag_player", start_parameter_services=False)
+    answered: set[int] = set()
+
+    def on_step_done(msg: Header) -> None:
+        answered.add(int(msg.stamp.sec) * 10**9 + int(msg.stamp.nanosec))
+
+    code = 0
+    try:
+        with open_any_reader(bag) as reader:
+            publishers = {}
+            for c in reader.connections:
+                if c.topic in play_topics and c.topic not in publishers:
+                    publishers[c.topic] = node.create_publisher(
+                        message_class(c.msgtype), c.topic, qos_to_rclpy(adapt_offer_qos(_qos_list(c))))
+        node.create_subscription(Header, handshake, on_step_done, lapd_qos.TOPIC_QOS[handshake]())
+        # Like the lockstep plant, start once the controllers listen and the supervisor answers.
+        deadline = time.monotonic() + ready_timeout_s
+        def everyone_listens() -> bool:  # every subscription the graph shows is matched to us
+            return node.count_publishers(handshake) > 0 and all(
+                (t == lapd_topics.CLOCK_TOPIC or node.count_subscribers(t) > 0)
+                and node.count_subscribers(t) <= p.get_subscription_count() for t, p in publishers.items())
+
+        while not everyone_listens():
+            if time.monotonic() > deadline:
+                print(f"lapd-bag play --lockstep: no controllers (subscribers of {sorted(publishers)} and a "
+                      f"{handshake} publisher) within {ready_timeout_s:g} s", file=sys.stderr)
+                return 3
+            rclpy.spin_once(node, timeout_sec=0.05)
+        time.sleep(0.2)  # the endpoints just matched; let the other sides see it too
+        print(f"lapd-bag play --lockstep: {len(steps)} steps from {bag}", flush=True)
+        for index, step in enumerate(steps):
+            for record in step.records:
+                publishers[record.topic].publish(record.data)
+            if step.answer_stamp_ns is None:
+                continue
+            started = last_sent = time.monotonic()
+            while step.answer_stamp_ns not in answered:
+                if node.count_publishers(handshake) == 0:
+                    # The controllers finished their track (or died) and left the graph.
+                    print(f"lapd-bag play --lockstep: the controllers left the graph at step {index} of "
+                          f"{len(steps)} ({len(answered)} steps answered)", flush=True)
+                    return 0
+                now = time.monotonic()
+                if now - started > answer_timeout_s:
+                    print(f"lapd-bag play --lockstep: step {index}: no {handshake} for stamp "
+                          f"{step.answer_stamp_ns * 1e-9:.9f} s within {answer_timeout_s:g} s", file=sys.stderr)
+                    return 4
+                if now - last_sent > 1.0:  # a best-effort sample may be lost: send the step again
+                    for record in step.records:
+                        publishers[record.topic].publish(record.data)
+                    last_sent = now
+                rclpy.spin_once(node, timeout_sec=0.01)
+        print(f"lapd-bag play --lockstep: done, {len(answered)} steps answered", flush=True)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 130
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
 # --------------------------------------------------------------------------- export
 
 
@@ -192,6 +336,25 @@ def export(bag, out_dir) -> int:
     return 0
 
 
+def compare(bag_a, bag_b, track_length_mm: float | None, json_out) -> int:
+    import json
+
+    from lapd_bag.compare import compare_runs, track_stamps
+
+    stamps = None if track_length_mm is None else track_stamps(bag_a, track_length_mm * 1e-3)
+    report = {name: c.as_dict() for name, c in compare_runs(bag_a, bag_b, stamps).items()}
+    where = "every stamp" if stamps is None else f"the {len(stamps)} stamps of A on 0 <= s <= {track_length_mm:g} mm"
+    print(f"A = {bag_a}\nB = {bag_b}\nover {where}:")
+    print(f"{'stream':18s} {'A':>6s} {'B':>6s} {'common':>7s} {'only A':>7s} {'only B':>7s} "
+          f"{'max|dq| W':>10s} {'max|dv| m/s':>12s}")
+    for name, r in report.items():
+        print(f"{name:18s} {r['count_a']:6d} {r['count_b']:6d} {r['common']:7d} {r['only_a']:7d} {r['only_b']:7d} "
+              f"{r['max_abs_power_W']:10.3g} {r['max_abs_speed_m_per_s']:12.3g}")
+    if json_out:
+        Path(json_out).write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="lapd-bag", description="rosbag2 MCAP bags of the lapd graph")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -202,6 +365,19 @@ def main(argv=None) -> int:
     p.add_argument("--rate", type=float, default=1.0)
     p.add_argument("--topics", nargs="+", default=None)
     p.add_argument("--clock", action="store_true", help="publish /clock from the bag time")
+    p.add_argument("--lockstep", action="store_true",
+                   help="replay a lockstep run in the plant's place: publication order, recorded /clock, "
+                        "wait for the live step_done wherever the run did")
+    p.add_argument("--answer-timeout", type=float, default=10.0, metavar="S",
+                   help="--lockstep: give up when a step is not answered within S seconds (default 10)")
+    p.add_argument("--ready-timeout", type=float, default=60.0, metavar="S",
+                   help="--lockstep: wait at most S seconds for the controllers (default 60)")
+    p = sub.add_parser("compare", help="what two runs of one track commanded, sample by sample")
+    p.add_argument("bag_a")
+    p.add_argument("bag_b")
+    p.add_argument("--track-length-mm", type=float, default=None,
+                   help="compare only the samples of A on the track (0 <= s <= L)")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
     p = sub.add_parser("export", help="one CSV per topic")
     p.add_argument("bag")
     p.add_argument("--csv", required=True, metavar="DIR")
@@ -209,8 +385,14 @@ def main(argv=None) -> int:
     try:
         if args.command == "info":
             return info(args.bag)
+        if args.command == "play" and args.lockstep:
+            if args.clock:
+                parser.error("--clock and --lockstep: a lockstep bag carries its own /clock (sim time)")
+            return play_lockstep(args.bag, args.topics, args.answer_timeout, args.ready_timeout)
         if args.command == "play":
             return play(args.bag, args.rate, args.topics, args.clock)
+        if args.command == "compare":
+            return compare(args.bag_a, args.bag_b, args.track_length_mm, args.json)
         return export(args.bag, args.csv)
     except (OSError, KeyError, ValueError) as exc:
         print(f"lapd-bag {args.command}: {exc}", file=sys.stderr)

@@ -4,11 +4,18 @@ A thin rclpy adapter over :class:`lapd_bag.bag_writer.BagWriter`, recording like
 ``ros2 bag record``:
 
 * raw subscriptions: the CDR bytes as received are written, never re-serialized;
-* the graph is polled at about 2 Hz; a topic is subscribed as soon as it has a publisher,
+* the graph is polled every 0.1 s; a topic is subscribed as soon as it has a publisher,
   with the QoS adapted to the offers (:func:`~lapd_bag.bag_writer.adapt_request_qos`:
   reliable only if all publishers are, transient local only if all are); when a new
-  publisher changes that outcome the subscription is re-created;
-* the offered QoS profiles of the publishers present when a topic is first subscribed go
+  publisher is incompatible with the subscription it is re-created;
+* the topics of the lapd contract (:data:`lapd_msgs_py.topics.TOPIC_TYPES`) are subscribed
+  at start, before any publisher exists, with the reliability and durability of the
+  contract (:data:`lapd_msgs_py.qos.TOPIC_QOS`) and a deep history, so that the first
+  messages of a publisher that starts after the recorder are not lost to the discovery
+  poll (rosbag2 loses them); they are held until the poll has seen the publishers'
+  offers, then written.  A subscription that matches every offer is kept, so a recording
+  has no gap; only an incompatible publisher makes it re-subscribe;
+* the offered QoS profiles of the publishers present when a topic is first seen go
   into its channel and metadata.yaml (as rosbag2; both must agree for readers);
 * log time = receive time on the node clock (simulated time under ``use_sim_time``, as
   ``ros2 bag record`` does; 0 before the first ``/clock``); publish time = the DDS source
@@ -37,10 +44,11 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from lapd_bag.bag_writer import BagWriter, BagWriterError, Qos, adapt_request_qos
+from lapd_msgs_py import qos as lapd_qos
 from lapd_msgs_py import topics as lapd_topics
 
 NODE_NAME = "lapd_recorder"
-POLL_PERIOD_S = 0.5
+POLL_PERIOD_S = 0.1  # as rosbag2's default --polling-interval: a new topic is recorded within 0.1 s
 
 
 def _policy(value) -> str:
@@ -61,6 +69,16 @@ def qos_from_rclpy(profile) -> Qos:
         liveliness_lease_duration_ns=int(profile.liveliness_lease_duration.nanoseconds),
         avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions),
     )
+
+
+def compatible(request: Qos, offers) -> bool:
+    """Whether a subscription with ``request`` matches every offered profile (DDS request/offer rule)."""
+    for offer in offers:
+        if request.reliability == "reliable" and offer.reliability != "reliable":
+            return False
+        if request.durability == "transient_local" and offer.durability != "transient_local":
+            return False
+    return True
 
 
 def qos_to_rclpy(qos: Qos) -> QoSProfile:
@@ -100,7 +118,21 @@ class RecorderNode(Node):
                                 max_bag_duration_ns=int(round(max_duration_s * 1e9)))
         self.subscriptions_by_topic: dict[str, tuple] = {}  # topic -> (subscription, request Qos)
         self.offers: dict[str, dict] = {}  # topic -> {endpoint gid: Qos}
+        self.early: dict[str, list] = {}  # topic -> [(data, log ns, publish ns)] before its offers are known
+        self.early_types: dict[str, str] = {}
+        for topic in self.wanted:
+            if topic in lapd_topics.TOPIC_TYPES and topic in lapd_qos.TOPIC_QOS:
+                self._subscribe_early(topic, lapd_topics.TOPIC_TYPES[topic])
         self.get_logger().info(f"recording {len(self.wanted)} topics into {self.output_dir}")
+
+    def _subscribe_early(self, topic: str, msgtype: str) -> None:
+        contract = qos_from_rclpy(lapd_qos.TOPIC_QOS[topic]())
+        request = adapt_request_qos([contract])  # the contract's policies, the recorder's depth
+        sub = self.create_subscription(message_class(msgtype), topic, self._callback(topic),
+                                       qos_to_rclpy(request), raw=True)
+        self.subscriptions_by_topic[topic] = (sub, request)
+        self.early[topic] = []
+        self.early_types[topic] = msgtype
 
     def poll_graph(self) -> None:
         """Subscribe new topics, record new offers, re-subscribe when the QoS rule changes."""
@@ -111,6 +143,11 @@ class RecorderNode(Node):
             if not infos:
                 continue
             msgtype = infos[0].topic_type
+            if topic in self.early and self.early_types[topic] != msgtype:
+                self.get_logger().warning(f"{topic}: published as {msgtype}, not the contract's "
+                                          f"{self.early_types[topic]}: recording {msgtype}")
+                self.early.pop(topic)
+                self.destroy_subscription(self.subscriptions_by_topic.pop(topic)[0])
             known = self.offers.setdefault(topic, {})
             changed = False
             for info in infos:
@@ -132,24 +169,37 @@ class RecorderNode(Node):
             except BagWriterError as exc:
                 self.get_logger().error(str(exc))
                 continue
+            self._flush_early(topic)
             old = self.subscriptions_by_topic.get(topic)
-            if old is not None and (old[1].reliability, old[1].durability) == (request.reliability, request.durability):
+            if old is not None and compatible(old[1], current):
                 continue
             if old is not None:
                 self.destroy_subscription(old[0])
-                self.get_logger().info(f"{topic}: publishers changed, re-subscribing {request.reliability}/"
-                                       f"{request.durability}")
+                self.get_logger().info(f"{topic}: a publisher is incompatible with the subscription, "
+                                       f"re-subscribing {request.reliability}/{request.durability}")
             sub = self.create_subscription(message_class(msgtype), topic, self._callback(topic),
                                            qos_to_rclpy(request), raw=True)
             self.subscriptions_by_topic[topic] = (sub, request)
 
+    def _flush_early(self, topic: str) -> None:
+        for data, log_ns, publish_ns in self.early.pop(topic, []):
+            self.writer.write(topic, data, log_ns, publish_ns)
+
     def _callback(self, topic: str):
         def on_message(data: bytes, info) -> None:
             now = self.get_clock().now().nanoseconds
+            early = self.early.get(topic)
+            if early is not None:
+                early.append((bytes(data), now, int(info["source_timestamp"])))
+                return
             self.writer.write(topic, data, now, int(info["source_timestamp"]))
         return on_message
 
     def close(self) -> None:
+        for topic in [t for t, held in self.early.items() if held]:
+            # Messages from a publisher that left before the poll saw it: no offer is known.
+            self.writer.add_topic(topic, self.early_types[topic], [])
+            self._flush_early(topic)
         self.writer.close()
         counts = ", ".join(f"{t} {n}" for t, n in self.writer.message_counts.items())
         self.get_logger().info(f"bag closed: {self.output_dir} ({counts})")

@@ -238,8 +238,25 @@ class PlantNode(Node):
         for sensor, value in samples.items():
             self._publish(sensor, stamp_s, value)
 
+    def _wait_for_listeners(self, timeout_s: float = 5.0) -> None:
+        """Before the first step: until every subscription the graph shows on the clock and
+        sensor topics is matched to our publishers (the recorder's too), so that no one
+        misses t_0.  Late subscribers are served by the re-publishing anyway."""
+        publishers = {topics.CLOCK_TOPIC: self._pub_clock, topics.PYROMETER_TOPIC: self._pub_T,
+                      topics.CCD_TOPIC: self._pub_H, topics.STAGE_TOPIC: self._pub_s}
+        deadline = time.monotonic() + timeout_s
+        while not self._stop.is_set() and time.monotonic() < deadline:
+            if all(0 < self.count_subscribers(topic) <= pub.get_subscription_count()
+                   for topic, pub in publishers.items() if topic != topics.CLOCK_TOPIC) \
+                    and self.count_subscribers(topics.CLOCK_TOPIC) <= self._pub_clock.get_subscription_count():
+                return
+            time.sleep(0.01)
+        if not self._stop.is_set():
+            self.get_logger().warning(f"lockstep: not every subscriber matched within {timeout_s:g} s; starting")
+
     def _lockstep_loop(self) -> None:
         try:
+            self._wait_for_listeners()
             while not self._stop.is_set():
                 with self._lock:
                     stamp_s = self.cell.time_s

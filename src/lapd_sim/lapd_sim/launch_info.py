@@ -2,9 +2,13 @@
 
 ``sample-step [--controller-config FILE]`` prints the spatial sample step
 Delta s / M [m] of the controllers; ``summary METRICS_JSON`` prints the
-metrics table of a run; ``wait-nodes NAME... [--timeout S]`` waits until
-those nodes are in the ROS graph (the launch scripts start the plant only
-when the controllers and the monitor are up), exit 1 on timeout.
+metrics table of a run; ``wait-nodes NAME... [--recorded TOPIC...]
+[--timeout S]`` waits until those nodes are in the ROS graph and, with
+``--recorded``, until each of those topics has a publisher and the recorder
+(``lapd_recorder``) subscribes to it (the launch scripts start the plant only
+then, so the bag holds the controllers' first answers), exit 1 on timeout.
+A node shows in the graph before its constructor has created its publishers,
+so the node names alone do not tell that its topics are up.
 """
 
 from __future__ import annotations
@@ -19,23 +23,49 @@ from lapd_sim.closed_loop import load_controller_config
 from lapd_sim.metrics import format_summary
 
 
-def wait_for_nodes(names: list[str], timeout_s: float) -> int:
-    """Poll the ROS graph until every node in ``names`` appears (0) or the timeout (1)."""
+RECORDER_NODE = "lapd_recorder"
+
+
+def missing_endpoints(node_names, publishers_of, subscribers_of, names, recorded) -> list[str]:
+    """What the graph still lacks: nodes of ``names``, publishers of ``recorded``, the recorder on them.
+
+    ``publishers_of(topic)`` and ``subscribers_of(topic)`` give the node names of a topic's endpoints.
+    """
+    missing = [f"node {n}" for n in names if n not in node_names]
+    for topic in recorded:
+        publishers = [n for n in publishers_of(topic) if n != RECORDER_NODE]
+        if not publishers:
+            missing.append(f"a publisher of {topic}")
+        elif RECORDER_NODE not in subscribers_of(topic):
+            missing.append(f"the recorder on {topic}")
+    return missing
+
+
+def wait_for_nodes(names: list[str], timeout_s: float, recorded: list[str] | None = None) -> int:
+    """Poll the ROS graph until :func:`missing_endpoints` is empty (0) or the timeout (1)."""
     import time
 
     import rclpy
 
     rclpy.init(args=[])
-    node = rclpy.create_node("lapd_launch_wait")
+    node = rclpy.create_node("lapd_launch_wait", start_parameter_services=False)
+
+    def publishers_of(topic):
+        return [i.node_name for i in node.get_publishers_info_by_topic(topic)]
+
+    def subscribers_of(topic):
+        return [i.node_name for i in node.get_subscriptions_info_by_topic(topic)]
+
     try:
         deadline = time.monotonic() + timeout_s
-        missing = set(names)
+        missing = list(names)
         while time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
-            missing = set(names) - set(node.get_node_names())
+            missing = missing_endpoints(set(node.get_node_names()), publishers_of, subscribers_of,
+                                        names, recorded or [])
             if not missing:
                 return 0
-        print(f"launch_info: nodes not up after {timeout_s:g} s: {', '.join(sorted(missing))}", file=sys.stderr)
+        print(f"launch_info: not up after {timeout_s:g} s: {', '.join(missing)}", file=sys.stderr)
         return 1
     finally:
         node.destroy_node()
@@ -51,10 +81,12 @@ def main(argv: list[str] | None = None) -> int:
     summary.add_argument("metrics", type=Path)
     wait = sub.add_parser("wait-nodes", help="wait until nodes are in the ROS graph")
     wait.add_argument("names", nargs="+")
+    wait.add_argument("--recorded", nargs="*", default=[], metavar="TOPIC",
+                      help="also wait for a publisher of each topic and the recorder's subscription")
     wait.add_argument("--timeout", type=float, default=60.0)
     args = parser.parse_args(argv)
     if args.command == "wait-nodes":
-        return wait_for_nodes(args.names, args.timeout)
+        return wait_for_nodes(args.names, args.timeout, args.recorded)
     try:
         if args.command == "sample-step":
             config = load_controller_config(args.controller_config or None)
