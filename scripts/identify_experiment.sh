@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
 # Run the identification experiment (paper Sec. 2.3, Fig. 4) on the simulated cell and record it:
-#   scripts/identify_experiment.sh [--out DIR] [--seed N] [--noise default|none] [--timeout S]
+#   scripts/identify_experiment.sh [--out DIR] [--seed N] [--noise default|none] [--mode realtime|lockstep]
+#                                  [--timeout S]
 # Writes DIR/true_params.yaml (Table 1 perturbed by up to 20 %, seeded), DIR/scenario.yaml,
 # DIR/cell.yaml, DIR/experiment.yaml, the bag DIR/bag (lapd-recorder-node) and DIR/logs/.
 # Then identify with:  lapd-identify DIR/bag --out DIR/params.yaml --true DIR/true_params.yaml
 #
-# Order: recorder first (it must see every message), then the plant (realtime: the experiment
-# is open loop, so nothing needs the lockstep handshake, and wall time is what a real cell
-# runs on; ~10 s), then the step driver, the only publisher of the actuator topics, which
-# waits for the plant's and the recorder's subscriptions.  When the driver is done (laser
+# Order: recorder first (it must see every message), then the plant, then the step driver,
+# the only publisher of the actuator topics, which waits for the plant's and the recorder's
+# subscriptions.  --mode realtime (default; wall time, as on a real cell, ~10 s): a command
+# takes effect at the plant's next physics tick, which the bag cannot tell.  --mode lockstep:
+# the plant owns /clock and the driver answers each sample (/lapd/sim/step_done), so the
+# inputs the plant integrated are exactly the recorded ones (lapd-identify reads them so).  When the driver is done (laser
 # off, speed 0): stop the plant, then the recorder last (it closes the bag).
 # Ctrl-C / TERM: the driver is stopped first (it publishes laser off), then plant, recorder.
 # --noise none: no sensor noise; default: CCD 5 um, pyrometer 5 K (cell.yaml has none).
@@ -24,22 +27,25 @@ usage: ${NAME} [--out DIR] [--seed N] [--noise default|none] [--timeout S]
   --out DIR        run folder (default lapd_ws/runs/identify-<time>); must not hold a bag yet
   --seed N         seed of the true-parameter perturbation and of the sensor noise (default 0)
   --noise LEVEL    none (no sensor noise) or default (CCD 5 um, pyrometer 5 K)
+  --mode MODE      realtime (default) or lockstep (exact input timing, simulated clock)
   --timeout S      give up after S seconds of wall time (default 120)
 USAGE
 }
 
-out="" seed=0 noise="default" timeout_s=120
+out="" seed=0 noise="default" timeout_s=120 mode="realtime"
 while [ "$#" -gt 0 ]; do
     case "$1" in
         --out) out="${2:?--out needs a directory}"; shift 2 ;;
         --seed) seed="${2:?--seed needs a number}"; shift 2 ;;
         --noise) noise="${2:?--noise needs default or none}"; shift 2 ;;
+        --mode) mode="${2:?--mode needs realtime or lockstep}"; shift 2 ;;
         --timeout) timeout_s="${2:?--timeout needs seconds}"; shift 2 ;;
         -h|--help) usage; exit 0 ;;
         *) echo "${NAME}: unknown argument: $1" >&2; usage >&2; exit 2 ;;
     esac
 done
 case "$noise" in default|none) ;; *) echo "${NAME}: --noise must be default or none, got '$noise'" >&2; exit 2 ;; esac
+case "$mode" in realtime|lockstep) ;; *) echo "${NAME}: --mode must be realtime or lockstep, got '$mode'" >&2; exit 2 ;; esac
 case "$seed" in ''|*[!0-9]*) echo "${NAME}: --seed must be an integer >= 0" >&2; exit 2 ;; esac
 case "$timeout_s" in ''|*[!0-9]*) echo "${NAME}: --timeout must be whole seconds" >&2; exit 2 ;; esac
 
@@ -105,15 +111,21 @@ on_signal() {
 trap 'on_signal INT 130' INT
 trap 'on_signal TERM 143' TERM
 
-echo "lapd identify: run folder ${out} (seed ${seed}, noise ${noise})"
-recorded_topics="[/lapd/laser/power_cmd,/lapd/stage/speed_cmd,/lapd/laser/enable,/lapd/ccd/layer_height,/lapd/pyrometer/temperature,/lapd/stage/joint_states,/diagnostics]"
-start_node recorder lapd-recorder-node -p "output_dir:=${out}/bag" -p "topics:=${recorded_topics}" \
-    -p use_sim_time:=false
-start_node plant lapd-plant-node -p mode:=realtime -p "scenario_file:=${out}/scenario.yaml" \
+echo "lapd identify: run folder ${out} (seed ${seed}, noise ${noise}, ${mode})"
+recorded_topics="/lapd/laser/power_cmd,/lapd/stage/speed_cmd,/lapd/laser/enable,/lapd/ccd/layer_height,/lapd/pyrometer/temperature,/lapd/stage/joint_states,/diagnostics"
+if [ "$mode" = lockstep ]; then
+    sim_time=true lockstep=true recorded_topics="${recorded_topics},/clock,/lapd/sim/step_done"
+else
+    sim_time=false lockstep=false
+fi
+start_node recorder lapd-recorder-node -p "output_dir:=${out}/bag" -p "topics:=[${recorded_topics}]" \
+    -p "use_sim_time:=${sim_time}"
+start_node plant lapd-plant-node -p "mode:=${mode}" -p "scenario_file:=${out}/scenario.yaml" \
     -p "params_file:=${out}/true_params.yaml" -p "cell_file:=${out}/cell.yaml"
 # The driver waits for 2 subscribers per actuator topic (plant + recorder) and 1 per sensor topic.
 start_node driver lapd-step-driver-node -p "experiment_file:=${out}/experiment.yaml" \
-    -p min_subscribers:=2 -p min_sensor_subscribers:=1 -p start_timeout_s:=60.0
+    -p min_subscribers:=2 -p min_sensor_subscribers:=1 -p start_timeout_s:=60.0 \
+    -p "lockstep:=${lockstep}" -p "use_sim_time:=${sim_time}"
 
 rc=0 start=$SECONDS
 while alive "${PIDS[driver]}"; do

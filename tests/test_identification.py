@@ -217,12 +217,13 @@ def _recorder_available() -> bool:
 @pytest.mark.slow
 @pytest.mark.skipif(not _recorder_available(),
                     reason="lapd-recorder-node (package lapd_bag, another engineer's) is not installed on PATH yet")
-def test_graph_experiment_and_identification(tmp_path):
+@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
+def test_graph_experiment_and_identification(tmp_path, mode):
     out = tmp_path / "run"
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     proc = subprocess.run(["bash", str(REPO / "scripts" / "identify_experiment.sh"), "--out", str(out),
-                           "--noise", "none", "--seed", "1", "--timeout", "40"],
-                          capture_output=True, text=True, timeout=50, env=env)
+                           "--noise", "none", "--seed", "1", "--timeout", "80", "--mode", mode],
+                          capture_output=True, text=True, timeout=100, env=env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert (out / "true_params.yaml").is_file() and (out / "bag").exists()
     proc = subprocess.run(["lapd-identify", str(out / "bag"), "--out", str(out / "params.yaml"), "--true",
@@ -231,17 +232,16 @@ def test_graph_experiment_and_identification(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
     report = json.loads((out / "report.json").read_text())
     errors = report["recovery_error_percent"]
-    print("graph run (realtime, no noise): relative RMS height "
+    print(f"graph run ({mode}, no noise): relative RMS height "
           f"{report['relative_rms_height_percent']:.3f} %, temperature {report['relative_rms_temperature_percent']:.3f} %;"
           " recovery error %: " + ", ".join(f"{k} {v:.2f}" for k, v in errors.items()))
     load_model_parameters(out / "params.yaml")
-    # Realtime timing (a command takes effect at the plant's next 2 ms physics tick after it
-    # arrives, later when the machine is loaded; the bag has the receive time) acts as
-    # input-timing noise: ~0.13 % RMS residual in H even at the true parameters.  With it the
-    # well-determined directions come out within 2 % (tau_H, whose step transients carry the
-    # timing error, within 3 %); E and the (eta_q0, k_q) pair are not determined at that
-    # level (observed E 50-120 %, eta_q0 / k_q ~5 %): only the pure noise-free test recovers
-    # all nine within 2 %.
+    # Even with the exact input timing of lockstep (the commands answering each sample), the
+    # plant node's H differs from the fit model's simulation at the true parameters by ~0.13 %
+    # RMS (up to 38 um), in the slow segments (2-3 mm/s) only; realtime timing adds little.
+    # With that residual the well-determined directions come out within 2 % (tau_H within 3 %);
+    # E and the (eta_q0, k_q) pair are not determined at that level (observed E 50-160 %,
+    # eta_q0 / k_q ~5-6 %): only the model-data test above recovers all nine within 2 %.
     assert report["relative_rms_height_percent"] < 0.5 and report["relative_rms_temperature_percent"] < 0.2
     for name in WELL_DETERMINED:
         assert errors[name] < (3.0 if name == "tau_H_s" else 2.0), name

@@ -271,6 +271,25 @@ def test_fault_is_safe_and_holds_until_reset(trigger, words):
     assert rig.sup.state is State.IDLE
 
 
+def test_start_needs_a_fresh_proposal():
+    """The start interlock: a control loop that does not answer the sensors gets no run-up."""
+    rig = Rig(make())
+    rig.propose = False
+    rig.sample()
+    ok, message = rig.sup.start(rig.t)
+    assert not ok and "no ancillary proposal yet" in message
+    rig.propose = True
+    rig.sample()
+    rig.propose = False
+    for _ in range(int(BASE.get("proposal_timeout_s", 0.5) / DT) + 2):
+        rig.advance()
+    ok, message = rig.sup.start(rig.t)
+    assert not ok and "ancillary proposals stale" in message and rig.sup.state is State.IDLE
+    rig.propose = True
+    rig.advance()
+    assert rig.sup.start(rig.t) == (True, "RUN_UP")
+
+
 def test_no_proposal_ever_in_deposit_faults_after_grace():
     rig = started()
     rig.propose = False

@@ -11,6 +11,12 @@ Topics (``lapd_msgs_py.topics``):
   (deg C on the wire, converted to K), at their header stamps (the measurement time);
 * optional: ``/lapd/stage/joint_states`` (velocity of joint ``"track"``: the applied speed).
 
+A lockstep bag (one with ``/lapd/sim/step_done``, from ``identify_experiment.sh --mode
+lockstep``) gives the exact input timing: the commands published before the answer to the
+sample stamped t_k are the ones the plant integrated from t_k on, so each takes that stamp
+(read in publication order, with the ``mcap`` reader of :mod:`lapd_bag.bag_reader`).
+Commands after the last answer were never applied and are dropped.
+
 Message fields are converted by :mod:`lapd_msgs_py.packing`, the one place of the unit
 conversions (the rosbags message classes have the same fields as the rclpy ones).
 """
@@ -110,6 +116,9 @@ def read_recording(path: str | Path) -> Recording:
     finally:
         reader.close()
 
+    if topics.STEP_DONE_TOPIC in present:
+        series.update(lockstep_command_series(path))
+
     def arr(topic, i):
         return np.asarray(series.get(topic, ([], []))[i], dtype=float)
 
@@ -121,6 +130,31 @@ def read_recording(path: str | Path) -> Recording:
         temperature_time_s=arr(topics.PYROMETER_TOPIC, 0), temperature_K=arr(topics.PYROMETER_TOPIC, 1),
         stage_time_s=arr(topics.STAGE_TOPIC, 0), stage_velocity_m_per_s=arr(topics.STAGE_TOPIC, 1),
     )
+
+
+def lockstep_command_series(path: str | Path) -> dict[str, tuple[list[float], list[float]]]:
+    """Power, speed and enable of a lockstep bag, each at the stamp of the sample it answered."""
+    from lapd_bag.bag_reader import Decoder, read_records
+
+    commands = (topics.POWER_CMD_TOPIC, topics.SPEED_CMD_TOPIC, topics.LASER_ENABLE_TOPIC)
+    records = read_records(path, [*commands, topics.STEP_DONE_TOPIC])
+    records.sort(key=lambda r: (r.publish_time, r.file_index, r.sequence))
+    decode = Decoder(path)
+    series: dict[str, tuple[list[float], list[float]]] = {t: ([], []) for t in commands}
+    pending: dict[str, float] = {}
+    for record in records:
+        msg = decode(record)
+        if record.topic == topics.STEP_DONE_TOPIC:
+            stamp_s = packing.step_done_from_msg(msg)
+            for topic, value in pending.items():
+                series[topic][0].append(stamp_s)
+                series[topic][1].append(value)
+            pending = {}
+        elif record.topic == topics.LASER_ENABLE_TOPIC:
+            pending[record.topic] = 1.0 if bool(msg.data) else 0.0
+        else:
+            pending[record.topic] = packing.float_from_msg(msg)
+    return series
 
 
 def write_recording_bag(path: str | Path, rec: Recording, storage: str = "mcap") -> None:

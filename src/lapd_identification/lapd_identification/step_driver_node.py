@@ -21,6 +21,13 @@ about the track length, so the experiment is one long virtual track: the stage r
 commanded speeds for the whole experiment (about 50 mm) and the laser stays on while it
 moves.
 
+Lockstep (parameter ``lockstep``, with ``use_sim_time`` and the plant in lockstep mode):
+the driver takes the supervisor's part in the handshake.  It answers every pyrometer
+sample: the sequence above is evaluated at the sample's stamp t_k, its commands are
+published, then ``/lapd/sim/step_done`` with t_k, and the plant applies them over
+[t_k, t_k+1].  The inputs the plant saw are then known exactly (the commands answering
+t_k), which a real-time run, whose commands land at the next physics tick, cannot offer.
+
 SIGINT/SIGTERM: laser off, power 0, speed 0 are published (and acknowledged, up to 0.3 s
 each) before the node exits (exit 130/143 is left to the shell; the node returns 1 when
 interrupted before the end).  A bad parameter or experiment file: exit 2.
@@ -56,6 +63,7 @@ _PARAMETERS = (
     ("start_timeout_s", 30.0, "give up (exit 1) if the subscribers do not match within this, s"),
     ("publish_rate_hz", 100.0, "command publishing rate, Hz"),
     ("run_out_s", 0.5, "keep sending laser off / speed 0 this long before exiting, s"),
+    ("lockstep", False, "answer each pyrometer sample on /lapd/sim/step_done (lockstep plant, sim time)"),
 )
 
 
@@ -70,6 +78,8 @@ class StepDriverNode(Node):
                                                                               dynamic_typing=True)).value
         if not isinstance(p["experiment_file"], str):
             raise ConfigError(f"parameter experiment_file = {p['experiment_file']!r}: must be a string")
+        if not isinstance(p["lockstep"], bool):
+            raise ConfigError(f"parameter lockstep = {p['lockstep']!r}: must be true or false")
         for name in ("min_subscribers", "min_sensor_subscribers"):
             if isinstance(p[name], bool) or not isinstance(p[name], int) or p[name] < 0:
                 raise ConfigError(f"parameter {name} = {p[name]!r}: must be an integer >= 0")
@@ -89,7 +99,15 @@ class StepDriverNode(Node):
         self._phase_start = self._now()
         self._start_s = 0.0
         self._segment = -1
-        self.create_timer(1.0 / p["publish_rate_hz"], self._tick)
+        self._last_answered_ns = -1
+        if p["lockstep"]:
+            from sensor_msgs.msg import Temperature
+            from std_msgs.msg import Header
+
+            self._step_done_pub = self.create_publisher(Header, topics.STEP_DONE_TOPIC, qos.command_qos())
+            self.create_subscription(Temperature, topics.PYROMETER_TOPIC, self._on_sample, qos.sensor_qos())
+        else:
+            self.create_timer(1.0 / p["publish_rate_hz"], self._tick)
         self.get_logger().info(
             f"step driver: {len(self.experiment.segments)} segments, {self.experiment.duration_s:.2f} s; "
             f"waiting for {p['min_subscribers']} subscriber(s) per actuator topic")
@@ -106,8 +124,19 @@ class StepDriverNode(Node):
         self._power_pub.publish(packing.power_cmd_msg(power_W))
         self._speed_pub.publish(packing.speed_cmd_msg(speed))
 
-    def _tick(self) -> None:
-        now = self._now()
+    def _on_sample(self, msg) -> None:
+        """Lockstep: run the sequence at the sample's stamp, then answer it."""
+        _, stamp_s = packing.temperature_from_msg(msg)
+        stamp_ns = int(round(stamp_s * 1e9))
+        if stamp_ns > self._last_answered_ns:  # a re-published sample is answered again, not re-run
+            if self.phase == "waiting" and self._phase_start > stamp_s:
+                self._phase_start = stamp_s  # the simulated clock starts at the first sample
+            self._tick(stamp_s)
+            self._last_answered_ns = stamp_ns
+        self._step_done_pub.publish(packing.step_done_msg(stamp_s))
+
+    def _tick(self, now: float | None = None) -> None:
+        now = self._now() if now is None else now
         elapsed = now - self._phase_start
         if self.phase == "waiting":
             if self._matched():

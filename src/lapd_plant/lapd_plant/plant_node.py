@@ -111,6 +111,10 @@ class PlantNode(Node):
         if self.mode == "realtime":
             self._cap_s = max(0.05, 10.0 / self.physics_rate_hz)
             self._last_s = None
+            # The cell's clock starts with the first physics tick: only once every subscriber
+            # hears the sensors (DDS matching can lag seconds on a loaded machine, and a control
+            # loop that misses the start of the track never catches up).
+            self._wait_for_listeners()
             self.create_timer(1.0 / self.physics_rate_hz, self._on_physics)
         else:
             # Reliable, so that no simulated tick is lost; rclpy's TimeSource subscribes best
@@ -239,20 +243,26 @@ class PlantNode(Node):
             self._publish(sensor, stamp_s, value)
 
     def _wait_for_listeners(self, timeout_s: float = 5.0) -> None:
-        """Before the first step: until every subscription the graph shows on the clock and
-        sensor topics is matched to our publishers (the recorder's too), so that no one
-        misses t_0.  Late subscribers are served by the re-publishing anyway."""
-        publishers = {topics.CLOCK_TOPIC: self._pub_clock, topics.PYROMETER_TOPIC: self._pub_T,
-                      topics.CCD_TOPIC: self._pub_H, topics.STAGE_TOPIC: self._pub_s}
+        """Before the first sample: until every subscription the graph shows on the sensor
+        topics (and, in lockstep, the clock) is matched to our publishers (the recorder's
+        too), so that no one misses t_0.  A subscriber that comes later is served anyway."""
+        publishers = {topics.PYROMETER_TOPIC: self._pub_T, topics.CCD_TOPIC: self._pub_H,
+                      topics.STAGE_TOPIC: self._pub_s}
+        if self.mode == "lockstep":
+            publishers[topics.CLOCK_TOPIC] = self._pub_clock
+        def everyone_listens() -> bool:
+            return all((topic == topics.CLOCK_TOPIC or self.count_subscribers(topic) > 0)
+                       and self.count_subscribers(topic) <= pub.get_subscription_count()
+                       for topic, pub in publishers.items())
+
         deadline = time.monotonic() + timeout_s
         while not self._stop.is_set() and time.monotonic() < deadline:
-            if all(0 < self.count_subscribers(topic) <= pub.get_subscription_count()
-                   for topic, pub in publishers.items() if topic != topics.CLOCK_TOPIC) \
-                    and self.count_subscribers(topics.CLOCK_TOPIC) <= self._pub_clock.get_subscription_count():
+            if everyone_listens():
                 return
             time.sleep(0.01)
         if not self._stop.is_set():
-            self.get_logger().warning(f"lockstep: not every subscriber matched within {timeout_s:g} s; starting")
+            self.get_logger().warning(f"{self.mode}: not every sensor subscriber matched within {timeout_s:g} s; "
+                                      "starting")
 
     def _lockstep_loop(self) -> None:
         try:

@@ -15,6 +15,9 @@ laser off, power 0 W, speed 0 m/s, except RUN_UP (laser off, power 0, speed
 = the run-up speed).  Every fault (stale or never-seen sensor, non-finite or
 out-of-range value, over-temperature, silent ancillary or NMPC, abort) goes
 to FAULT, which holds with its reason until :meth:`Supervisor.reset`.
+Start is refused until all three sensors are fresh and the ancillary loop's
+proposals (it answers every sample, in IDLE too) are fresh: a run-up never
+begins with a control loop that does not hear the cell.
 """
 
 from __future__ import annotations
@@ -246,6 +249,7 @@ class Supervisor:
         self._velocity_m_per_s: float | None = None
         self._proposal: tuple[float, float] | None = None
         self._proposal_time: float | None = None
+        self._proposal_seen: float | None = None  # any proposal, in any state (the start interlock)
         self._plan_time: float | None = None
         self._nmpc_alive = True
         self._idle_since: float | None = None
@@ -365,6 +369,7 @@ class Supervisor:
             return
         self._proposal = (float(power_W), float(speed_m_per_s))
         self._proposal_time = now_s
+        self._proposal_seen = now_s
 
     def on_plan(self, now_s: float) -> None:
         """An NMPC plan arrived at ``now_s``."""
@@ -389,6 +394,13 @@ class Supervisor:
                 return False, f"start refused: no {_SENSOR_WORDS[name]} sample yet"
             if now_s - seen > self.config.sensor_timeout_s:
                 return False, f"start refused: {_SENSOR_WORDS[name]} stale ({now_s - seen:.3f} s old)"
+        # The ancillary loop answers every sample, in IDLE too: no fresh proposal means the
+        # control loop does not hear the sensors (not up, or not matched yet), so no run-up.
+        seen = self._proposal_seen
+        if seen is None:
+            return False, "start refused: no ancillary proposal yet (the control loop does not answer the sensors)"
+        if now_s - seen > self.config.proposal_timeout_s:
+            return False, f"start refused: ancillary proposals stale ({now_s - seen:.3f} s old)"
         self._proposal = None
         self._proposal_time = None
         self._go(now_s, State.RUN_UP, "start requested")
