@@ -114,12 +114,14 @@ def test_realtime_graph_close_to_lapd_sim(tmp_path, config_dir):
     print(f"real time: max |e_H| {graph['max_abs_height_error_mm']:.4f} mm (lapd-sim "
           f"{sim['max_abs_height_error_mm']:.4f}), mean |e_T| {graph['mean_abs_temperature_error_K']:.2f} K "
           f"(lapd-sim {sim['mean_abs_temperature_error_K']:.2f}), ancillary {graph['ancillary_rate_hz']:.0f} Hz")
-    # Within 30 % of lapd-sim when the loop keeps its rate; on this 2-core machine CPU stalls
-    # sometimes cut the ancillary rate and the error grows (the issue notes give the figures), so
-    # what is asserted is that the track completes and the profile is held.
-    assert graph["max_abs_height_error_mm"] < 0.25 and graph["mean_abs_temperature_error_K"] < 20.0
+    # The issue's bound is 30 % of lapd-sim (same controller, M = 1).  The mean temperature
+    # error meets it in every run seen (5.0-5.6 K vs 4.90); the max height error in most
+    # (0.047-0.050 mm vs 0.0452), but one CPU stall on this 2-core machine can put a single
+    # sample at 0.08 mm, so the max is held to 2.5 times lapd-sim's here (figures: bench.sh).
+    assert_close(graph, sim, "mean_abs_temperature_error_K", 0.30)
+    assert graph["max_abs_height_error_mm"] <= 2.5 * sim["max_abs_height_error_mm"]
     assert graph["nmpc_deadline_misses"] is not None  # counted and reported
-    assert graph["ancillary_rate_hz"] >= 25.0  # at most the pyrometer's 100 Hz; reported by bench.sh
+    assert graph["ancillary_rate_hz"] >= 60.0  # of the pyrometer's 100 Hz; reported by bench.sh
     positions = laser_positions_mm(run)
     assert min(positions) >= 0.0 and max(positions) <= TRACK_MM + 0.05  # one sample of travel at most
     assert_all_gone(started_pids(result.stdout))

@@ -123,7 +123,12 @@ wait_for_nodes() {  # wait_for_nodes [TOPIC...]: every node started so far is in
     # (they load slowly) and the recorder subscribes to each TOPIC's publisher
     local names=() name
     for name in "${ORDER[@]}"; do names+=("lapd_${name}"); done
-    python -m lapd_sim.launch_info wait-nodes "${names[@]}" --recorded "$@" --timeout 60 || return 0
+    # In the background and waited for: bash runs a trap only between commands, and `wait`
+    # returns at once on a trapped signal, so INT/TERM are not held up by the 60 s wait.
+    python -m lapd_sim.launch_info wait-nodes "${names[@]}" --recorded "$@" --timeout 60 &
+    WAIT_PID=$!
+    wait "$WAIT_PID" || true
+    WAIT_PID=""
 }
 
 # What the controllers publish (the supervisor's step_done in lockstep only): the plant or a
@@ -137,6 +142,7 @@ controller_topics() {
 }
 
 stopping=0
+WAIT_PID=""
 shutdown_graph() {  # laser first: the supervisor publishes laser off before it exits
     stopping=1
     local deadline=$((SECONDS + 5)) name pid
@@ -167,6 +173,7 @@ shutdown_graph() {  # laser first: the supervisor publishes laser off before it 
 on_signal() {
     trap - INT TERM
     echo "lapd: $1 received: laser off, stopping the graph" >&2
+    if [ -n "${WAIT_PID:-}" ]; then kill "$WAIT_PID" 2>/dev/null || true; fi  # our own graph query
     shutdown_graph
     exit "$2"
 }

@@ -126,7 +126,11 @@ class RecorderNode(Node):
         self.get_logger().info(f"recording {len(self.wanted)} topics into {self.output_dir}")
 
     def _subscribe_early(self, topic: str, msgtype: str) -> None:
-        contract = qos_from_rclpy(lapd_qos.TOPIC_QOS[topic]())
+        # What the contract's publishers offer; /clock's subscribers take best effort (as
+        # rclpy's TimeSource), but its publisher, the lockstep plant, offers reliable, and only
+        # a reliable reader gets the first tick repaired if it matched after the writer did.
+        offer = lapd_qos.command_qos if topic == lapd_topics.CLOCK_TOPIC else lapd_qos.TOPIC_QOS[topic]
+        contract = qos_from_rclpy(offer())
         request = adapt_request_qos([contract])  # the contract's policies, the recorder's depth
         sub = self.create_subscription(message_class(msgtype), topic, self._callback(topic),
                                        qos_to_rclpy(request), raw=True)

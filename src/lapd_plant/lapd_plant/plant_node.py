@@ -64,7 +64,9 @@ _PARAMETERS = (
     ("params_file", "", "model parameter YAML ('' = the scenario's or the default file)"),
     ("cell_file", "", "cell YAML ('' = defaults; keys of lapd_ws/config/cell.yaml)"),
     ("mode", "realtime", "realtime | lockstep"),
-    ("physics_rate_hz", 500.0, "realtime: physics timer rate, Hz"),
+    # 200 Hz: on a 2-core machine a 500 Hz timer took CPU the control loop needed (the cell's
+    # RK4 sub-steps keep the integration accurate at any tick rate).
+    ("physics_rate_hz", 200.0, "realtime: physics timer rate, Hz"),
     ("sample_step_m", DEFAULT_SAMPLE_STEP_M, "lockstep: spatial sample step delta s, m"),
     ("lockstep_max_dt_s", 0.02, "lockstep: longest time step (slow stage), s"),
     ("lockstep_timeout_s", 1.0, "lockstep: wall time before a sample is re-published, s"),

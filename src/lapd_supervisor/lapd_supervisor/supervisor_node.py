@@ -125,7 +125,9 @@ class SupervisorNode(Node):
             "auto_start", False, "start once all three sensors have been seen"), bool)
         self._lockstep = self._check_type("lockstep", self._declare(
             "lockstep", False, "answer every pyrometer sample on /lapd/sim/step_done"), bool)
-        rate = self._declare("watchdog_rate_hz", 250.0, "rate of the watchdog/command timer, Hz")
+        # 125 Hz: a lost sensor is seen within sensor_timeout_s + 8 ms (40 + 8 < 50 ms), and
+        # the 250 Hz of before took CPU the control loop needed on a 2-core machine.
+        rate = self._declare("watchdog_rate_hz", 125.0, "rate of the watchdog/command timer, Hz")
         if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.0 < rate <= 10000.0:
             raise ConfigError(f"parameter watchdog_rate_hz = {rate!r}: must be a number in (0, 10000] Hz")
         self._rate_hz = float(rate)
