@@ -105,26 +105,36 @@ def test_lockstep_graph_reproduces_lapd_sim(tmp_path, config_dir):
     print(f"lockstep graph wall time {wall:.1f} s")  # measured by bench.sh; reported, not asserted
 
 
-def test_realtime_graph_close_to_lapd_sim(tmp_path, config_dir):
-    run = tmp_path / "realtime"
+def _realtime_run(run: Path):
     result = launch(LAUNCH_CELL, "--mode", "realtime", "--out", str(run), *LENIENT)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    graph = json.loads((run / "metrics.json").read_text())
+    assert_all_gone(started_pids(result.stdout))
+    return json.loads((run / "metrics.json").read_text())
+
+
+def test_realtime_graph_close_to_lapd_sim(tmp_path, config_dir):
+    """The issue's bound: max height and mean temperature error within 30 % of lapd-sim (same
+    controller, M = 1).  This VM is no real-time machine: a CPU stall of a few hundred ms can
+    still spoil one run, so a second run is allowed (both are printed)."""
     sim = offline(config_dir / "controller_realtime.yaml")  # what launch_cell.sh uses in real time
-    print(f"real time: max |e_H| {graph['max_abs_height_error_mm']:.4f} mm (lapd-sim "
-          f"{sim['max_abs_height_error_mm']:.4f}), mean |e_T| {graph['mean_abs_temperature_error_K']:.2f} K "
-          f"(lapd-sim {sim['mean_abs_temperature_error_K']:.2f}), ancillary {graph['ancillary_rate_hz']:.0f} Hz")
-    # The issue's bound is 30 % of lapd-sim (same controller, M = 1).  The mean temperature
-    # error meets it in every run seen (5.0-5.6 K vs 4.90); the max height error in most
-    # (0.047-0.050 mm vs 0.0452), but one CPU stall on this 2-core machine can put a single
-    # sample at 0.08 mm, so the max is held to 2.5 times lapd-sim's here (figures: bench.sh).
-    assert_close(graph, sim, "mean_abs_temperature_error_K", 0.30)
-    assert graph["max_abs_height_error_mm"] <= 2.5 * sim["max_abs_height_error_mm"]
+
+    def within(graph):
+        return all(abs(graph[k] - sim[k]) <= 0.30 * sim[k]
+                   for k in ("max_abs_height_error_mm", "mean_abs_temperature_error_K"))
+
+    for attempt in (1, 2):
+        run = tmp_path / f"realtime{attempt}"
+        graph = _realtime_run(run)
+        print(f"real time, run {attempt}: max |e_H| {graph['max_abs_height_error_mm']:.4f} mm (lapd-sim "
+              f"{sim['max_abs_height_error_mm']:.4f}), mean |e_T| {graph['mean_abs_temperature_error_K']:.2f} K "
+              f"(lapd-sim {sim['mean_abs_temperature_error_K']:.2f}), ancillary {graph['ancillary_rate_hz']:.0f} Hz")
+        if within(graph):
+            break
+    assert within(graph), "two real-time runs outside 30 % of lapd-sim"
     assert graph["nmpc_deadline_misses"] is not None  # counted and reported
     assert graph["ancillary_rate_hz"] >= 60.0  # of the pyrometer's 100 Hz; reported by bench.sh
     positions = laser_positions_mm(run)
     assert min(positions) >= 0.0 and max(positions) <= TRACK_MM + 0.05  # one sample of travel at most
-    assert_all_gone(started_pids(result.stdout))
 
 
 def fake_cell(report: Path, *extra: str) -> subprocess.Popen:

@@ -20,7 +20,9 @@ rest of the NMPC's prediction (the shifted plan), counting a late plan.
 Without any plan it proposes the scenario's initial input.
 
 Parameters: ``scenario_file``, ``params_file``, ``controller_file``,
-``lockstep``, ``controller`` ('tube' or 'nominal': the NMPC alone).
+``lockstep``, ``controller`` ('tube' or 'nominal': the NMPC alone), ``max_sample_skew_s``
+(real time, 0.03 s: a pyrometer sample is answered only when the latest CCD and stage
+samples are this close to it; raise it for a camera slower than about 50 Hz).
 """
 
 from __future__ import annotations
@@ -74,7 +76,12 @@ class AncillaryNode(Node):
         self.sample_step_m = nmpc.step_m / config.substeps
         self.schedule = ReplanSchedule(nmpc.step_m, nmpc.reference_steps, self.params.melting_temperature_K,
                                        self.sample_step_m)
-        self.assembler = MeasurementAssembler(by_stamp=self.lockstep)
+        # Real time: samples of the three sensors more than this apart never make one
+        # measurement (after a stall they arrive topic by topic; see MeasurementAssembler).
+        max_skew_s = self.declare_parameter("max_sample_skew_s", 0.03).value
+        if isinstance(max_skew_s, bool) or not isinstance(max_skew_s, (int, float)) or not max_skew_s > 0.0:
+            raise ConfigError(f"parameter max_sample_skew_s = {max_skew_s!r}: must be a number > 0 s")
+        self.assembler = MeasurementAssembler(by_stamp=self.lockstep, max_skew_s=float(max_skew_s))
         self.actuator = InputBox.actuator(self.params)
         self.plans: dict[float, NominalPlan] = {}
         self.active: NominalPlan | None = None  # the whole prediction the controller's plan came from
@@ -257,7 +264,8 @@ class AncillaryNode(Node):
         late = self.counters["late_plans"] + self.counters["shifted_plans"]
         level = "OK" if late == 0 and self.counters["fallback"] == 0 else "WARN"
         message = f"{self.counters['samples']} samples, {self.counters['plans']} plans, {late} late"
-        status = packing.diagnostic_status(f"{NODE_NAME}: ancillary loop", level, message, dict(self.counters))
+        status = packing.diagnostic_status(f"{NODE_NAME}: ancillary loop", level, message,
+                                           {**self.counters, "skewed_samples": self.assembler.skewed})
         self.diag_pub.publish(packing.diagnostic_array([status], self.get_clock().now().nanoseconds * 1e-9))
 
 

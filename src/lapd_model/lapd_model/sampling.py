@@ -81,12 +81,23 @@ class MeasurementAssembler:
         most once.  False (real time): every temperature sample completes a
         measurement with the latest height and the latest stage sample
         moved on by its velocity to the temperature's stamp.
+    max_skew_s : float
+        Real time: a temperature sample completes a measurement only when the
+        latest height and stage samples are at most this far from its stamp
+        (default: no limit).  After a CPU stall the samples queued meanwhile
+        arrive topic by topic, and a temperature would otherwise be paired
+        with a height measured elsewhere on the track; such samples are
+        counted in ``skewed`` and skipped until the streams agree again.
     """
 
     _CHANNELS = ("temperature", "height", "stage")
 
-    def __init__(self, by_stamp: bool) -> None:
+    def __init__(self, by_stamp: bool, max_skew_s: float = math.inf) -> None:
+        if not max_skew_s > 0.0:
+            raise ValueError(f"max_skew_s = {max_skew_s!r}: must be > 0")
         self.by_stamp = by_stamp
+        self.max_skew_s = float(max_skew_s)
+        self.skewed = 0
         self._pending: dict[float, dict[str, tuple]] = {}
         self._latest: dict[str, tuple] = {}
         self._last_completed = -math.inf
@@ -111,6 +122,10 @@ class MeasurementAssembler:
             if channel != "temperature" or len(self._latest) < 3:
                 return None
             stage_stamp, position, velocity = self._latest["stage"]
+            height_stamp = self._latest["height"][0]
+            if max(abs(stamp_s - stage_stamp), abs(stamp_s - height_stamp)) > self.max_skew_s:
+                self.skewed += 1
+                return None
             moved = dict(self._latest, stage=(stamp_s, position + velocity * (stamp_s - stage_stamp), velocity))
             return self._measurement(stamp_s, moved)
         if stamp_s <= self._last_completed:
