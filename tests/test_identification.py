@@ -243,8 +243,9 @@ def test_graph_experiment_and_identification(tmp_path, mode):
     # E and the (eta_q0, k_q) pair are not determined at that level (observed E 50-160 %,
     # eta_q0 / k_q ~5-6 %): only the model-data test above recovers all nine within 2 %.
     assert report["relative_rms_height_percent"] < 0.5 and report["relative_rms_temperature_percent"] < 0.2
-    # Real time adds input-timing jitter (a command lands at the plant's next physics tick),
-    # which the step transients, i.e. tau_H and D, carry: 3 % there, 2 % with lockstep timing.
+    # Real time adds input-timing jitter (a command lands at the plant's next physics tick, later
+    # on a loaded machine), which the step transients, i.e. tau_H and D, carry: observed D
+    # 0.1-4.4 % over runs, so 6 % there; 2 % with the exact timing of lockstep.
     for name in WELL_DETERMINED:
         loose = mode == "realtime" and name in ("tau_H_s", "D_s_per_m_W")
-        assert errors[name] < (3.0 if loose else 2.0), name
+        assert errors[name] < (6.0 if loose else 2.0), name

@@ -97,6 +97,10 @@ class AncillaryNode(Node):
         self.counters = {"samples": 0, "plans": 0, "late_plans": 0, "shifted_plans": 0, "no_plan": 0,
                          "saturated": 0, "fallback": 0}
 
+        # Warm up before any endpoint exists: the graph (and the launch scripts, which wait for
+        # these publishers) sees this node only once it can answer at once; a sensor sample
+        # that came in meanwhile would wait in a 5-deep queue and the early ones be lost.
+        self._warm_up(nmpc)
         self.request_pub = self.create_publisher(Float64MultiArray, topics.PLAN_REQUEST_TOPIC, qos.command_qos())
         self.proposal_pub = self.create_publisher(Vector3Stamped, topics.ANCILLARY_PROPOSAL_TOPIC, qos.command_qos())
         self.sample_pub = self.create_publisher(Float64MultiArray, topics.ANCILLARY_SAMPLE_TOPIC, qos.sample_qos())
@@ -109,7 +113,6 @@ class AncillaryNode(Node):
         self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.latched_qos())
         self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
         self.create_timer(1.0, self._publish_diagnostics)
-        self._warm_up(nmpc)
         self.get_logger().info(
             f"ancillary ready: {self.mode}, M = {config.substeps}, Q_K = {config.Q_K}, R_K = {config.R_K}"
         )

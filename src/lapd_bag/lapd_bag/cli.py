@@ -9,8 +9,9 @@
   plant's place.  The messages go out in the order they were published (source
   timestamps), the recorded ``/clock`` with them, and wherever the bag has a
   ``/lapd/sim/step_done`` the player waits for the live supervisor's ``step_done`` of the
-  same stamp, as the lockstep plant did (re-sending that step's messages each second
-  until it comes; the nodes drop duplicates by stamp).  Default topics: the three sensors
+  same stamp, as the lockstep plant did, and, where the recorded ancillary loop proposed
+  for that sample, for the live loop's proposal too (re-sending the step's messages every
+  0.2 s until both come; the nodes drop duplicates by stamp).  Default topics: the three sensors
   and ``/clock``, i.e. what the plant published.  It ends with the bag, or when the
   controllers leave the graph (a launch script ends when the track is done);
 * ``lapd-bag compare A B [--track-length-mm L] [--json FILE]``: what two runs of the same
@@ -195,6 +196,11 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
 
     records = read_records(bag, sorted(play_topics | {handshake}))
     steps = lockstep_steps(records, play_topics, handshake, stamp_ns)
+    # The samples the recorded ancillary loop answered: the live one must answer them too before
+    # the player moves on (else a live loop that hears late would start the track later).
+    proposal_topic = lapd_topics.ANCILLARY_PROPOSAL_TOPIC
+    recorded_proposals = {int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec)
+                          for m in map(decode, read_records(bag, [proposal_topic]))}
     if not any(step.answer_stamp_ns is not None for step in steps):
         print(f"lapd-bag play --lockstep: {bag} has no {handshake}: not a lockstep run", file=sys.stderr)
         return 2
@@ -202,9 +208,16 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
     rclpy.init()
     node = Node("lapd_bag_player", start_parameter_services=False)
     answered: set[int] = set()
+    proposed: set[int] = set()
 
     def on_step_done(msg: Header) -> None:
         answered.add(int(msg.stamp.sec) * 10**9 + int(msg.stamp.nanosec))
+
+    def on_proposal(msg) -> None:
+        proposed.add(int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec))
+
+    def done(stamp: int) -> bool:
+        return stamp in answered and (stamp not in recorded_proposals or stamp in proposed)
 
     code = 0
     try:
@@ -215,6 +228,8 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
                     publishers[c.topic] = node.create_publisher(
                         message_class(c.msgtype), c.topic, qos_to_rclpy(adapt_offer_qos(_qos_list(c))))
         node.create_subscription(Header, handshake, on_step_done, lapd_qos.TOPIC_QOS[handshake]())
+        node.create_subscription(message_class(lapd_topics.TOPIC_TYPES[proposal_topic]), proposal_topic,
+                                 on_proposal, lapd_qos.TOPIC_QOS[proposal_topic]())
         # Like the lockstep plant, start once the controllers listen and the supervisor answers.
         deadline = time.monotonic() + ready_timeout_s
         def everyone_listens() -> bool:  # every subscription the graph shows is matched to us
@@ -236,7 +251,7 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
             if step.answer_stamp_ns is None:
                 continue
             started = last_sent = time.monotonic()
-            while step.answer_stamp_ns not in answered:
+            while not done(step.answer_stamp_ns):
                 if node.count_publishers(handshake) == 0:
                     # The controllers finished their track (or died) and left the graph.
                     print(f"lapd-bag play --lockstep: the controllers left the graph at step {index} of "
@@ -244,10 +259,11 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
                     return 0
                 now = time.monotonic()
                 if now - started > answer_timeout_s:
-                    print(f"lapd-bag play --lockstep: step {index}: no {handshake} for stamp "
+                    what = handshake if step.answer_stamp_ns not in answered else "ancillary proposal"
+                    print(f"lapd-bag play --lockstep: step {index}: no {what} for stamp "
                           f"{step.answer_stamp_ns * 1e-9:.9f} s within {answer_timeout_s:g} s", file=sys.stderr)
                     return 4
-                if now - last_sent > 1.0:  # a best-effort sample may be lost: send the step again
+                if now - last_sent > 0.2:  # a best-effort sample may be lost: send the step again
                     for record in step.records:
                         publishers[record.topic].publish(record.data)
                     last_sent = now

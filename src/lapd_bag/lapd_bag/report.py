@@ -11,8 +11,10 @@ Rebuilds what the run monitor computes, from the recorded messages:
 * ``wall_s`` = publisher wall-clock time (MCAP publish time) from the DEPOSIT state
   message to the DONE/FAULT one; simulated time = last - first ``time_s`` of the trace;
 * the laser check over the whole bag: every ``/lapd/stage/joint_states`` sample with the
-  laser enable in force at its log time (ties: write order), ``laser_on_min/max_position_mm``
-  (the monitor orders by DDS source timestamps instead, and stops at DONE).
+  laser enable in force when the sample was published, both ordered by their DDS source
+  timestamps (one clock on one machine; a lockstep bag's log times are simulated time,
+  shared by a whole step, so they cannot order an enable against a sample),
+  ``laser_on_min/max_position_mm`` (the monitor stops at DONE).
 
 Writes ``metrics.json`` (the keys of ``lapd-sim`` plus the monitor's graph keys),
 ``trace.csv``, ``laser_samples.csv`` and Figs. 7-9.  ``--scenario``/``--params`` give
@@ -45,16 +47,16 @@ def collect(bag) -> dict:
               topics.LASER_ENABLE_TOPIC, topics.STAGE_TOPIC, topics.DIAGNOSTICS_TOPIC]
     rows, solve_times, failures = [], [], 0
     state, deposit_wall, end_wall, finished = "", math.nan, math.nan, False
-    laser_on, laser_samples = False, []
+    laser_on, laser_samples, laser_events = False, [], []
     nmpc_values, ancillary_values = {}, {}
     late_samples = []
     for record, msg in iter_decoded(bag, wanted):
         wall = record.publish_time or record.log_time
         if record.topic == topics.LASER_ENABLE_TOPIC:
-            laser_on = bool(msg.data)
+            laser_events.append((wall, 0, bool(msg.data), None))
         elif record.topic == topics.STAGE_TOPIC:  # the laser check covers the whole bag
             position, _, stamp = packing.stage_from_msg(msg)
-            laser_samples.append((stamp, position, laser_on))
+            laser_events.append((wall, 1, None, (stamp, position)))
         elif finished:
             if record.topic == topics.ANCILLARY_SAMPLE_TOPIC:
                 late_samples.append((record, msg))
@@ -78,6 +80,11 @@ def collect(bag) -> dict:
                     nmpc_values = values
                 elif status.name.startswith("lapd_ancillary"):
                     ancillary_values = values
+    for _, kind, enabled, sample in sorted(laser_events, key=lambda e: (e[0], e[1])):
+        if kind == 0:
+            laser_on = enabled
+        else:
+            laser_samples.append((*sample, laser_on))
     if math.isfinite(end_wall):
         # Samples published before the DONE/FAULT state (publisher wall clock): the
         # receive order of the two topics can differ by a message or two near the end.
