@@ -156,19 +156,32 @@ def test_cli_info_and_export(run, tmp_path):
     assert "temperature_K" in sample_header and "height_m" in sample_header
 
 
-def test_bag_holds_the_run_from_its_first_sample(run):
-    """The recorder subscribes the contract's topics before their publishers exist and the
-    lockstep plant starts only once every subscriber matched: t_0 is in the bag."""
+def test_bag_has_no_gap_from_the_run_up_on(run):
+    """Every plant step from the first recorded one on is in the bag: the recorded /clock ticks
+    and the supervisor's answers are the same stamps, and they cover the whole run-up, track
+    and run-out the monitor saw.  (Before the run-up, in IDLE, the lockstep plant and supervisor
+    at nice -10 can outrun a recorder's acknowledgements; a reliable keep-last-10 writer then
+    drops the oldest for it, so steps before the start may be missing.)"""
     store = typestore_from_definitions(schemas(run["full"]))
-    # The reliable topics from t_0 on; a best-effort sensor sample sent before the recorder's
-    # reader matched is lost for good (the plant re-sends only what the supervisor missed).
-    for topic in ("/clock", "/lapd/sim/step_done"):
-        records = sorted(read_records(run["full"], [topic]), key=lambda r: r.publish_time)
-        msg = store.deserialize_cdr(records[0].data, records[0].msgtype)
-        stamp = msg.clock if topic == "/clock" else (msg.stamp if topic == "/lapd/sim/step_done" else msg.header.stamp)
-        assert (stamp.sec, stamp.nanosec) == (0, 0), topic
-    counts = {t: len(read_records(run["full"], [t])) for t in ("/lapd/pyrometer/temperature", "/clock")}
-    assert counts["/lapd/pyrometer/temperature"] >= counts["/clock"] - 2
+
+    def stamps(topic, field):
+        out = []
+        for record in read_records(run["full"], [topic]):
+            stamp = getattr(store.deserialize_cdr(record.data, record.msgtype), field)
+            stamp = stamp.stamp if hasattr(stamp, "stamp") else stamp
+            out.append(stamp.sec * 10**9 + stamp.nanosec)
+        return sorted(set(out))
+
+    clock = stamps("/clock", "clock")
+    answered = stamps("/lapd/sim/step_done", "stamp")
+    pyrometer = stamps("/lapd/pyrometer/temperature", "header")
+    first, last = max(clock[0], answered[0]), answered[-1]  # the plant's last step is not answered
+    assert [t for t in clock if first <= t <= last] == [t for t in answered if t >= first]
+    assert len([t for t in pyrometer if t >= first]) >= len([t for t in clock if t >= first]) - 2
+    proposals = stamps("/lapd/ancillary/proposal", "header")
+    assert proposals and proposals[0] >= first  # the ancillary's answers all lie inside it
+    metrics = json.loads((run["run"] / "metrics.json").read_text())
+    assert len(answered) >= metrics["samples"] > 1000
 
 
 def test_controllers_fed_from_the_bag_compute_the_recorded_commands(run, tmp_path):

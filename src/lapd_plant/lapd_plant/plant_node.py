@@ -257,9 +257,18 @@ class PlantNode(Node):
                        and self.count_subscribers(topic) <= pub.get_subscription_count()
                        for topic, pub in publishers.items())
 
+        # Discovery reports endpoints in bursts: hold on until the condition has held for
+        # SETTLE_S, so that a subscriber not discovered yet (the recorder's, say) is not missed.
+        settle_s = 0.3
         deadline = time.monotonic() + timeout_s
+        since = None
         while not self._stop.is_set() and time.monotonic() < deadline:
-            if everyone_listens():
+            now = time.monotonic()
+            if not everyone_listens():
+                since = None
+            elif since is None:
+                since = now
+            elif now - since >= settle_s:
                 return
             time.sleep(0.01)
         if not self._stop.is_set():
