@@ -182,6 +182,7 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
     from std_msgs.msg import Header
 
     from lapd_bag.bag_reader import Decoder
+    from lapd_bag.compare import stamp_ns
     from lapd_bag.recorder_node import message_class, qos_to_rclpy
     from lapd_msgs_py import qos as lapd_qos
     from lapd_msgs_py import topics as lapd_topics
@@ -190,17 +191,15 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
     handshake = lapd_topics.STEP_DONE_TOPIC
     decode = Decoder(bag)
 
-    def stamp_ns(record) -> int:
-        stamp = decode(record).stamp
-        return int(stamp.sec) * 10**9 + int(stamp.nanosec)
+    def answered_stamp_ns(record) -> int:
+        return stamp_ns(decode(record).stamp)
 
     records = read_records(bag, sorted(play_topics | {handshake}))
-    steps = lockstep_steps(records, play_topics, handshake, stamp_ns)
+    steps = lockstep_steps(records, play_topics, handshake, answered_stamp_ns)
     # The samples the recorded ancillary loop answered: the live one must answer them too before
     # the player moves on (else a live loop that hears late would start the track later).
     proposal_topic = lapd_topics.ANCILLARY_PROPOSAL_TOPIC
-    recorded_proposals = {int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec)
-                          for m in map(decode, read_records(bag, [proposal_topic]))}
+    recorded_proposals = {stamp_ns(m.header.stamp) for m in map(decode, read_records(bag, [proposal_topic]))}
     if not any(step.answer_stamp_ns is not None for step in steps):
         print(f"lapd-bag play --lockstep: {bag} has no {handshake}: not a lockstep run", file=sys.stderr)
         return 2
@@ -211,10 +210,10 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
     proposed: set[int] = set()
 
     def on_step_done(msg: Header) -> None:
-        answered.add(int(msg.stamp.sec) * 10**9 + int(msg.stamp.nanosec))
+        answered.add(stamp_ns(msg.stamp))
 
     def on_proposal(msg) -> None:
-        proposed.add(int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec))
+        proposed.add(stamp_ns(msg.header.stamp))
 
     def done(stamp: int) -> bool:
         return stamp in answered and (stamp not in recorded_proposals or stamp in proposed)

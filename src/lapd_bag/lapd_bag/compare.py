@@ -26,7 +26,8 @@ from lapd_msgs_py import packing
 from lapd_msgs_py import topics as lapd_topics
 
 
-def _ns(stamp) -> int:
+def stamp_ns(stamp) -> int:
+    """``builtin_interfaces/Time`` (rclpy or rosbags) -> integer nanoseconds, the key of a sample."""
     return int(stamp.sec) * 10**9 + int(stamp.nanosec)
 
 
@@ -53,7 +54,7 @@ def answered_commands(bag) -> dict[int, tuple[float, float, bool]]:
         elif record.topic == lapd_topics.LASER_ENABLE_TOPIC:
             enabled = bool(msg.data)
         else:
-            out.setdefault(_ns(msg.stamp), (power, speed, enabled))  # a re-answer repeats the first
+            out.setdefault(stamp_ns(msg.stamp), (power, speed, enabled))  # a re-answer repeats the first
     return out
 
 
@@ -63,7 +64,7 @@ def proposals(bag) -> dict[int, tuple[float, float, float]]:
     out: dict[int, tuple[float, float, float]] = {}
     for record in records:
         msg = decode(record)
-        out.setdefault(_ns(msg.header.stamp), (float(msg.vector.x), float(msg.vector.y), float(msg.vector.z)))
+        out.setdefault(stamp_ns(msg.header.stamp), (float(msg.vector.x), float(msg.vector.y), float(msg.vector.z)))
     return out
 
 

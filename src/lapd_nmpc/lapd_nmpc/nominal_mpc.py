@@ -22,8 +22,8 @@ the Gauss-Newton Hessian (the cost (17)-(18) is quadratic in the decision
 variables, so its Hessian is constant and positive definite; the integrator's
 second derivatives, the costliest part of an exact-Hessian SQP step, are never
 evaluated).  qrqp can stall from poor starts, so a failed solve is handed to a
-rescue solver (sqpmethod with qpOASES and the exact Hessian by default) from
-the same guess.  Only if that fails too is the shifted previous plan used,
+rescue solver (ipopt by default, with the exact Hessian) from the same
+guess.  Only if that fails too is the shifted previous plan used,
 re-simulated from the measured state, so a plan is always available and never
 contains NaN.
 """
