@@ -170,6 +170,66 @@ def test_fit_window_rule(nominal):
         ident.fit_window(off, nominal)
 
 
+def _stage_samples(cmd_t, cmd_v, a_max, rate_hz, start_s, end_s):
+    """What the plant's Stage reports at ``rate_hz`` under held commands (its own model)."""
+    from lapd_plant.cell import Stage
+    stage, t, out_t, out_v, k = Stage(0.0, a_max), start_s, [], [], 0
+    for t_next in np.arange(start_s, end_s, 1.0 / rate_hz):
+        while k < len(cmd_t) and cmd_t[k] <= t_next:
+            stage.advance(cmd_t[k] - t, cmd_v[k - 1] if k else 0.0)
+            t = cmd_t[k]
+            k += 1
+        stage.advance(t_next - t, cmd_v[k - 1] if k else 0.0)
+        t = t_next
+        out_t.append(t_next)
+        out_v.append(stage.velocity_m_per_s)
+    return np.array(out_t), np.array(out_v)
+
+
+def test_applied_speed_follows_the_stage_ramps_exactly(nominal):
+    # Steps of 8 mm/s at 0.5 m/s^2 ramp for 16 ms: the 100 Hz stage samples hold one or two
+    # points of each ramp, and a chord through them cuts its corners.
+    cmd_t = np.array([0.0, 0.3034, 0.6071, 0.9, 1.2023])
+    cmd_v = np.array([2e-3, 10e-3, 2e-3, 6e-3, 0.0])
+    st, sv = _stage_samples(cmd_t, cmd_v, 0.5, 100.0, 0.0, 1.5)
+    rec = ident.Recording.from_arrays(power_time_s=[0.0], power_W=[800.0], speed_time_s=cmd_t,
+                                      speed_cmd_m_per_s=cmd_v, enable_time_s=[0.0], enable=[1.0],
+                                      height_time_s=st, height_m=np.ones_like(st), temperature_time_s=st,
+                                      temperature_K=np.ones_like(st), stage_time_s=st, stage_velocity_m_per_s=sv)
+    assert rec.stage_acceleration_m_per_s2 == pytest.approx(0.5, rel=1e-4)
+    fine = np.arange(0.0, 1.5, 1e-4)
+    _, truth = _stage_samples(cmd_t, cmd_v, 0.5, 1e4, 0.0, 1.5)
+    applied = ident._applied_speed(rec, fine)
+    np.testing.assert_allclose(applied, truth[:fine.size], atol=1e-9)
+    chord = np.interp(fine, st, sv)
+    assert np.max(np.abs(chord - truth[:fine.size])) > 1e-3  # what interpolating the samples would cost
+
+
+def test_uneven_grid_simulates_like_the_even_one(nominal):
+    from lapd_identification.simulation import GridSimulator
+    n, dt = 400, 2.5e-3
+    power = np.where(np.arange(n) < n // 2, 800.0, 1100.0)
+    speed = np.full(n, 5e-3)
+    even = GridSimulator(nominal, dt, n).simulate(nominal.theta(), 5e-4, 2000.0, power, speed)
+    as_array = GridSimulator(nominal, np.full(n, dt), n).simulate(nominal.theta(), 5e-4, 2000.0, power, speed)
+    np.testing.assert_array_equal(even, as_array)
+    # halving every other interval: the knots in common agree to RK4 accuracy
+    steps = np.repeat(np.full(n, dt / 2.0), 2)
+    fine = GridSimulator(nominal, steps, 2 * n).simulate(nominal.theta(), 5e-4, 2000.0,
+                                                         np.repeat(power, 2), np.repeat(speed, 2))
+    np.testing.assert_allclose(fine[:, ::2], even, rtol=1e-7)
+
+
+def test_grid_has_knots_at_commands_and_samples(nominal):
+    rec = synthetic_recording(nominal, rates=(97.0, 211.0))
+    data = ident.prepare(rec, nominal, 5e-3)
+    assert np.all(np.diff(data.time_s) > 0.0) and np.max(data.step_s) <= 5e-3 + 1e-12
+    for stamps in (data.height_samples[0], data.temperature_samples[0],
+                   rec.power_time_s[(rec.power_time_s > data.time_s[0]) & (rec.power_time_s < data.time_s[-1])]):
+        nearest = np.min(np.abs(data.time_s[None, :] - stamps[:, None]), axis=1)
+        assert np.all(nearest <= 1e-6)
+
+
 def test_sqlite3_bag_reads_the_same(nominal, tmp_path):
     rec = synthetic_recording(nominal)
     write_recording_bag(tmp_path / "b_mcap", rec, storage="mcap")
@@ -226,9 +286,12 @@ def test_graph_experiment_and_identification(tmp_path, mode):
                           capture_output=True, text=True, timeout=100, env=env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert (out / "true_params.yaml").is_file() and (out / "bag").exists()
+    # lockstep at the default 2 ms grid (the noise-free bag deserves it: 5 ms RK4 steps leave
+    # E at ~6 %); real time at 5 ms, where the timing jitter dominates anyway
+    dt = "0.002" if mode == "lockstep" else "0.005"
     proc = subprocess.run(["lapd-identify", str(out / "bag"), "--out", str(out / "params.yaml"), "--true",
-                           str(out / "true_params.yaml"), "--dt", "0.005", "--max-iter", "2500", "--no-plot"],
-                          capture_output=True, text=True, timeout=60, env=env)
+                           str(out / "true_params.yaml"), "--dt", dt, "--max-iter", "2500", "--no-plot"],
+                          capture_output=True, text=True, timeout=240, env=env)
     assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
     report = json.loads((out / "report.json").read_text())
     errors = report["recovery_error_percent"]
@@ -236,16 +299,21 @@ def test_graph_experiment_and_identification(tmp_path, mode):
           f"{report['relative_rms_height_percent']:.3f} %, temperature {report['relative_rms_temperature_percent']:.3f} %;"
           " recovery error %: " + ", ".join(f"{k} {v:.2f}" for k, v in errors.items()))
     load_model_parameters(out / "params.yaml")
-    # Even with the exact input timing of lockstep (the commands answering each sample), the
-    # plant node's H differs from the fit model's simulation at the true parameters by ~0.13 %
-    # RMS (up to 38 um), in the slow segments (2-3 mm/s) only; realtime timing adds little.
-    # With that residual the well-determined directions come out within 2 % (tau_H within 3 %);
-    # E and the (eta_q0, k_q) pair are not determined at that level (observed E 50-160 %,
-    # eta_q0 / k_q ~5-6 %): only the model-data test above recovers all nine within 2 %.
+    if mode == "lockstep":
+        # Lockstep: the commands carry the stamp of the sample they answered, which is when the
+        # plant applied them; with the stage's ramps rebuilt and knots at every command and
+        # sample, the fit model at the true parameters matches the bag to ~0.002 % of H, and
+        # all nine parameters, E (the weakest direction) included, come out within 2 %
+        # (observed: all within 0.2 %).
+        assert report["relative_rms_height_percent"] < 0.02 and report["relative_rms_temperature_percent"] < 0.01
+        for name in THETA_NAMES:
+            assert errors[name] < 2.0, name
+        return
+    # Real time: a command lands at the plant's next physics tick (0-5 ms after the recorder
+    # saw it, later on a loaded machine), a timing the bag cannot hold; that jitter leaves
+    # ~0.14 % of H unexplained, the step transients (tau_H, D) carry it (observed D 0.1-4.4 %
+    # over runs), and E is lost in it (observed 25-130 %).
     assert report["relative_rms_height_percent"] < 0.5 and report["relative_rms_temperature_percent"] < 0.2
-    # Real time adds input-timing jitter (a command lands at the plant's next physics tick, later
-    # on a loaded machine), which the step transients, i.e. tau_H and D, carry: observed D
-    # 0.1-4.4 % over runs, so 6 % there; 2 % with the exact timing of lockstep.
     for name in WELL_DETERMINED:
-        loose = mode == "realtime" and name in ("tau_H_s", "D_s_per_m_W")
+        loose = name in ("tau_H_s", "D_s_per_m_W")
         assert errors[name] < (6.0 if loose else 2.0), name

@@ -11,19 +11,24 @@ Pipeline (paper Sec. 2.3):
    > 0) **and** the stage moves inside U (applied speed >= ``speed_min_m_per_s`` of the
    parameter file, 2 mm/s): the model needs v > 0 (Remark 3) and describes a melt pool
    only while the laser is on.  The window is the longest contiguous interval where the
-   rule holds.  The applied speed is the measured stage velocity (it follows the command
-   under the stage's acceleration limit), or the speed command when the stage topic is
-   absent.  Inputs are the means over each grid interval; the measurements inside the
-   window are linearly interpolated to the grid points, and the grid starts at the first
-   instant with both a height and a temperature sample inside the window (so the first
-   measured state is never interpolated across the ignition jump).
-3. :func:`objective`: Eq. (9) on the grid, J = (1/t_w) sum_k dt [alpha_H (H_k - H_p,k)^2 +
-   alpha_T (T_k - T_p,k)^2], the model simulated by fixed-step RK4 of
-   :func:`lapd_model.model.time_derivatives` from the first measured state
-   (:class:`~lapd_identification.simulation.GridSimulator`).  The weights normalise the
-   two outputs by their variation over the window: alpha = 1 / variance of the measured
-   output (:func:`output_weights`), so J is dimensionless, neither output dominates by its
-   unit, and J = 1 for a model that predicts only the means.
+   rule holds.  The applied speed is the speed command held and rate-limited like the
+   stage (constant acceleration toward the command, then hold), with the acceleration
+   limit fitted to the measured stage velocity: a linear interpolation of the 100 Hz stage
+   samples would cut the corners of every ramp (a 2 -> 10 mm/s step at 0.5 m/s^2 lasts
+   16 ms) and bias the height by up to 40 um.  Without speed commands the stage samples
+   are interpolated; without stage samples the command is taken as applied.  Inputs are
+   the means over each grid interval; the grid starts at the first instant with both a
+   height and a temperature sample inside the window (so the first measured state is
+   never interpolated across the ignition jump).
+3. :func:`objective`: Eq. (9), J = alpha_H mean_i (H(t_i) - H_p,i)^2 + alpha_T mean_j
+   (T(t_j) - T_p,j)^2 over the raw samples i, j inside the grid span (for evenly spaced
+   samples, the paper's (1/t_w) sum dt), the model simulated on the grid by fixed-step
+   RK4 of :func:`lapd_model.model.time_derivatives` from the first measured state
+   (:class:`~lapd_identification.simulation.GridSimulator`) and interpolated to the
+   sample stamps.  The weights normalise the two outputs by their variation over the
+   window: alpha = 1 / variance of the measured output (:func:`output_weights`), so J is
+   dimensionless, neither output dominates by its unit, and J = 1 for a model that
+   predicts only the means.
 4. :func:`fit`: scipy's Nelder-Mead on z_j = ln(theta_j / theta_j,initial): every
    parameter scaled to its initial value (z = 0 at the start, a unit change of z is the
    same relative change for every parameter) and each theta keeps the sign of its initial
@@ -39,6 +44,7 @@ Pipeline (paper Sec. 2.3):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -52,6 +58,8 @@ from lapd_identification.simulation import GridSimulator
 
 #: Default grid step of the fit [s]: half the pyrometer period, below tau/50.
 DEFAULT_DT_S = 2e-3
+#: Grid knots closer than this [s] are merged (a sample stamped at a command's instant).
+_MIN_STEP_S = 1e-6
 #: Bounds of theta / theta_initial kept during the fit.
 RATIO_BOUND = 4.0
 #: Parameters that are fractions (upper bound 1).
@@ -97,6 +105,11 @@ class Recording:
     stage_time_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     stage_velocity_m_per_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
+    @functools.cached_property
+    def stage_acceleration_m_per_s2(self) -> float:
+        """The stage's acceleration limit estimated from its velocity samples (:func:`stage_acceleration_limit`)."""
+        return stage_acceleration_limit(self)
+
     @classmethod
     def from_arrays(cls, **kw) -> "Recording":
         """Sort every series by time and drop non-finite samples."""
@@ -118,7 +131,67 @@ def _zoh(times: np.ndarray, values: np.ndarray, at: np.ndarray, before: float = 
     return np.where(i >= 0, values[np.clip(i, 0, None)], before)
 
 
+def rate_limited_speed(command_time_s, command_m_per_s, max_acceleration_m_per_s2: float,
+                       start_time_s: float, start_velocity_m_per_s: float, at) -> np.ndarray:
+    """Velocity [m/s] of a stage that follows a held speed command under an acceleration limit.
+
+    The stage model of the plant (:class:`lapd_plant.cell.Stage`): from ``start_velocity`` at
+    ``start_time``, the velocity moves toward the latest command at +-``max_acceleration`` and
+    holds once it reaches it.  Exact (piecewise linear in time), evaluated at ``at`` [s]
+    (times before ``start_time`` get the start velocity).
+    """
+    a = float(max_acceleration_m_per_s2)
+    if not (math.isfinite(a) and a > 0.0):
+        raise IdentificationError(f"max_acceleration_m_per_s2 = {max_acceleration_m_per_s2!r}: must be > 0")
+    t_cmd = np.asarray(command_time_s, dtype=float)
+    v_cmd = np.asarray(command_m_per_s, dtype=float)
+    # Segments of constant command from the start on: knots at the start and at each later command.
+    held = _zoh(t_cmd, v_cmd, np.array([start_time_s]), before=start_velocity_m_per_s)[0]
+    later = t_cmd > start_time_s
+    knot_t = np.concatenate([[start_time_s], t_cmd[later]])
+    knot_cmd = np.concatenate([[held], v_cmd[later]])
+    knot_v = np.empty_like(knot_t)
+    v = float(start_velocity_m_per_s)
+    for k in range(knot_t.size):
+        knot_v[k] = v
+        if k + 1 < knot_t.size:
+            reach = a * (knot_t[k + 1] - knot_t[k])
+            v = v + min(max(knot_cmd[k] - v, -reach), reach)
+    at = np.asarray(at, dtype=float)
+    k = np.clip(np.searchsorted(knot_t, at, side="right") - 1, 0, None)
+    reach = a * np.maximum(at - knot_t[k], 0.0)
+    return knot_v[k] + np.clip(knot_cmd[k] - knot_v[k], -reach, reach)
+
+
+def stage_acceleration_limit(rec: Recording) -> float:
+    """The stage's acceleration limit [m/s^2] that best explains its measured velocity.
+
+    Least squares of :func:`rate_limited_speed` (driven by the recorded speed commands)
+    against the stage velocity samples, over ln a, bracketed by the steepest slope between
+    two samples (a noise-free ramp sampled inside shows the limit itself).
+    """
+    t, v = rec.stage_time_s, rec.stage_velocity_m_per_s
+    slopes = np.abs(np.diff(v)) / np.maximum(np.diff(t), 1e-9)
+    steepest = float(np.max(slopes)) if slopes.size else 0.0
+    if not steepest > 0.0:
+        raise IdentificationError("the stage velocity never changes: no acceleration limit to estimate")
+
+    def misfit(log_a: float) -> float:
+        model = rate_limited_speed(rec.speed_time_s, rec.speed_cmd_m_per_s, math.exp(log_a), t[0], v[0], t)
+        return float(np.mean((model - v) ** 2))
+
+    from scipy.optimize import minimize_scalar
+    best = minimize_scalar(misfit, bounds=(math.log(steepest / 4.0), math.log(steepest * 2.0)),
+                           method="bounded", options={"xatol": 1e-6})
+    return float(math.exp(best.x))
+
+
 def _applied_speed(rec: Recording, at: np.ndarray) -> np.ndarray:
+    """The speed the stage really moved at, at times ``at`` (see the module docstring)."""
+    if rec.stage_time_s.size >= 2 and rec.speed_time_s.size:
+        a = rec.stage_acceleration_m_per_s2
+        return rate_limited_speed(rec.speed_time_s, rec.speed_cmd_m_per_s, a,
+                                  rec.stage_time_s[0], rec.stage_velocity_m_per_s[0], at)
     if rec.stage_time_s.size >= 2:
         return np.interp(at, rec.stage_time_s, rec.stage_velocity_m_per_s)
     return _zoh(rec.speed_time_s, rec.speed_cmd_m_per_s, at)
@@ -132,8 +205,8 @@ def _laser_on(rec: Recording, at: np.ndarray) -> np.ndarray:
 class FitData:
     """One experiment on the fit grid, ready for :func:`objective`."""
 
-    dt_s: float
-    time_s: np.ndarray            # grid points, (n + 1,)
+    dt_s: float                   # the longest grid step
+    time_s: np.ndarray            # grid points, (n + 1,), increasing (not always evenly)
     power_W: np.ndarray           # interval means, (n,)
     speed_m_per_s: np.ndarray     # interval means, (n,)
     height_m: np.ndarray          # measured, interpolated to the grid, (n + 1,)
@@ -146,6 +219,11 @@ class FitData:
     @property
     def steps(self) -> int:
         return int(self.power_W.size)
+
+    @property
+    def step_s(self) -> np.ndarray:
+        """Length of each grid interval [s], (n,)."""
+        return np.diff(self.time_s)
 
     @property
     def initial_state(self) -> tuple[float, float]:
@@ -204,7 +282,17 @@ def prepare(rec: Recording, params: ModelParameters, dt_s: float = DEFAULT_DT_S,
     steps = int(math.floor((stop - start) / dt_s + 1e-9))
     if steps < 10:
         raise IdentificationError(f"fit window [{lo:.3f}, {hi:.3f}] s is shorter than 10 grid steps of {dt_s} s")
-    grid = start + dt_s * np.arange(steps + 1)
+    # Knots every dt and, between them, wherever a command changes and wherever a sample was
+    # taken: the model's kink at an input step then falls on a knot, and the model is read at
+    # a sample's stamp exactly, not from a chord across the kink (up to 0.8 um at a 2 ms
+    # grid in a noise-free bag, more than the weakest parameters move H).
+    uniform = start + dt_s * np.arange(steps + 1)
+    events = np.concatenate([rec.power_time_s, rec.speed_time_s, th, tt])
+    events = events[(events > uniform[0]) & (events < uniform[-1])]
+    grid = np.unique(np.concatenate([uniform, events]))
+    grid = grid[np.concatenate([[True], np.diff(grid) > _MIN_STEP_S])]
+    if grid[-1] != uniform[-1]:
+        grid[-1] = uniform[-1]
     power = _subsampled_means(lambda t: _zoh(rec.power_time_s, rec.power_W, t), grid)
     speed = _subsampled_means(lambda t: _applied_speed(rec, t), grid)
     height = np.interp(grid, th, h)
@@ -238,15 +326,39 @@ def output_weights(height_m, temperature_K) -> tuple[float, float]:
     return 1.0 / var_h, 1.0 / var_t
 
 
+def _linear_interpolator(grid_s: np.ndarray, at_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index k and weight w such that f(at) = (1 - w) f[k] + w f[k + 1] for f on ``grid_s``."""
+    k = np.clip(np.searchsorted(grid_s, at_s, side="right") - 1, 0, grid_s.size - 2)
+    w = (at_s - grid_s[k]) / (grid_s[k + 1] - grid_s[k])
+    return k, np.clip(w, 0.0, 1.0)
+
+
 class Objective:
-    """J(Theta) of Eq. (9) for one :class:`FitData` (callable; counts its evaluations)."""
+    """J(Theta) of Eq. (9) for one :class:`FitData` (callable; counts its evaluations).
+
+    The sum of Eq. (9) runs over the measured samples themselves (inside the grid span):
+    the model, simulated on the fine grid, is interpolated to each sample's stamp.  The
+    other way round (measurements interpolated to the grid) would compare the model with
+    chords of the 10 ms sampled step responses, an error of ~0.03 % of H that is larger
+    than the parameters' own effect in the weakest directions.  For evenly spaced samples
+    the mean over samples is the paper's (1 / t_w) sum dt.
+    """
 
     def __init__(self, data: FitData, params: ModelParameters) -> None:
         self.data = data
-        self.sim = GridSimulator(params, data.dt_s, data.steps)
-        self.alpha = output_weights(data.height_m, data.temperature_K)
-        self.duration_s = data.dt_s * data.steps
+        self.sim = GridSimulator(params, data.step_s, data.steps)
+        (self._th, self._h), (self._tt, self._temp) = data.height_samples, data.temperature_samples
+        if self._th.size < 2 or self._tt.size < 2:
+            raise IdentificationError("fewer than 2 height or temperature samples inside the fit grid")
+        self._at_h = _linear_interpolator(data.time_s, self._th)
+        self._at_t = _linear_interpolator(data.time_s, self._tt)
+        self.alpha = output_weights(self._h, self._temp)
         self.evaluations = 0
+
+    @staticmethod
+    def _at(row: np.ndarray, where: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        k, w = where
+        return (1.0 - w) * row[k] + w * row[k + 1]
 
     def trajectory(self, theta) -> np.ndarray:
         """Model (H, T) on the grid, (2, n + 1)."""
@@ -256,9 +368,9 @@ class Objective:
     def __call__(self, theta) -> float:
         self.evaluations += 1
         traj = self.trajectory(theta)
-        eh = traj[0] - self.data.height_m
-        et = traj[1] - self.data.temperature_K
-        j = self.data.dt_s * float(self.alpha[0] * eh @ eh + self.alpha[1] * et @ et) / self.duration_s
+        eh = self._at(traj[0], self._at_h) - self._h
+        et = self._at(traj[1], self._at_t) - self._temp
+        j = float(self.alpha[0] * np.mean(eh * eh) + self.alpha[1] * np.mean(et * et))
         return j if math.isfinite(j) else math.inf
 
 
@@ -423,17 +535,20 @@ def identifiability_of(data: FitData, params: ModelParameters, noise: tuple[floa
     ``noise`` = (height std [m], temperature std [K]) per raw sample; ``sample_period_s`` =
     (CCD, pyrometer) sample periods [s].
     """
-    sim = GridSimulator(params, data.dt_s, data.steps)
+    sim = GridSimulator(params, data.step_s, data.steps)
     h0, t0 = data.initial_state
     d_h, d_t = sim.sensitivity(params.theta(), h0, t0, data.power_W, data.speed_m_per_s)
     alpha_h, alpha_t = output_weights(data.height_m, data.temperature_K)
-    scale = data.dt_s / (data.dt_s * data.steps)
-    matrix = np.vstack([d_h * math.sqrt(alpha_h * scale), d_t * math.sqrt(alpha_t * scale)])
+    # Each grid point stands for the time around it (half of each neighbouring interval).
+    step = data.step_s
+    weight_s = np.concatenate([[0.5 * step[0]], 0.5 * (step[:-1] + step[1:]), [0.5 * step[-1]]])[:, None]
+    scale = weight_s / float(data.time_s[-1] - data.time_s[0])
+    matrix = np.vstack([d_h * np.sqrt(alpha_h * scale), d_t * np.sqrt(alpha_t * scale)])
     _, s, vt = np.linalg.svd(matrix, full_matrices=False)
     rank = int((s > s.max() * max(matrix.shape) * np.finfo(float).eps).sum())
     weakest = vt[-1] * np.sign(vt[-1][np.argmax(np.abs(vt[-1]))])
-    fisher = (d_h.T @ d_h) * (data.dt_s / sample_period_s[0]) / noise[0] ** 2 \
-        + (d_t.T @ d_t) * (data.dt_s / sample_period_s[1]) / noise[1] ** 2
+    fisher = (d_h * (weight_s / sample_period_s[0])).T @ d_h / noise[0] ** 2 \
+        + (d_t * (weight_s / sample_period_s[1])).T @ d_t / noise[1] ** 2
     cov = np.linalg.pinv(fisher)
     return Identifiability(
         tuple(float(v) for v in s), rank, float(s[0] / s[-1]) if s[-1] > 0 else math.inf,
