@@ -53,6 +53,14 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE
 : "${ROS_DOMAIN_ID:=42}"
 export ROS_DOMAIN_ID
 
+# One BLAS thread per process.  The controllers' matrices are 2 x 2 to 40 x 40, where a BLAS
+# thread pool only costs: OpenBLAS's idle workers spin between calls, and in the ancillary
+# (SciPy's DARE and expm at every plan) that spinning took 55 % of a core on this 2-core
+# machine, more than the whole control loop.  Set them yourself to override.
+: "${OPENBLAS_NUM_THREADS:=1}"
+: "${OMP_NUM_THREADS:=1}"
+export OPENBLAS_NUM_THREADS OMP_NUM_THREADS
+
 # lapd paths.
 : "${LAPD_WS:=${LAPD_REPO}/lapd_ws}"
 export LAPD_WS

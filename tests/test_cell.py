@@ -241,7 +241,7 @@ def test_cell_config_defaults_and_file(config_dir):
     assert load_cell_config(None) == CellConfig()
     cfg = load_cell_config(config_dir / "cell.yaml")
     assert cfg.stage_start_m == -2e-3 and cfg.max_acceleration_m_per_s2 == 0.5
-    assert cfg.pyrometer.rate_hz == 100.0 and cfg.ccd.rate_hz == 100.0 and cfg.stage.rate_hz == 100.0
+    assert cfg.pyrometer.rate_hz == 200.0 and cfg.ccd.rate_hz == 100.0 and cfg.stage.rate_hz == 100.0
     assert cfg.stage.noise == 0.0
 
 

@@ -16,7 +16,7 @@ laser_response_s: 0.0
 # latency_s: delay from measurement to publication [s] (the stamp stays the measurement time);
 # dropout_probability: probability that a sample is lost, in [0, 1).
 pyrometer:            # melt-pool temperature; noise in K; the ancillary loop runs on its samples
-  rate_hz: 100.0
+  rate_hz: 200.0
   # noise: 0.0
   latency_s: 0.0
   dropout_probability: 0.0

@@ -47,6 +47,7 @@ from lapd_model.model import InputBox
 from lapd_model.plan import NominalPlan
 from lapd_model.sampling import Measurement, MeasurementAssembler, ReplanSchedule
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters
 from lapd_nmpc.config import nmpc_config_from_mapping
@@ -274,16 +275,19 @@ class AncillaryNode(Node):
 
 def main(args=None) -> int:
     rclpy.init(args=args)
-    node = None
+    node = executor = None
     try:
         node = AncillaryNode()
-        rclpy.spin(node)
+        executor = LeanExecutor(node)
+        executor.spin()
     except ConfigError as exc:
         print(f"lapd-ancillary-node: {exc}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

@@ -38,12 +38,12 @@ from datetime import datetime
 from pathlib import Path
 
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
 from lapd_bag.bag_writer import BagWriter, BagWriterError, Qos, adapt_request_qos
+from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py import qos as lapd_qos
 from lapd_msgs_py import topics as lapd_topics
 
@@ -220,12 +220,11 @@ def main(args=None) -> int:
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
+    node = executor = None
     code = 0
     try:
         node = RecorderNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
+        executor = LeanExecutor(node)
         next_poll = 0.0
         while _stop["signal"] is None and rclpy.ok():
             if time.monotonic() >= next_poll:
@@ -238,6 +237,8 @@ def main(args=None) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             try:
                 node.close()

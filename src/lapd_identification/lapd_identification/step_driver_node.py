@@ -43,13 +43,14 @@ import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Bool, Float64
 
 from lapd_identification.experiment import load_experiment
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.node_params import NODE_OPTIONS
 
@@ -203,8 +204,7 @@ def main(args: list[str] | None = None) -> int:
     rc = 1
     try:
         node = StepDriverNode()
-        executor = SingleThreadedExecutor(context=node.context)
-        executor.add_node(node)
+        executor = LeanExecutor(node)
         while request.signum is None and node.exit_code is None and node.context.ok():
             executor.spin_once(timeout_sec=0.02)
         rc = node.exit_code if node.exit_code is not None else 1

@@ -36,6 +36,7 @@ from lapd_ancillary.config import ancillary_config_from_mapping
 from lapd_model.config_files import load_controller_sections, load_scenario_and_parameters
 from lapd_model.stability import StabilityConditionError
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters
 from lapd_nmpc.config import nmpc_config_from_mapping
@@ -128,16 +129,19 @@ class NmpcNode(Node):
 
 def main(args=None) -> int:
     rclpy.init(args=args)
-    node = None
+    node = executor = None
     try:
         node = NmpcNode()
-        rclpy.spin(node)
+        executor = LeanExecutor(node)
+        executor.spin()
     except (ConfigError, StabilityConditionError) as exc:
         print(f"lapd-nmpc-node: {exc}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

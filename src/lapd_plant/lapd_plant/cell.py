@@ -219,7 +219,7 @@ class SensorChannel:
 
 
 #: Default sample rates [Hz]: the pyrometer (the ancillary loop's clock) and the CCD and stage.
-DEFAULT_PYROMETER_RATE_HZ = 100.0
+DEFAULT_PYROMETER_RATE_HZ = 200.0
 DEFAULT_SLOW_RATE_HZ = 100.0
 
 

@@ -39,7 +39,7 @@ from pathlib import Path
 import rclpy
 import rclpy.logging
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -51,6 +51,7 @@ from std_msgs.msg import Bool, Float64, Header
 from lapd_model.parameters import config_dir, load_model_parameters
 from lapd_model.scenario import load_scenario
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.node_params import NODE_OPTIONS
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.time import seconds_to_stamp
@@ -331,7 +332,7 @@ class PlantNode(Node):
 def main(args=None) -> int:
     """Entry point of ``lapd-plant-node``; returns the exit code (2 on a bad parameter or file)."""
     rclpy.init(args=args)
-    node = None
+    node = executor = None
     code = 0
     try:
         try:
@@ -339,12 +340,13 @@ def main(args=None) -> int:
         except (ConfigError, ValueError) as exc:
             print(f"lapd-plant-node: {exc}", file=sys.stderr, flush=True)
             return 2
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
+        executor = LeanExecutor(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.stop()
             code = 1 if node.failed else code

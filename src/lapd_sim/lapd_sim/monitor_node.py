@@ -30,6 +30,7 @@ from std_msgs.msg import Bool, Float64MultiArray, String
 from lapd_model.config_files import load_scenario_and_parameters
 from lapd_model.model import InputBox
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters
 from lapd_sim.figures import write_figures
@@ -176,11 +177,12 @@ def _int(value) -> int | None:
 
 def main(args=None) -> int:
     rclpy.init(args=args)
-    node = None
+    node = executor = None
     code = 0
     try:
         node = MonitorNode()
-        rclpy.spin(node)
+        executor = LeanExecutor(node)
+        executor.spin()
     except RunFinished as finished:
         code = finished.code
     except ConfigError as exc:
@@ -189,6 +191,8 @@ def main(args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 130
     finally:
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-import rclpy.executors
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, Vector3Stamped
 from rcl_interfaces.msg import ParameterDescriptor
@@ -44,6 +43,7 @@ from std_srvs.srv import Trigger
 from lapd_model.parameters import config_dir, load_model_parameters
 from lapd_model.scenario import load_scenario
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.node_params import NODE_OPTIONS
 from lapd_msgs_py import packing, qos, topics
 from lapd_supervisor.state_machine import (
@@ -447,8 +447,7 @@ class _ShutdownRequest:
 
 
 def _spin(node: Node, request: _ShutdownRequest) -> None:
-    executor = rclpy.executors.SingleThreadedExecutor(context=node.context)
-    executor.add_node(node)
+    executor = LeanExecutor(node)
     try:
         while request.signum is None:
             if not node.context.ok():
@@ -456,8 +455,7 @@ def _spin(node: Node, request: _ShutdownRequest) -> None:
             executor.spin_once(timeout_sec=0.05)
         raise KeyboardInterrupt(f"signal {request.signum}")
     finally:
-        executor.remove_node(node)
-        executor.shutdown(timeout_sec=0.5)
+        executor.shutdown()
 
 
 def main(args: list[str] | None = None) -> int:
