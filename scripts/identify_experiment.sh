@@ -121,7 +121,8 @@ fi
 start_node recorder lapd-recorder-node -p "output_dir:=${out}/bag" -p "topics:=[${recorded_topics}]" \
     -p "use_sim_time:=${sim_time}"
 start_node plant lapd-plant-node -p "mode:=${mode}" -p "scenario_file:=${out}/scenario.yaml" \
-    -p "params_file:=${out}/true_params.yaml" -p "cell_file:=${out}/cell.yaml"
+    -p "params_file:=${out}/true_params.yaml" -p "cell_file:=${out}/cell.yaml" \
+    -p "expected_nodes:=lapd_recorder,lapd_driver"
 # The driver waits for 2 subscribers per actuator topic (plant + recorder) and 1 per sensor topic.
 start_node driver lapd-step-driver-node -p "experiment_file:=${out}/experiment.yaml" \
     -p min_subscribers:=2 -p min_sensor_subscribers:=1 -p start_timeout_s:=60.0 \

@@ -290,6 +290,18 @@ def test_start_needs_a_fresh_proposal():
     assert rig.sup.start(rig.t) == (True, "RUN_UP")
 
 
+def test_start_needs_the_nmpc_connected():
+    """A plan topic that DDS has not matched yet would be seen only as "NMPC plan silent" on
+    the track: the start waits for it."""
+    rig = Rig(make())
+    rig.sample()
+    rig.sup.set_nmpc_connected(False)
+    ok, message = rig.sup.start(rig.t)
+    assert not ok and "NMPC's plan topic is not connected" in message and rig.sup.state is State.IDLE
+    rig.sup.set_nmpc_connected(True)
+    assert rig.sup.start(rig.t) == (True, "RUN_UP")
+
+
 def test_no_proposal_ever_in_deposit_faults_after_grace():
     rig = started()
     rig.propose = False

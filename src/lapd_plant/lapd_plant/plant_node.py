@@ -24,7 +24,10 @@ QoS), publishes the three sensor topics (sensor-data QoS) and ``/diagnostics``
 Parameters: ``scenario_file`` ('' = ``scenarios/paper_case_study.yaml`` of the
 config folder), ``params_file`` ('' = the scenario's parameter file or the
 default), ``cell_file`` ('' = defaults), ``mode``, ``physics_rate_hz``,
-``sample_step_m``, ``lockstep_max_dt_s``, ``lockstep_timeout_s``.  A bad value
+``sample_step_m``, ``lockstep_max_dt_s``, ``lockstep_timeout_s``, ``expected_nodes``
+(comma-separated names: the first sample waits, at most 5 s, until these nodes are in the
+graph and every sensor subscription is matched; the launch scripts pass the nodes they
+started).  A bad value
 or file stops the node at start with a message naming the field (exit 2).
 """
 
@@ -38,6 +41,7 @@ from pathlib import Path
 
 import rclpy
 import rclpy.logging
+from rclpy.duration import Duration
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -71,6 +75,7 @@ _PARAMETERS = (
     ("sample_step_m", DEFAULT_SAMPLE_STEP_M, "lockstep: spatial sample step delta s, m"),
     ("lockstep_max_dt_s", 0.02, "lockstep: longest time step (slow stage), s"),
     ("lockstep_timeout_s", 1.0, "lockstep: wall time before a sample is re-published, s"),
+    ("expected_nodes", "", "comma-separated node names to see in the graph before the first sample"),
 )
 
 
@@ -151,6 +156,10 @@ class PlantNode(Node):
         self.sample_step_m = p["sample_step_m"]
         self.lockstep_max_dt_s = p["lockstep_max_dt_s"]
         self.lockstep_timeout_s = p["lockstep_timeout_s"]
+        if not isinstance(p["expected_nodes"], str):
+            raise ConfigError(f"parameter expected_nodes = {p['expected_nodes']!r}: must be a string of "
+                              "comma-separated node names")
+        self.expected_nodes = [n.strip().lstrip("/") for n in p["expected_nodes"].split(",") if n.strip()]
         for name in ("scenario_file", "params_file", "cell_file"):
             if p[name] and not Path(p[name]).is_file():
                 raise ConfigError(f"parameter {name} = {p[name]!r}: file not found")
@@ -254,6 +263,11 @@ class PlantNode(Node):
         if self.mode == "lockstep":
             publishers[topics.CLOCK_TOPIC] = self._pub_clock
         def everyone_listens() -> bool:
+            # Our view of the graph counts only the participants we have discovered: wait for
+            # the nodes the launch started, or a late one (seen: the recorder, 1 s late) is not
+            # even counted.
+            if self.expected_nodes and not set(self.expected_nodes) <= set(self.get_node_names()):
+                return False
             return all((topic == topics.CLOCK_TOPIC or self.count_subscribers(topic) > 0)
                        and self.count_subscribers(topic) <= pub.get_subscription_count()
                        for topic, pub in publishers.items())
@@ -270,11 +284,22 @@ class PlantNode(Node):
             elif since is None:
                 since = now
             elif now - since >= settle_s:
-                return
+                break
             time.sleep(0.01)
-        if not self._stop.is_set():
-            self.get_logger().warning(f"{self.mode}: not every sensor subscriber matched within {timeout_s:g} s; "
-                                      "starting")
+        else:
+            if not self._stop.is_set():
+                self.get_logger().warning(f"{self.mode}: not every sensor subscriber matched within {timeout_s:g} s; "
+                                          "starting")
+            return
+        if self.mode == "lockstep":
+            # Matched on our side is not matched on theirs: a subscriber whose participant has
+            # not processed our endpoints yet drops what we send (seen: the recorder, for 1 s
+            # after the plant started).  /clock is reliable and announced after the sensors, so
+            # once every reliable clock reader acknowledged t_0, each has matched all of them.
+            self._pub_clock.publish(Clock(clock=seconds_to_stamp(self.cell.time_s)))
+            if not self._pub_clock.wait_for_all_acked(Duration(seconds=timeout_s)):
+                self.get_logger().warning(f"lockstep: /clock t_0 not acknowledged by every reader within "
+                                          f"{timeout_s:g} s; starting")
 
     def _lockstep_loop(self) -> None:
         try:

@@ -252,6 +252,7 @@ class Supervisor:
         self._proposal_seen: float | None = None  # any proposal, in any state (the start interlock)
         self._plan_time: float | None = None
         self._nmpc_alive = True
+        self._nmpc_connected = True
         self._idle_since: float | None = None
         self._state_since: float | None = None
         self._last_time: float | None = None
@@ -381,6 +382,11 @@ class Supervisor:
         """Whether the NMPC node is (still) on the graph; False faults in DEPOSIT."""
         self._nmpc_alive = bool(alive)
 
+    def set_nmpc_connected(self, connected: bool) -> None:
+        """Whether the NMPC's plans can reach us (its publisher is matched); the start
+        interlock needs it (default True: a caller without that knowledge is not blocked)."""
+        self._nmpc_connected = bool(connected)
+
     # ---------------------------------------------------------------- requests
     def start(self, now_s: float) -> tuple[bool, str]:
         """IDLE or DONE -> RUN_UP.  Returns (accepted, message)."""
@@ -401,6 +407,11 @@ class Supervisor:
             return False, "start refused: no ancillary proposal yet (the control loop does not answer the sensors)"
         if now_s - seen > self.config.proposal_timeout_s:
             return False, f"start refused: ancillary proposals stale ({now_s - seen:.3f} s old)"
+        # Plans are requested only on the track; a plan topic not matched yet would first be
+        # noticed as "NMPC plan silent" shortly after the start point (DDS matching can lag
+        # a second or more on a loaded machine), so wait for it here.
+        if not self._nmpc_connected:
+            return False, "start refused: the NMPC's plan topic is not connected yet"
         self._proposal = None
         self._proposal_time = None
         self._go(now_s, State.RUN_UP, "start requested")

@@ -174,7 +174,8 @@ class SupervisorNode(Node):
         self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, qos.sensor_qos())
         self.create_subscription(Vector3Stamped, topics.ANCILLARY_PROPOSAL_TOPIC, self._on_proposal,
                                  qos.command_qos())
-        self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.latched_qos())
+        self._plan_sub = self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan,
+                                                  qos.latched_qos())
 
         for name, handler in ((topics.START_SERVICE, self.supervisor.start), (topics.STOP_SERVICE, self.supervisor.stop),
                               (topics.ABORT_SERVICE, self.supervisor.abort),
@@ -282,6 +283,9 @@ class SupervisorNode(Node):
         if self._plan_seen and now >= self._next_liveness_s:
             sup.set_nmpc_alive(self.count_publishers(topics.NMPC_REFERENCE_TOPIC) > 0)
             self._next_liveness_s = now + NMPC_LIVENESS_PERIOD_S
+        if sup.state in (State.IDLE, State.DONE):
+            # matched in DDS, not only present in the graph (see the start interlock)
+            sup.set_nmpc_connected(self._plan_sub.get_publisher_count() > 0)
         if self._auto_start and not self._auto_started and sup.state is State.IDLE and sup.sensors_seen():
             ok, message = sup.start(now)
             if ok:
