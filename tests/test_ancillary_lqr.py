@@ -56,6 +56,31 @@ def test_lqr_gain_is_the_dare_formula_and_solves_riccati(params):
     assert max(abs(np.linalg.eigvals(A_d + B_d @ K))) < 1.0
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_doubling_dare_equals_scipy_on_random_systems(seed):
+    """The doubling solver lqr_gain uses first agrees with SciPy's Schur method (the fallback)."""
+    from lapd_ancillary.lqr_tube import _dare_doubling
+    rng = np.random.default_rng(seed)
+    for _ in range(40):
+        A = rng.normal(size=(2, 2)) * rng.uniform(0.1, 20.0)
+        A_d, B_d, _ = discretise(A, rng.normal(size=(2, 2)), np.zeros(2), rng.uniform(0.005, 0.1))
+        Q, R = np.diag(rng.uniform(0.1, 100.0, 2)), np.diag(rng.uniform(0.01, 10.0, 2))
+        P = _dare_doubling(A_d, B_d, Q, R)
+        assert P is not None
+        np.testing.assert_allclose(P, scipy.linalg.solve_discrete_are(A_d, B_d, Q, R), rtol=1e-9, atol=1e-12)
+
+
+def test_unstabilisable_system_has_no_gain():
+    """An unstable mode no input reaches: the doubling gives up, SciPy refuses, the caller sees
+    LinAlgError (and runs that reference step feed-forward only)."""
+    from lapd_ancillary.lqr_tube import _dare_doubling
+    A_d, B_d = np.diag([1.5, 0.5]), np.array([[0.0, 0.0], [1.0, 0.0]])
+    Q, R = np.eye(2), np.eye(2)
+    assert _dare_doubling(A_d, B_d, Q, R) is None
+    with pytest.raises(np.linalg.LinAlgError):
+        lqr_gain(A_d, B_d, Q, R)
+
+
 def test_zoh_matches_expm_and_euler_for_small_steps(params):
     F, A, B = linear_point(params)
     c = np.array([3.0, -2.0])

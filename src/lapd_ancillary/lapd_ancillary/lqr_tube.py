@@ -114,6 +114,50 @@ def discretise(A, B, c, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return phi[:n, :n].copy(), phi[:n, n:n + m].copy(), phi[:n, n + m].copy()
 
 
+def _dare_doubling(A, B, Q, R, max_iterations: int = 60, rtol: float = 1e-12) -> np.ndarray | None:
+    """Stabilising solution of the DARE by the structure-preserving doubling algorithm.
+
+    P = A' P A - A' P B (R + B' P B)^-1 B' P A + Q, by the iteration (Chu, Fan, Lin and Wang,
+    2004): A_0 = A, G_0 = B R^-1 B', H_0 = Q; W = I + G_k H_k; A_k+1 = A_k W^-1 A_k,
+    G_k+1 = G_k + A_k W^-1 G_k A_k', H_k+1 = H_k + A_k' H_k W^-1 A_k; H_k -> P quadratically.
+    For the 2 x 2 systems of the ancillary loop it takes ~6 iterations of tiny products, a
+    tenth of the time of SciPy's Schur method, which the loop would otherwise pay at every
+    plan (with a sample waiting).  Returns None when it does not converge or the Riccati
+    residual is not small: the caller then uses SciPy's solver.
+    """
+    n = A.shape[0]
+    try:
+        G = B @ np.linalg.solve(R, B.T)
+    except np.linalg.LinAlgError:
+        return None
+    A_k, G_k, H_k = A.copy(), G, Q.copy()
+    eye = np.eye(n)
+    for _ in range(max_iterations):
+        W = eye + G_k @ H_k
+        try:
+            W_inv_A = np.linalg.solve(W, A_k)
+            W_inv_G = np.linalg.solve(W, G_k)
+        except np.linalg.LinAlgError:
+            return None
+        H_next = H_k + A_k.T @ H_k @ W_inv_A
+        G_k = G_k + A_k @ W_inv_G @ A_k.T
+        A_k = A_k @ W_inv_A
+        if not np.all(np.isfinite(H_next)):
+            return None
+        done = np.max(np.abs(H_next - H_k)) <= rtol * max(1.0, np.max(np.abs(H_next)))
+        H_k = H_next
+        if done:
+            break
+    else:
+        return None
+    P = 0.5 * (H_k + H_k.T)
+    BtP = B.T @ P
+    residual = A.T @ P @ A - A.T @ P @ B @ np.linalg.solve(R + BtP @ B, BtP @ A) + Q - P
+    if np.max(np.abs(residual)) > 1e-9 * max(1.0, np.max(np.abs(P))):
+        return None
+    return P
+
+
 def lqr_gain(A_d, B_d, Q, R) -> tuple[np.ndarray, np.ndarray]:
     """Infinite-horizon discrete LQR (Eq. 29) for ``u_a = K eps``.
 
@@ -133,10 +177,12 @@ def lqr_gain(A_d, B_d, Q, R) -> tuple[np.ndarray, np.ndarray]:
     B_d = np.asarray(B_d, dtype=float)
     Q = np.asarray(Q, dtype=float)
     R = np.asarray(R, dtype=float)
-    try:
-        P = scipy.linalg.solve_discrete_are(A_d, B_d, Q, R)
-    except ValueError as exc:  # scipy reports some failures as ValueError
-        raise np.linalg.LinAlgError(str(exc)) from exc
+    P = _dare_doubling(A_d, B_d, Q, R)
+    if P is None:  # not converged or not accurate: the Schur method of SciPy decides
+        try:
+            P = scipy.linalg.solve_discrete_are(A_d, B_d, Q, R)
+        except ValueError as exc:  # scipy reports some failures as ValueError
+            raise np.linalg.LinAlgError(str(exc)) from exc
     K = -np.linalg.solve(R + B_d.T @ P @ B_d, B_d.T @ P @ A_d)
     if not (np.all(np.isfinite(P)) and np.all(np.isfinite(K))):
         raise np.linalg.LinAlgError("LQR solution is not finite")
