@@ -24,7 +24,8 @@ REPO = Path(__file__).resolve().parent.parent
 
 def _recorder(out: Path, log: Path) -> subprocess.Popen:
     return subprocess.Popen(
-        ["lapd-recorder-node", "--ros-args", "-p", f"output_dir:={out}", "-p", "use_sim_time:=true"],
+        ["lapd-recorder-node", "--ros-args", "-r", "__node:=lapd_cut_recorder", "-p", f"output_dir:={out}",
+         "-p", "use_sim_time:=true"],
         stdout=open(log, "w"), stderr=subprocess.STDOUT)
 
 
@@ -41,8 +42,11 @@ def run(tmp_path_factory):
     recorders = {"cut": _recorder(cut, base / "cut.log")}
     try:
         time.sleep(1.5)
+        # --expect-node: the plant's first sample waits for this recorder too (DDS discovery of
+        # a participant outside the launch can otherwise lag the whole run on this machine)
         launch = subprocess.Popen(["bash", str(REPO / "scripts" / "launch_cell.sh"), "--mode", "lockstep",
-                                   "--out", str(run_dir), "--timeout", "120"],
+                                   "--out", str(run_dir), "--timeout", "120",
+                                   "--expect-node", "lapd_cut_recorder"],
                                   stdout=open(base / "launch.log", "w"), stderr=subprocess.STDOUT)
         # SIGTERM the second recorder once the track is running (samples are being published).
         deadline = time.monotonic() + 90

@@ -16,12 +16,15 @@ usage: $(basename "$0") [--scenario FILE] [--params FILE] [--mode realtime|locks
                             controller_realtime.yaml in real time)
   --timeout S               give up after S seconds of wall time (default 600)
   --supervisor-param K:=V   a supervisor parameter (timeouts and limits, docs/graph.md); repeatable
+  --expect-node NAME        launch_cell.sh: a node started outside this script (a second recorder,
+                            say) that must be in the graph before the plant's first sample; repeatable
 USAGE
 }
 
 scenario="" params="" mode="realtime" out="" controller="tube" controller_config="" timeout_s=600
 cell_file="" auto_start=0
 supervisor_params=()
+expect_nodes=()
 
 parse_args() {
     while [ "$#" -gt 0 ]; do
@@ -36,6 +39,7 @@ parse_args() {
             --cell) cell_file="${2:?--cell needs a file}"; shift 2 ;;
             --auto-start) auto_start=1; shift ;;
             --supervisor-param) supervisor_params+=(-p "${2:?--supervisor-param needs NAME:=VALUE}"); shift 2 ;;
+            --expect-node) expect_nodes+=("${2:?--expect-node needs a node name}"); shift 2 ;;
             -h|--help) usage; exit 0 ;;
             *) echo "$(basename "$0"): unknown argument: $1" >&2; usage >&2; exit 2 ;;
         esac
