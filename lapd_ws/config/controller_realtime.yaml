@@ -1,8 +1,11 @@
 # Tube-based NMPC settings for the graph in real time (scripts/launch_*.sh --mode realtime).
-# The same as controller.yaml but for the ancillary step: M = 1, the paper's.  In real time
-# the loop sensor -> ancillary -> supervisor -> stage has 5-20 ms of delay on a 2-core
-# machine; the M = 8 gains, designed for a delay-free loop at 0.03 mm, then oscillate,
-# while the M = 1 gains, applied at every pyrometer sample, are robust to it.
+# The same as controller.yaml but for the ancillary step: M = 1, the paper's, so that a
+# real-time run compares with lapd-sim's paper case study.  The M = 8 gains of
+# controller.yaml (designed for a delay-free loop at 0.03 mm) oscillated while the loop
+# sensor -> ancillary -> supervisor -> stage had 5-20 ms of delay; since that delay is
+# ~2 ms (docs/graph.md, CPU budget) they run in real time too:
+# `launch_cell.sh --mode realtime --controller-config lapd_ws/config/controller.yaml` gave
+# max |e_H| 0.0131-0.0134 mm and mean |e_T| 0.87-0.98 K in two runs (M = 1: 0.045 mm, 5.1 K).
 # Missing keys take the paper's case-study values.
 
 # Nominal NMPC, Eqs. (16)-(21).
