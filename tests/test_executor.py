@@ -151,3 +151,16 @@ def test_shutdown_of_the_context_ends_the_spin(context):
     executor.shutdown()
     executor.shutdown()  # idempotent
     node.destroy_node()
+
+
+def test_a_node_with_a_service_client_is_refused(context):
+    """Clients' futures are not served: say so at once instead of never answering."""
+    node = rclpy.create_node("lean_with_client", context=context)
+    executor = LeanExecutor(node)
+    try:
+        node.create_client(Trigger, "/lean/none")
+        with pytest.raises(NotImplementedError, match="service client"):
+            executor.spin_once(0.01)
+    finally:
+        executor.shutdown()
+        node.destroy_node()

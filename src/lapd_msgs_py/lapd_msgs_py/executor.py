@@ -32,6 +32,7 @@ from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.subscription import Subscription
+from rclpy.waitable import NumberOfEntities
 
 
 class LeanExecutor:
@@ -86,8 +87,15 @@ class LeanExecutor:
         services = list(node.services)
         guards = list(node.guards)
         waitables = list(node.waitables)
-        events = sum(w.get_num_entities().num_events for w in waitables)
-        sizes = (len(subscriptions), len(guards) + 2, len(timers), 0, len(services), events)
+        if next(iter(node.clients), None) is not None:
+            raise NotImplementedError(f"node {node.get_name()!r} has a service client: LeanExecutor "
+                                      "does not serve clients (use rclpy's SingleThreadedExecutor)")
+        extra = NumberOfEntities()
+        for waitable in waitables:  # QoS event handlers: one event each
+            extra += waitable.get_num_entities()
+        sizes = (len(subscriptions) + extra.num_subscriptions, len(guards) + 2 + extra.num_guard_conditions,
+                 len(timers) + extra.num_timers, extra.num_clients, len(services) + extra.num_services,
+                 extra.num_events)
         if sizes != self._sizes or self._wait_set is None:
             self._wait_set = _rclpy.WaitSet(*sizes, self.context.handle)
             self._sizes = sizes
