@@ -249,11 +249,15 @@ def test_lockstep_answers_each_sample_after_its_proposal(graph, tmp_path):
                       and cell.pyro_pub.get_subscription_count() > 0
                       and cell.proposal_pub.get_subscription_count() > 0, 10.0, "the supervisor to come up")
         time.sleep(0.2)
-        # Outside DEPOSIT no proposal is needed: the sample is answered at once; auto_start runs
-        # once the ancillary loop answers the sensors (the start interlock).
+        # IDLE under auto_start: the simulated clock waits until the start interlock passes (the
+        # ancillary loop answers the sensors, the NMPC's plan topic is matched), so the track
+        # starts at the same sample however late DDS matches the graph.
         sample(100.0, -0.5e-3)
-        cell.wait_for(done(100.0), 2.0, "step_done 100.0")
+        time.sleep(0.3)
+        with cell.lock:
+            assert not done(100.0)(cell.received), "IDLE sample answered before the start interlock passed"
         cell.proposal_pub.publish(packing.proposal_msg(840.0, SPEED, -0.5e-3, 100.0))
+        cell.wait_for(done(100.0), 2.0, "step_done 100.0")
         cell.wait_for(lambda r: r["state"][-1][1] == "RUN_UP", 1.0, "RUN_UP")
         # First sample on the track: DEPOSIT, answered only once the matching proposal is in.
         cell.plan_pub.publish(Float64MultiArray(data=[1.0]))

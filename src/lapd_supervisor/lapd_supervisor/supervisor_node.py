@@ -276,13 +276,9 @@ class SupervisorNode(Node):
             self._state_pub.publish(packing.state_msg(sup.state.value))
             self._published_state = sup.state
 
-    def _tick(self, force: bool = False) -> Command:
-        """Step the state machine now and publish the command and the state."""
-        now = self._now()
+    def _try_auto_start(self, now: float) -> bool:
+        """Start the track if auto_start is pending and the start interlock passes; True once started."""
         sup = self.supervisor
-        if self._plan_seen and now >= self._next_liveness_s:
-            sup.set_nmpc_alive(self.count_publishers(topics.NMPC_REFERENCE_TOPIC) > 0)
-            self._next_liveness_s = now + NMPC_LIVENESS_PERIOD_S
         if sup.state in (State.IDLE, State.DONE):
             # matched in DDS, not only present in the graph (see the start interlock)
             sup.set_nmpc_connected(self._plan_sub.get_publisher_count() > 0)
@@ -294,6 +290,16 @@ class SupervisorNode(Node):
             elif message != self._auto_start_refusal:
                 self._auto_start_refusal = message
                 self.get_logger().warn(f"auto_start: {message}")
+        return self._auto_started
+
+    def _tick(self, force: bool = False) -> Command:
+        """Step the state machine now and publish the command and the state."""
+        now = self._now()
+        sup = self.supervisor
+        if self._plan_seen and now >= self._next_liveness_s:
+            sup.set_nmpc_alive(self.count_publishers(topics.NMPC_REFERENCE_TOPIC) > 0)
+            self._next_liveness_s = now + NMPC_LIVENESS_PERIOD_S
+        self._try_auto_start(now)
         command = sup.step(now)
         self._publish_command(command, force)
         self._publish_state()
@@ -382,6 +388,12 @@ class SupervisorNode(Node):
         sup.step(now)  # transitions first: whether a proposal is needed depends on the state
         if sup.state is State.DEPOSIT and not any(_same(stamp, p) for p in self._proposal_stamps):
             return
+        # Under auto_start the simulated clock waits in IDLE until the start interlock passes
+        # (the ancillary heard, the NMPC matched): the track then starts at the same sample
+        # however late DDS matches the graph, so a replay's live supervisor starts where the
+        # recorded one did.
+        if self._auto_start and sup.state is State.IDLE and not self._try_auto_start(now):
+            return
         self._finish_answer(stamp)
 
     def _finish_answer(self, stamp: float) -> None:
@@ -395,8 +407,12 @@ class SupervisorNode(Node):
         if stamp is None or time.monotonic() - self._pending_since < LOCKSTEP_ANSWER_TIMEOUT_S:
             self._tick()  # liveness and requests while the simulated clock waits for the graph
             return
-        missing = "stage sample" if self._stage_stamp is None or self._stage_stamp < stamp - STAMP_TOLERANCE_S \
-            else "ancillary proposal"
+        if self._stage_stamp is None or self._stage_stamp < stamp - STAMP_TOLERANCE_S:
+            missing = "stage sample"
+        elif self._auto_start and self.supervisor.state is State.IDLE and not self._auto_started:
+            missing = f"start ({self._auto_start_refusal or 'auto_start pending'})"
+        else:
+            missing = "ancillary proposal"
         self.supervisor.fault(self._now(), f"lockstep: no {missing} answering the sample stamped {stamp:.6f} s "
                                            f"within {LOCKSTEP_ANSWER_TIMEOUT_S:g} s wall time")
         self._finish_answer(stamp)
