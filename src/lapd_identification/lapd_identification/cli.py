@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     noise, periods = identify.residual_noise(data, fitted)
     ident = identify.identifiability_of(
         data, fitted, (max(noise[0], 1e-9), max(noise[1], 1e-6)), periods)
-    alpha = identify.output_weights(data.height_m, data.temperature_K)
+    alpha = identify.sample_weights(data)  # the objective's weights
     report = {
         "bag": str(args.bag),
         "parameter_file": str(out),

@@ -326,6 +326,11 @@ def output_weights(height_m, temperature_K) -> tuple[float, float]:
     return 1.0 / var_h, 1.0 / var_t
 
 
+def sample_weights(data: FitData) -> tuple[float, float]:
+    """alpha_H, alpha_T of the objective: :func:`output_weights` of the raw samples in the grid span."""
+    return output_weights(data.height_samples[1], data.temperature_samples[1])
+
+
 def _linear_interpolator(grid_s: np.ndarray, at_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Index k and weight w such that f(at) = (1 - w) f[k] + w f[k + 1] for f on ``grid_s``."""
     k = np.clip(np.searchsorted(grid_s, at_s, side="right") - 1, 0, grid_s.size - 2)
@@ -352,7 +357,7 @@ class Objective:
             raise IdentificationError("fewer than 2 height or temperature samples inside the fit grid")
         self._at_h = _linear_interpolator(data.time_s, self._th)
         self._at_t = _linear_interpolator(data.time_s, self._tt)
-        self.alpha = output_weights(self._h, self._temp)
+        self.alpha = sample_weights(data)
         self.evaluations = 0
 
     @staticmethod
@@ -365,11 +370,14 @@ class Objective:
         h0, t0 = self.data.initial_state
         return self.sim.simulate(theta, h0, t0, self.data.power_W, self.data.speed_m_per_s)
 
+    def residuals(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """Model minus measurement at the raw samples: (H [m] at the CCD stamps, T [K] at the pyrometer's)."""
+        traj = self.trajectory(theta)
+        return self._at(traj[0], self._at_h) - self._h, self._at(traj[1], self._at_t) - self._temp
+
     def __call__(self, theta) -> float:
         self.evaluations += 1
-        traj = self.trajectory(theta)
-        eh = self._at(traj[0], self._at_h) - self._h
-        et = self._at(traj[1], self._at_t) - self._temp
+        eh, et = self.residuals(theta)
         j = float(self.alpha[0] * np.mean(eh * eh) + self.alpha[1] * np.mean(et * et))
         return j if math.isfinite(j) else math.inf
 
@@ -488,11 +496,10 @@ def fit(data: FitData, initial: ModelParameters, max_iter: int = 6000, *,
 
 def relative_rms_errors(data: FitData, params: ModelParameters, theta=None) -> dict[str, float]:
     """The paper's errors: RMS(model - plant) / max(plant) in %, at the raw samples in the window."""
-    traj = Objective(data, params).trajectory(params.theta() if theta is None else theta)
+    residuals = Objective(data, params).residuals(params.theta() if theta is None else theta)
     out = {}
-    for key, row, (t, v) in (("height", 0, data.height_samples), ("temperature", 1, data.temperature_samples)):
-        model = np.interp(t, data.time_s, traj[row])
-        out[f"relative_rms_{key}_percent"] = float(100.0 * np.sqrt(np.mean((model - v) ** 2)) / np.max(np.abs(v)))
+    for key, e, (_, v) in zip(("height", "temperature"), residuals, (data.height_samples, data.temperature_samples)):
+        out[f"relative_rms_{key}_percent"] = float(100.0 * np.sqrt(np.mean(e * e)) / np.max(np.abs(v)))
     return out
 
 
@@ -538,7 +545,7 @@ def identifiability_of(data: FitData, params: ModelParameters, noise: tuple[floa
     sim = GridSimulator(params, data.step_s, data.steps)
     h0, t0 = data.initial_state
     d_h, d_t = sim.sensitivity(params.theta(), h0, t0, data.power_W, data.speed_m_per_s)
-    alpha_h, alpha_t = output_weights(data.height_m, data.temperature_K)
+    alpha_h, alpha_t = sample_weights(data)
     # Each grid point stands for the time around it (half of each neighbouring interval).
     step = data.step_s
     weight_s = np.concatenate([[0.5 * step[0]], 0.5 * (step[:-1] + step[1:]), [0.5 * step[-1]]])[:, None]
@@ -560,12 +567,9 @@ def identifiability_of(data: FitData, params: ModelParameters, noise: tuple[floa
 
 def residual_noise(data: FitData, params: ModelParameters) -> tuple[tuple[float, float], tuple[float, float]]:
     """(RMS residual of H [m] and T [K] at the raw samples, median sample periods [s] of CCD and pyrometer)."""
-    traj = Objective(data, params).trajectory(params.theta())
-    rms, periods = [], []
-    for row, (t, v) in ((0, data.height_samples), (1, data.temperature_samples)):
-        model = np.interp(t, data.time_s, traj[row])
-        rms.append(float(np.sqrt(np.mean((model - v) ** 2))))
-        periods.append(float(np.median(np.diff(t))) if t.size > 1 else data.dt_s)
+    residuals = Objective(data, params).residuals(params.theta())
+    rms = [float(np.sqrt(np.mean(e * e))) for e in residuals]
+    periods = [float(np.median(np.diff(t))) for t, _ in (data.height_samples, data.temperature_samples)]
     return (rms[0], rms[1]), (periods[0], periods[1])
 
 
