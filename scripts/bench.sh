@@ -3,7 +3,9 @@
 # Writes, with the machine described in each file (default DIR: lapd_ws/runs/bench):
 #   DIR/bench_offline.json  NMPC solve time per solver (median, p99, max), offline real-time factor
 #   DIR/bench_graph.json    the graph: lockstep wall time and real-time factor of the paper track,
-#                           real-time sensor-to-actuator latency (p50, p99) and ancillary rate
+#                           real-time sensor-to-actuator latency (p50, p99: measurement -> the
+#                           supervisor's answering command; and the command's DDS delivery) and
+#                           ancillary rate
 set -euo pipefail
 
 : "${ROS_AUTOMATIC_DISCOVERY_RANGE:=LOCALHOST}"
@@ -18,7 +20,7 @@ while [ "$#" -gt 0 ]; do
     case "$1" in
         --out) out="${2:?--out needs a directory}"; shift 2 ;;
         --offline-only) offline_only=1; shift ;;
-        -h|--help) sed -n '2,6p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,8p' "$0"; exit 0 ;;
         *) echo "bench.sh: unknown argument: $1" >&2; exit 2 ;;
     esac
 done
@@ -64,6 +66,7 @@ report = {
     "lockstep": {"script_wall_s": wall, "track_wall_s": lockstep.get("wall_s"),
                  "realtime_factor": lockstep.get("realtime_factor"), "samples": lockstep.get("samples")},
     "realtime": {"sensor_to_actuator_latency_ms": latency["sensor_to_actuator_latency_ms"],
+                 "command_delivery_ms": latency["command_delivery_ms"],
                  "ancillary_rate_hz": latency["ancillary_rate_hz"],
                  "nmpc_deadline_misses": realtime.get("nmpc_deadline_misses"),
                  "nmpc_solve_ms": realtime.get("nmpc_solve_ms"),

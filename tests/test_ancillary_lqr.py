@@ -81,6 +81,43 @@ def test_unstabilisable_system_has_no_gain():
         lqr_gain(A_d, B_d, Q, R)
 
 
+def test_batched_gains_and_zoh_equal_one_system_at_a_time():
+    """set_plan solves all the steps of a plan in one batch: the same K, P and ZOH as one by
+    one, an unstabilisable step among them flagged (K = 0) without spoiling the others."""
+    from lapd_ancillary.lqr_tube import discretise_steps, lqr_gains
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(12, 2, 2)) * rng.uniform(0.1, 20.0, (12, 1, 1))
+    B = rng.normal(size=(12, 2, 2))
+    c = rng.normal(size=(12, 2))
+    A_d, B_d, c_d = discretise_steps(A, B, c, 0.02)
+    Q, R = np.diag([100.0, 10.0]), np.diag([1.0, 0.1])
+    A_d[5], B_d[5] = np.diag([1.5, 0.5]), np.array([[0.0, 0.0], [1.0, 0.0]])  # unstabilisable
+    gains, riccati, ok = lqr_gains(A_d, B_d, Q, R)
+    assert ok.tolist() == [k != 5 for k in range(12)]
+    np.testing.assert_array_equal(gains[5], np.zeros((2, 2)))
+    for k in range(12):
+        if k != 5:
+            one = discretise(A[k], B[k], c[k], 0.02)
+            for batched, single in zip((A_d[k], B_d[k], c_d[k]), one):
+                np.testing.assert_allclose(batched, single, rtol=1e-13, atol=1e-15)
+            K, P = lqr_gain(A_d[k], B_d[k], Q, R)
+            np.testing.assert_allclose(gains[k], K, rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(riccati[k], P, rtol=1e-10, atol=1e-12)
+
+
+def test_set_plan_linearises_every_step_as_linearise_does(params):
+    """The mapped CasADi call of set_plan: per step the same (F, A, B) as linearise."""
+    controller = AncillaryController(params, AncillaryConfig(), STEP_M)
+    rng = np.random.default_rng(5)
+    errors, inputs = rng.uniform(-0.1, 0.1, (6, 2)), rng.uniform(0.4, 0.9, (6, 2))
+    refs = np.tile([8e-4, 0.01, 2100.0, -5.0], (6, 1))
+    F, A, B = controller._linearise_steps(errors, inputs, refs)
+    for k in range(6):
+        one = controller.linearise(errors[k], inputs[k], ReferencePoint(*refs[k]))
+        for batched, single in zip((F[k], A[k], B[k]), one):
+            np.testing.assert_allclose(batched, single, rtol=1e-14)
+
+
 def test_zoh_matches_expm_and_euler_for_small_steps(params):
     F, A, B = linear_point(params)
     c = np.array([3.0, -2.0])

@@ -48,13 +48,17 @@ def run(tmp_path_factory):
                                    "--out", str(run_dir), "--timeout", "120",
                                    "--expect-node", "lapd_cut_recorder"],
                                   stdout=open(base / "launch.log", "w"), stderr=subprocess.STDOUT)
-        # SIGTERM the second recorder once the track is running (samples are being published).
+        # SIGTERM the second recorder in the middle of the deposit (samples are being
+        # published): the supervisor logs the state change; the start-up before it (DDS
+        # discovery, the plant's wait for every listener) takes 2-10 s on this machine, and the
+        # deposit about 5 s of wall time in lockstep.
+        supervisor_log = run_dir / "logs" / "supervisor.log"
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and launch.poll() is None:
-            if (run_dir / "logs" / "plant.log").exists():
+            if supervisor_log.exists() and "-> DEPOSIT" in supervisor_log.read_text():
                 break
-            time.sleep(0.2)
-        time.sleep(6.0)
+            time.sleep(0.1)
+        time.sleep(1.5)
         cut_rc = _stop(recorders["cut"], signal.SIGTERM)
         launch_rc = launch.wait(timeout=150)
         # The launch script's recorder has exited with it; its log tells how.
@@ -144,7 +148,7 @@ def test_report_reproduces_the_run_metrics(run):
 def test_sigterm_mid_run_leaves_a_readable_bag(run):
     counts = _check_readable(run["cut"])
     full = _check_readable(run["full"])
-    assert 0 < counts["/lapd/ancillary/sample"] < full["/lapd/ancillary/sample"]
+    assert 0 < counts.get("/lapd/ancillary/sample", 0) < full["/lapd/ancillary/sample"], (counts, full)
 
 
 def test_cli_info_and_export(run, tmp_path):

@@ -217,6 +217,35 @@ def test_numpy_and_casadi_agree(params, name):
         assert_allclose(got, expected, rtol=1e-12, atol=1e-300)
 
 
+@pytest.mark.parametrize("name", list(_functions(load_model_parameters())))
+def test_plain_floats_and_numpy_arrays_agree(params, name):
+    """Plain floats take the math-module backend (the plant's hot path); numpy arrays the
+    ufuncs: the same equations, the same values (to rounding of exp and pow)."""
+    fn = _functions(params)[name]
+    rng = np.random.default_rng(11)
+    # H < 0 and T below melting too: the guards (max(H, 0), max(T - T_m, 0)) on both backends
+    points = np.column_stack([rng.uniform(-1e-3, 3e-3, 200), rng.uniform(300.0, 4000.0, 200),
+                              rng.uniform(400.0, 1400.0, 200), rng.uniform(0.002, 0.010, 200)])
+    arrays = np.array(fn(*points.T))
+    for k, point in enumerate(points):
+        scalars = fn(*(float(x) for x in point))
+        assert all(type(x) is float for x in scalars)
+        assert_allclose(scalars, arrays[:, k], rtol=1e-12)
+
+
+def test_plain_float_backend_matches_numpy_at_the_edges():
+    ops = model._ops(1.0, 2.0)
+    assert ops is model._SCALAR and model._ops(np.float64(1.0), 2) is model._SCALAR
+    assert model._ops(np.array([1.0]), 2.0) is model._NUMPY and model._ops(ca.SX.sym("x"), 1.0) is model._CASADI
+    with np.errstate(all="ignore"):
+        for x in (-1.0, 0.0, 3.5, math.nan, math.inf, -math.inf):
+            assert_allclose(ops.fmax(x, 0.0), np.maximum(x, 0.0))
+        for x in (-800.0, 0.0, 1.0, 800.0, math.nan):
+            assert_allclose(ops.exp(x), np.exp(x))
+        for base, exponent in ((2.0, 1.6), (0.0, 0.625), (-1.0, 0.625), (1e300, 1.6), (math.nan, 1.6)):
+            assert_allclose(ops.power(base, exponent), np.power(base, exponent))
+
+
 def _numpy_F(x, params):
     return np.array(model.tracking_error_dynamics(x[0], x[1], x[2], x[3], REF, params), dtype=float)
 

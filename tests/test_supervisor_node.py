@@ -176,6 +176,13 @@ def test_auto_start_deposit_clamp_and_pyrometer_loss(graph, tmp_path):
             # power-0 refreshes of RUN_UP before it do not count.
             powers = [v for t, v, _ in cell.received["power"] if t >= on[0] - 0.1 and not (v == 0.0 and t < on[0])]
         assert max(powers) <= 1400.0 and min(powers) >= 400.0
+        # The commands that answered proposals on the ramp are timed from the stamp of the
+        # measurement behind each (same host: one clock) and reported on /diagnostics.
+        latency = cell.wait_for(lambda r: [d for _, d in r["diagnostics"] if d.get("state") == "DEPOSIT"
+                                           and int(d.get("loop_latency_samples", 0)) > 0], 3.0,
+                                "loop latency on /diagnostics")[-1]
+        p50, p99, worst = (float(latency[f"loop_latency_{k}_ms"]) for k in ("p50", "p99", "max"))
+        assert 0.0 < p50 <= p99 <= worst < 1000.0
         # Pyrometer stops: laser off within 50 ms of the last sample.
         with cell.lock:
             cell.pyrometer_on = False

@@ -106,9 +106,21 @@ ORDER=()
 # The recorder too: a reliable reader whose process is starved delays its acknowledgements,
 # and a reliable writer with a full history then blocks (the ancillary's proposals, say).
 declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5 [nmpc]=-5 [recorder]=-5)
+# Real time: the control loop (the interlock, the simulated sensors, the fast loop) runs under
+# SCHED_FIFO where the machine allows it, as on a real-time cell controller: a waking loop
+# process preempts the NMPC's solve, the recorder and the monitor at once, instead of waiting
+# for its turn (the tail of the sensor-to-actuator latency, docs/graph.md).  The nodes are
+# event-driven (no busy loop), and the kernel's RT throttling keeps 5 % of every core for
+# the rest.  LAPD_SCHED=nice keeps every node under the normal scheduler.
+declare -A RT_PRIORITY=([supervisor]=30 [plant]=25 [ancillary]=20)
 nice_prefix() {
-    local n="${NICENESS[$1]:-0}"
-    if [ "$n" -ne 0 ] && nice -n "$n" true 2>/dev/null; then printf 'nice\n-n\n%s\n' "$n"; fi
+    local n="${NICENESS[$1]:-0}" p="${RT_PRIORITY[$1]:-}"
+    if [ "$mode" = realtime ] && [ "${LAPD_SCHED:-fifo}" = fifo ] && [ -n "$p" ] && chrt -f "$p" true 2>/dev/null; then
+        printf 'chrt\n-f\n%s\n' "$p"
+        return
+    fi
+    # nice runs the command (exit 0) even when it may not raise the priority: test for its warning
+    if [ "$n" -ne 0 ] && [ -z "$(nice -n "$n" true 2>&1)" ]; then printf 'nice\n-n\n%s\n' "$n"; fi
 }
 
 start_node() {  # start_node NAME EXECUTABLE ROS_ARGS...

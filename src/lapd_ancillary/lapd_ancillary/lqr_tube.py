@@ -76,7 +76,9 @@ __all__ = [
     "AncillaryPlanSamples",
     "build_linearisation",
     "discretise",
+    "discretise_steps",
     "lqr_gain",
+    "lqr_gains",
     "reduce_generators",
 ]
 
@@ -103,59 +105,87 @@ def discretise(A, B, c, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray
     A = np.atleast_2d(np.asarray(A, dtype=float))
     B = np.asarray(B, dtype=float).reshape(A.shape[0], -1)
     c = np.asarray(c, dtype=float).reshape(A.shape[0])
+    A_d, B_d, c_d = discretise_steps(A[None], B[None], c[None], step)
+    return A_d[0], B_d[0], c_d[0]
+
+
+def discretise_steps(A, B, c, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`discretise` of K models at once: A (K, n, n), B (K, n, m), c (K, n)."""
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    c = np.asarray(c, dtype=float)
     if not step > 0.0:
         raise ValueError(f"step = {step!r}: must be > 0")
-    n, m = B.shape
-    augmented = np.zeros((n + m + 1, n + m + 1))
-    augmented[:n, :n] = A
-    augmented[:n, n:n + m] = B
-    augmented[:n, n + m] = c
-    phi = scipy.linalg.expm(augmented * step)
-    return phi[:n, :n].copy(), phi[:n, n:n + m].copy(), phi[:n, n + m].copy()
+    count, n, m = B.shape
+    augmented = np.zeros((count, n + m + 1, n + m + 1))
+    augmented[:, :n, :n] = A
+    augmented[:, :n, n:n + m] = B
+    augmented[:, :n, n + m] = c
+    phi = scipy.linalg.expm(augmented * step)  # batched over the leading axis
+    return phi[:, :n, :n].copy(), phi[:, :n, n:n + m].copy(), phi[:, :n, n + m].copy()
 
 
 def _dare_doubling(A, B, Q, R, max_iterations: int = 60, rtol: float = 1e-12) -> np.ndarray | None:
-    """Stabilising solution of the DARE by the structure-preserving doubling algorithm.
+    """Stabilising solution of one DARE (:func:`_dare_doubling_steps` of one system)."""
+    P = _dare_doubling_steps(np.asarray(A)[None], np.asarray(B)[None], Q, R, max_iterations, rtol)[0]
+    return None if np.isnan(P).any() else P
+
+
+def _dare_doubling_steps(A, B, Q, R, max_iterations: int = 60, rtol: float = 1e-12) -> np.ndarray:
+    """Stabilising solutions of K DAREs (A (K, n, n), B (K, n, m)) by the structure-preserving
+    doubling algorithm; NaN where one does not converge or its residual is not small.
 
     P = A' P A - A' P B (R + B' P B)^-1 B' P A + Q, by the iteration (Chu, Fan, Lin and Wang,
     2004): A_0 = A, G_0 = B R^-1 B', H_0 = Q; W = I + G_k H_k; A_k+1 = A_k W^-1 A_k,
     G_k+1 = G_k + A_k W^-1 G_k A_k', H_k+1 = H_k + A_k' H_k W^-1 A_k; H_k -> P quadratically.
     For the 2 x 2 systems of the ancillary loop it takes ~6 iterations of tiny products, a
-    tenth of the time of SciPy's Schur method, which the loop would otherwise pay at every
-    plan (with a sample waiting).  Returns None when it does not converge or the Riccati
-    residual is not small: the caller then uses SciPy's solver.
+    tenth of the time of SciPy's Schur method, and all the steps of a plan iterate together
+    (one numpy call per product for the whole plan): the loop pays for it at every plan, with
+    a sample waiting.  A system that has converged keeps its H.  The caller solves the NaN
+    ones with SciPy's solver.
     """
-    n = A.shape[0]
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    count, n = A.shape[0], A.shape[1]
+    failed = np.full((count, n, n), np.nan)
     try:
-        G = B @ np.linalg.solve(R, B.T)
+        G = B @ np.linalg.solve(R, np.swapaxes(B, 1, 2))
     except np.linalg.LinAlgError:
-        return None
-    A_k, G_k, H_k = A.copy(), G, Q.copy()
+        return failed
+    A_k, G_k, H_k = A.copy(), G, np.broadcast_to(np.asarray(Q, dtype=float), (count, n, n)).copy()
     eye = np.eye(n)
-    for _ in range(max_iterations):
-        W = eye + G_k @ H_k
+    done = np.zeros(count, dtype=bool)
+    dead = np.zeros(count, dtype=bool)  # turned non-finite: no solution by doubling
+    with np.errstate(all="ignore"):  # a diverging system turns non-finite: judged below
+        for _ in range(max_iterations):
+            W = eye + G_k @ H_k
+            try:
+                W_inv_AG = np.linalg.solve(W, np.concatenate([A_k, G_k], axis=2))  # one call for both
+            except np.linalg.LinAlgError:  # one singular W: solve them one by one instead
+                return failed if count == 1 else np.concatenate(
+                    [_dare_doubling_steps(A[k:k + 1], B[k:k + 1], Q, R, max_iterations, rtol) for k in range(count)])
+            W_inv_A, W_inv_G = W_inv_AG[:, :, :n], W_inv_AG[:, :, n:]
+            A_t = np.swapaxes(A_k, 1, 2)
+            H_next = H_k + A_t @ H_k @ W_inv_A
+            G_k = G_k + A_k @ W_inv_G @ A_t
+            A_k = A_k @ W_inv_A
+            dead |= ~done & ~np.isfinite(H_next).all(axis=(1, 2))
+            change = np.max(np.abs(H_next - H_k), axis=(1, 2))
+            scale = np.maximum(1.0, np.max(np.abs(H_next), axis=(1, 2)))
+            H_k = np.where((done | dead)[:, None, None], H_k, H_next)
+            done |= ~dead & (change <= rtol * scale)
+            if (done | dead).all():
+                break
+        P = 0.5 * (H_k + np.swapaxes(H_k, 1, 2))
+        A_t, B_t = np.swapaxes(A, 1, 2), np.swapaxes(B, 1, 2)
+        BtP = B_t @ P
         try:
-            W_inv_A = np.linalg.solve(W, A_k)
-            W_inv_G = np.linalg.solve(W, G_k)
+            residual = A_t @ P @ A - A_t @ P @ B @ np.linalg.solve(R + BtP @ B, BtP @ A) + Q - P
         except np.linalg.LinAlgError:
-            return None
-        H_next = H_k + A_k.T @ H_k @ W_inv_A
-        G_k = G_k + A_k @ W_inv_G @ A_k.T
-        A_k = A_k @ W_inv_A
-        if not np.all(np.isfinite(H_next)):
-            return None
-        done = np.max(np.abs(H_next - H_k)) <= rtol * max(1.0, np.max(np.abs(H_next)))
-        H_k = H_next
-        if done:
-            break
-    else:
-        return None
-    P = 0.5 * (H_k + H_k.T)
-    BtP = B.T @ P
-    residual = A.T @ P @ A - A.T @ P @ B @ np.linalg.solve(R + BtP @ B, BtP @ A) + Q - P
-    if np.max(np.abs(residual)) > 1e-9 * max(1.0, np.max(np.abs(P))):
-        return None
-    return P
+            residual = np.full_like(P, np.inf)
+        accurate = np.max(np.abs(residual), axis=(1, 2)) <= 1e-9 * np.maximum(1.0, np.max(np.abs(P), axis=(1, 2)))
+    good = done & ~dead & accurate & np.isfinite(P).all(axis=(1, 2))
+    return np.where(good[:, None, None], P, np.nan)
 
 
 def lqr_gain(A_d, B_d, Q, R) -> tuple[np.ndarray, np.ndarray]:
@@ -173,20 +203,53 @@ def lqr_gain(A_d, B_d, Q, R) -> tuple[np.ndarray, np.ndarray]:
         When the Riccati equation has no stabilising solution or the result
         is not finite.
     """
+    gains, riccati, ok = lqr_gains(np.asarray(A_d, dtype=float)[None], np.asarray(B_d, dtype=float)[None], Q, R)
+    if not ok[0]:
+        raise np.linalg.LinAlgError(_LQR_FAILURE)
+    return gains[0], riccati[0]
+
+
+_LQR_FAILURE = "no stabilising, finite solution of the discrete Riccati equation"
+
+
+def lqr_gains(A_d, B_d, Q, R) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`lqr_gain` of K systems at once (A_d (K, n, n), B_d (K, n, m)).
+
+    Returns
+    -------
+    (K, P, ok)
+        (K, m, n) gains and (K, n, n) Riccati solutions; where ``ok`` is False
+        the equation has no stabilising finite solution, and K, P are zero.
+    """
     A_d = np.asarray(A_d, dtype=float)
     B_d = np.asarray(B_d, dtype=float)
     Q = np.asarray(Q, dtype=float)
     R = np.asarray(R, dtype=float)
-    P = _dare_doubling(A_d, B_d, Q, R)
-    if P is None:  # not converged or not accurate: the Schur method of SciPy decides
+    P = _dare_doubling_steps(A_d, B_d, Q, R)
+    for k in np.flatnonzero(np.isnan(P).any(axis=(1, 2))):
+        # not converged or not accurate: the Schur method of SciPy decides
         try:
-            P = scipy.linalg.solve_discrete_are(A_d, B_d, Q, R)
-        except ValueError as exc:  # scipy reports some failures as ValueError
-            raise np.linalg.LinAlgError(str(exc)) from exc
-    K = -np.linalg.solve(R + B_d.T @ P @ B_d, B_d.T @ P @ A_d)
-    if not (np.all(np.isfinite(P)) and np.all(np.isfinite(K))):
-        raise np.linalg.LinAlgError("LQR solution is not finite")
-    return K, P
+            P[k] = scipy.linalg.solve_discrete_are(A_d[k], B_d[k], Q, R)
+        except (ValueError, np.linalg.LinAlgError):  # scipy reports some failures as ValueError
+            P[k] = np.nan
+    count, n, m = B_d.shape
+    gains = np.zeros((count, m, n))
+    ok = np.isfinite(P).all(axis=(1, 2))
+    if ok.any():
+        B_t = np.swapaxes(B_d[ok], 1, 2)
+        with np.errstate(all="ignore"):
+            try:
+                gains[ok] = -np.linalg.solve(R + B_t @ P[ok] @ B_d[ok], B_t @ P[ok] @ A_d[ok])
+            except np.linalg.LinAlgError:
+                for k in np.flatnonzero(ok):
+                    try:
+                        gains[k] = -np.linalg.solve(R + B_d[k].T @ P[k] @ B_d[k], B_d[k].T @ P[k] @ A_d[k])
+                    except np.linalg.LinAlgError:
+                        ok[k] = False
+    ok &= np.isfinite(gains).all(axis=(1, 2))
+    gains[~ok] = 0.0
+    P[~ok] = 0.0
+    return gains, P, ok
 
 
 def reduce_generators(generators: np.ndarray, max_generators: int) -> np.ndarray:
@@ -356,6 +419,7 @@ class AncillaryController:
                 self.config.disturbance_temperature_K / params.melting_temperature_K / self.substeps,
             ]
         )
+        self._maps: dict[tuple[str, int], ca.Function] = {}
         self._plan: NominalPlan | None = None
 
     # ----------------------------------------------------------------- model
@@ -365,6 +429,23 @@ class AncillaryController:
             np.asarray(errors, dtype=float), np.asarray(inputs, dtype=float), _reference_vector(reference)
         )
         return np.asarray(F).reshape(2), np.asarray(A), np.asarray(B)
+
+    def _linearise_steps(self, errors: np.ndarray, inputs: np.ndarray, refs: np.ndarray):
+        """:meth:`linearise` at K points at once: errors, inputs (K, 2), refs (K, 4) ->
+        F (K, 2), A (K, 2, 2), B (K, 2, 2)."""
+        count = errors.shape[0]
+        F, A, B = self._mapped(self._linearisation, count)(errors.T, inputs.T, refs.T)
+        # CasADi's map stacks the outputs side by side: (2, 2 K) -> (K, 2, 2)
+        unstack = lambda m: np.asarray(m).reshape(2, count, 2).transpose(1, 0, 2)  # noqa: E731
+        return np.asarray(F).T, unstack(A), unstack(B)
+
+    def _mapped(self, function: ca.Function, count: int) -> ca.Function:
+        """``function.map(count)``, built once per count."""
+        key = (function.name(), count)
+        mapped = self._maps.get(key)
+        if mapped is None:
+            mapped = self._maps[key] = function.map(count)
+        return mapped
 
     # ------------------------------------------------------------------ plan
     @property
@@ -421,11 +502,12 @@ class AncillaryController:
             raise ValueError(
                 f"plan step {plan.step_m!r} m differs from the controller step_m {self.step_m!r} m"
             )
-        if reference_points is None:
-            reference_points = [reference_at(float(s)) for s in s_grid[:-1]]
-        if len(reference_points) != steps:
-            raise ValueError(f"{len(reference_points)} reference points for a plan of {steps} steps")
-        step_refs = np.array([_reference_vector(r) for r in reference_points])
+        if reference_points is None:  # one vectorised evaluation at s_0 .. s_{N-1}
+            step_refs = reference_matrix(reference_at(np.asarray(s_grid[:-1])), steps).T
+        else:
+            if len(reference_points) != steps:
+                raise ValueError(f"{len(reference_points)} reference points for a plan of {steps} steps")
+            step_refs = np.array([_reference_vector(r) for r in reference_points])
         if not np.all(np.isfinite(step_refs)):
             raise ValueError("non-finite reference point")
 
@@ -445,32 +527,24 @@ class AncillaryController:
         sample_refs[:P] = node_refs[:, :, 0].T
         sample_refs[P] = self._references(sample_s[P:], np.array([steps - 1]), s_grid, step_refs,
                                           reference_at)[:, 0]
+        # Steps 1-3 of the module notes for all N reference steps at once: one CasADi call,
+        # one batched expm and one batched doubling DARE per plan, not N of each (the gains of
+        # a plan cost ~0.6 instead of ~3 ms, and a sensor sample that arrives meanwhile waits).
+        F, A, B = self._linearise_steps(errors[:steps], inputs, step_refs)
+        c = F - np.einsum("kij,kj->ki", A, errors[:steps]) - np.einsum("kij,kj->ki", B, inputs)
+        A_d, B_d, c_d = discretise_steps(A, B, c, delta)
+        gains, _, gain_ok = lqr_gains(A_d, B_d, self.Q, self.R)  # K = 0: feed-forward only there
+        closed = A_d + B_d @ gains
+        discrete = [(A_d[k], B_d[k], c_d[k]) for k in range(steps)]
+        # Nominal trajectory at the samples of every step, restarted from z_k (all steps at once).
         nominal = np.zeros((P + 1, 2))
-        gains = np.zeros((steps, 2, 2))
-        closed = np.zeros((steps, 2, 2))
-        discrete = []
-        gain_ok = np.ones(steps, dtype=bool)
-        end_mismatch = np.zeros(steps)
-        for k in range(steps):
-            # Linearisation, ZOH at delta s, LQR (once per reference step).
-            F, A, B = self.linearise(errors[k], inputs[k], _reference_from_vector(step_refs[k]))
-            c = F - A @ errors[k] - B @ inputs[k]
-            A_d, B_d, c_d = discretise(A, B, c, delta)
-            discrete.append((A_d, B_d, c_d))
-            try:
-                K, _ = lqr_gain(A_d, B_d, self.Q, self.R)
-            except np.linalg.LinAlgError:
-                K = np.zeros((2, 2))  # feed-forward only on this step
-                gain_ok[k] = False
-            gains[k] = K
-            closed[k] = A_d + B_d @ K
-            # Nominal trajectory at the samples of step k, restarted from z_k.
-            state = errors[k].copy()
-            for j in range(M):
-                i = k * M + j
-                nominal[i] = state
-                state = np.asarray(self._sample_integrator(state, inputs[k], node_refs[:, i, :])).reshape(2)
-            end_mismatch[k] = float(np.max(np.abs(state - errors[k + 1])))
+        integrate = self._mapped(self._sample_integrator, steps)
+        state = errors[:steps].copy()
+        for j in range(M):
+            samples = np.arange(steps) * M + j
+            nominal[samples] = state
+            state = np.asarray(integrate(state.T, inputs.T, node_refs[:, samples, :].reshape(4, -1))).T
+        end_mismatch = np.max(np.abs(state - errors[1:steps + 1]), axis=1)
         nominal[P] = errors[steps]
         if not np.all(np.isfinite(nominal)):
             raise ValueError("nominal trajectory is not finite (model integration failed)")

@@ -34,16 +34,49 @@ import numpy as np
 
 from lapd_model.parameters import ModelParameters
 
+def _scalar_exp(x: float) -> float:
+    try:
+        return math.exp(x)
+    except OverflowError:  # as numpy: inf, not an exception
+        return math.inf
+
+
+def _scalar_power(base: float, exponent: float) -> float:
+    try:
+        return math.pow(base, exponent)
+    except (ValueError, OverflowError):  # as numpy: nan for a negative base, inf on overflow
+        return math.nan if base < 0.0 or math.isnan(base) else math.inf
+
+
+def _scalar_fmax(x: float, floor: float) -> float:
+    return x if x > floor or math.isnan(x) else floor  # as numpy.maximum: nan propagates
+
+
 _NUMPY = SimpleNamespace(exp=np.exp, fmax=np.maximum, power=np.power)
+# Plain floats (the plant's RK4 steps, one sample at a time): the math module is ~10x cheaper
+# per call than a numpy ufunc on a scalar, and the plant evaluates the model 4000 times a
+# second in real time.  The values agree with numpy's to ~1e-13 relative (exp and pow may
+# round differently in the last bit; tests/test_model.py).
+_SCALAR = SimpleNamespace(exp=_scalar_exp, fmax=_scalar_fmax, power=_scalar_power)
 _CASADI = SimpleNamespace(exp=ca.exp, fmax=ca.fmax, power=lambda base, exponent: base**exponent)
 _CASADI_TYPES = (ca.SX, ca.MX, ca.DM)
 
 
 def _ops(*values: Any) -> SimpleNamespace:
-    """Math backend for the given arguments: CasADi if any is symbolic, else numpy."""
-    if any(isinstance(v, _CASADI_TYPES) for v in values):
-        return _CASADI
-    return _NUMPY
+    """Math backend for the given arguments: CasADi if any is symbolic, the math module if
+    all are plain numbers (``float``, ``int``, numpy float scalars), else numpy."""
+    for value in values:  # the plant's hot path first: all Python floats
+        if type(value) is not float:
+            break
+    else:
+        return _SCALAR
+    scalar = True
+    for value in values:
+        if isinstance(value, _CASADI_TYPES):
+            return _CASADI
+        if scalar and not isinstance(value, (float, int)):
+            scalar = False
+    return _SCALAR if scalar else _NUMPY
 
 
 # --------------------------------------------------------------------------- #

@@ -275,7 +275,8 @@ class PlantNode(Node):
         # Discovery reports endpoints in bursts: hold on until the condition has held for
         # SETTLE_S, so that a subscriber not discovered yet (the recorder's, say) is not missed.
         settle_s = 0.3
-        deadline = time.monotonic() + timeout_s
+        started = time.monotonic()
+        deadline = started + timeout_s
         since = None
         while not self._stop.is_set() and time.monotonic() < deadline:
             now = time.monotonic()
@@ -300,6 +301,10 @@ class PlantNode(Node):
             if not self._pub_clock.wait_for_all_acked(Duration(seconds=timeout_s)):
                 self.get_logger().warning(f"lockstep: /clock t_0 not acknowledged by every reader within "
                                           f"{timeout_s:g} s; starting")
+                return
+        # The time the graph took to come up: what a user looks at when a start seems slow.
+        self.get_logger().info(f"{self.mode}: every listener matched after {time.monotonic() - started:.2f} s; "
+                               "first sample")
 
     def _lockstep_loop(self) -> None:
         try:

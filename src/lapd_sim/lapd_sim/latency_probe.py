@@ -1,13 +1,21 @@
-"""Sensor-to-actuator latency through the graph, measured from the outside (``scripts/bench.sh``).
+"""Sensor-to-actuator latency through the graph in real time (``scripts/bench.sh``).
 
-``python -m lapd_sim.latency_probe --out FILE [--duration S]`` subscribes to
-the ancillary proposals (which carry the stamp of the pyrometer sample they
-answer) and to the laser power command, and for every power command takes
-latency = DDS source time of the command - stamp of the measurement behind
-the last proposal.  In real time the node clocks are the system clock, so
-both are on one time base.  On SIGINT, SIGTERM or after the duration it
-writes p50/p99/max latency, the proposal rate (the ancillary loop's rate)
-and the machine to JSON.
+``python -m lapd_sim.latency_probe --out FILE [--duration S]`` listens to the
+running graph and, on SIGINT, SIGTERM or after the duration, writes to JSON
+(with the machine):
+
+* ``sensor_to_actuator_latency_ms``: p50/p99/max from the supervisor's
+  ``/diagnostics`` (its last status): measurement stamp -> the command that
+  answers it handed to DDS, over the deposit
+  (:mod:`lapd_supervisor.loop_latency`: only the supervisor knows which
+  command answers which proposal; pairing every command with the latest
+  proposal from outside counts the watchdog's rate-limit steps and refreshes);
+* ``command_delivery_ms``: the last hop, DDS source time -> reception by this
+  probe, of every laser power command (what a driver adds on top);
+* ``ancillary_rate_hz``: the rate of the ancillary's proposals during the track.
+
+In real time the node clocks are the system clock, so all stamps share one
+time base.
 """
 
 from __future__ import annotations
@@ -21,11 +29,31 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
 from std_msgs.msg import Float64
 
-from lapd_msgs_py import packing, qos, topics
+from lapd_msgs_py import qos, topics
 from lapd_sim.bench import machine_info
+
+
+def percentiles_ms(values_s: np.ndarray) -> dict:
+    """``{p50, p99, max, samples}`` in ms of the finite, non-negative values [s] (None if none)."""
+    ms = values_s[np.isfinite(values_s) & (values_s >= 0.0)] * 1e3
+    if not ms.size:
+        return {"p50": None, "p99": None, "max": None, "samples": 0}
+    return {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max()),
+            "samples": int(ms.size)}
+
+
+def loop_latency_from_diagnostics(values: dict[str, str]) -> dict:
+    """The supervisor's ``loop_latency_*`` key/values as ``{p50, p99, max, samples}`` (ms)."""
+    out: dict = {}
+    for key in ("p50", "p99", "max"):
+        text = values.get(f"loop_latency_{key}_ms", "")
+        out[key] = float(text) if text else None
+    out["samples"] = int(values.get("loop_latency_samples", 0) or 0)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,21 +66,25 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
     rclpy.init(args=[], signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     node = rclpy.create_node("lapd_latency_probe")
-    last = {"stamp": None}
-    latencies_s: list[float] = []
+    supervisor: dict[str, str] = {}
+    delivery_s: list[float] = []
     proposal_times: list[float] = []
 
-    def on_proposal(msg: Vector3Stamped) -> None:
-        last["stamp"] = packing.proposal_from_msg(msg)[3]
+    def on_proposal(_msg: Vector3Stamped) -> None:
         proposal_times.append(time.monotonic())
 
-    def on_power(msg: Float64, info) -> None:
-        if last["stamp"] is not None:
-            latencies_s.append(info["source_timestamp"] * 1e-9 - last["stamp"])
-            last["stamp"] = None  # one command per proposal
+    def on_power(_msg: Float64, info) -> None:
+        delivery_s.append((info["received_timestamp"] - info["source_timestamp"]) * 1e-9)
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name == "lapd_supervisor":
+                supervisor.clear()
+                supervisor.update({kv.key: kv.value for kv in status.values})
 
     node.create_subscription(Vector3Stamped, topics.ANCILLARY_PROPOSAL_TOPIC, on_proposal, qos.command_qos())
     node.create_subscription(Float64, topics.POWER_CMD_TOPIC, on_power, qos.command_qos())
+    node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, on_diagnostics, qos.diagnostics_qos())
     started = time.monotonic()
     try:
         while not stop["now"] and time.monotonic() - started < args.duration:
@@ -60,18 +92,12 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-    ms = np.asarray(latencies_s) * 1e3
-    ms = ms[np.isfinite(ms) & (ms >= 0.0)]
     gaps = np.diff(proposal_times)
     active = gaps[gaps < 0.1]  # the track, not the idle time around it
     report = {
         "machine": machine_info(),
-        "sensor_to_actuator_latency_ms": {
-            "p50": float(np.percentile(ms, 50)) if ms.size else None,
-            "p99": float(np.percentile(ms, 99)) if ms.size else None,
-            "max": float(ms.max()) if ms.size else None,
-            "samples": int(ms.size),
-        },
+        "sensor_to_actuator_latency_ms": loop_latency_from_diagnostics(supervisor),
+        "command_delivery_ms": percentiles_ms(np.asarray(delivery_s)),
         "ancillary_rate_hz": float(1.0 / np.median(active)) if active.size else None,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

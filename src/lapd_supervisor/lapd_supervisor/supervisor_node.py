@@ -46,6 +46,7 @@ from lapd_model.validation import ConfigError
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.node_params import NODE_OPTIONS
 from lapd_msgs_py import packing, qos, topics
+from lapd_supervisor.loop_latency import LoopLatency
 from lapd_supervisor.state_machine import (
     SAFE_COMMAND,
     Command,
@@ -193,6 +194,7 @@ class SupervisorNode(Node):
         self._auto_start_refusal = ""
         self._bad_messages = 0
         self.publish_counts = collections.Counter()
+        self.loop_latency = LoopLatency()
         # Lockstep bookkeeping.
         self._pending_stamp: float | None = None
         self._pending_since = 0.0
@@ -358,7 +360,12 @@ class SupervisorNode(Node):
         if self._lockstep:
             self._try_answer()
         else:
+            sent = self.publish_counts["power"] + self.publish_counts["speed"]
             self._tick()  # forward at once: the watchdog period is no part of the loop delay
+            if self.supervisor.state is State.DEPOSIT and self.publish_counts["power"] + self.publish_counts[
+                    "speed"] != sent:
+                # Real time: the stamp is the measurement's system-clock time (see loop_latency).
+                self.loop_latency.record(time.time() - stamp)
 
     def _on_plan(self, _msg: Float64MultiArray) -> None:
         self._plan_seen = True
@@ -437,6 +444,11 @@ class SupervisorNode(Node):
         }
         values.update({f"{k}_count": v for k, v in sup.counters.items()})
         values.update({f"published_{k}": v for k, v in self.publish_counts.items()})
+        if not self._lockstep:
+            latency = self.loop_latency.summary_ms()
+            values.update({f"loop_latency_{k}_ms": (v if latency["samples"] else "") for k, v in latency.items()
+                           if k != "samples"})
+            values["loop_latency_samples"] = latency["samples"]
         status = packing.diagnostic_status(NODE_NAME, level, message, values)
         self._diag_pub.publish(packing.diagnostic_array([status], max(self._now(), 0.0)))
 

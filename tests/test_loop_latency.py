@@ -1,0 +1,52 @@
+"""The sensor-to-actuator latency the supervisor reports, and how bench.sh reads it."""
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from lapd_sim.latency_probe import loop_latency_from_diagnostics, percentiles_ms
+from lapd_supervisor.loop_latency import LoopLatency
+
+
+def test_percentiles_of_the_window_in_ms():
+    latency = LoopLatency(window=1000)
+    values_s = np.random.default_rng(0).gamma(2.0, 0.5e-3, 5000)
+    for value in values_s:
+        latency.record(float(value))
+    kept_ms = values_s[-1000:] * 1e3  # the last `window` samples
+    summary = latency.summary_ms()
+    assert summary["samples"] == 1000 == len(latency)
+    assert_allclose([summary["p50"], summary["p99"], summary["max"]],
+                    [np.percentile(kept_ms, 50), np.percentile(kept_ms, 99), kept_ms.max()])
+
+
+@pytest.mark.parametrize("bad", [-1e-4, math.nan, math.inf])
+def test_a_latency_from_another_time_base_is_counted_not_kept(bad):
+    latency = LoopLatency()
+    latency.record(1e-3)
+    latency.record(bad)
+    assert len(latency) == 1 and latency.rejected == 1
+    assert latency.summary_ms()["max"] == pytest.approx(1.0)
+
+
+def test_empty_window_and_bad_size():
+    summary = LoopLatency().summary_ms()
+    assert summary["samples"] == 0 and math.isnan(summary["p99"])
+    with pytest.raises(ValueError, match="window"):
+        LoopLatency(window=0)
+
+
+def test_bench_reads_the_supervisor_diagnostics():
+    values = {"loop_latency_p50_ms": "1.25", "loop_latency_p99_ms": "2.5", "loop_latency_max_ms": "9.0",
+              "loop_latency_samples": "1800", "state": "DONE"}
+    assert loop_latency_from_diagnostics(values) == {"p50": 1.25, "p99": 2.5, "max": 9.0, "samples": 1800}
+    # lockstep, or no deposit yet: no figures
+    assert loop_latency_from_diagnostics({"loop_latency_p50_ms": ""}) == {
+        "p50": None, "p99": None, "max": None, "samples": 0}
+
+
+def test_delivery_percentiles_skip_impossible_values():
+    out = percentiles_ms(np.array([1e-3, 2e-3, -1.0, np.nan]))
+    assert out["samples"] == 2 and out["max"] == pytest.approx(2.0)
+    assert percentiles_ms(np.array([]))["p50"] is None
