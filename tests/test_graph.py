@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 
 from lapd_model.config_files import load_scenario_and_parameters
 from lapd_sim.closed_loop import load_controller_config, run_closed_loop
@@ -272,3 +273,18 @@ def test_sigint_stops_everything_laser_first(tmp_path):
     assert_all_gone(pids, within_s=0.5)
     log = (run / "logs" / "supervisor.log").read_text()
     assert "shutdown: laser off" in log
+
+
+@pytest.mark.parametrize("args, env, message", [
+    (["--mode", "fast"], {}, "--mode must be realtime or lockstep, got 'fast'"),
+    (["--controller", "pid"], {}, "--controller must be tube or nominal, got 'pid'"),
+    (["--scenario", "/nonexistent.yaml"], {}, "file not found: /nonexistent.yaml"),
+    (["--timeout", "1.5"], {}, "--timeout must be whole seconds"),
+    ([], {"LAPD_SCHED": "rt"}, "LAPD_SCHED must be fifo or nice, got 'rt'"),
+])
+def test_launch_refuses_bad_arguments_before_starting_anything(args, env, message):
+    for script in (LAUNCH_CELL, LAUNCH_CONTROLLERS):
+        proc = subprocess.run(["bash", str(script), *args], capture_output=True, text=True, cwd=REPO,
+                              env={**os.environ, **env}, timeout=30)
+        assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+        assert "started" not in proc.stdout

@@ -21,7 +21,7 @@ def test_percentiles_of_the_window_in_ms():
                     [np.percentile(kept_ms, 50), np.percentile(kept_ms, 99), kept_ms.max()])
 
 
-@pytest.mark.parametrize("bad", [-1e-4, math.nan, math.inf])
+@pytest.mark.parametrize("bad", [-1e-4, math.nan, math.inf, 5.0])
 def test_a_latency_from_another_time_base_is_counted_not_kept(bad):
     latency = LoopLatency()
     latency.record(1e-3)
@@ -35,6 +35,18 @@ def test_empty_window_and_bad_size():
     assert summary["samples"] == 0 and math.isnan(summary["p99"])
     with pytest.raises(ValueError, match="window"):
         LoopLatency(window=0)
+    with pytest.raises(ValueError, match="max_plausible_s"):
+        LoopLatency(max_plausible_s=0.0)
+
+
+def test_summary_follows_new_samples():
+    latency = LoopLatency(window=3)
+    latency.record(1e-3)
+    assert latency.summary_ms()["max"] == pytest.approx(1.0)
+    for value in (2e-3, 3e-3, 4e-3):  # the first one leaves the window
+        latency.record(value)
+    summary = latency.summary_ms()
+    assert summary["samples"] == 3 and summary["p50"] == pytest.approx(3.0) and summary["max"] == pytest.approx(4.0)
 
 
 def test_bench_reads_the_supervisor_diagnostics():

@@ -242,7 +242,8 @@ def test_plain_float_backend_matches_numpy_at_the_edges():
             assert_allclose(ops.fmax(x, 0.0), np.maximum(x, 0.0))
         for x in (-800.0, 0.0, 1.0, 800.0, math.nan):
             assert_allclose(ops.exp(x), np.exp(x))
-        for base, exponent in ((2.0, 1.6), (0.0, 0.625), (-1.0, 0.625), (1e300, 1.6), (math.nan, 1.6)):
+        for base, exponent in ((2.0, 1.6), (0.0, 0.625), (-1.0, 0.625), (1e300, 1.6), (math.nan, 1.6),
+                               (-10.0, 401.0), (-10.0, 400.0), (0.0, -1.0), (-0.0, -1.0)):
             assert_allclose(ops.power(base, exponent), np.power(base, exponent))
 
 

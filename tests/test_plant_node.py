@@ -208,6 +208,7 @@ def test_lockstep_one_step_per_step_done(tester, tmp_path):
         ("physics_rate_hz:=-5.0", "physics_rate_hz"),
         ("sample_step_m:=abc", "sample_step_m"),
         ("scenario_file:=/nonexistent/scenario.yaml", "scenario_file"),
+        ("realtime_priority:=150", "realtime_priority = 150: must be an integer in [0, 99]"),
     ],
 )
 def test_bad_parameter_exits_naming_it(param, field):

@@ -229,12 +229,16 @@ def test_sigterm_in_deposit_switches_laser_off(graph, tmp_path):
     assert "shutdown: laser off" in _log_text(log)
 
 
-def test_bad_parameter_exits_naming_it(tmp_path):
-    proc, log = _supervisor(tmp_path, "sensor_timeout_s:=-1.0")
+@pytest.mark.parametrize("param, message", [
+    ("sensor_timeout_s:=-1.0", "sensor_timeout_s = -1.0"),
+    ("realtime_priority:=-3", "realtime_priority = -3: must be an integer in [0, 99]"),
+])
+def test_bad_parameter_exits_naming_it(tmp_path, param, message):
+    proc, log = _supervisor(tmp_path, param)
     rc = proc.wait(timeout=15)
     text = _log_text(log)
     assert rc == 2, text
-    assert "sensor_timeout_s = -1.0" in text and "parameter" in text
+    assert message in text and "parameter" in text
 
 
 @pytest.mark.parametrize("graph", [False], indirect=True)

@@ -18,6 +18,8 @@ usage: $(basename "$0") [--scenario FILE] [--params FILE] [--mode realtime|locks
   --supervisor-param K:=V   a supervisor parameter (timeouts and limits, docs/graph.md); repeatable
   --expect-node NAME        launch_cell.sh: a node started outside this script (a second recorder,
                             say) that must be in the graph before the plant's first sample; repeatable
+environment: LAPD_SCHED=fifo (default: in real time the supervisor, plant and ancillary run
+             under SCHED_FIFO where allowed) or nice (nice levels only; docs/graph.md)
 USAGE
 }
 
@@ -45,6 +47,7 @@ parse_args() {
         esac
     done
     case "$mode" in realtime|lockstep) ;; *) echo "$(basename "$0"): --mode must be realtime or lockstep, got '$mode'" >&2; exit 2 ;; esac
+    case "${LAPD_SCHED:-fifo}" in fifo|nice) ;; *) echo "$(basename "$0"): LAPD_SCHED must be fifo or nice, got '${LAPD_SCHED}'" >&2; exit 2 ;; esac
     case "$controller" in tube|nominal) ;; *) echo "$(basename "$0"): --controller must be tube or nominal, got '$controller'" >&2; exit 2 ;; esac
     for f in "$scenario" "$params" "$controller_config" "$cell_file"; do
         if [ -n "$f" ] && [ ! -f "$f" ]; then echo "$(basename "$0"): file not found: $f" >&2; exit 2; fi
@@ -80,7 +83,7 @@ start_recorder() {
     local rec_args=(-p "output_dir:=${out}/bag")
     [ "$mode" = lockstep ] && rec_args+=(-p use_sim_time:=true)
     local prefix=()
-    mapfile -t prefix < <(nice_prefix recorder)
+    mapfile -t prefix < <(sched_prefix recorder)
     "${prefix[@]}" lapd-recorder-node --ros-args "${rec_args[@]}" >"$out/logs/recorder.log" 2>&1 &
     REC_PID=$!
     echo "lapd: started recorder (pid ${REC_PID}), bag ${out}/bag"
@@ -109,28 +112,38 @@ declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5 [nmpc]=-5 [reco
 # Real time: the control loop (the interlock, the simulated sensors, the fast loop) runs under
 # SCHED_FIFO where the machine allows it, as on a real-time cell controller: a waking loop
 # process preempts the NMPC's solve, the recorder and the monitor at once, instead of waiting
-# for its turn (the tail of the sensor-to-actuator latency, docs/graph.md).  The nodes are
-# event-driven (no busy loop), and the kernel's RT throttling keeps 5 % of every core for
-# the rest.  LAPD_SCHED=nice keeps every node under the normal scheduler.
+# for its turn (the tail of the sensor-to-actuator latency, docs/graph.md).  Each node moves
+# itself there once it is up (parameter realtime_priority), so imports, warm-up and discovery
+# run at the nice levels above; the spin is event-driven (no busy loop), and the kernel's RT
+# throttling keeps 5 % of every core for the rest.  LAPD_SCHED=nice: nice levels only.
 declare -A RT_PRIORITY=([supervisor]=30 [plant]=25 [ancillary]=20)
-nice_prefix() {
-    local n="${NICENESS[$1]:-0}" p="${RT_PRIORITY[$1]:-}"
-    if [ "$mode" = realtime ] && [ "${LAPD_SCHED:-fifo}" = fifo ] && [ -n "$p" ] && chrt -f "$p" true 2>/dev/null; then
-        printf 'chrt\n-f\n%s\n' "$p"
-        return
-    fi
+sched_prefix() {
+    local n="${NICENESS[$1]:-0}"
     # nice runs the command (exit 0) even when it may not raise the priority: test for its warning
     if [ "$n" -ne 0 ] && [ -z "$(nice -n "$n" true 2>&1)" ]; then printf 'nice\n-n\n%s\n' "$n"; fi
+}
+realtime_priority() {  # the SCHED_FIFO priority of node $1 in this run, 0 for none
+    local p="${RT_PRIORITY[$1]:-0}"
+    if [ "$mode" = realtime ] && [ "${LAPD_SCHED:-fifo}" = fifo ] && [ "$p" -gt 0 ] && chrt -f "$p" true 2>/dev/null; then
+        echo "$p"
+    else
+        echo 0
+    fi
 }
 
 start_node() {  # start_node NAME EXECUTABLE ROS_ARGS...
     local name="$1" exe="$2"; shift 2
-    local prefix=()
-    mapfile -t prefix < <(nice_prefix "$name")
-    "${prefix[@]}" "$exe" --ros-args -r "__node:=lapd_${name}" "$@" >"$out/logs/${name}.log" 2>&1 &
+    local prefix=() rt_args=() sched="" priority
+    mapfile -t prefix < <(sched_prefix "$name")
+    priority="$(realtime_priority "$name")"
+    if [ "$priority" -gt 0 ]; then
+        rt_args=(-p "realtime_priority:=${priority}")
+        sched=", SCHED_FIFO priority ${priority} once up"
+    fi
+    "${prefix[@]}" "$exe" --ros-args -r "__node:=lapd_${name}" "$@" "${rt_args[@]}" >"$out/logs/${name}.log" 2>&1 &
     PIDS[$name]=$!
     ORDER+=("$name")
-    echo "lapd: started ${name} (pid ${PIDS[$name]}), log ${out}/logs/${name}.log"
+    echo "lapd: started ${name} (pid ${PIDS[$name]}), log ${out}/logs/${name}.log${sched}"
 }
 
 alive() { kill -0 "$1" 2>/dev/null; }

@@ -49,7 +49,8 @@ from lapd_model.sampling import Measurement, MeasurementAssembler, ReplanSchedul
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py import packing, qos, topics
-from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters
+from lapd_msgs_py.node_params import (NODE_OPTIONS, declare_realtime_priority, declare_run_parameters,
+                                      enter_realtime_priority)
 from lapd_nmpc.config import nmpc_config_from_mapping
 
 NODE_NAME = "lapd_ancillary"
@@ -65,6 +66,7 @@ class AncillaryNode(Node):
         super().__init__(NODE_NAME, **NODE_OPTIONS)
         files = declare_run_parameters(self)
         self.lockstep = bool(self.declare_parameter("lockstep", False).value)
+        self.realtime_priority = declare_realtime_priority(self)
         self.mode = self.declare_parameter("controller", "tube").value
         if self.mode not in MODES:
             raise ConfigError(f"parameter controller = {self.mode!r}: must be one of {', '.join(MODES)}")
@@ -279,6 +281,7 @@ def main(args=None) -> int:
     try:
         node = AncillaryNode()
         executor = LeanExecutor(node)
+        enter_realtime_priority(node, node.realtime_priority)
         executor.spin()
     except ConfigError as exc:
         print(f"lapd-ancillary-node: {exc}", file=sys.stderr)

@@ -529,7 +529,8 @@ class AncillaryController:
                                           reference_at)[:, 0]
         # Steps 1-3 of the module notes for all N reference steps at once: one CasADi call,
         # one batched expm and one batched doubling DARE per plan, not N of each (the gains of
-        # a plan cost ~0.6 instead of ~3 ms, and a sensor sample that arrives meanwhile waits).
+        # a plan cost 1.3 instead of 3.3 ms at N = 4, M = 1, and a sensor sample that arrives
+        # meanwhile waits).
         F, A, B = self._linearise_steps(errors[:steps], inputs, step_refs)
         c = F - np.einsum("kij,kj->ki", A, errors[:steps]) - np.einsum("kij,kj->ki", B, inputs)
         A_d, B_d, c_d = discretise_steps(A, B, c, delta)

@@ -37,15 +37,16 @@ from lapd_model.parameters import ModelParameters
 def _scalar_exp(x: float) -> float:
     try:
         return math.exp(x)
-    except OverflowError:  # as numpy: inf, not an exception
-        return math.inf
+    except OverflowError:  # the rare edge: numpy's value (inf)
+        return float(np.exp(x))
 
 
 def _scalar_power(base: float, exponent: float) -> float:
     try:
         return math.pow(base, exponent)
-    except (ValueError, OverflowError):  # as numpy: nan for a negative base, inf on overflow
-        return math.nan if base < 0.0 or math.isnan(base) else math.inf
+    except (ValueError, OverflowError):  # the rare edges: numpy's value (nan, +-inf)
+        with np.errstate(all="ignore"):
+            return float(np.power(base, exponent))
 
 
 def _scalar_fmax(x: float, floor: float) -> float:
@@ -56,7 +57,8 @@ _NUMPY = SimpleNamespace(exp=np.exp, fmax=np.maximum, power=np.power)
 # Plain floats (the plant's RK4 steps, one sample at a time): the math module is ~10x cheaper
 # per call than a numpy ufunc on a scalar, and the plant evaluates the model 4000 times a
 # second in real time.  The values agree with numpy's to ~1e-13 relative (exp and pow may
-# round differently in the last bit; tests/test_model.py).
+# round differently in the last bit; tests/test_model_equations.py).  One difference: a
+# division by zero (v = 0, outside U) raises ZeroDivisionError where numpy returns inf.
 _SCALAR = SimpleNamespace(exp=_scalar_exp, fmax=_scalar_fmax, power=_scalar_power)
 _CASADI = SimpleNamespace(exp=ca.exp, fmax=ca.fmax, power=lambda base, exponent: base**exponent)
 _CASADI_TYPES = (ca.SX, ca.MX, ca.DM)

@@ -37,3 +37,45 @@ def declare_run_parameters(node, names=("scenario_file", "params_file", "control
             raise ConfigError(f"parameter {name} = {value!r}: must be a file path string")
         values[name] = value
     return values
+
+
+
+def declare_realtime_priority(node) -> int:
+    """Declare ``realtime_priority`` on ``node`` and return it (0 = the normal scheduler).
+
+    Raises
+    ------
+    ConfigError
+        When the value is not an integer in [0, 99].
+    """
+    from lapd_msgs_py.scheduling import check_priority
+
+    value = node.declare_parameter(
+        "realtime_priority", 0,
+        ParameterDescriptor(description="SCHED_FIFO priority of this process once it is up (1-99; 0 = normal)"),
+    ).value
+    try:
+        return check_priority(value)
+    except ValueError as exc:
+        raise ConfigError(f"parameter {exc}") from None
+
+
+def enter_realtime_priority(node, priority: int) -> int:
+    """From now on run every thread of the process under ``SCHED_FIFO`` at ``priority``
+    (see :mod:`lapd_msgs_py.scheduling`); nothing when it is 0.
+
+    Call it once the node is up, just before spinning.  Returns the priority in effect
+    (0 when the machine refuses it: logged as a warning, the node goes on at normal priority).
+    """
+    from lapd_msgs_py.scheduling import promote_process_to_fifo
+
+    if priority == 0:
+        return 0
+    try:
+        threads = promote_process_to_fifo(priority)
+    except PermissionError:
+        node.get_logger().warning(f"realtime_priority {priority} refused (needs root or CAP_SYS_NICE): "
+                                  "running under the normal scheduler")
+        return 0
+    node.get_logger().info(f"running under SCHED_FIFO priority {priority} ({threads} threads)")
+    return priority

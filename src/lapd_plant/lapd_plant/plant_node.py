@@ -56,7 +56,7 @@ from lapd_model.parameters import config_dir, load_model_parameters
 from lapd_model.scenario import load_scenario
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.executor import LeanExecutor
-from lapd_msgs_py.node_params import NODE_OPTIONS
+from lapd_msgs_py.node_params import NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.time import seconds_to_stamp
 from lapd_plant.cell import Cell, load_cell_config, lockstep_step_duration
@@ -152,6 +152,7 @@ class PlantNode(Node):
                 raise ConfigError(f"parameter {name} = {value!r}: must be a number > 0")
             p[name] = float(value)
         self.mode = p["mode"]
+        self.realtime_priority = declare_realtime_priority(self)
         self.physics_rate_hz = p["physics_rate_hz"]
         self.sample_step_m = p["sample_step_m"]
         self.lockstep_max_dt_s = p["lockstep_max_dt_s"]
@@ -371,6 +372,7 @@ def main(args=None) -> int:
             print(f"lapd-plant-node: {exc}", file=sys.stderr, flush=True)
             return 2
         executor = LeanExecutor(node)
+        enter_realtime_priority(node, node.realtime_priority)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -44,7 +44,7 @@ from lapd_model.parameters import config_dir, load_model_parameters
 from lapd_model.scenario import load_scenario
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.executor import LeanExecutor
-from lapd_msgs_py.node_params import NODE_OPTIONS
+from lapd_msgs_py.node_params import NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority
 from lapd_msgs_py import packing, qos, topics
 from lapd_supervisor.loop_latency import LoopLatency
 from lapd_supervisor.state_machine import (
@@ -126,6 +126,7 @@ class SupervisorNode(Node):
             "auto_start", False, "start once all three sensors have been seen"), bool)
         self._lockstep = self._check_type("lockstep", self._declare(
             "lockstep", False, "answer every pyrometer sample on /lapd/sim/step_done"), bool)
+        self.realtime_priority = declare_realtime_priority(self)
         # 125 Hz: a lost sensor is seen within sensor_timeout_s + 8 ms (40 + 8 < 50 ms), and
         # the 250 Hz of before took CPU the control loop needed on a 2-core machine.
         rate = self._declare("watchdog_rate_hz", 125.0, "rate of the watchdog/command timer, Hz")
@@ -364,8 +365,8 @@ class SupervisorNode(Node):
             self._tick()  # forward at once: the watchdog period is no part of the loop delay
             if self.supervisor.state is State.DEPOSIT and self.publish_counts["power"] + self.publish_counts[
                     "speed"] != sent:
-                # Real time: the stamp is the measurement's system-clock time (see loop_latency).
-                self.loop_latency.record(time.time() - stamp)
+                # The stamp is the measurement's time on the node clock (see loop_latency).
+                self.loop_latency.record(self._now() - stamp)
 
     def _on_plan(self, _msg: Float64MultiArray) -> None:
         self._plan_seen = True
@@ -449,6 +450,7 @@ class SupervisorNode(Node):
             values.update({f"loop_latency_{k}_ms": (v if latency["samples"] else "") for k, v in latency.items()
                            if k != "samples"})
             values["loop_latency_samples"] = latency["samples"]
+            values["loop_latency_rejected"] = self.loop_latency.rejected
         status = packing.diagnostic_status(NODE_NAME, level, message, values)
         self._diag_pub.publish(packing.diagnostic_array([status], max(self._now(), 0.0)))
 
@@ -501,6 +503,7 @@ def main(args: list[str] | None = None) -> int:
     rc = 0
     try:
         node = SupervisorNode()
+        enter_realtime_priority(node, node.realtime_priority)
         _spin(node, request)
     except ConfigError as exc:
         print(f"lapd-supervisor-node: invalid configuration: {exc}", file=sys.stderr, flush=True)
