@@ -46,6 +46,8 @@ lapd-sim --case-study "${out}/case_study" || echo "lapd demo: some case-study ch
 echo
 echo "lapd demo: the paper case study on the ROS 2 graph in real time (plant, supervisor, NMPC,"
 echo "           ancillary loop, monitor; one process each) ..."
+# The demo's own run folder of an earlier demo goes (a run folder holds one run and its bag).
+rm -rf "${out}/graph_realtime"
 bash scripts/launch_cell.sh --mode realtime --out "${out}/graph_realtime" &
 child=$!
 rc=0

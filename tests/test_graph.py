@@ -281,10 +281,27 @@ def test_sigint_stops_everything_laser_first(tmp_path):
     (["--scenario", "/nonexistent.yaml"], {}, "file not found: /nonexistent.yaml"),
     (["--timeout", "1.5"], {}, "--timeout must be whole seconds"),
     ([], {"LAPD_SCHED": "rt"}, "LAPD_SCHED must be fifo or nice, got 'rt'"),
+    (["--out", "{earlier_run}"], {}, "holds the bag of an earlier run; give another --out"),
 ])
-def test_launch_refuses_bad_arguments_before_starting_anything(args, env, message):
+def test_launch_refuses_bad_arguments_before_starting_anything(args, env, message, tmp_path):
+    (tmp_path / "bag").mkdir()  # an earlier run's folder: the recorder never overwrites a bag
+    args = [a.replace("{earlier_run}", str(tmp_path)) for a in args]
     for script in (LAUNCH_CELL, LAUNCH_CONTROLLERS):
         proc = subprocess.run(["bash", str(script), *args], capture_output=True, text=True, cwd=REPO,
                               env={**os.environ, **env}, timeout=30)
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr
         assert "started" not in proc.stdout
+
+
+def test_a_node_that_exits_at_start_ends_the_launch_at_once(tmp_path):
+    """A node refusing its parameters ends the launch with exit 10 naming it, before any
+    track (not after the 60 s graph wait), and nothing is left behind."""
+    started = time.monotonic()
+    result = launch(LAUNCH_CELL, "--mode", "lockstep", "--out", str(tmp_path / "run"),
+                    "--supervisor-param", "sensor_timeout_s:=-1.0", timeout=120)
+    assert result.returncode == 10, result.stdout + result.stderr
+    assert "supervisor exited while the graph was coming up" in result.stderr
+    assert "started plant" not in result.stdout
+    assert time.monotonic() - started < 45.0
+    assert "sensor_timeout_s = -1.0" in (tmp_path / "run" / "logs" / "supervisor.log").read_text()
+    assert_all_gone(started_pids(result.stdout))

@@ -10,7 +10,8 @@ usage: $(basename "$0") [--scenario FILE] [--params FILE] [--mode realtime|locks
   --scenario FILE           scenario YAML (default: lapd_ws/config/scenarios/paper_case_study.yaml)
   --params FILE             model parameter YAML of the controllers (default: the scenario's or the default)
   --mode MODE               realtime (wall clock) or lockstep (the plant owns /clock; simulation only)
-  --out DIR                 run folder: logs/, metrics.json, trace.csv, figures (default lapd_ws/runs/<time>)
+  --out DIR                 run folder: logs/, bag/, metrics.json, trace.csv, figures (default
+                            lapd_ws/runs/<time>); must not hold a bag yet
   --controller KIND         tube (NMPC + ancillary) or nominal (the NMPC alone)
   --controller-config FILE  controller settings (default lapd_ws/config/controller.yaml in lockstep,
                             controller_realtime.yaml in real time)
@@ -65,6 +66,11 @@ prepare_run() {
     scenario="$(abspath "$scenario")"; params="$(abspath "$params")"
     controller_config="$(abspath "$controller_config")"; cell_file="$(abspath "$cell_file")"
     out="${out:-${LAPD_WS}/runs/$(date +%Y%m%d-%H%M%S)-$$}"
+    if [ -e "$out/bag" ]; then
+        # The recorder never overwrites a bag: refuse now, not after a graph without a recorder.
+        echo "$(basename "$0"): run folder $out holds the bag of an earlier run; give another --out" >&2
+        exit 2
+    fi
     mkdir -p "$out/logs"
     out="$(cd "$out" && pwd -P)"
     export ROS_LOG_DIR="$out/logs/ros"
@@ -156,8 +162,30 @@ wait_for_nodes() {  # wait_for_nodes [TOPIC...]: every node started so far is in
     # returns at once on a trapped signal, so INT/TERM are not held up by the 60 s wait.
     python -m lapd_sim.launch_info wait-nodes "${names[@]}" --recorded "$@" --timeout 60 &
     WAIT_PID=$!
+    local dead
+    while alive "$WAIT_PID"; do
+        # A node (or the recorder) that exits at start ends the launch now, not after 60 s of
+        # waiting for it and a track run without it.
+        dead="$(first_dead)"
+        if [ -n "$dead" ]; then
+            kill "$WAIT_PID" 2>/dev/null || true
+            wait "$WAIT_PID" 2>/dev/null || true
+            WAIT_PID=""
+            echo "lapd: ${dead} exited while the graph was coming up; see ${out}/logs/${dead}.log" >&2
+            finish 10
+        fi
+        sleep 0.1
+    done
     wait "$WAIT_PID" || true
     WAIT_PID=""
+}
+
+first_dead() {  # the first started process (recorder included) that is no longer alive
+    local name
+    if [ -n "$REC_PID" ] && ! alive "$REC_PID"; then echo recorder; return; fi
+    for name in "${ORDER[@]}"; do
+        if [ -n "$name" ] && ! alive "${PIDS[$name]}"; then echo "$name"; return; fi
+    done
 }
 
 # What the controllers publish (the supervisor's step_done in lockstep only): the plant or a

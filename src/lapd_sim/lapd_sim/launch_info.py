@@ -43,11 +43,17 @@ def missing_endpoints(node_names, publishers_of, subscribers_of, names, recorded
 
 def wait_for_nodes(names: list[str], timeout_s: float, recorded: list[str] | None = None) -> int:
     """Poll the ROS graph until :func:`missing_endpoints` is empty (0) or the timeout (1)."""
+    import signal
     import time
 
     import rclpy
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=[])
+    # The launch script ends this query with SIGTERM when a node dies meanwhile (or on
+    # Ctrl-C): exit quietly, whenever it comes (rclpy's handler would turn it into a
+    # traceback during init).
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("lapd_launch_wait", start_parameter_services=False)
 
     def publishers_of(topic):
