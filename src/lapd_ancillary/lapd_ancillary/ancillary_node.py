@@ -22,7 +22,10 @@ Without any plan it proposes the scenario's initial input.
 Parameters: ``scenario_file``, ``params_file``, ``controller_file``,
 ``lockstep``, ``controller`` ('tube' or 'nominal': the NMPC alone), ``max_sample_skew_s``
 (real time, 0.03 s: a pyrometer sample is answered only when the latest CCD and stage
-samples are this close to it; raise it for a camera slower than about 50 Hz).
+samples are this close to it; raise it for a camera slower than about 50 Hz),
+``realtime_priority``
+(0 = the normal scheduler; 1-99: every thread under SCHED_FIFO at it once the node
+is up, see :mod:`lapd_msgs_py.scheduling`).
 """
 
 from __future__ import annotations

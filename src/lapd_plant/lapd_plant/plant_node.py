@@ -27,7 +27,9 @@ default), ``cell_file`` ('' = defaults), ``mode``, ``physics_rate_hz``,
 ``sample_step_m``, ``lockstep_max_dt_s``, ``lockstep_timeout_s``, ``expected_nodes``
 (comma-separated names: the first sample waits, at most 5 s, until these nodes are in the
 graph and every sensor subscription is matched; the launch scripts pass the nodes they
-started).  A bad value
+started), ``realtime_priority``
+(0 = the normal scheduler; 1-99: every thread under SCHED_FIFO at it once the node
+is up, see :mod:`lapd_msgs_py.scheduling`).  A bad value
 or file stops the node at start with a message naming the field (exit 2).
 """
 

@@ -10,8 +10,13 @@ commands, the state (latched) and ``/diagnostics`` at 1 Hz.
 Parameters (validated at start; a bad one stops the node with a message naming it):
 ``scenario_file`` (''= the paper case study in the config folder),
 ``params_file`` ('' = the scenario's ``parameters`` or the default file),
-``auto_start``, ``lockstep``, ``watchdog_rate_hz`` and the
+``auto_start``, ``lockstep``, ``watchdog_rate_hz``,
+``realtime_priority``
+(0 = the normal scheduler; 1-99: every thread under SCHED_FIFO at it once the node
+is up, see :mod:`lapd_msgs_py.scheduling`), and the
 :class:`~lapd_supervisor.state_machine.SupervisorConfig` timeouts and limits.
+In real time ``/diagnostics`` also carries the loop latency
+(:mod:`lapd_supervisor.loop_latency`).
 
 On shutdown (SIGINT, SIGTERM, external shutdown) the node publishes laser
 off, power 0 and speed 0 before it is destroyed.
