@@ -15,8 +15,11 @@ point with a melt pool, then every N Delta s) the node sends that measurement
 and the last applied input to the NMPC on ``/lapd/nmpc/request``.  In
 lockstep it waits for the plan (matched by its source stamp) before it
 answers, as ``lapd-sim`` does; in real time it keeps the current plan, adopts
-the new one the moment it arrives and, past its N steps, falls back on the
-rest of the NMPC's prediction (the shifted plan), counting a late plan.
+the new one right after it has answered the next sample (the gains' computation, ~1 ms,
+then falls in the gap before the following sample instead of delaying one) or, if the
+stage has passed the end of the current plan meanwhile, before it answers; past its N
+steps without a new plan it falls back on the rest of the NMPC's prediction (the
+shifted plan), counting a late plan.
 Without any plan it proposes the scenario's initial input.
 
 Parameters: ``scenario_file``, ``params_file``, ``controller_file``,
@@ -174,8 +177,7 @@ class AncillaryNode(Node):
         if self.pending is not None:  # lockstep: answer the sample that asked for it
             pending, self.pending = self.pending, None
             self._handle(pending)
-        elif self._requested_for == self.schedule.next_due_m:  # real time: adopt it at once
-            self._adopt(plan, plan)
+        # real time: adopted right after the next answer (_adopt_arrived_plan)
 
     def _on_enable(self, msg: Bool) -> None:
         if not msg.data:
@@ -190,12 +192,33 @@ class AncillaryNode(Node):
     def _handle(self, m: Measurement | None) -> None:
         if m is None:
             return
+        self._answer(m)
+        if not self.lockstep:
+            # Real time: a plan that came in since the last sample is adopted now, in the gap
+            # before the next sample (a plan adopted the moment it arrived made the sample
+            # after it wait: most of the loop's latency tail, docs/graph.md).
+            self._adopt_arrived_plan()
+
+    def _arrived_plan(self) -> NominalPlan | None:
+        """The plan requested for the current re-planning point, if it is in and not adopted."""
+        if self._requested_for != self.schedule.next_due_m:
+            return None
+        return self.plans.get(self._request_stamp)
+
+    def _adopt_arrived_plan(self) -> None:
+        plan = self._arrived_plan()
+        if plan is not None:
+            self._adopt(plan, plan)
+
+    def _answer(self, m: Measurement) -> None:
         if self.schedule.due(m.position_m, m.temperature_K):
             if self._requested_for != self.schedule.next_due_m:
                 self._request_plan(m)
             plan = self.plans.get(self._request_stamp)
             if plan is not None:
-                self._adopt(plan, plan)
+                if self.lockstep:
+                    self._adopt(plan, plan)
+                # real time: adopted right after this answer (_handle)
             elif self.lockstep:
                 self.pending = m  # answered when the NMPC's plan from this measurement arrives
                 return
@@ -203,7 +226,11 @@ class AncillaryNode(Node):
                 self._late_segment = self.schedule.next_due_m  # count each late plan once
                 self.counters["late_plans"] += 1
         if self.active is not None and m.position_m >= self.active_end_m and not self.fell_back:
-            self._fall_back()
+            arrived = self._arrived_plan()
+            if arrived is not None:  # past the current plan's end: the new one now, not after
+                self._adopt(arrived, arrived)
+            else:
+                self._fall_back()
         if self.active is None or not math.isfinite(m.position_m):
             self.counters["no_plan"] += 1
             self._propose(m, self.scenario.initial_power_W, self.scenario.initial_speed_m_per_s)
