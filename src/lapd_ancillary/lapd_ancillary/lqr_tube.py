@@ -235,15 +235,18 @@ def lqr_gains(A_d, B_d, Q, R) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     count, n, m = B_d.shape
     gains = np.zeros((count, m, n))
     ok = np.isfinite(P).all(axis=(1, 2))
+    def gain(index):  # K = -(R + B' P B)^-1 B' P A of the systems at index
+        B_t = np.swapaxes(B_d[index], 1, 2)
+        return -np.linalg.solve(R + B_t @ P[index] @ B_d[index], B_t @ P[index] @ A_d[index])
+
     if ok.any():
-        B_t = np.swapaxes(B_d[ok], 1, 2)
         with np.errstate(all="ignore"):
             try:
-                gains[ok] = -np.linalg.solve(R + B_t @ P[ok] @ B_d[ok], B_t @ P[ok] @ A_d[ok])
-            except np.linalg.LinAlgError:
+                gains[ok] = gain(ok)
+            except np.linalg.LinAlgError:  # one singular: the others one by one
                 for k in np.flatnonzero(ok):
                     try:
-                        gains[k] = -np.linalg.solve(R + B_d[k].T @ P[k] @ B_d[k], B_d[k].T @ P[k] @ A_d[k])
+                        gains[k] = gain(slice(k, k + 1))[0]
                     except np.linalg.LinAlgError:
                         ok[k] = False
     ok &= np.isfinite(gains).all(axis=(1, 2))

@@ -39,7 +39,6 @@ def declare_run_parameters(node, names=("scenario_file", "params_file", "control
     return values
 
 
-
 def declare_realtime_priority(node) -> int:
     """Declare ``realtime_priority`` on ``node`` and return it (0 = the normal scheduler).
 

@@ -34,16 +34,16 @@ from geometry_msgs.msg import Vector3Stamped
 from std_msgs.msg import Float64
 
 from lapd_msgs_py import qos, topics
-from lapd_sim.bench import machine_info
+from lapd_sim.bench import machine_info, summarise_ms
 
 
 def percentiles_ms(values_s: np.ndarray) -> dict:
     """``{p50, p99, max, samples}`` in ms of the finite, non-negative values [s] (None if none)."""
-    ms = values_s[np.isfinite(values_s) & (values_s >= 0.0)] * 1e3
-    if not ms.size:
+    kept = values_s[np.isfinite(values_s) & (values_s >= 0.0)]
+    if not kept.size:
         return {"p50": None, "p99": None, "max": None, "samples": 0}
-    return {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max()),
-            "samples": int(ms.size)}
+    summary = summarise_ms(kept)
+    return {"p50": summary["median"], "p99": summary["p99"], "max": summary["max"], "samples": summary["samples"]}
 
 
 def loop_latency_from_diagnostics(values: dict[str, str]) -> dict:

@@ -238,8 +238,9 @@ class SupervisorNode(Node):
             return response
         return callback
 
-    def _publish_command(self, command: Command, force: bool = False) -> None:
+    def _publish_command(self, command: Command, force: bool = False) -> bool:
         """Publish what changed, what is forced, and a periodic refresh; laser off first.
+        Returns whether a power or speed command went out.
 
         Only changes go out at the watchdog rate, so a new proposal reaches the
         actuators at once without flooding every subscriber of the command
@@ -252,18 +253,21 @@ class SupervisorNode(Node):
         enable_changed = command.laser_enable != self._last_enable
         if enable_changed and not command.laser_enable:
             self._publish_enable(False)
-        if force or refresh or command.power_W != self._last_power:
+        send_power = force or refresh or command.power_W != self._last_power
+        send_speed = force or refresh or command.speed_m_per_s != self._last_speed
+        if send_power:
             self._power_pub.publish(packing.power_cmd_msg(command.power_W))
             self._last_power = command.power_W
             self.publish_counts["power"] += 1
-            self._last_command_wall = now
-        if force or refresh or command.speed_m_per_s != self._last_speed:
+        if send_speed:
             self._speed_pub.publish(packing.speed_cmd_msg(command.speed_m_per_s))
             self._last_speed = command.speed_m_per_s
             self.publish_counts["speed"] += 1
+        if send_power or send_speed:
             self._last_command_wall = now
         if enable_changed and command.laser_enable:
             self._publish_enable(True)
+        return send_power or send_speed
 
     def _publish_enable(self, on: bool) -> None:
         self._enable_pub.publish(packing.enable_msg(on))
@@ -300,18 +304,18 @@ class SupervisorNode(Node):
                 self.get_logger().warn(f"auto_start: {message}")
         return self._auto_started
 
-    def _tick(self, force: bool = False) -> Command:
-        """Step the state machine now and publish the command and the state."""
+    def _tick(self, force: bool = False) -> bool:
+        """Step the state machine now and publish the command and the state; returns
+        whether a power or speed command went out."""
         now = self._now()
         sup = self.supervisor
         if self._plan_seen and now >= self._next_liveness_s:
             sup.set_nmpc_alive(self.count_publishers(topics.NMPC_REFERENCE_TOPIC) > 0)
             self._next_liveness_s = now + NMPC_LIVENESS_PERIOD_S
         self._try_auto_start(now)
-        command = sup.step(now)
-        self._publish_command(command, force)
+        sent = self._publish_command(sup.step(now), force)
         self._publish_state()
-        return command
+        return sent
 
     # ------------------------------------------------------------ callbacks
     def _bad(self, topic: str, exc: Exception) -> None:
@@ -366,10 +370,8 @@ class SupervisorNode(Node):
         if self._lockstep:
             self._try_answer()
         else:
-            sent = self.publish_counts["power"] + self.publish_counts["speed"]
-            self._tick()  # forward at once: the watchdog period is no part of the loop delay
-            if self.supervisor.state is State.DEPOSIT and self.publish_counts["power"] + self.publish_counts[
-                    "speed"] != sent:
+            # forward at once: the watchdog period is no part of the loop delay
+            if self._tick() and self.supervisor.state is State.DEPOSIT:
                 # The stamp is the measurement's time on the node clock (see loop_latency).
                 self.loop_latency.record(self._now() - stamp)
 
