@@ -173,16 +173,28 @@ def test_controllers_wait_for_the_start_service(tmp_path):
                              *LENIENT],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
                             start_new_session=True)
+    lines = []
     try:
-        time.sleep(12)
+        # The graph's start-up takes from a few seconds to tens of seconds on a loaded 2-core
+        # machine: wait for the launch to say it waits, then watch that nothing moves.
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "waiting for the start service" in line:
+                break
+        assert "waiting for the start service" in "".join(lines), "".join(lines)
+        time.sleep(5)
         assert proc.poll() is None  # still waiting for /lapd/supervisor/start
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=20)
+        out = "".join(lines) + out
         cell.send_signal(signal.SIGINT)
         cell.wait(timeout=10)
     assert json.loads(report.read_text())["laser_on_positions_mm"] == []
-    assert "waiting for the start service" in out
     assert_all_gone(started_pids(out))
 
 

@@ -246,7 +246,9 @@ wait_for_track() {
             return "$rc"
         fi
         for name in "${ORDER[@]}"; do
-            [ -z "$name" ] && continue
+            # The monitor's exit is the track's end, handled above: had it exited between that
+            # check and this loop, it would read here as a node that died mid-run.
+            [ -z "$name" ] || [ "$name" = monitor ] && continue
             pid="${PIDS[$name]}"
             if ! alive "$pid"; then
                 rc=0; wait "$pid" || rc=$?
