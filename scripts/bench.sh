@@ -1,11 +1,14 @@
 #!/usr/bin/env bash
-# lapd benchmarks: scripts/bench.sh [--out DIR] [--offline-only]
+# lapd benchmarks: scripts/bench.sh [--out DIR] [--offline-only | --live-overhead]
 # Writes, with the machine described in each file (default DIR: lapd_ws/runs/bench):
 #   DIR/bench_offline.json  NMPC solve time per solver (median, p99, max), offline real-time factor
 #   DIR/bench_graph.json    the graph: lockstep wall time and real-time factor of the paper track,
 #                           real-time sensor-to-actuator latency (p50, p99: measurement -> the
 #                           supervisor's answering command; and the command's DDS delivery) and
 #                           ancillary rate
+#   --live-overhead: instead of the above, DIR/bench_live.json: the real-time loop latency
+#                           without the live bridge and with it (--live) and a Foxglove client
+#                           (tests/js, npm) subscribed to every channel, one run each, in turn
 set -euo pipefail
 
 : "${ROS_AUTOMATIC_DISCOVERY_RANGE:=LOCALHOST}"
@@ -16,11 +19,13 @@ cd "$REPO"
 
 out=""
 offline_only=0
+live_overhead=0
 while [ "$#" -gt 0 ]; do
     case "$1" in
         --out) out="${2:?--out needs a directory}"; shift 2 ;;
         --offline-only) offline_only=1; shift ;;
-        -h|--help) sed -n '2,8p' "$0"; exit 0 ;;
+        --live-overhead) live_overhead=1; shift ;;
+        -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
         *) echo "bench.sh: unknown argument: $1" >&2; exit 2 ;;
     esac
 done
@@ -31,12 +36,73 @@ source lapd_ws/env.sh
 out="${out:-${LAPD_WS}/runs/bench}"
 mkdir -p "$out"
 
+probe_pid="" client_pid=""
+cleanup() {
+    if [ -n "$probe_pid" ] && kill -0 "$probe_pid" 2>/dev/null; then kill -INT "$probe_pid"; wait "$probe_pid" || true; fi
+    if [ -n "$client_pid" ] && kill -0 "$client_pid" 2>/dev/null; then kill -TERM "$client_pid"; wait "$client_pid" || true; fi
+    probe_pid="" client_pid=""
+}
+trap 'cleanup; exit 130' INT TERM
+# Lenient interlock timeouts: a CPU stall must not end the measurement (the graph tests check
+# the default timeouts).
+LENIENT=(--supervisor-param sensor_timeout_s:=0.3 --supervisor-param proposal_timeout_s:=2.0
+         --supervisor-param nmpc_timeout_s:=3.0)
+
+if [ "$live_overhead" -eq 1 ]; then
+    client="$REPO/tests/js/live_client.mjs"
+    if ! command -v node >/dev/null 2>&1 || [ ! -d "$REPO/tests/js/node_modules/@foxglove/ws-protocol" ]; then
+        echo "bench.sh --live-overhead: needs Node and the test client (npm ci in tests/js: scripts/setup.sh with npm)" >&2
+        exit 2
+    fi
+    port=$(python -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+    rm -rf "$out/realtime_plain" "$out/realtime_live"
+    # The same real-time run twice, in turn: without the bridge, then with it and a client
+    # subscribed to everything (decoding every message, as a viewer does).
+    python -m lapd_sim.latency_probe --out "$out/latency_plain.json" &
+    probe_pid=$!
+    bash scripts/launch_cell.sh --mode realtime --out "$out/realtime_plain" "${LENIENT[@]}" \
+        > "$out/realtime_plain.log" 2>&1 || echo "bench: real-time run failed (see $out/realtime_plain.log)" >&2
+    cleanup
+    node "$client" --url "ws://127.0.0.1:${port}" --topics all --timeout 900 --connect-timeout 120 \
+        > "$out/live_client.json" 2> "$out/live_client.err" &
+    client_pid=$!
+    python -m lapd_sim.latency_probe --out "$out/latency_live.json" &
+    probe_pid=$!
+    bash scripts/launch_cell.sh --mode realtime --out "$out/realtime_live" --live-port "$port" "${LENIENT[@]}" \
+        > "$out/realtime_live.log" 2>&1 || echo "bench: real-time run with the bridge failed (see $out/realtime_live.log)" >&2
+    kill -INT "$probe_pid" 2>/dev/null; wait "$probe_pid" || true; probe_pid=""
+    wait "$client_pid" || true; client_pid=""  # the bridge stopped with the graph: the client ends
+    python - "$out" <<'PY'
+import json, sys
+from pathlib import Path
+out = Path(sys.argv[1])
+plain, live = (json.loads((out / f"latency_{k}.json").read_text()) for k in ("plain", "live"))
+lines = (out / "live_client.json").read_text().strip().splitlines()
+channels = json.loads(lines[-1])["channels"] if lines else {}
+a, b = plain["sensor_to_actuator_latency_ms"], live["sensor_to_actuator_latency_ms"]
+report = {
+    "machine": plain["machine"],
+    "what": "real-time loop latency (measurement stamp -> the supervisor's answering command, "
+            "the supervisor's loop_latency_* on /diagnostics), the same track run twice in turn",
+    "without_bridge": {"loop_latency_ms": a, "ancillary_rate_hz": plain["ancillary_rate_hz"]},
+    "with_bridge_and_client": {
+        "loop_latency_ms": b, "ancillary_rate_hz": live["ancillary_rate_hz"],
+        "client_channels": len(channels),
+        "client_messages": sum(c["count"] for c in channels.values()),
+        "client_decode_errors": sum(c["errors"] for c in channels.values()),
+    },
+    "p99_ratio": (b["p99"] / a["p99"]) if a.get("p99") and b.get("p99") else None,
+    "p50_ratio": (b["p50"] / a["p50"]) if a.get("p50") and b.get("p50") else None,
+}
+(out / "bench_live.json").write_text(json.dumps(report, indent=2) + "\n")
+print(json.dumps({k: v for k, v in report.items() if k != "machine"}, indent=2))
+print(f"wrote {out / 'bench_live.json'}")
+PY
+    exit 0
+fi
+
 python -m lapd_sim.bench --out "$out/bench_offline.json"
 [ "$offline_only" -eq 1 ] && exit 0
-
-probe_pid=""
-cleanup() { if [ -n "$probe_pid" ] && kill -0 "$probe_pid" 2>/dev/null; then kill -INT "$probe_pid"; wait "$probe_pid" || true; fi; }
-trap 'cleanup; exit 130' INT TERM
 
 start=$(date +%s.%N)
 rm -rf "$out/lockstep" "$out/realtime"
@@ -45,10 +111,7 @@ lockstep_wall=$(python -c "import time; print(round(time.time() - $start, 2))")
 
 python -m lapd_sim.latency_probe --out "$out/latency.json" &
 probe_pid=$!
-# Lenient interlock timeouts: a CPU stall must not end the measurement (the graph tests check
-# the default timeouts).
-bash scripts/launch_cell.sh --mode realtime --out "$out/realtime" --supervisor-param sensor_timeout_s:=0.3 \
-    --supervisor-param proposal_timeout_s:=2.0 --supervisor-param nmpc_timeout_s:=3.0 \
+bash scripts/launch_cell.sh --mode realtime --out "$out/realtime" "${LENIENT[@]}" \
     > "$out/realtime.log" 2>&1 || echo "bench: real-time run failed (see $out/realtime.log)" >&2
 cleanup
 

@@ -35,7 +35,7 @@ mapfile -t topics_to_record < <(controller_topics)
 wait_for_nodes "${topics_to_record[@]}"
 # The plant's first sample waits until it sees these nodes (its view of the graph counts only
 # the participants it has discovered) and, in lockstep, until they acknowledged /clock t_0.
-expected_nodes=$(IFS=,; echo "lapd_recorder,${ORDER[*]/#/lapd_}${expect_nodes[*]/#/,}")
+expected_nodes=$(IFS=,; echo "lapd_recorder,${ORDER[*]/#/lapd_}${LIVE_PID:+,lapd_live}${expect_nodes[*]/#/,}")
 start_node plant lapd-plant-node "${common[@]}" -p "mode:=${mode}" -p "cell_file:=${cell_file:-''}" \
     -p "sample_step_m:=${sample_step_m}" -p "expected_nodes:=${expected_nodes}"
 

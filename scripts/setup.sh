@@ -37,6 +37,27 @@ stamp_inputs() {
 }
 want_stamp="$(stamp_inputs | sha256sum | cut -d' ' -f1)"
 
+# The live-view tests' client (tests/js: the Foxglove WebSocket client from npm, which shares
+# no code with lapd), installed from the committed lock file by `npm ci`; without npm those
+# tests are skipped and say why.
+install_js_client() {
+    local lock="tests/js/package-lock.json" stamp="tests/js/node_modules/.lapd-stamp" want
+    [ -f "$lock" ] || return 0
+    if ! command -v npm >/dev/null 2>&1; then
+        log "npm not found: the live-view client tests (tests/js) will be skipped"
+        return 0
+    fi
+    want="$(sha256sum "$lock" | cut -d' ' -f1)"
+    if [ "$force" -eq 0 ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then return 0; fi
+    log "installing the live-view test client (npm ci in tests/js)"
+    if ! (cd tests/js && npm ci --ignore-scripts --no-audit --no-fund --loglevel=error >/dev/null); then
+        echo "lapd setup: npm ci in tests/js failed" >&2
+        exit 1
+    fi
+    printf '%s\n' "$want" > "$stamp"
+}
+install_js_client
+
 if [ "$force" -eq 0 ] && [ -x "${VENV}/bin/python" ] && [ -f "$STAMP" ] \
         && [ "$(cat "$STAMP")" = "$want_stamp" ]; then
     log "environment up to date (${VENV})"

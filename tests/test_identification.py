@@ -136,7 +136,8 @@ def test_noisy_fit_matches_the_paper_through_a_bag(nominal, tmp_path, capsys):
     rc = cli_main([str(bag), "--out", str(out), "--max-iter", "2500", "--dt", "0.005", "--true", str(true_file)])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
-    assert "iteration" in captured.err and "objective" in captured.err
+    assert "iterations" in captured.out and "objective" in captured.out  # the summary
+    assert "\r" not in captured.err  # progress is for a terminal; a pipe or log stays clean
     fitted = load_model_parameters(out)           # the written file loads
     report = json.loads((out.parent / "report.json").read_text())
     assert (out.parent / "identification.png").stat().st_size > 10_000

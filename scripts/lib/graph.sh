@@ -17,6 +17,9 @@ usage: $(basename "$0") [--scenario FILE] [--params FILE] [--mode realtime|locks
                             controller_realtime.yaml in real time)
   --timeout S               give up after S seconds of wall time (default 600)
   --supervisor-param K:=V   a supervisor parameter (timeouts and limits, docs/graph.md); repeatable
+  --live                    serve the run live to Foxglove/Lichtblick (lapd-foxglove-node on
+                            127.0.0.1, port 8765; the URL is printed; README "Watching a run live")
+  --live-port N             the same on port N (1-65535)
   --expect-node NAME        launch_cell.sh: a node started outside this script (a second recorder,
                             say) that must be in the graph before the plant's first sample; repeatable
 environment: LAPD_SCHED=fifo (default: in real time the supervisor, plant and ancillary run
@@ -25,7 +28,7 @@ USAGE
 }
 
 scenario="" params="" mode="realtime" out="" controller="tube" controller_config="" timeout_s=600
-cell_file="" auto_start=0
+cell_file="" auto_start=0 live=0 live_port=8765
 supervisor_params=()
 expect_nodes=()
 
@@ -42,6 +45,8 @@ parse_args() {
             --cell) cell_file="${2:?--cell needs a file}"; shift 2 ;;
             --auto-start) auto_start=1; shift ;;
             --supervisor-param) supervisor_params+=(-p "${2:?--supervisor-param needs NAME:=VALUE}"); shift 2 ;;
+            --live) live=1; shift ;;
+            --live-port) live=1; live_port="${2:?--live-port needs a port}"; shift 2 ;;
             --expect-node) expect_nodes+=("${2:?--expect-node needs a node name}"); shift 2 ;;
             -h|--help) usage; exit 0 ;;
             *) echo "$(basename "$0"): unknown argument: $1" >&2; usage >&2; exit 2 ;;
@@ -54,6 +59,12 @@ parse_args() {
         if [ -n "$f" ] && [ ! -f "$f" ]; then echo "$(basename "$0"): file not found: $f" >&2; exit 2; fi
     done
     case "$timeout_s" in ''|*[!0-9]*) echo "$(basename "$0"): --timeout must be whole seconds" >&2; exit 2 ;; esac
+    case "$live_port" in
+        ''|*[!0-9]*) echo "$(basename "$0"): --live-port must be a TCP port in [1, 65535], got '$live_port'" >&2; exit 2 ;;
+    esac
+    if [ "$live_port" -lt 1 ] || [ "$live_port" -gt 65535 ]; then
+        echo "$(basename "$0"): --live-port must be a TCP port in [1, 65535], got '$live_port'" >&2; exit 2
+    fi
 }
 
 abspath() { [ -z "$1" ] && return 0; (cd "$(dirname "$1")" && printf '%s/%s\n' "$(pwd -P)" "$(basename "$1")"); }
@@ -93,7 +104,34 @@ start_recorder() {
     "${prefix[@]}" lapd-recorder-node --ros-args "${rec_args[@]}" >"$out/logs/recorder.log" 2>&1 &
     REC_PID=$!
     echo "lapd: started recorder (pid ${REC_PID}), bag ${out}/bag"
-    trap stop_recorder EXIT
+    trap 'stop_live; stop_recorder' EXIT
+    [ "$live" -eq 1 ] && start_live
+    return 0
+}
+# The live bridge (--live), like the recorder, comes before the graph's nodes and goes after
+# them; at normal priority (it must not compete with the loop), on loopback only.  It is
+# waited for with the nodes (a busy port ends the launch then), but its end during the track
+# does not stop the run: a viewer is not part of the process.
+LIVE_PID=""
+start_live() {
+    local url="ws://127.0.0.1:${live_port}"
+    local live_args=(-r __node:=lapd_live -p host:=127.0.0.1 -p "port:=${live_port}")
+    [ "$mode" = lockstep ] && live_args+=(-p use_sim_time:=true)
+    lapd-foxglove-node --ros-args "${live_args[@]}" >"$out/logs/live.log" 2>&1 &
+    LIVE_PID=$!
+    echo "lapd: started live bridge (pid ${LIVE_PID}), log ${out}/logs/live.log"
+    echo "lapd: live view: open ${url} in Foxglove or Lichtblick (Open connection > Foxglove WebSocket);" \
+         "layout ${LAPD_CONFIG_DIR}/foxglove_layout.json"
+}
+stop_live() {
+    if [ -n "$LIVE_PID" ] && alive "$LIVE_PID"; then
+        kill -INT "$LIVE_PID" 2>/dev/null || true
+        local deadline=$((SECONDS + 5))
+        while alive "$LIVE_PID" && [ "$SECONDS" -lt "$deadline" ]; do sleep 0.05; done
+        alive "$LIVE_PID" && kill -KILL "$LIVE_PID" 2>/dev/null
+        wait "$LIVE_PID" 2>/dev/null || true
+    fi
+    LIVE_PID=""
 }
 stop_recorder() {
     if [ -n "$REC_PID" ] && alive "$REC_PID"; then
@@ -158,6 +196,7 @@ wait_for_nodes() {  # wait_for_nodes [TOPIC...]: every node started so far is in
     # (they load slowly) and the recorder subscribes to each TOPIC's publisher
     local names=() name
     for name in "${ORDER[@]}"; do names+=("lapd_${name}"); done
+    [ -n "$LIVE_PID" ] && names+=(lapd_live)
     # In the background and waited for: bash runs a trap only between commands, and `wait`
     # returns at once on a trapped signal, so INT/TERM are not held up by the 60 s wait.
     python -m lapd_sim.launch_info wait-nodes "${names[@]}" --recorded "$@" --timeout 60 &
@@ -183,6 +222,7 @@ wait_for_nodes() {  # wait_for_nodes [TOPIC...]: every node started so far is in
 first_dead() {  # the first started process (recorder included) that is no longer alive
     local name
     if [ -n "$REC_PID" ] && ! alive "$REC_PID"; then echo recorder; return; fi
+    if [ -n "$LIVE_PID" ] && ! alive "$LIVE_PID"; then echo live; return; fi
     for name in "${ORDER[@]}"; do
         if [ -n "$name" ] && ! alive "${PIDS[$name]}"; then echo "$name"; return; fi
     done

@@ -36,6 +36,7 @@ import numpy as np
 
 from lapd_bag.bag_reader import open_any_reader, read_metadata, read_records
 from lapd_bag.bag_writer import Qos, adapt_offer_qos
+from lapd_model.progress import Progress
 
 
 def _qos_list(connection) -> list[Qos]:
@@ -109,7 +110,8 @@ def play(bag, rate: float, topics: list[str] | None, clock: bool) -> int:
                 clock_pub = node.create_publisher(Clock, "/clock", QoSProfile(depth=1))
             time.sleep(0.5)  # let subscribers match
             start_wall, start_bag, last_clock = time.monotonic(), None, None
-            for c, timestamp, raw in reader.messages(connections=connections):
+            shown = Progress("lapd-bag play", total=sum(c.msgcount for c in connections), unit="messages")
+            for sent, (c, timestamp, raw) in enumerate(reader.messages(connections=connections), 1):
                 if start_bag is None:
                     start_bag = timestamp
                 delay = start_wall + (timestamp - start_bag) * 1e-9 / rate - time.monotonic()
@@ -122,6 +124,8 @@ def play(bag, rate: float, topics: list[str] | None, clock: bool) -> int:
                     clock_pub.publish(Clock(clock=Time(sec=timestamp // 10**9, nanosec=timestamp % 10**9)))
                     last_clock = timestamp
                 publishers[c.topic].publish(bytes(raw))
+                shown.update(sent, f"bag time {(timestamp - start_bag) * 1e-9:.1f} s")
+            shown.close()
     except KeyboardInterrupt:
         code = 130
     finally:
@@ -244,7 +248,9 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
             rclpy.spin_once(node, timeout_sec=0.05)
         time.sleep(0.2)  # the endpoints just matched; let the other sides see it too
         print(f"lapd-bag play --lockstep: {len(steps)} steps from {bag}", flush=True)
+        shown = Progress("lapd-bag play --lockstep", total=len(steps), unit="steps")
         for index, step in enumerate(steps):
+            shown.update(index, f"{len(answered)} answered")
             for record in step.records:
                 publishers[record.topic].publish(record.data)
             if step.answer_stamp_ns is None:
@@ -253,12 +259,14 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
             while not done(step.answer_stamp_ns):
                 if node.count_publishers(handshake) == 0:
                     # The controllers finished their track (or died) and left the graph.
+                    shown.close()
                     print(f"lapd-bag play --lockstep: the controllers left the graph at step {index} of "
                           f"{len(steps)} ({len(answered)} steps answered)", flush=True)
                     return 0
                 now = time.monotonic()
                 if now - started > answer_timeout_s:
                     what = handshake if step.answer_stamp_ns not in answered else "ancillary proposal"
+                    shown.close()
                     print(f"lapd-bag play --lockstep: step {index}: no {what} for stamp "
                           f"{step.answer_stamp_ns * 1e-9:.9f} s within {answer_timeout_s:g} s", file=sys.stderr)
                     return 4
@@ -267,6 +275,8 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
                         publishers[record.topic].publish(record.data)
                     last_sent = now
                 rclpy.spin_once(node, timeout_sec=0.01)
+        shown.update(len(steps), f"{len(answered)} answered")
+        shown.close()
         print(f"lapd-bag play --lockstep: done, {len(answered)} steps answered", flush=True)
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 130
@@ -333,12 +343,15 @@ def export(bag, out_dir) -> int:
     out.mkdir(parents=True, exist_ok=True)
     with open_any_reader(bag) as reader:
         by_topic: dict[str, list[dict]] = {}
-        for c, timestamp, raw in reader.messages():
+        shown = Progress("lapd-bag export", total=reader.message_count, unit="messages")
+        for done, (c, timestamp, raw) in enumerate(reader.messages(), 1):
             msg = reader.deserialize(raw, c.msgtype)
             row = {"log_time_ns": timestamp, "log_time_s": timestamp * 1e-9}
             row.update(flatten(msg))
             row.update(converted(c.topic, c.msgtype, msg))
             by_topic.setdefault(c.topic, []).append(row)
+            shown.update(done)
+        shown.close()
     for topic, rows in by_topic.items():
         columns = list(dict.fromkeys(k for row in rows for k in row))
         path = out / (topic.strip("/").replace("/", "__") + ".csv")

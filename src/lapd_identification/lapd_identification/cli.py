@@ -27,6 +27,7 @@ import sys
 from pathlib import Path
 
 from lapd_model.parameters import THETA_NAMES, load_model_parameters, write_model_parameters
+from lapd_model.progress import Progress
 from lapd_model.validation import ConfigError
 
 PROG = "lapd-identify"
@@ -102,10 +103,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{data.dt_s * 1e3:g} ms; {data.height_samples[0].size} height and "
           f"{data.temperature_samples[0].size} temperature samples)", file=sys.stderr, flush=True)
 
-    def progress(iteration: int, value: float) -> None:
-        print(f"{PROG}: iteration {iteration} objective {value:.6e}", file=sys.stderr, flush=True)
-
-    result = identify.fit(data, initial, args.max_iter, progress=progress)
+    # Iterations (of the budget) and the best objective so far, on a terminal only.
+    with Progress(PROG, total=args.max_iter, unit="iterations") as shown:
+        result = identify.fit(data, initial, args.max_iter, progress_every=10,
+                              progress=lambda iteration, value: shown.update(iteration, f"objective {value:.6e}"))
     fitted = result.params
     out.parent.mkdir(parents=True, exist_ok=True)
     write_model_parameters(fitted, out, header=(

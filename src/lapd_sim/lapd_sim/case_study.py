@@ -14,7 +14,7 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from lapd_model.parameters import ModelParameters
 from lapd_model.scenario import Scenario
@@ -66,8 +66,12 @@ def write_run(result: RunResult, out_dir: Path, title: str) -> None:
 
 
 def run_case_study(scenario: Scenario, params: ModelParameters, controller: ControllerConfig,
-                   out_dir: str | Path) -> dict[str, Any]:
+                   out_dir: str | Path,
+                   progress: Callable[[int, int, str], None] | None = None) -> dict[str, Any]:
     """Run the comparisons, write every run's outputs and the comparison figures.
+
+    ``progress(runs_done, runs_total, label)``, if given, is called as each run starts
+    (with its label) and once all are done (label ``"done"``).
 
     Returns
     -------
@@ -78,12 +82,17 @@ def run_case_study(scenario: Scenario, params: ModelParameters, controller: Cont
     fast = controller.ancillary.substeps
     results: dict[str, RunResult] = {}
     labels: dict[str, str] = {}
-    for run in case_runs(fast):
+    runs = case_runs(fast)
+    for done, run in enumerate(runs):
+        if progress is not None:
+            progress(done, len(runs), run.label)
         ancillary = dataclasses.replace(controller.ancillary, substeps=run.substeps, **run.weights)
         result = run_closed_loop(scenario, params, ControllerConfig(controller.nmpc, ancillary), run.mode)
         write_run(result, out / run.name, run.label)
         results[run.name] = result
         labels[run.name] = run.label
+    if progress is not None:
+        progress(len(runs), len(runs), "done")
     write_comparison_figures(
         {labels["tube_M1"]: results["tube_M1"].trace, labels["nominal_M1"]: results["nominal_M1"].trace},
         out, names=("fig10_outputs_tube_vs_nominal", "fig11_errors_tube_vs_nominal"),

@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from lapd_model.parameters import config_dir, load_model_parameters
+from lapd_model.progress import Progress
 from lapd_model.scenario import load_scenario
 from lapd_model.stability import StabilityConditionError
 from lapd_model.validation import ConfigError
@@ -69,7 +70,11 @@ def main(argv: list[str] | None = None) -> int:
         params = load_model_parameters(args.params) if args.params else scenario.nominal_parameters()
         controller = _controller(args)
         if args.case_study is not None:
-            summary = run_case_study(scenario, params, controller, args.case_study)
+            with Progress("lapd-sim --case-study", unit="runs") as shown:
+                def on_run(done: int, total: int, label: str) -> None:
+                    shown.total = total
+                    shown.update(done, label, force=True)
+                summary = run_case_study(scenario, params, controller, args.case_study, progress=on_run)
             print(f"case study on scenario {scenario.name!r} (metrics over s >= "
                   f"{scenario.metrics_skip_m * 1e3:g} mm):\n")
             print(format_table(summary))

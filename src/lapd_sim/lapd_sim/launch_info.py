@@ -18,6 +18,7 @@ import json
 import sys
 from pathlib import Path
 
+from lapd_model.progress import Progress
 from lapd_model.validation import ConfigError
 from lapd_sim.closed_loop import load_controller_config
 from lapd_sim.metrics import format_summary
@@ -62,6 +63,8 @@ def wait_for_nodes(names: list[str], timeout_s: float, recorded: list[str] | Non
     def subscribers_of(topic):
         return [i.node_name for i in node.get_subscriptions_info_by_topic(topic)]
 
+    # What is up, of the nodes, publishers and recorder subscriptions waited for (terminal only).
+    shown = Progress("lapd: waiting for the graph", total=len(names) + 2 * len(recorded or []))
     try:
         deadline = time.monotonic() + timeout_s
         missing = list(names)
@@ -69,8 +72,13 @@ def wait_for_nodes(names: list[str], timeout_s: float, recorded: list[str] | Non
             rclpy.spin_once(node, timeout_sec=0.05)
             missing = missing_endpoints(set(node.get_node_names()), publishers_of, subscribers_of,
                                         names, recorded or [])
+            # a topic without a publisher counts for two: its publisher and the recorder on it
+            shown.update(shown.total - len(missing) - sum(m.startswith("a publisher") for m in missing),
+                         f"waiting for {missing[0]}" if missing else "up")
             if not missing:
+                shown.close()
                 return 0
+        shown.close()
         print(f"launch_info: not up after {timeout_s:g} s: {', '.join(missing)}", file=sys.stderr)
         return 1
     finally:

@@ -1,0 +1,1 @@
+"""Live view of a lapd run over the Foxglove WebSocket protocol (``lapd-foxglove-node``)."""

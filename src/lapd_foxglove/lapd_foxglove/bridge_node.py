@@ -1,0 +1,172 @@
+"""Live bridge (``lapd-foxglove-node``): the lapd topics over the Foxglove WebSocket protocol.
+
+Serves a running graph to Foxglove or Lichtblick as a ROS 2 bridge does
+(:mod:`lapd_foxglove.channels`): one channel per topic of the contract
+(:data:`lapd_msgs_py.topics.TOPIC_TYPES`: sensors, actuators, plan, tube, proposal,
+supervisor state, diagnostics, ancillary sample, and any topic the contract gains),
+message encoding ``cdr``, schema encoding ``ros2msg`` with the full definition text,
+the CDR bytes as received (raw subscriptions, never re-serialised), log times from the
+message stamps.  The WebSocket server is ``foxglove-sdk``'s (Rust, its own threads): the
+Python side only hands bytes over, and only to channels a client subscribed.
+
+It must not slow the control loop: it runs at normal priority (no nice level, no
+SCHED_FIFO), and subscribes best effort to every volatile topic, so no writer of the loop
+waits for its acknowledgements or repairs what it missed (a best-effort reader matches a
+reliable writer).  Latched topics (laser enable, plan, tube, supervisor state) keep the
+contract's reliable, transient-local profile, so a bridge or a viewer that joins late still
+shows the state in force; their writers keep the last sample only and never block.
+
+Parameters: ``host`` (string, default ``127.0.0.1``: this machine only; any other address
+serves the run to whoever reaches the port, with no authentication), ``port`` (int,
+default 8765, 0 = any free port), ``topics`` (string list, default every contract topic;
+each must be a contract topic).  A bad value exits 2 with a message naming the parameter.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+
+import foxglove
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from lapd_foxglove.channels import (
+    MESSAGE_ENCODING,
+    SCHEMA_ENCODING,
+    ChannelSpec,
+    channel_spec,
+    is_loopback,
+    log_time_ns,
+    validate_host,
+    validate_port,
+    websocket_url,
+)
+from lapd_bag.recorder_node import message_class
+from lapd_model.validation import ConfigError
+from lapd_msgs_py import qos as lapd_qos
+from lapd_msgs_py import topics as lapd_topics
+from lapd_msgs_py.executor import LeanExecutor
+from lapd_msgs_py.node_params import NODE_OPTIONS
+
+NODE_NAME = "lapd_live"
+#: Reader history of the best-effort subscriptions: a stall of the bridge of up to this many
+#: samples per topic loses nothing (200 Hz pyrometer: 0.25 s).
+LIVE_DEPTH = 50
+
+
+def bridge_qos(topic: str) -> QoSProfile:
+    """The bridge's request for ``topic``: best effort unless the contract latches it."""
+    contract = lapd_qos.TOPIC_QOS[topic]()
+    if contract.durability == DurabilityPolicy.TRANSIENT_LOCAL:
+        return contract
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(LIVE_DEPTH, int(contract.depth)),
+                      reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+
+
+class LiveBridgeNode(Node):
+    """Raw subscriptions to the contract topics, each logged to its Foxglove channel."""
+
+    def __init__(self) -> None:
+        super().__init__(NODE_NAME, **NODE_OPTIONS)
+        self.host = validate_host(self.declare_parameter("host", "127.0.0.1").value)
+        self.requested_port = validate_port(self.declare_parameter("port", 8765).value)
+        wanted = [str(t) for t in self.declare_parameter("topics", list(lapd_topics.ALL_TOPICS)).value if str(t)]
+        unknown = [t for t in wanted if t not in lapd_topics.TOPIC_TYPES or t not in lapd_qos.TOPIC_QOS]
+        if unknown:
+            raise ConfigError(f"parameter topics: {', '.join(unknown)} not in the lapd contract "
+                              f"(docs/interfaces.md; allowed: {', '.join(lapd_topics.TOPIC_TYPES)})")
+        self.sim_time = bool(self.get_parameter("use_sim_time").value)
+        self.foxglove_context = foxglove.Context()
+        self.specs = [channel_spec(t, lapd_topics.TOPIC_TYPES[t]) for t in wanted]
+        self.channels = {}
+        for spec in self.specs:
+            schema = foxglove.Schema(name=spec.schema_name, encoding=SCHEMA_ENCODING,
+                                     data=spec.schema_text.encode())
+            self.channels[spec.topic] = foxglove.Channel(spec.topic, schema=schema,
+                                                         message_encoding=MESSAGE_ENCODING,
+                                                         context=self.foxglove_context)
+        try:
+            self.server = foxglove.start_server(name="lapd", host=self.host, port=self.requested_port,
+                                                context=self.foxglove_context)
+        except Exception as exc:  # noqa: BLE001 - the SDK raises its own error types
+            raise ConfigError(f"parameters host/port = {self.host}:{self.requested_port}: "
+                              f"cannot listen there ({exc})") from None
+        self.port = int(self.server.port)
+        for spec in self.specs:
+            self.create_subscription(message_class(spec.msgtype), spec.topic, self._callback(spec),
+                                     bridge_qos(spec.topic), raw=True)
+        self.url = websocket_url(self.host, self.port)
+        self.get_logger().info(f"serving {len(self.specs)} topics live at {self.url}")
+        if not is_loopback(self.host):
+            self.get_logger().warning(f"host {self.host} is not loopback: anyone who reaches port "
+                                      f"{self.port} sees the run (no authentication)")
+
+    def _callback(self, spec: ChannelSpec):
+        channel = self.channels[spec.topic].base
+        clock = self.get_clock()
+        sim_time = self.sim_time
+
+        def on_message(data: bytes, info) -> None:
+            if not channel.has_sinks():  # nobody subscribed: nothing to do
+                return
+            # Without a stamp: the publisher's DDS source time (the bag's publish time), on the
+            # simulated clock the time of reception (the stamps' time base).
+            publish_ns = clock.now().nanoseconds if sim_time else int(info["source_timestamp"])
+            channel.log(bytes(data), log_time_ns(spec, data, publish_ns))
+        return on_message
+
+    def close(self) -> None:
+        """Stop the server (clients see the connection close) and close the channels."""
+        self.server.stop()
+        for channel in self.channels.values():
+            channel.close()
+
+
+class _Stop:
+    """SIGINT/SIGTERM handler: end the spin loop (the server is stopped in ``finally``)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def __call__(self, _signum, _frame) -> None:
+        self.requested = True
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console script ``lapd-foxglove-node``; exit 2 on a bad parameter or a busy port."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = _Stop()
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    node = executor = None
+    rc = 0
+    try:
+        node = LiveBridgeNode()
+        print(f"lapd-foxglove-node: live view at {node.url} (Foxglove or Lichtblick: "
+              "open connection, Foxglove WebSocket)", flush=True)
+        executor = LeanExecutor(node)
+        while not stop.requested and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except ConfigError as exc:
+        print(f"lapd-foxglove-node: invalid configuration: {exc}", file=sys.stderr, flush=True)
+        rc = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            try:
+                node.close()
+            finally:
+                node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,168 @@
+"""The live bridge's pure parts (lapd_foxglove.channels) and the Foxglove/Lichtblick layout."""
+import json
+from pathlib import Path
+
+import pytest
+from rclpy.serialization import serialize_message
+
+from lapd_bag import msgdefs
+from lapd_foxglove.channels import (
+    channel_spec,
+    cdr_stamp_ns,
+    first_field_type,
+    is_loopback,
+    log_time_ns,
+    validate_host,
+    validate_port,
+    websocket_url,
+)
+from lapd_model.validation import ConfigError
+from lapd_msgs_py import topics
+
+REPO = Path(__file__).resolve().parent.parent
+LAYOUT = REPO / "lapd_ws" / "config" / "foxglove_layout.json"
+
+
+@pytest.mark.parametrize("topic", list(topics.TOPIC_TYPES))
+def test_channel_schema_is_the_bags_definition(topic):
+    spec = channel_spec(topic, topics.TOPIC_TYPES[topic])
+    assert spec.schema_name == topics.TOPIC_TYPES[topic]
+    assert spec.schema_text == msgdefs.full_definition(topics.TOPIC_TYPES[topic])
+
+
+@pytest.mark.parametrize(("msgtype", "stamped"), [
+    ("sensor_msgs/msg/Temperature", True), ("geometry_msgs/msg/PointStamped", True),
+    ("sensor_msgs/msg/JointState", True), ("geometry_msgs/msg/Vector3Stamped", True),
+    ("diagnostic_msgs/msg/DiagnosticArray", True), ("std_msgs/msg/Header", True),
+    ("rosgraph_msgs/msg/Clock", True), ("std_msgs/msg/Float64", False), ("std_msgs/msg/Bool", False),
+    ("std_msgs/msg/String", False), ("std_msgs/msg/Float64MultiArray", False),
+])
+def test_stamped_types(msgtype, stamped):
+    assert channel_spec("/t", msgtype).stamped is stamped
+
+
+def test_first_field_skips_comments_and_constants():
+    text = "# comment\nuint8 OK=0  # a constant\n\nstd_msgs/Header header # stamp\nfloat64 x\n"
+    assert first_field_type(text) == "std_msgs/Header"
+
+
+@pytest.mark.parametrize(("sec", "nanosec"), [(0, 0), (1, 999_999_999), (1_797_433_287, 628_379_043)])
+def test_stamp_read_from_the_cdr_bytes(sec, nanosec):
+    from sensor_msgs.msg import Temperature
+
+    msg = Temperature()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+    msg.temperature = 1700.0
+    data = serialize_message(msg)
+    assert cdr_stamp_ns(data) == sec * 1_000_000_000 + nanosec
+    spec = channel_spec(topics.PYROMETER_TOPIC, "sensor_msgs/msg/Temperature")
+    assert log_time_ns(spec, data, publish_ns=42) == sec * 1_000_000_000 + nanosec
+
+
+def test_unstamped_message_logged_at_its_publish_time():
+    from std_msgs.msg import Float64
+
+    spec = channel_spec(topics.POWER_CMD_TOPIC, "std_msgs/msg/Float64")
+    assert log_time_ns(spec, serialize_message(Float64(data=800.0)), publish_ns=123) == 123
+
+
+@pytest.mark.parametrize("data", [b"", b"\x00\x01\x00\x00", b"\x07\x07\x00\x00" + bytes(8)])
+def test_unreadable_stamp_is_none(data):
+    assert cdr_stamp_ns(data) is None
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1", "::1", "localhost", "0.0.0.0", "cell-pc.local"])
+def test_valid_hosts(host):
+    assert validate_host(host) == host
+
+
+@pytest.mark.parametrize("host", ["", "  ", 5, "bad host", "a..b"])
+def test_bad_host_names_the_parameter(host):
+    with pytest.raises(ConfigError, match="parameter host"):
+        validate_host(host)
+
+
+@pytest.mark.parametrize("port", [0, 1, 8765, 65535])
+def test_valid_ports(port):
+    assert validate_port(port) == port
+
+
+@pytest.mark.parametrize("port", [-1, 65536, "8765", 8765.0, True])
+def test_bad_port_names_the_parameter_and_range(port):
+    with pytest.raises(ConfigError, match=r"parameter port .*\[1, 65535\]"):
+        validate_port(port)
+
+
+@pytest.mark.parametrize(("host", "loopback"), [("127.0.0.1", True), ("127.3.4.5", True), ("::1", True),
+                                                ("localhost", True), ("0.0.0.0", False), ("10.1.2.3", False),
+                                                ("cell-pc", False)])
+def test_loopback(host, loopback):
+    assert is_loopback(host) is loopback
+
+
+def test_websocket_url():
+    assert websocket_url("127.0.0.1", 8765) == "ws://127.0.0.1:8765"
+    assert websocket_url("::1", 8765) == "ws://[::1]:8765"
+
+
+def layout_topics(layout: dict) -> set[str]:
+    """Every topic a layout's panels read (message paths ``/topic.field...``, topic paths)."""
+    found: set[str] = set()
+
+    def walk(value, key=""):
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(v, k)
+        elif isinstance(value, list):
+            for v in value:
+                walk(v, key)
+        elif isinstance(value, str) and key in ("value", "topicPath", "diffTopicPath") and value:
+            found.add(value.split(".", 1)[0].split("{", 1)[0])
+
+    walk(layout["configById"])
+    return found
+
+
+def layout_panels(node) -> list[str]:
+    if isinstance(node, str):
+        return [node]
+    return layout_panels(node["first"]) + layout_panels(node["second"])
+
+
+def test_layout_parses_and_names_only_graph_topics():
+    layout = json.loads(LAYOUT.read_text())
+    panels = layout_panels(layout["layout"])
+    assert sorted(panels) == sorted(layout["configById"]), "every panel placed once, every placed panel configured"
+    used = layout_topics(layout)
+    # What a real-time run publishes: the contract less the lockstep-only topics.
+    published = set(topics.TOPIC_TYPES) - {topics.STEP_DONE_TOPIC, topics.CLOCK_TOPIC}
+    assert used and used <= published, f"not published by the graph: {sorted(used - published)}"
+    # What the issue asks the layout to show.
+    wanted = {topics.ANCILLARY_SAMPLE_TOPIC, topics.CCD_TOPIC, topics.POWER_CMD_TOPIC, topics.SPEED_CMD_TOPIC,
+              topics.SUPERVISOR_STATE_TOPIC}
+    assert wanted <= used
+
+
+def test_layout_sample_indices_match_the_contract():
+    """``/lapd/ancillary/sample.data[i]`` series name the field at index i (SAMPLE_FIELDS)."""
+    from lapd_msgs_py.packing import SAMPLE_FIELDS
+
+    layout = json.loads(LAYOUT.read_text())
+    expected = {"height (as the loop saw it)": "height_m", "temperature (as the loop saw it)": "temperature_K",
+                "tube low": ("tube_height_low_m", "tube_temperature_low_K"),
+                "tube high": ("tube_height_high_m", "tube_temperature_high_K")}
+    checked = 0
+    for panel in layout["configById"].values():
+        for series in panel.get("paths", []):
+            value = series["value"]
+            if not value.startswith(topics.ANCILLARY_SAMPLE_TOPIC + ".data["):
+                continue
+            field = SAMPLE_FIELDS[int(value.split("[", 1)[1].rstrip("]"))]
+            want = expected.get(series["label"])
+            if want is not None:
+                assert field in (want if isinstance(want, tuple) else (want,)), (series, field)
+                checked += 1
+            if series["label"] == "reference":
+                assert field.endswith("_ref_m") or field.endswith("_ref_K")
+                checked += 1
+    assert checked >= 6
