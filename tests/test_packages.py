@@ -9,7 +9,7 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = sorted(p.parent.name for p in (REPO_ROOT / 'src').glob('*/package.xml'))
-EXPECTED = {'lapd_model', 'lapd_msgs_py', 'lapd_plant', 'lapd_nmpc', 'lapd_ancillary', 'lapd_sim', 'lapd_supervisor', 'lapd_bag'}
+EXPECTED = {'lapd_model', 'lapd_msgs_py', 'lapd_plant', 'lapd_nmpc', 'lapd_ancillary', 'lapd_sim', 'lapd_supervisor', 'lapd_bag', 'lapd_foxglove'}
 SCRIPT_RE = re.compile(r'^\s*([A-Za-z0-9_.\-]+)\s*=\s*[A-Za-z0-9_.]+\s*:\s*[A-Za-z0-9_.]+\s*$')
 
 

@@ -123,25 +123,16 @@ start_live() {
     echo "lapd: live view: open ${url} in Foxglove or Lichtblick (Open connection > Foxglove WebSocket);" \
          "layout ${LAPD_CONFIG_DIR}/foxglove_layout.json"
 }
-stop_live() {
-    if [ -n "$LIVE_PID" ] && alive "$LIVE_PID"; then
-        kill -INT "$LIVE_PID" 2>/dev/null || true
+stop_live() { stop_helper "$LIVE_PID"; LIVE_PID=""; }
+stop_recorder() { stop_helper "$REC_PID"; REC_PID=""; }
+stop_helper() {  # stop_helper PID: SIGINT, then SIGKILL after 5 s (the recorder, the live bridge)
+    if [ -n "$1" ] && alive "$1"; then
+        kill -INT "$1" 2>/dev/null || true
         local deadline=$((SECONDS + 5))
-        while alive "$LIVE_PID" && [ "$SECONDS" -lt "$deadline" ]; do sleep 0.05; done
-        alive "$LIVE_PID" && kill -KILL "$LIVE_PID" 2>/dev/null
-        wait "$LIVE_PID" 2>/dev/null || true
+        while alive "$1" && [ "$SECONDS" -lt "$deadline" ]; do sleep 0.05; done
+        alive "$1" && kill -KILL "$1" 2>/dev/null
+        wait "$1" 2>/dev/null || true
     fi
-    LIVE_PID=""
-}
-stop_recorder() {
-    if [ -n "$REC_PID" ] && alive "$REC_PID"; then
-        kill -INT "$REC_PID" 2>/dev/null || true
-        local deadline=$((SECONDS + 5))
-        while alive "$REC_PID" && [ "$SECONDS" -lt "$deadline" ]; do sleep 0.05; done
-        alive "$REC_PID" && kill -KILL "$REC_PID" 2>/dev/null
-        wait "$REC_PID" 2>/dev/null || true
-    fi
-    REC_PID=""
 }
 
 declare -A PIDS=()
