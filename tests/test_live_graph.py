@@ -114,22 +114,36 @@ def test_client_sees_what_the_bag_holds(live_run):
     for record in read_records(live_run["bag"], WATCHED):
         msg = decode(record)
         bag[record.topic].setdefault(bag_key(record.topic, record, msg), []).append(values(record.topic, msg))
-    seen = {t: 0 for t in WATCHED}
+    matched = {t: 0 for t in WATCHED}
+    not_in_bag = {t: [] for t in WATCHED}
+    outside = {t: 0 for t in WATCHED}
     for line in (live_run["base"] / "client.jsonl").read_text().splitlines():
         row = json.loads(line)
         topic, log_time = row["topic"], int(row["log_time_ns"])
-        if topic in topics.SENSOR_TOPICS:
+        if topic in topics.SENSOR_TOPICS:  # logged at the measurement time
             assert stamp_ns_json(row["message"]["header"]["stamp"]) == log_time
-        assert log_time in bag[topic], f"{topic}: the client got a message at {log_time} the bag has not"
+        if log_time not in bag[topic]:
+            # Before the recorder had discovered that publisher (DDS discovery is per
+            # participant; the bridge may match a writer a second before the recorder does,
+            # and a volatile writer does not resend), or after it left: not in the bag.
+            if bag[topic] and min(bag[topic]) <= log_time <= max(bag[topic]):
+                not_in_bag[topic].append(log_time)
+            else:
+                outside[topic] += 1
+            continue
         assert values(topic, row["message"]) in bag[topic][log_time], (topic, row["message"], bag[topic][log_time])
-        seen[topic] += 1
+        matched[topic] += 1
     for topic in WATCHED:
         recorded = sum(len(v) for v in bag[topic].values())
+        print(f"{topic}: {matched[topic]} of {recorded} bag messages seen by the client with the same values; "
+              f"{len(not_in_bag[topic])} client messages within the bag's span not in it, "
+              f"{outside[topic]} outside it")
         assert recorded > 0, topic
-        # Best effort to the bridge on loopback: a message may be lost, a run's worth may not.
-        assert seen[topic] >= 0.95 * recorded, f"{topic}: client {seen[topic]} of {recorded} in the bag"
+        # Best effort on loopback: a message may be lost on either side, a run's worth may not.
+        assert matched[topic] >= 0.95 * recorded, f"{topic}: client {matched[topic]} of {recorded} in the bag"
+        assert len(not_in_bag[topic]) <= 0.01 * recorded, (topic, not_in_bag[topic][:5])
     # The track ran: thousands of sensor samples, the laser was on.
-    assert seen[topics.PYROMETER_TOPIC] > 1000
+    assert matched[topics.PYROMETER_TOPIC] > 1000
     assert any(v == (True,) for stamps in bag[topics.LASER_ENABLE_TOPIC].values() for v in stamps)
 
 
