@@ -9,7 +9,8 @@ import pytest
 
 from lapd_model.scenario import load_scenario
 from lapd_sim.case_study import run_case_study
-from lapd_sim.closed_loop import load_controller_config, run_closed_loop
+from lapd_ancillary.tube_loop import load_controller_config
+from lapd_sim.closed_loop import run_closed_loop
 from lapd_sim.metrics import METRIC_KEYS, read_trace_csv
 
 PNG = b"\x89PNG\r\n\x1a\n"

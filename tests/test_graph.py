@@ -20,7 +20,8 @@ from pathlib import Path
 import pytest
 
 from lapd_model.config_files import load_scenario_and_parameters
-from lapd_sim.closed_loop import load_controller_config, run_closed_loop
+from lapd_ancillary.tube_loop import load_controller_config
+from lapd_sim.closed_loop import run_closed_loop
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH_CELL = REPO / "scripts" / "launch_cell.sh"

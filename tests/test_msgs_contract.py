@@ -19,6 +19,7 @@ from lapd_msgs_py import packing as pk  # noqa: E402
 from lapd_msgs_py import qos, topics  # noqa: E402
 from lapd_msgs_py.time import seconds_to_stamp, stamp_to_seconds  # noqa: E402
 from lapd_msgs_py.units import celsius_to_kelvin, kelvin_to_celsius  # noqa: E402
+from lapd_model.plan import PlanRequest  # noqa: E402
 
 
 def _type(name):
@@ -360,12 +361,12 @@ def test_reliable_subscriber_never_connects_to_best_effort_publisher(ros_graph):
     assert received == []
 
 
-def test_plan_request_round_trip():
-    msg = pk.plan_request_msg(1.25, 3e-3, 5e-3, 0.8e-3, 2100.0, 880.0, 5e-3, first_of_track=True)
-    back = pk.plan_request_from_msg(msg)
-    assert back == {"stamp_s": 1.25, "position_m": 3e-3, "velocity_m_per_s": 5e-3, "height_m": 0.8e-3,
-                    "temperature_K": 2100.0, "last_power_W": 880.0, "last_speed_m_per_s": 5e-3,
-                    "first_of_track": True}
+@pytest.mark.parametrize("disturbance", [(), (1.5e-5, -12.0)])
+def test_plan_request_round_trip(disturbance):
+    request = PlanRequest(stamp_s=1.25, position_m=3e-3, velocity_m_per_s=5e-3, height_m=0.8e-3,
+                          temperature_K=2100.0, last_power_W=880.0, last_speed_m_per_s=5e-3,
+                          first_of_track=True, disturbance=disturbance)
+    assert pk.plan_request_from_msg(pk.plan_request_msg(request)) == request
     bad = pk.sample_msg({"s_m": 1.0})
     with pytest.raises(ValueError, match="/lapd/nmpc/request"):
         pk.plan_request_from_msg(bad)

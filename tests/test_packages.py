@@ -9,7 +9,8 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = sorted(p.parent.name for p in (REPO_ROOT / 'src').glob('*/package.xml'))
-EXPECTED = {'lapd_model', 'lapd_msgs_py', 'lapd_plant', 'lapd_nmpc', 'lapd_ancillary', 'lapd_sim', 'lapd_supervisor', 'lapd_bag', 'lapd_foxglove'}
+EXPECTED = {'lapd_model', 'lapd_msgs_py', 'lapd_plant', 'lapd_nmpc', 'lapd_ancillary', 'lapd_sim', 'lapd_supervisor',
+            'lapd_bag', 'lapd_identification', 'lapd_foxglove'}
 SCRIPT_RE = re.compile(r'^\s*([A-Za-z0-9_.\-]+)\s*=\s*[A-Za-z0-9_.]+\s*:\s*[A-Za-z0-9_.]+\s*$')
 
 
@@ -61,3 +62,27 @@ def test_package_layout(name):
 def test_console_scripts_on_path(name):
     for script in console_scripts(REPO_ROOT / 'src' / name / 'setup.py'):
         assert shutil.which(script), f'{script} (from {name}) is not on PATH; run scripts/setup.sh'
+
+
+def imported_lapd_packages(name: str) -> set[str]:
+    """The other lapd packages that the code of package ``name`` imports (anywhere in a module)."""
+    found = set()
+    for path in (REPO_ROOT / 'src' / name / name).rglob('*.py'):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                modules = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                modules = [node.module]
+            else:
+                continue
+            found.update(m.split('.')[0] for m in modules if m.split('.')[0] in PACKAGES)
+    return found - {name}
+
+
+@pytest.mark.parametrize('name', PACKAGES)
+def test_package_xml_lists_the_lapd_packages_it_imports(name):
+    """colcon and rosdep see only package.xml: every lapd package the code imports is a dependency."""
+    root = ET.parse(REPO_ROOT / 'src' / name / 'package.xml').getroot()
+    declared = {e.text for tag in ('depend', 'exec_depend', 'build_depend') for e in root.findall(tag)}
+    missing = imported_lapd_packages(name) - declared
+    assert not missing, f'src/{name}/package.xml does not list {sorted(missing)}, which its code imports'

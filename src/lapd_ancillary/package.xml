@@ -8,7 +8,7 @@
   <license>Apache-2.0</license>
 
   <exec_depend>lapd_model</exec_depend>
-
+  <exec_depend>lapd_nmpc</exec_depend>
   <exec_depend>lapd_msgs_py</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>

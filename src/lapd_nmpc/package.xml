@@ -9,7 +9,6 @@
 
   <exec_depend>lapd_model</exec_depend>
 
-  <exec_depend>lapd_ancillary</exec_depend>
   <exec_depend>lapd_msgs_py</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>

@@ -123,7 +123,7 @@ def build_report(bag, out_dir, scenario_file: str = "", params_file: str = "") -
         laser_on_min_position_mm=min(on) * 1e3 if on else None,
         laser_on_max_position_mm=max(on) * 1e3 if on else None,
         stage_samples=len(got["laser_samples"]),
-        nmpc_deadline_misses=_int(got["nmpc_values"].get("deadline_misses")),
+        nmpc_deadline_misses=_int(got["ancillary_values"].get("nmpc_deadline_misses")),
         nmpc_solves=len(got["solve_times"]),
         ancillary_late_plans=_int(got["ancillary_values"].get("late_plans")),
         ancillary_rate_hz=len(trace) / sim_time if sim_time and math.isfinite(sim_time) else None,

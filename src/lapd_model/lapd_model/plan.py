@@ -1,10 +1,13 @@
-"""The nominal plan: what the NMPC hands to the ancillary loop (paper Sec. 3.1, Table 2).
+"""The plan protocol: what the ancillary loop asks the NMPC for, and the nominal plan it gets
+(paper Sec. 3.1, Table 2).
 
-The NMPC's whole N_p-step prediction on its own s grid; its first N steps are
-the reference trajectory ``(z^N*, gamma^N*)`` (:meth:`NominalPlan.head`), the
-rest is what the ancillary loop falls back on when the next solve is late.  It is
-a plain data object so that it can cross a process boundary (a ROS topic)
-and be rebuilt on the other side.
+A :class:`PlanRequest` is one sample at a re-planning point: the state the plan
+starts from and the last applied input.  A :class:`NominalPlan` is the NMPC's
+whole N_p-step prediction on its own s grid; its first N steps are the reference
+trajectory ``(z^N*, gamma^N*)`` (:meth:`NominalPlan.head`), the rest is what the
+ancillary loop falls back on when the next solve is late.  Both are plain data
+objects so that they can cross a process boundary (a ROS topic) and be rebuilt
+on the other side.
 """
 
 from __future__ import annotations
@@ -97,3 +100,34 @@ class NominalPlan:
         """Index i of the step [s_i, s_{i+1}) holding ``s_m``, clamped to [0, N - 1]."""
         i = int(np.floor((s_m - self.s_m[0]) / self.step_m + 1e-9))
         return min(max(i, 0), self.steps - 1)
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    """Ask the NMPC for a plan from this sample (Table 2, step 1).
+
+    Attributes
+    ----------
+    stamp_s : float
+        Stamp of the measurement; the plan carries it back as ``source_stamp_s``.
+    position_m, velocity_m_per_s : float
+        Stage position and velocity at the sample.
+    height_m, temperature_K : float
+        The estimated state the plan starts from.
+    last_power_W, last_speed_m_per_s : float
+        The last applied input, origin of the NMPC's rate limits.
+    first_of_track : bool
+        The first plan of a track (no warm start from the previous track).
+    disturbance : tuple of float
+        The estimator's disturbance estimate (empty: none).
+    """
+
+    stamp_s: float
+    position_m: float
+    velocity_m_per_s: float
+    height_m: float
+    temperature_K: float
+    last_power_W: float
+    last_speed_m_per_s: float
+    first_of_track: bool
+    disturbance: tuple[float, ...] = ()

@@ -18,6 +18,7 @@ from geometry_msgs.msg import Point, PointStamped, Vector3, Vector3Stamped
 from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import Bool, Float64, Float64MultiArray, Header, MultiArrayDimension, String
 
+from lapd_model.plan import NominalPlan, PlanRequest
 from lapd_msgs_py import topics
 from lapd_msgs_py.time import seconds_to_stamp, stamp_to_seconds
 from lapd_msgs_py.units import celsius_to_kelvin, kelvin_to_celsius
@@ -298,7 +299,6 @@ def plan_from_msg(msg: Float64MultiArray):
     ValueError
         On a wrong layout or format version.
     """
-    from lapd_model.plan import NominalPlan  # lazy: keep this module light
 
     rows = _from_multiarray(msg, ("point", "field"), topics.NMPC_REFERENCE_TOPIC)
     if rows.shape[1] != len(PLAN_FIELDS) or rows.shape[0] < 3:
@@ -379,33 +379,36 @@ SAMPLE_FIELDS = (
 )
 
 
-#: Fields of a plan request, in order (SI units).
+#: Fields of a plan request, in order (SI units); the disturbance estimate follows them.
 PLAN_REQUEST_FIELDS = ("stamp_s", "position_m", "velocity_m_per_s", "height_m", "temperature_K",
                        "last_power_W", "last_speed_m_per_s", "first_of_track")
 
 
-def plan_request_msg(stamp_s: float, position_m: float, velocity_m_per_s: float, height_m: float,
-                     temperature_K: float, last_power_W: float, last_speed_m_per_s: float,
-                     first_of_track: bool) -> Float64MultiArray:
-    """Ask the NMPC for a plan from this measurement (one dim ``"field"``, :data:`PLAN_REQUEST_FIELDS`).
+def plan_request_msg(request: PlanRequest) -> Float64MultiArray:
+    """Ask the NMPC for a plan (one dim ``"field"``: :data:`PLAN_REQUEST_FIELDS`, then the
+    entries of ``request.disturbance``).
 
     Sent by the ancillary loop when the stage reaches a re-planning point;
     ``last_*`` is the last applied input (origin of the rate limits) and
     ``first_of_track`` starts a new track (no warm start).
     """
-    values = np.array([stamp_s, position_m, velocity_m_per_s, height_m, temperature_K,
-                       last_power_W, last_speed_m_per_s, float(bool(first_of_track))], dtype=np.float64)
+    values = np.array([request.stamp_s, request.position_m, request.velocity_m_per_s, request.height_m,
+                       request.temperature_K, request.last_power_W, request.last_speed_m_per_s,
+                       float(bool(request.first_of_track)), *request.disturbance], dtype=np.float64)
     return _multiarray(values, ("field",))
 
 
-def plan_request_from_msg(msg: Float64MultiArray) -> dict[str, float]:
-    """A plan request as ``{field: value}`` (``first_of_track`` as bool)."""
+def plan_request_from_msg(msg: Float64MultiArray) -> PlanRequest:
+    """The :class:`~lapd_model.plan.PlanRequest` a message carries."""
     values = _from_multiarray(msg, ("field",), topics.PLAN_REQUEST_TOPIC)
-    if values.size != len(PLAN_REQUEST_FIELDS):
-        raise ValueError(f"{topics.PLAN_REQUEST_TOPIC}: {values.size} fields, expected {len(PLAN_REQUEST_FIELDS)}")
-    out = {name: float(v) for name, v in zip(PLAN_REQUEST_FIELDS, values)}
-    out["first_of_track"] = bool(out["first_of_track"])
-    return out
+    count = len(PLAN_REQUEST_FIELDS)
+    if values.size < count:
+        raise ValueError(f"{topics.PLAN_REQUEST_TOPIC}: {values.size} fields, expected at least {count}")
+    fields = {name: float(v) for name, v in zip(PLAN_REQUEST_FIELDS, values)}
+    if fields["first_of_track"] not in (0.0, 1.0):
+        raise ValueError(f"{topics.PLAN_REQUEST_TOPIC}: first_of_track = {fields['first_of_track']!r}: must be 0 or 1")
+    fields["first_of_track"] = bool(fields["first_of_track"])
+    return PlanRequest(**fields, disturbance=tuple(float(v) for v in values[count:]))
 
 
 def sample_msg(row: Mapping[str, float]) -> Float64MultiArray:

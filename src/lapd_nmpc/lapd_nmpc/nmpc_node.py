@@ -11,8 +11,9 @@ from.  The ancillary node uses its first N steps, and the rest while a later
 solve is late.  So the NMPC wakes once per millimetre of track instead of for
 every sensor sample.
 
-Solve time, failures and deadline misses (a solve slower than the stage's
-travel time over one ancillary sample) go to ``/diagnostics``.
+Solve times and failures go to ``/diagnostics`` (deadline misses, a solve
+slower than the stage's travel over one ancillary sample, are counted by the
+ancillary loop, which knows that sample).
 
 Parameters: ``scenario_file``, ``params_file``, ``controller_file`` ('' =
 defaults in the configuration folder).  A bad file or value stops the node
@@ -32,7 +33,6 @@ from rclpy.node import Node
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray
 
-from lapd_ancillary.config import ancillary_config_from_mapping
 from lapd_model.config_files import load_controller_sections, load_scenario_and_parameters
 from lapd_model.stability import StabilityConditionError
 from lapd_model.validation import ConfigError
@@ -56,9 +56,6 @@ class NmpcNode(Node):
         sections = load_controller_sections(files["controller_file"])
         config = nmpc_config_from_mapping(sections["nmpc"])
         self.mpc = NominalMPC(self.params, config)
-        # The ancillary samples set the deadline: a plan is due before the stage leaves one.
-        self.sample_step_m = config.step_m / ancillary_config_from_mapping(sections["ancillary"]).substeps
-        self.deadline_misses = 0
         self.last_solve_ms = math.nan
         self.last_plan_at_m = math.nan
 
@@ -87,42 +84,32 @@ class NmpcNode(Node):
         except ValueError as exc:
             self.get_logger().error(f"refusing plan request: {exc}")
             return
-        values = [request[key] for key in ("position_m", "height_m", "temperature_K", "last_power_W",
-                                           "last_speed_m_per_s")]
+        values = (request.position_m, request.height_m, request.temperature_K, request.last_power_W,
+                  request.last_speed_m_per_s, *request.disturbance)
         if not all(math.isfinite(v) for v in values):
             self.get_logger().warning(f"refusing a plan request with non-finite values: {request}")
             return
-        if request["first_of_track"]:
-            self.mpc.reset()  # a new track: no warm start from the last one
-        plan = self.mpc.plan(
-            request["position_m"], request["height_m"], request["temperature_K"],
-            request["last_power_W"], request["last_speed_m_per_s"], self.scenario.reference.at,
-            source_stamp_s=request["stamp_s"],
-        )
+        plan = self.mpc.answer(request, self.scenario.reference.at)
         self.plan_pub.publish(packing.plan_to_msg(plan))
         self.last_solve_ms = plan.solve_time_s * 1e3
-        self.last_plan_at_m = request["position_m"]
-        speed = max(abs(request["velocity_m_per_s"]), self.params.speed_min_m_per_s)
-        if plan.solve_time_s > self.sample_step_m / speed:
-            self.deadline_misses += 1
+        self.last_plan_at_m = request.position_m
 
     # ---------------------------------------------------------------- diagnostics
     def _publish_diagnostics(self) -> None:
         stats = self.mpc.statistics
         times = np.asarray(stats.solve_times_s) * 1e3
-        level = "OK" if stats.failures == 0 and self.deadline_misses == 0 else "WARN"
+        level = "OK" if stats.failures == 0 else "WARN"
         values = {
             "solves": stats.solves,
             "failures": stats.failures,
             "rescues": stats.rescues,
-            "deadline_misses": self.deadline_misses,
             "terminal_active": stats.terminal_active,
             "last_solve_ms": self.last_solve_ms,
             "median_solve_ms": float(np.median(times)) if times.size else math.nan,
             "max_solve_ms": float(times.max()) if times.size else math.nan,
             "last_plan_at_m": self.last_plan_at_m,
         }
-        message = f"{stats.solves} solves, {stats.failures} failures, {self.deadline_misses} deadline misses"
+        message = f"{stats.solves} solves, {stats.failures} failures"
         status = packing.diagnostic_status(f"{NODE_NAME}: nominal NMPC", level, message, values)
         self.diag_pub.publish(packing.diagnostic_array([status], self.get_clock().now().nanoseconds * 1e-9))
 

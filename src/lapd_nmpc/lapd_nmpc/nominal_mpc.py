@@ -45,7 +45,7 @@ import numpy as np
 from lapd_model.integrators import build_error_integrator, reference_matrix, reference_nodes
 from lapd_model.model import InputBox, ReferencePoint, errors_from_state, state_from_errors
 from lapd_model.parameters import ModelParameters
-from lapd_model.plan import NominalPlan
+from lapd_model.plan import NominalPlan, PlanRequest
 from lapd_model.stability import require_parameter_conditions, terminal_constraint
 from lapd_model.steady_state import inverse_steady_state
 from lapd_nmpc.config import NmpcConfig
@@ -279,6 +279,16 @@ class NominalMPC:
     def reset(self) -> None:
         """Forget the warm start (a new track)."""
         self._previous = None
+
+    def answer(self, request: PlanRequest, reference_at: ReferenceFunction) -> NominalPlan:
+        """The plan a :class:`~lapd_model.plan.PlanRequest` asks for (Table 2, step 1).
+
+        The first request of a track forgets the warm start of the last track.
+        """
+        if request.first_of_track:
+            self.reset()
+        return self.plan(request.position_m, request.height_m, request.temperature_K, request.last_power_W,
+                         request.last_speed_m_per_s, reference_at, source_stamp_s=request.stamp_s)
 
     def plan(self, s0_m: float, height_m: float, temperature_K: float,
              last_power_W: float, last_speed_m_per_s: float,

@@ -24,7 +24,8 @@ import numpy as np
 from lapd_model.parameters import config_dir
 from lapd_model.scenario import load_scenario
 from lapd_nmpc.config import SOLVERS
-from lapd_sim.closed_loop import ControllerConfig, load_controller_config, run_closed_loop
+from lapd_ancillary.tube_loop import ControllerConfig, load_controller_config
+from lapd_sim.closed_loop import run_closed_loop
 
 
 def machine_info() -> dict[str, Any]:

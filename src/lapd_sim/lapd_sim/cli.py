@@ -21,7 +21,8 @@ from lapd_model.stability import StabilityConditionError
 from lapd_model.validation import ConfigError
 from lapd_nmpc.config import SOLVERS
 from lapd_sim.case_study import format_table, run_case_study, write_run
-from lapd_sim.closed_loop import MODES, ControllerConfig, load_controller_config, run_closed_loop
+from lapd_ancillary.tube_loop import MODES, ControllerConfig, load_controller_config
+from lapd_sim.closed_loop import run_closed_loop
 from lapd_sim.metrics import format_summary
 
 DEFAULT_SCENARIO = "scenarios/paper_case_study.yaml"

@@ -1,14 +1,16 @@
-"""The offline closed loop: NMPC, ancillary loop and simulated plant joined by a plain loop.
+"""The offline closed loop: the loop core and the simulated plant joined by a plain loop.
 
 The sample schedule is spatial, as in the paper (Table 2): the plant is
-sampled every ancillary step ``delta s = Delta s / M``; every ``N Delta s``
-the NMPC re-plans from the measured state; at every sample the ancillary law
-(tube mode) or the nominal input alone (nominal mode, the paper's "non-tube
-MPC") is applied and held while the stage travels ``delta s``, which the
-plant integrates in time (``delta s / v`` seconds, RK4 steps of at most 1 ms).
-
-The ROS graph (lockstep mode) follows the same schedule with the same core
-objects, so the two give the same numbers.
+sampled every ancillary step ``delta s = Delta s / M`` and each sample is one
+call into :class:`~lapd_ancillary.tube_loop.TubeLoop`, the same core the
+ancillary node of the ROS graph drives.  It decides when the NMPC re-plans
+(the first plan once the melt pool shows, T > T_m, then every N Delta s) and
+applies the ancillary law (tube mode) or the nominal input alone (nominal
+mode, the paper's "non-tube MPC").  A plan request is answered here by a
+direct call of the NMPC, and the input is held while the stage travels
+``delta s``, which the plant integrates in time (``delta s / v`` seconds, RK4
+steps of at most 1 ms).  The lockstep graph waits for every plan in the same
+way, so the two give the same numbers.
 """
 
 from __future__ import annotations
@@ -16,47 +18,20 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from lapd_ancillary.config import AncillaryConfig, ancillary_config_from_mapping
-from lapd_ancillary.lqr_tube import AncillaryController
+from lapd_ancillary.tube_loop import ControllerConfig, LoopAnswer, LoopStep, TubeLoop
 from lapd_model.model import InputBox
-from lapd_model.config_files import DEFAULT_CONTROLLER_FILE, load_controller_sections
 from lapd_model.parameters import ModelParameters
+from lapd_model.sampling import Measurement
 from lapd_model.scenario import Scenario
-from lapd_model.validation import ConfigError
-from lapd_nmpc.config import NmpcConfig, nmpc_config_from_mapping
 from lapd_nmpc.nominal_mpc import NominalMPC
 from lapd_plant.simulated_plant import plant_from_scenario
 from lapd_sim.metrics import Trace, compute_metrics
 
-#: Controller modes: the tube MPC, or the NMPC alone ("non-tube MPC").
-MODES = ("tube", "nominal")
-
-
-
-@dataclass(frozen=True)
-class ControllerConfig:
-    """NMPC and ancillary settings, as in ``lapd_ws/config/controller.yaml``."""
-
-    nmpc: NmpcConfig = field(default_factory=NmpcConfig)
-    ancillary: AncillaryConfig = field(default_factory=AncillaryConfig)
-
-
-def load_controller_config(path: str | Path | None = None) -> ControllerConfig:
-    """Read and validate a controller settings file (default: the workspace's)."""
-    sections = load_controller_sections(path or "")
-    where = f"{path or DEFAULT_CONTROLLER_FILE}: "
-    try:
-        return ControllerConfig(
-            nmpc_config_from_mapping(sections["nmpc"]),
-            ancillary_config_from_mapping(sections["ancillary"]),
-        )
-    except ConfigError as exc:
-        raise ConfigError(where + str(exc)) from None
+__all__ = ["RunResult", "TraceRecorder", "run_closed_loop"]
 
 
 @dataclass
@@ -104,52 +79,28 @@ def run_closed_loop(
     mode : {"tube", "nominal"}
         Apply the ancillary law, or the nominal input alone.
     """
-    if mode not in MODES:
-        raise ValueError(f"mode = {mode!r}: must be one of {', '.join(MODES)}")
-    nmpc_config, ancillary_config = controller.nmpc, controller.ancillary
+    nmpc_config = controller.nmpc
     mpc = NominalMPC(params, nmpc_config)
-    ancillary = AncillaryController(params, ancillary_config, nmpc_config.step_m)
+    loop = TubeLoop(params, controller, scenario.reference, scenario.initial_power_W,
+                    scenario.initial_speed_m_per_s, mode=mode, wait_for_plans=True)
     plant = plant_from_scenario(scenario, params)
-    reference_at = scenario.reference.at
     warnings = scenario.feasibility_warnings(params, mpc.tightened_box)
     actuator = InputBox.actuator(params)
 
-    substeps = ancillary_config.substeps
-    sample_step_m = nmpc_config.step_m / substeps
-    samples_per_plan = nmpc_config.reference_steps * substeps
+    sample_step_m = controller.sample_step_m
     samples = int(math.floor(scenario.track_length_m / sample_step_m + 1e-9)) + 1
-    power, speed = scenario.initial_power_W, scenario.initial_speed_m_per_s
+    speed = scenario.initial_speed_m_per_s
     recorder = TraceRecorder()
     started = time.perf_counter()
     for i in range(samples):
-        s = i * sample_step_m
         height, temperature = plant.measure()
-        if i % samples_per_plan == 0:
-            plan = mpc.plan(s, height, temperature, power, speed, reference_at)
-            ancillary.set_plan(plan.head(nmpc_config.reference_steps), reference_at=reference_at)
-        out = ancillary.control(s, height, temperature)
-        if mode == "tube":
-            power, speed = out.power_W, out.speed_m_per_s
-        else:
-            power, speed = actuator.clip(out.nominal_power_W, out.nominal_speed_m_per_s)
-        # The tube of Eq. (30) assumes the ancillary feedback; the non-tube MPC has none.
-        tube_height, tube_temperature = (
-            ancillary.tube_half_width(out.sample_index) if mode == "tube" else (math.nan, math.nan)
-        )
-        ref = reference_at(np.array([s]))
-        recorder.add(
-            s_m=s, time_s=plant.time_s, height_m=height, temperature_K=temperature,
-            height_ref_m=float(ref.height_m[0]), temperature_ref_K=float(ref.temperature_K[0]),
-            nominal_power_W=out.nominal_power_W, nominal_speed_m_per_s=out.nominal_speed_m_per_s,
-            applied_power_W=float(power), applied_speed_m_per_s=float(speed),
-            nominal_height_m=out.nominal_height_m, nominal_temperature_K=out.nominal_temperature_K,
-            tube_height_low_m=out.nominal_height_m - tube_height,
-            tube_height_high_m=out.nominal_height_m + tube_height,
-            tube_temperature_low_K=out.nominal_temperature_K - tube_temperature,
-            tube_temperature_high_K=out.nominal_temperature_K + tube_temperature,
-        )
+        measurement = Measurement(plant.time_s, i * sample_step_m, speed, height, temperature)
+        answer = _answer(loop, loop.step(measurement), mpc, scenario)
+        if answer.row is not None:
+            recorder.add(**answer.row)
+        speed = answer.speed_m_per_s
         if i + 1 < samples:
-            plant.advance(float(power), float(speed), sample_step_m / float(speed))
+            plant.advance(answer.power_W, speed, sample_step_m / speed)
     wall = time.perf_counter() - started
     trace = recorder.trace()
     metrics = compute_metrics(
@@ -158,7 +109,7 @@ def run_closed_loop(
     )
     metrics.update(
         controller=mode,
-        ancillary_substeps=substeps,
+        ancillary_substeps=controller.ancillary.substeps,
         solver=nmpc_config.solver,
         hessian=nmpc_config.hessian,
         nmpc_solves=mpc.statistics.solves,
@@ -167,4 +118,16 @@ def run_closed_loop(
         terminal_active=mpc.statistics.terminal_active,
         scenario=scenario.name,
     )
-    return RunResult(trace, metrics, warnings, mode, substeps, list(mpc.statistics.solve_times_s))
+    return RunResult(trace, metrics, warnings, mode, controller.ancillary.substeps,
+                     list(mpc.statistics.solve_times_s))
+
+
+def _answer(loop: TubeLoop, step: LoopStep, mpc: NominalMPC, scenario: Scenario) -> LoopAnswer:
+    """The loop's answer to a sample; the plan it waits for is solved at once, as the NMPC node does."""
+    if step.request is not None:
+        answered = loop.offer_plan(mpc.answer(step.request, scenario.reference.at))
+        if answered is not None:
+            step = answered
+    if step.answer is None:
+        raise RuntimeError(f"the loop left a sample unanswered (s = {loop.schedule.next_due_m} m)")
+    return step.answer

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from lapd_model.progress import Progress
 from lapd_model.validation import ConfigError
-from lapd_sim.closed_loop import load_controller_config
+from lapd_ancillary.tube_loop import load_controller_config
 from lapd_sim.metrics import format_summary
 
 

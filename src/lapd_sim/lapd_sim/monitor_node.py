@@ -145,7 +145,7 @@ class MonitorNode(Node):
             laser_on_min_position_mm=min(on) * 1e3 if on else None,
             laser_on_max_position_mm=max(on) * 1e3 if on else None,
             stage_samples=len(laser_samples),
-            nmpc_deadline_misses=_int(self.nmpc_values.get("deadline_misses")),
+            nmpc_deadline_misses=_int(self.ancillary_values.get("nmpc_deadline_misses")),
             nmpc_solves=len(self.solve_times_s),
             ancillary_late_plans=_int(self.ancillary_values.get("late_plans")),
             ancillary_rate_hz=len(trace) / sim_time if sim_time and math.isfinite(sim_time) else None,
