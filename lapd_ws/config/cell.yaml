@@ -30,3 +30,10 @@ stage:                # stage position and velocity; noise (position) in m
   noise: 0.0
   latency_s: 0.0
   dropout_probability: 0.0
+
+# The part's lumped heat (multi-layer builds, lapd_plant.part_heat; docs/plant_model.md):
+# C dT_p/dt = absorptivity q - loss (T_p - T_0); T_p is the ambient T_0 of Eq. (7) for the pool.
+part_heat:
+  heat_capacity_J_per_K: 51.0       # C: a 100 x 20 x 5 mm steel strip (78 g x 658 J/kg K) with its wall
+  loss_coefficient_W_per_K: 0.2     # h: convection + linearised radiation from 0.0052 m^2, and the fixture
+  absorptivity: 0.35                # a: fraction of the laser power the part takes in (steel near 1 um)

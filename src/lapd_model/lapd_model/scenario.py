@@ -40,7 +40,8 @@ from lapd_model.validation import (
     require_mapping,
 )
 
-_TOP_KEYS = ("name", "track_length_mm", "reference", "initial", "plant", "metrics", "parameters")
+#: Top-level keys of a scenario file.
+SCENARIO_KEYS = ("name", "track_length_mm", "reference", "initial", "plant", "metrics", "parameters")
 _REFERENCE_KEYS = ("height_mm", "temperature_K")
 _INITIAL = (
     Number("height_mm", low=0.0, doc="initial layer height, mm"),
@@ -216,7 +217,7 @@ def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | No
     prefix = f"{source}: " if source else ""
     try:
         data = require_mapping(data, "scenario file")
-        check_keys(data, _TOP_KEYS, "")
+        check_keys(data, SCENARIO_KEYS, "")
         for key in ("name", "track_length_mm", "reference", "initial"):
             if key not in data:
                 raise ConfigError(f"missing key {key}")

@@ -46,6 +46,7 @@ import numpy as np
 from lapd_model.parameters import ModelParameters
 from lapd_model.validation import ConfigError, Number, check_keys, load_yaml, positive, read_numbers, require_mapping
 from lapd_plant.simulated_plant import plant_from_scenario
+from lapd_plant.part_heat import PartHeatConfig, part_heat_config_from_mapping
 
 #: Sensor channel names, in publishing order.
 SENSORS = ("pyrometer", "ccd", "stage")
@@ -251,6 +252,8 @@ class CellConfig:
         the stage position noise defaults to 0.
     seed : int or None
         Seed of the sensor noise/dropout generators (None: the scenario's noise seed).
+    part_heat : PartHeatConfig
+        The lumped part of multi-layer builds (:mod:`lapd_plant.part_heat`).
     """
 
     stage_start_m: float = -2e-3
@@ -262,6 +265,7 @@ class CellConfig:
     ccd: ChannelConfig = field(default_factory=lambda: ChannelConfig(rate_hz=DEFAULT_SLOW_RATE_HZ))
     stage: ChannelConfig = field(default_factory=lambda: ChannelConfig(rate_hz=DEFAULT_SLOW_RATE_HZ, noise=0.0))
     seed: int | None = None
+    part_heat: PartHeatConfig = field(default_factory=PartHeatConfig)
 
 
 _TOP = (
@@ -294,8 +298,8 @@ def cell_config_from_mapping(data: Any, source: str = "") -> CellConfig:
     prefix = f"{source}: " if source else ""
     try:
         data = {} if data is None else require_mapping(data, "cell file")
-        check_keys(data, [f.name for f in _TOP] + list(SENSORS) + ["seed"], "")
-        top = read_numbers({k: v for k, v in data.items() if k not in SENSORS + ("seed",)}, _TOP, "")
+        check_keys(data, [f.name for f in _TOP] + list(SENSORS) + ["seed", "part_heat"], "")
+        top = read_numbers({k: v for k, v in data.items() if k not in SENSORS + ("seed", "part_heat")}, _TOP, "")
         channels = {}
         for name in SENSORS:
             section = data.get(name)
@@ -307,7 +311,8 @@ def cell_config_from_mapping(data: Any, source: str = "") -> CellConfig:
         seed = data.get("seed")
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
             raise ConfigError(f"seed = {seed!r}: must be an integer >= 0 (or absent: the scenario's noise seed)")
-        return CellConfig(**top, **channels, seed=seed)
+        part_heat = part_heat_config_from_mapping(data.get("part_heat"))
+        return CellConfig(**top, **channels, seed=seed, part_heat=part_heat)
     except ConfigError as exc:
         raise ConfigError(prefix + str(exc)) from None
 

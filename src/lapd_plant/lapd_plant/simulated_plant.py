@@ -27,6 +27,10 @@ Modelling choices outside the paper's equations (documented here once):
   [-bound, bound], held constant and redrawn every ``hold_s`` seconds of plant
   time (at t = 0, hold_s, 2 hold_s, ...).  Integration steps never straddle a
   redraw.
+* **Part heat** (optional, :class:`~lapd_plant.part_heat.PartHeat`): the
+  ambient temperature T_0 of Eq. (7) is the part's lumped temperature, held
+  over each :meth:`SimulatedPlant.advance` call (it moves by millikelvin per
+  millisecond), and the part takes the laser power of the call.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ import numpy as np
 
 from lapd_model.model import steady_state_temperature, time_derivatives
 from lapd_model.parameters import ModelParameters
+from lapd_plant.part_heat import PartHeat
 
 #: Speeds below this [m/s] deposit nothing (Eq. 3 is singular at v = 0).
 MIN_DEPOSITION_SPEED_M_PER_S = 1e-6
@@ -79,6 +84,9 @@ class SimulatedPlant:
         Standard deviations of the measurement noise of :meth:`measure`.
     measurement_rng : numpy.random.Generator, optional
         Default generator of :meth:`measure` (seed 0 if omitted).
+    part : PartHeat, optional
+        The part's heat (multi-layer builds): its temperature is T_0 of Eq. (7).
+        None: T_0 is ``params_true.ambient_temperature_K`` (the paper's single track).
     """
 
     def __init__(
@@ -93,6 +101,7 @@ class SimulatedPlant:
         noise_height_m: float = 0.0,
         noise_temperature_K: float = 0.0,
         measurement_rng: np.random.Generator | None = None,
+        part: PartHeat | None = None,
     ) -> None:
         if not max_step_s > 0.0:
             raise ValueError(f"max_step_s = {max_step_s!r}: must be > 0")
@@ -101,6 +110,7 @@ class SimulatedPlant:
         if not (noise_height_m >= 0.0 and noise_temperature_K >= 0.0):
             raise ValueError("noise standard deviations must be >= 0")
         self.params = params_true
+        self.part = part
         self.max_step_s = float(max_step_s)
         self.noise_height_m = float(noise_height_m)
         self.noise_temperature_K = float(noise_temperature_K)
@@ -197,6 +207,8 @@ class SimulatedPlant:
         for label, value in (("power_W", power), ("speed_m_per_s", speed), ("duration_s", duration)):
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{label} = {value!r}: must be finite and >= 0")
+        if self.part is not None:  # the part's temperature is the pool's surrounding T_0, Eq. (7)
+            self.params = self.params.replace(ambient_temperature_K=self.part.temperature_K)
         end = self._time + duration
         while self._time < end - _TIME_EPS:
             segment_end = end
@@ -208,6 +220,8 @@ class SimulatedPlant:
                 self._draw()
         self._time = max(self._time, end)
         self._distance += speed * duration
+        if self.part is not None:
+            self.part.advance(duration, power if laser_on else 0.0)
         return self.state
 
     def measure(self, rng: np.random.Generator | None = None) -> tuple[float, float]:
@@ -225,7 +239,8 @@ class SimulatedPlant:
         )
 
 
-def plant_from_scenario(scenario, params: ModelParameters, *, max_step_s: float = 1e-3) -> SimulatedPlant:
+def plant_from_scenario(scenario, params: ModelParameters, *, max_step_s: float = 1e-3,
+                        part: PartHeat | None = None) -> SimulatedPlant:
     """The true plant of a scenario: ``params.scaled(eta_m_scale, eta_q_scale)``.
 
     Initial state, measurement noise (generator seeded with ``noise_seed``) and
@@ -247,4 +262,5 @@ def plant_from_scenario(scenario, params: ModelParameters, *, max_step_s: float 
         noise_height_m=scenario.noise_height_m,
         noise_temperature_K=scenario.noise_temperature_K,
         measurement_rng=np.random.default_rng(scenario.noise_seed),
+        part=part,
     )

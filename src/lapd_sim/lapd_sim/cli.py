@@ -5,6 +5,7 @@ Examples
 ``lapd-sim --scenario lapd_ws/config/scenarios/paper_case_study.yaml --out out/run``
 ``lapd-sim --scenario ... --out out/nominal --controller nominal --ancillary-substeps 1``
 ``lapd-sim --case-study out/case_study``
+``lapd-sim --build lapd_ws/config/builds/wall_10.yaml --out out/wall`` (a multi-layer build, docs/builds.md)
 """
 
 from __future__ import annotations
@@ -22,7 +23,10 @@ from lapd_model.validation import ConfigError
 from lapd_nmpc.config import SOLVERS
 from lapd_sim.case_study import format_table, run_case_study, write_run
 from lapd_ancillary.tube_loop import MODES, ControllerConfig, load_controller_config
+from lapd_sim.build_run import format_layer_table, run_build, write_build
 from lapd_sim.closed_loop import run_closed_loop
+from lapd_model.build import load_build
+from lapd_plant.cell import load_cell_config
 from lapd_sim.metrics import format_summary
 
 DEFAULT_SCENARIO = "scenarios/paper_case_study.yaml"
@@ -35,6 +39,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--scenario", type=Path, help=f"scenario YAML (default: {DEFAULT_SCENARIO} in the config folder)")
     parser.add_argument("--out", type=Path, help="output folder of a single run")
+    parser.add_argument("--build", type=Path, metavar="FILE",
+                        help="a multi-layer build file (docs/builds.md) instead of a scenario; needs --out")
+    parser.add_argument("--cell", type=Path, metavar="FILE",
+                        help="cell settings whose part_heat the build's plant uses (default cell.yaml)")
     parser.add_argument("--case-study", type=Path, metavar="DIR",
                         help="run the paper's comparisons into DIR and print the table")
     parser.add_argument("--controller", choices=MODES, default="tube",
@@ -66,6 +74,10 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if (args.out is None) == (args.case_study is None):
         _parser().error("give exactly one of --out DIR or --case-study DIR")
+    if args.build is not None:
+        if args.out is None or args.scenario is not None:
+            _parser().error("--build FILE takes --out DIR and no --scenario")
+        return _run_build(args)
     try:
         scenario = load_scenario(args.scenario or config_dir() / DEFAULT_SCENARIO)
         params = load_model_parameters(args.params) if args.params else scenario.nominal_parameters()
@@ -91,6 +103,27 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{scenario.name}: controller={args.controller} M={result.substeps} solver={controller.nmpc.solver}")
     print(format_summary(result.metrics))
     print(f"wrote {args.out}/metrics.json, trace.csv and figures")
+    return 0
+
+
+def _run_build(args: argparse.Namespace) -> int:
+    try:
+        build = load_build(args.build)
+        params = load_model_parameters(args.params) if args.params else build.scenario.nominal_parameters()
+        controller = _controller(args)
+        cell = load_cell_config(args.cell or config_dir() / "cell.yaml")
+        result = run_build(build, params, controller, args.controller, cell.part_heat)
+    except (ConfigError, StabilityConditionError) as exc:
+        print(f"lapd-sim: {exc}", file=sys.stderr)
+        return 2
+    for warning in result.warnings:
+        print(f"lapd-sim: warning: desired profile cannot be held in V at {warning}", file=sys.stderr)
+    write_build(result, args.out, f"{build.name}: {args.controller} MPC, M = {result.substeps}")
+    print(f"{build.name}: {len(build.layers)} layers, direction {build.direction}, dwell {build.dwell_s:g} s, "
+          f"controller={args.controller} M={result.substeps}")
+    print(format_summary(result.metrics))
+    print(format_layer_table(result.metrics["layers"]))
+    print(f"wrote {args.out}/metrics.json, layers/NN/trace.csv, part_temperature.csv and wall.png")
     return 0
 
 

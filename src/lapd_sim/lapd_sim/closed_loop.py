@@ -28,10 +28,10 @@ from lapd_model.parameters import ModelParameters
 from lapd_model.sampling import Measurement
 from lapd_model.scenario import Scenario
 from lapd_nmpc.nominal_mpc import NominalMPC
-from lapd_plant.simulated_plant import plant_from_scenario
+from lapd_plant.simulated_plant import SimulatedPlant, plant_from_scenario
 from lapd_sim.metrics import Trace, compute_metrics
 
-__all__ = ["RunResult", "TraceRecorder", "run_closed_loop"]
+__all__ = ["RunResult", "TraceRecorder", "run_closed_loop", "run_track"]
 
 
 @dataclass
@@ -87,22 +87,9 @@ def run_closed_loop(
     warnings = scenario.feasibility_warnings(params, mpc.tightened_box)
     actuator = InputBox.actuator(params)
 
-    sample_step_m = controller.sample_step_m
-    samples = int(math.floor(scenario.track_length_m / sample_step_m + 1e-9)) + 1
-    speed = scenario.initial_speed_m_per_s
-    recorder = TraceRecorder()
     started = time.perf_counter()
-    for i in range(samples):
-        height, temperature = plant.measure()
-        measurement = Measurement(plant.time_s, i * sample_step_m, speed, height, temperature)
-        answer = _answer(loop, loop.step(measurement), mpc, scenario)
-        if answer.row is not None:
-            recorder.add(**answer.row)
-        speed = answer.speed_m_per_s
-        if i + 1 < samples:
-            plant.advance(answer.power_W, speed, sample_step_m / speed)
+    trace = run_track(loop, mpc, plant, scenario, controller.sample_step_m).trace()
     wall = time.perf_counter() - started
-    trace = recorder.trace()
     metrics = compute_metrics(
         trace, scenario.metrics_skip_m, actuator, mpc.statistics.solve_times_s,
         mpc.statistics.failures, wall, plant.time_s,
@@ -120,6 +107,30 @@ def run_closed_loop(
     )
     return RunResult(trace, metrics, warnings, mode, controller.ancillary.substeps,
                      list(mpc.statistics.solve_times_s))
+
+
+def run_track(loop: TubeLoop, mpc: NominalMPC, plant: SimulatedPlant, scenario: Scenario,
+              sample_step_m: float) -> TraceRecorder:
+    """Deposit one track, s = 0 to the scenario's length, from the plant's present state.
+
+    The plant is sampled every ``sample_step_m`` [m]; each sample is one call of
+    ``loop``, whose plan requests ``mpc`` answers at once; the input is held
+    while the stage travels to the next sample.  Returns the rows of the
+    samples answered under a plan.
+    """
+    samples = int(math.floor(scenario.track_length_m / sample_step_m + 1e-9)) + 1
+    speed = scenario.initial_speed_m_per_s
+    recorder = TraceRecorder()
+    for i in range(samples):
+        height, temperature = plant.measure()
+        measurement = Measurement(plant.time_s, i * sample_step_m, speed, height, temperature)
+        answer = _answer(loop, loop.step(measurement), mpc, scenario)
+        if answer.row is not None:
+            recorder.add(**answer.row)
+        speed = answer.speed_m_per_s
+        if i + 1 < samples:
+            plant.advance(answer.power_W, speed, sample_step_m / speed)
+    return recorder
 
 
 def _answer(loop: TubeLoop, step: LoopStep, mpc: NominalMPC, scenario: Scenario) -> LoopAnswer:

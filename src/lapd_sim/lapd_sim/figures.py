@@ -183,3 +183,62 @@ def write_comparison_figures(
     fig.suptitle(f"{prefix}tracking errors")
     errors = _save(fig, out / f"{names[1]}.png")
     return [outputs, errors]
+
+
+def write_wall_figure(layers: Sequence, layer_metrics: Sequence[Mapping], track_length_m: float,
+                      path: str | Path, title: str = "") -> Path:
+    """The wall of a multi-layer build: errors as maps over layer and part position, and per layer.
+
+    Parameters
+    ----------
+    layers : sequence of lapd_sim.build_run.LayerRun
+        The deposited layers, in order (their traces in the track coordinate s).
+    layer_metrics : sequence of mapping
+        The build's ``metrics["layers"]`` (the bars: after each layer's start transient).
+    track_length_m : float
+        Length of the layers [m]; a layer that ran back is drawn at x = L - s.
+    path : path-like
+        The PNG to write.
+
+    The top row maps |H - H_d| [mm] and |T - T_d| [K] over the part position x
+    (mm, the wall's own coordinate) and the layer index (colours up to the 99th
+    percentile, brighter above); the bottom row has
+    each layer's maximum height error and mean temperature error.
+    """
+    x_mm = np.linspace(0.0, track_length_m, 401) * 1e3
+    height_map = np.full((len(layers), x_mm.size), np.nan)
+    temperature_map = np.full_like(height_map, np.nan)
+    for row, layer in enumerate(layers):
+        x = layer.part_position_m(track_length_m) * 1e3
+        order = np.argsort(x)
+        if x.size < 2:
+            continue
+        inside = (x_mm >= x[order][0]) & (x_mm <= x[order][-1])
+        height_error = np.abs(layer.trace.height_m - layer.trace.height_ref_m)[order] * 1e3
+        temperature_error = np.abs(layer.trace.temperature_K - layer.trace.temperature_ref_K)[order]
+        height_map[row, inside] = np.interp(x_mm[inside], x[order], height_error)
+        temperature_map[row, inside] = np.interp(x_mm[inside], x[order], temperature_error)
+    index = np.array([layer.index for layer in layers])
+    fig, axes = plt.subplots(2, 2, figsize=(11.0, 7.0))
+    edges_x = np.r_[x_mm[0], 0.5 * (x_mm[1:] + x_mm[:-1]), x_mm[-1]]
+    edges_layer = np.arange(len(layers) + 1) - 0.5
+    for ax, data, label in ((axes[0, 0], height_map, "|H - H_d| [mm]"),
+                            (axes[0, 1], temperature_map, "|T - T_d| [K]")):
+        # the colour scale is the 99th percentile: each layer's start transient (a sliver at x = 0 or
+        # x = L, outside the metrics) would otherwise flatten the rest of the wall into one colour
+        top = float(np.nanpercentile(data, 99)) if np.isfinite(data).any() else 1.0
+        mesh = ax.pcolormesh(edges_x, edges_layer, data, shading="flat", cmap="viridis", vmin=0.0, vmax=top)
+        fig.colorbar(mesh, ax=ax, label=label)
+        ax.set_xlabel("part position x [mm]")
+        ax.set_ylabel("layer")
+        ax.set_yticks(np.arange(len(layers)), [str(i) for i in index])
+    for ax, key, label in ((axes[1, 0], "max_abs_height_error_mm", "max |H - H_d| [mm]"),
+                           (axes[1, 1], "mean_abs_temperature_error_K", "mean |T - T_d| [K]")):
+        values = [np.nan if entry[key] is None else entry[key] for entry in layer_metrics]
+        ax.bar([entry["layer"] for entry in layer_metrics], values, color="C0")
+        ax.set_xlabel("layer")
+        ax.set_ylabel(label)
+        ax.set_xticks(index)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, Path(path))
