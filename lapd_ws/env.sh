@@ -52,6 +52,15 @@ export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 export ROS_AUTOMATIC_DISCOVERY_RANGE
 : "${ROS_DOMAIN_ID:=42}"
 export ROS_DOMAIN_ID
+# DDS transports on loopback for real: the discovery range above limits discovery only, and
+# Fast DDS's default transports listen on 0.0.0.0 and every interface address.  This profile
+# keeps shared memory and UDPv4 on 127.0.0.1 (docs/graph.md, "Network exposure").  Your own
+# profile (FASTRTPS_DEFAULT_PROFILES_FILE or FASTDDS_DEFAULT_PROFILES_FILE) wins;
+# LAPD_DDS_LOOPBACK=0 leaves Fast DDS's defaults.
+if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ] && [ -z "${FASTDDS_DEFAULT_PROFILES_FILE:-}" ] \
+        && [ "${LAPD_DDS_LOOPBACK:-1}" != 0 ]; then
+    export FASTRTPS_DEFAULT_PROFILES_FILE="${LAPD_REPO}/lapd_ws/config/fastdds_loopback.xml"
+fi
 
 # One BLAS thread per process.  The controllers' matrices are 2 x 2 to 40 x 40, where a BLAS
 # thread pool only costs: OpenBLAS's idle workers spin between calls, and in the ancillary

@@ -65,6 +65,8 @@ if [ -e "$out/bag" ]; then
     exit 2
 fi
 export ROS_LOG_DIR="$out/logs/ros"
+# Every node started here dies with this script, even a SIGKILLed one (lapd_msgs_py.lifeline).
+export LAPD_LAUNCH_PID=$$
 python -m lapd_identification.run_files --out "$out" --seed "$seed" --noise "$noise" >/dev/null
 
 declare -A PIDS=()

@@ -207,3 +207,75 @@ def test_split_by_duration(tmp_path, store):
 def test_existing_folder_is_refused(tmp_path):
     with pytest.raises(BagWriterError):
         BagWriter(tmp_path)
+
+
+# --------------------------------------------------------------------------- reindex
+
+
+def _killed_recorder_bag(path, store, n=400, **kwargs):
+    """A bag as a SIGKILLed recorder leaves it: the file unfinished (no summary, the chunk
+    being filled lost), no metadata.yaml."""
+    import shutil
+
+    msgs = _messages(store, n)
+    writer = BagWriter(path, **kwargs)
+    for topic, msgtype in TYPES.items():
+        writer.add_topic(topic, msgtype, QOS[topic])
+    for topic, data, t in msgs:
+        writer.write(topic, data, t, t + 1)
+    writer._file.stream.flush()  # what reached the disk before the kill
+    dead = path.parent / "dead"
+    shutil.copytree(path, dead)
+    writer.close()
+    (dead / "metadata.yaml").unlink(missing_ok=True)
+    (dead / "bag_0.mcap").rename(dead / "dead_0.mcap")
+    return dead, msgs
+
+
+def test_reindex_recovers_a_bag_whose_recorder_was_killed(tmp_path, store):
+    from rosbags.highlevel import AnyReader
+
+    from lapd_bag.cli import main as lapd_bag
+    from lapd_bag.reindex import reindex
+
+    dead, msgs = _killed_recorder_bag(tmp_path / "bag", store, chunk_size=8192)
+    assert not (dead / "metadata.yaml").exists()
+    reports = reindex(dead)
+    assert len(reports) == 1 and reports[0].recovered
+    kept = reports[0].messages
+    assert 0 < kept < len(msgs)  # every complete chunk, not the one being filled
+    assert (dead / "dead_0.mcap.truncated").exists()
+    info = yaml.safe_load((dead / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["version"] == 9 and info["message_count"] == kept
+    assert info["relative_file_paths"] == ["dead_0.mcap"]
+    by_topic = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
+    assert set(by_topic) == set(TYPES)
+    assert parse_qos_profiles(by_topic["/lapd/laser/enable"]["topic_metadata"]["offered_qos_profiles"]) == [LATCHED]
+    # the first `kept` messages in write order, unchanged
+    records = read_records(dead)
+    assert [r.data for r in sorted(records, key=lambda r: r.sequence)] == [bytes(m[1]) for m in msgs[:kept]]
+    with AnyReader([dead]) as reader:
+        assert sum(1 for _ in reader.messages()) == kept
+    assert lapd_bag(["info", str(dead)]) == 0
+    # a second reindex finds the file finished and changes nothing
+    again = reindex(dead)
+    assert not again[0].recovered and again[0].messages == kept
+
+
+def test_reindex_of_a_closed_bag_rewrites_the_same_metadata(tmp_path, store):
+    from lapd_bag.reindex import reindex
+
+    bag = tmp_path / "bag"
+    _write(bag, store, n=50, max_bag_size_bytes=4000)
+    before = yaml.safe_load((bag / "metadata.yaml").read_text())
+    (bag / "metadata.yaml").unlink()
+    reports = reindex(bag)
+    assert len(reports) > 1 and not any(r.recovered for r in reports)
+    assert yaml.safe_load((bag / "metadata.yaml").read_text()) == before
+
+
+def test_reindex_refuses_a_folder_without_storage_files(tmp_path):
+    from lapd_bag.reindex import reindex
+
+    with pytest.raises(ValueError, match="no empty_<k>.mcap"):
+        reindex(tmp_path.joinpath("empty").mkdir() or tmp_path / "empty")

@@ -19,6 +19,7 @@ from std_msgs.msg import Bool, Float64, Header  # noqa: E402
 
 from lapd_model.parameters import load_model_parameters  # noqa: E402
 from lapd_msgs_py import packing, qos, topics  # noqa: E402
+from lapd_msgs_py.deadman import COMMAND_REFRESH_PERIOD_S, COMMAND_TIMEOUT_S  # noqa: E402
 from lapd_msgs_py.time import stamp_to_seconds  # noqa: E402
 
 SAMPLE_STEP_M = 0.25e-3 / 8
@@ -119,12 +120,18 @@ def test_realtime_rates_units_and_commands(tester, tmp_path):
         assert all(b > a for a, b in zip(stamps, stamps[1:]))
         assert abs(stamps[-1] - time.time()) < 1.0  # node clock (system time)
 
-        # commands: speed and laser
+        # commands: speed and laser, refreshed as the supervisor does (the contract's dead-man)
         assert tester.spin_until(lambda: speed.get_subscription_count() > 0 and enable.get_subscription_count() > 0
                                  and power.get_subscription_count() > 0, 5.0)
-        power.publish(packing.power_cmd_msg(1000.0))
-        speed.publish(packing.speed_cmd_msg(5e-3))
-        enable.publish(packing.enable_msg(True))
+        command = {"power": 1000.0, "speed": 5e-3, "enable": True, "refresh": True}
+
+        def refresh():
+            if command["refresh"]:
+                power.publish(packing.power_cmd_msg(command["power"]))
+                speed.publish(packing.speed_cmd_msg(command["speed"]))
+                enable.publish(packing.enable_msg(command["enable"]))
+        node.create_timer(COMMAND_REFRESH_PERIOD_S, refresh)
+        refresh()
         assert tester.spin_until(lambda: samples["S"][-1][2] == pytest.approx(5e-3), 3.0)
         tester.spin_for(0.3)
         assert samples["S"][-1][2] == pytest.approx(5e-3)
@@ -133,9 +140,24 @@ def test_realtime_rates_units_and_commands(tester, tmp_path):
         # x = stage position (channels sample at different instants: within 30 ms of travel)
         assert samples["H"][-1][2] == pytest.approx(samples["S"][-1][1], abs=5e-3 * 0.03)
         assert samples["H"][-1][2] > samples["H"][-20][2]
-        enable.publish(packing.enable_msg(False))
-        speed.publish(packing.speed_cmd_msg(0.0))
+        command.update(enable=False, speed=0.0)
         assert tester.spin_until(lambda: samples["S"][-1][2] == 0.0 and samples["T"][-1][1] < melting_C, 3.0)
+
+        # The dead-man: lasing and moving, then the refresh stops (a supervisor killed without a
+        # word): within the timeout the laser is off (the pool cools below melting) and the
+        # stage decelerates, although the latest enable is still true.
+        command.update(enable=True, speed=5e-3)
+        assert tester.spin_until(lambda: samples["S"][-1][2] == pytest.approx(5e-3)
+                                 and samples["T"][-1][1] > melting_C, 3.0)
+        command["refresh"] = False
+        stopped = time.monotonic()
+        assert tester.spin_until(lambda: samples["S"][-1][2] < 5e-3 and samples["T"][-1][1] < melting_C, 2.0)
+        # the timeout, a physics tick and the pool's cooling below melting
+        assert time.monotonic() - stopped < COMMAND_TIMEOUT_S + 0.5
+        assert tester.spin_until(lambda: samples["S"][-1][2] == 0.0, 3.0)
+        assert "dead-man: no actuator command" in (tmp_path / "plant.log").read_text()
+        command["refresh"] = True  # commands are back: the plant obeys them again
+        assert tester.spin_until(lambda: samples["S"][-1][2] == pytest.approx(5e-3), 3.0)
     finally:
         stop_plant(proc)
     assert proc.returncode == 0, (tmp_path / "plant.log").read_text()

@@ -85,6 +85,9 @@ prepare_run() {
     mkdir -p "$out/logs"
     out="$(cd "$out" && pwd -P)"
     export ROS_LOG_DIR="$out/logs/ros"
+    # Every process started here gets SIGTERM when this script is gone, even SIGKILLed (no trap
+    # runs then): the supervisor publishes laser off, the others stop (lapd_msgs_py.lifeline).
+    export LAPD_LAUNCH_PID=$$
     # The spatial sample step the controllers run on (Delta s / M): the lockstep plant steps by
     # it and the supervisor switches the laser off one step before the stop point.
     sample_step_m="$(python -m lapd_sim.launch_info sample-step --controller-config "${controller_config}")"
@@ -96,6 +99,7 @@ prepare_run() {
 # The recorder is not one of the graph's nodes: it starts before them and stops after them
 # (on an EXIT trap), so the bag holds the whole run, shutdown included.
 REC_PID=""
+REC_DIED=""  # "pid N, exit code C" once the recorder is found dead (not stopped by us)
 start_recorder() {
     local rec_args=(-p "output_dir:=${out}/bag")
     [ "$mode" = lockstep ] && rec_args+=(-p use_sim_time:=true)
@@ -104,7 +108,7 @@ start_recorder() {
     "${prefix[@]}" lapd-recorder-node --ros-args "${rec_args[@]}" >"$out/logs/recorder.log" 2>&1 &
     REC_PID=$!
     echo "lapd: started recorder (pid ${REC_PID}), bag ${out}/bag"
-    trap 'stop_live; stop_recorder' EXIT
+    trap 'exit_status=$?; stop_live; stop_recorder "$exit_status"' EXIT
     [ "$live" -eq 1 ] && start_live
     return 0
 }
@@ -124,15 +128,47 @@ start_live() {
          "layout ${LAPD_CONFIG_DIR}/foxglove_layout.json"
 }
 stop_live() { stop_helper "$LIVE_PID"; LIVE_PID=""; }
-stop_recorder() { stop_helper "$REC_PID"; REC_PID=""; }
-stop_helper() {  # stop_helper PID: SIGINT, then SIGKILL after 5 s (the recorder, the live bridge)
+HELPER_RC=0
+stop_helper() {  # stop_helper PID: SIGINT, then SIGKILL after 5 s (the recorder, the live bridge);
+    # its exit code in HELPER_RC
+    HELPER_RC=0
     if [ -n "$1" ] && alive "$1"; then
         kill -INT "$1" 2>/dev/null || true
         local deadline=$((SECONDS + 5))
         while alive "$1" && [ "$SECONDS" -lt "$deadline" ]; do sleep 0.05; done
         alive "$1" && kill -KILL "$1" 2>/dev/null
-        wait "$1" 2>/dev/null || true
+        wait "$1" 2>/dev/null || HELPER_RC=$?
     fi
+}
+recorder_died() {  # the recorder is gone without being told: note it (once) and say so
+    local rc=0
+    [ -n "$REC_DIED" ] && return 0
+    wait "$REC_PID" 2>/dev/null || rc=$?
+    REC_DIED="pid ${REC_PID}, exit code ${rc}"
+    echo "lapd: the recorder (${REC_DIED}) died; the run is not recorded from here; see ${out}/logs/recorder.log" >&2
+}
+stop_recorder() {  # stop_recorder EXIT_STATUS (EXIT trap): stop the recorder after the graph;
+    # recover its bag if it died
+    local status="${1:-0}" rc=0
+    if [ -n "$REC_PID" ]; then
+        if alive "$REC_PID"; then
+            stop_helper "$REC_PID"
+            rc=$HELPER_RC
+            [ "$rc" -ne 0 ] && echo "lapd: the recorder exited with code ${rc} at the end of the run; see ${out}/logs/recorder.log" >&2
+        else
+            recorder_died
+        fi
+    fi
+    REC_PID=""
+    if [ -n "$REC_DIED" ] || [ "$rc" -ne 0 ] || { [ -d "$out/bag" ] && [ ! -f "$out/bag/metadata.yaml" ]; }; then
+        # As `ros2 bag reindex`: metadata.yaml from what the files hold (the last, unfinished
+        # MCAP file recovered up to its last complete chunk).
+        echo "lapd: the bag was not closed by its recorder: lapd-bag reindex ${out}/bag" >&2
+        lapd-bag reindex "$out/bag" >&2 || echo "lapd: lapd-bag reindex failed; the bag may be unreadable" >&2
+        # A run whose recording failed is a failed run, even if the track was done.
+        [ "$status" -eq 0 ] && exit 12
+    fi
+    return 0
 }
 
 declare -A PIDS=()
@@ -270,6 +306,12 @@ on_signal() {
 wait_for_track() {
     local start=$SECONDS name pid rc
     while :; do
+        if [ -n "$REC_PID" ] && ! alive "$REC_PID"; then
+            # A dead recorder (killed, or a write error: disk full) ends the run: what follows
+            # would not be recorded.
+            recorder_died
+            return 12
+        fi
         if ! alive "${PIDS[monitor]}"; then
             rc=0; wait "${PIDS[monitor]}" || rc=$?
             unset 'PIDS[monitor]'

@@ -43,6 +43,7 @@ from lapd_ancillary.tube_loop import MODES, LoopStep, TubeLoop, load_controller_
 from lapd_model.config_files import load_scenario_and_parameters
 from lapd_model.sampling import Measurement, MeasurementAssembler
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.node_params import (
@@ -171,6 +172,7 @@ class AncillaryNode(Node):
 
 
 def main(args=None) -> int:
+    die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
     rclpy.init(args=args)
     node = executor = None
     try:

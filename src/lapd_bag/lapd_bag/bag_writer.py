@@ -295,6 +295,13 @@ class BagWriter:
         self.start_ns = log_time_ns if self.start_ns is None else min(self.start_ns, log_time_ns)
         self.end_ns = max(self.end_ns, log_time_ns)
 
+    def flush(self) -> None:
+        """Write the chunk being filled to the file now (and hand it to the OS), so that a
+        writer killed later loses only what came after (``lapd-bag reindex`` recovers the rest)."""
+        self._check_open()
+        if self._file.count:
+            self._file.mcap.flush()
+
     def _should_split(self, log_time_ns: int) -> bool:
         if self.max_size and self._file.size >= self.max_size:
             return True
@@ -325,12 +332,7 @@ class BagWriter:
         file, self._file = self._file, None
         if file is None:
             return
-        self.files.append({
-            "path": file.path.name,
-            "starting_time": {"nanoseconds_since_epoch": int(file.start_ns)},
-            "duration": {"nanoseconds": int(file.end_ns - file.start_ns)},
-            "message_count": int(file.count),
-        })
+        self.files.append(file_entry(file.path.name, file.start_ns, file.end_ns, file.count))
         try:
             info = self.metadata()["rosbag2_bagfile_information"]
             file.mcap.add_metadata("rosbag2", {
@@ -352,50 +354,13 @@ class BagWriter:
         """metadata.yaml content (version 9), closed files plus the open one."""
         files = list(self.files)
         if self._file is not None:
-            files.append({
-                "path": self._file.path.name,
-                "starting_time": {"nanoseconds_since_epoch": int(self._file.start_ns)},
-                "duration": {"nanoseconds": int(self._file.end_ns - self._file.start_ns)},
-                "message_count": int(self._file.count),
-            })
-        start = self.start_ns if self.start_ns is not None else 0
-        return {"rosbag2_bagfile_information": {
-            "version": METADATA_VERSION,
-            "storage_identifier": STORAGE_ID,
-            "duration": {"nanoseconds": int(self.end_ns - start) if self.start_ns is not None else 0},
-            "starting_time": {"nanoseconds_since_epoch": int(start)},
-            "message_count": int(sum(t.count for t in self.topics.values())),
-            "topics_with_message_count": [
-                {
-                    "topic_metadata": {
-                        "name": t.name,
-                        "type": t.msgtype,
-                        "serialization_format": t.serialization_format,
-                        "offered_qos_profiles": [q.to_v9() for q in t.offered],
-                        "type_description_hash": t.type_hash,
-                    },
-                    "message_count": int(t.count),
-                }
-                for t in self.topics.values()
-            ],
-            "compression_format": "",
-            "compression_mode": "",
-            "relative_file_paths": [f["path"] for f in files],
-            "files": files,
-            "custom_data": dict(self.custom_data) or None,
-            "ros_distro": self.ros_distro,
-        }}
+            files.append(file_entry(self._file.path.name, self._file.start_ns, self._file.end_ns, self._file.count))
+        return bag_metadata(self.topics.values(), files, self.start_ns, self.end_ns, self.ros_distro,
+                            self.custom_data)
 
     def write_metadata(self) -> Path:
         """Write metadata.yaml atomically (tmp file + rename)."""
-        target = self.path / "metadata.yaml"
-        tmp = target.with_suffix(".yaml.tmp")
-        with open(tmp, "w") as handle:
-            yaml.safe_dump(self.metadata(), handle, sort_keys=False, default_flow_style=False)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, target)
-        return target
+        return write_metadata_file(self.path, self.metadata())
 
     def close(self) -> None:
         """Finish the open MCAP file and write metadata.yaml (idempotent)."""
@@ -412,6 +377,62 @@ class BagWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def file_entry(name: str, start_ns: int, end_ns: int, count: int) -> dict:
+    """One ``files`` entry of metadata.yaml."""
+    return {
+        "path": name,
+        "starting_time": {"nanoseconds_since_epoch": int(start_ns)},
+        "duration": {"nanoseconds": int(end_ns - start_ns)},
+        "message_count": int(count),
+    }
+
+
+def bag_metadata(topics: Iterable[_Topic], files: Sequence[dict], start_ns: int | None, end_ns: int,
+                 ros_distro: str = ROS_DISTRO, custom_data: Mapping[str, str] | None = None) -> dict:
+    """metadata.yaml content (version 9) of a bag with these topics and files (``start_ns``
+    None: no message)."""
+    topics = list(topics)
+    start = start_ns if start_ns is not None else 0
+    return {"rosbag2_bagfile_information": {
+        "version": METADATA_VERSION,
+        "storage_identifier": STORAGE_ID,
+        "duration": {"nanoseconds": int(end_ns - start) if start_ns is not None else 0},
+        "starting_time": {"nanoseconds_since_epoch": int(start)},
+        "message_count": int(sum(t.count for t in topics)),
+        "topics_with_message_count": [
+            {
+                "topic_metadata": {
+                    "name": t.name,
+                    "type": t.msgtype,
+                    "serialization_format": t.serialization_format,
+                    "offered_qos_profiles": [q.to_v9() for q in t.offered],
+                    "type_description_hash": t.type_hash,
+                },
+                "message_count": int(t.count),
+            }
+            for t in topics
+        ],
+        "compression_format": "",
+        "compression_mode": "",
+        "relative_file_paths": [f["path"] for f in files],
+        "files": list(files),
+        "custom_data": dict(custom_data or {}) or None,
+        "ros_distro": ros_distro,
+    }}
+
+
+def write_metadata_file(bag: Path, metadata: Mapping) -> Path:
+    """Write ``bag``/metadata.yaml atomically (tmp file + fsync + rename)."""
+    target = Path(bag) / "metadata.yaml"
+    tmp = target.with_suffix(".yaml.tmp")
+    with open(tmp, "w") as handle:
+        yaml.safe_dump(dict(metadata), handle, sort_keys=False, default_flow_style=False)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, target)
+    return target
 
 
 def _full_type(msgtype: str) -> str:

@@ -383,6 +383,16 @@ def compare(bag_a, bag_b, track_length_mm: float | None, json_out) -> int:
     return 0
 
 
+def reindex_bag(bag) -> int:
+    from lapd_bag.reindex import reindex
+
+    for report in reindex(bag):
+        how = "unfinished: recovered and rewritten (original kept as .truncated)" if report.recovered else "finished"
+        print(f"lapd-bag reindex: {report.name}: {report.messages} messages, {how}")
+    print(f"lapd-bag reindex: wrote {Path(bag) / 'metadata.yaml'}")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="lapd-bag", description="rosbag2 MCAP bags of the lapd graph")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -406,6 +416,8 @@ def main(argv=None) -> int:
     p.add_argument("--track-length-mm", type=float, default=None,
                    help="compare only the samples of A on the track (0 <= s <= L)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
+    p = sub.add_parser("reindex", help="rebuild metadata.yaml of a bag whose recorder died (as ros2 bag reindex)")
+    p.add_argument("bag")
     p = sub.add_parser("export", help="one CSV per topic")
     p.add_argument("bag")
     p.add_argument("--csv", required=True, metavar="DIR")
@@ -419,6 +431,8 @@ def main(argv=None) -> int:
             return play_lockstep(args.bag, args.topics, args.answer_timeout, args.ready_timeout)
         if args.command == "play":
             return play(args.bag, args.rate, args.topics, args.clock)
+        if args.command == "reindex":
+            return reindex_bag(args.bag)
         if args.command == "compare":
             return compare(args.bag_a, args.bag_b, args.track_length_mm, args.json)
         return export(args.bag, args.csv)

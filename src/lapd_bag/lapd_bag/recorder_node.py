@@ -20,7 +20,12 @@ A thin rclpy adapter over :class:`lapd_bag.bag_writer.BagWriter`, recording like
 * log time = receive time on the node clock (simulated time under ``use_sim_time``, as
   ``ros2 bag record`` does; 0 before the first ``/clock``); publish time = the DDS source
   timestamp (the publisher's wall clock);
-* SIGINT and SIGTERM end the spin loop; the bag is closed in ``finally``.
+* SIGINT and SIGTERM end the spin loop; the bag is closed in ``finally``;
+* the chunk being filled is written out every 0.5 s, so a recorder killed without warning
+  loses at most the last 0.5 s;
+* a write error (``OSError``: disk full, ...) ends the recording: reported on stderr, exit
+  code 3 (the launch scripts end the run with it); a bag that could not be closed, or whose
+  recorder was killed, is recovered by ``lapd-bag reindex``.
 
 Parameters: ``output_dir`` (bag folder, must not exist; '' = ``$LAPD_WS/bags/<run id>``),
 ``topics`` (string list; default every topic of :mod:`lapd_msgs_py.topics`),
@@ -44,11 +49,17 @@ from rclpy.signals import SignalHandlerOptions
 
 from lapd_bag.bag_writer import BagWriter, BagWriterError, Qos, adapt_request_qos
 from lapd_msgs_py.executor import LeanExecutor
+from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py import qos as lapd_qos
 from lapd_msgs_py import topics as lapd_topics
 
 NODE_NAME = "lapd_recorder"
-POLL_PERIOD_S = 0.1  # as rosbag2's default --polling-interval: a new topic is recorded within 0.1 s
+POLL_PERIOD_S = 0.1
+#: The chunk being filled is written out at least this often [s]: a recorder killed without
+#: warning loses at most this much of the run (lapd-bag reindex recovers the rest).
+FLUSH_PERIOD_S = 0.5
+#: Exit code after a write error (OSError: disk full, ...).
+WRITE_ERROR_EXIT = 3  # as rosbag2's default --polling-interval: a new topic is recorded within 0.1 s
 
 
 def _policy(value) -> str:
@@ -219,21 +230,30 @@ def _on_signal(signum, _frame) -> None:
 def main(args=None) -> int:
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
+    die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = executor = None
     code = 0
     try:
         node = RecorderNode()
         executor = LeanExecutor(node)
-        next_poll = 0.0
+        next_poll = next_flush = 0.0
         while _stop["signal"] is None and rclpy.ok():
             if time.monotonic() >= next_poll:
                 node.poll_graph()
                 next_poll = time.monotonic() + POLL_PERIOD_S
+            if time.monotonic() >= next_flush:
+                node.writer.flush()
+                next_flush = time.monotonic() + FLUSH_PERIOD_S
             executor.spin_once(timeout_sec=0.05)
     except BagWriterError as exc:
         print(f"lapd-recorder-node: {exc}", file=sys.stderr)
         code = 2
+    except OSError as exc:
+        # A write error (disk full, the disk gone, permissions): the recording is incomplete
+        # from here; say so and exit non-zero, so that the launch script ends the run with it.
+        print(f"lapd-recorder-node: write error, recording stopped: {exc}", file=sys.stderr, flush=True)
+        code = WRITE_ERROR_EXIT
     except KeyboardInterrupt:
         pass
     finally:
@@ -242,6 +262,10 @@ def main(args=None) -> int:
         if node is not None:
             try:
                 node.close()
+            except OSError as exc:
+                print(f"lapd-recorder-node: could not close the bag: {exc} "
+                      f"(recover it with: lapd-bag reindex {node.output_dir})", file=sys.stderr, flush=True)
+                code = WRITE_ERROR_EXIT
             finally:
                 node.destroy_node()
         rclpy.try_shutdown()

@@ -51,6 +51,7 @@ from std_msgs.msg import Bool, Float64
 from lapd_identification.experiment import load_experiment
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.executor import LeanExecutor
+from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.node_params import NODE_OPTIONS
 
@@ -196,6 +197,7 @@ class _Signal:
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``lapd-step-driver-node``: 0 when the experiment is done, 1 if interrupted/failed, 2 on bad input."""
     # Own signal handling: rclpy's would shut the context down before the laser-off publish.
+    die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     request = _Signal()
     signal.signal(signal.SIGINT, request)

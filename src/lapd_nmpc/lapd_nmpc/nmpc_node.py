@@ -37,6 +37,7 @@ from lapd_model.config_files import load_controller_sections, load_scenario_and_
 from lapd_model.stability import StabilityConditionError
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.executor import LeanExecutor
+from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters
 from lapd_nmpc.config import nmpc_config_from_mapping
@@ -115,6 +116,7 @@ class NmpcNode(Node):
 
 
 def main(args=None) -> int:
+    die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
     rclpy.init(args=args)
     node = executor = None
     try:

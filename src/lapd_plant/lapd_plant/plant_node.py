@@ -9,7 +9,10 @@ QoS), publishes the three sensor topics (sensor-data QoS) and ``/diagnostics``
     elapsed node-clock time (capped at max(0.05 s, 10 periods), so a stall
     does not produce one huge step) and publishes each sensor sample when its
     channel releases it (rate, noise, latency, dropout of ``cell_file``);
-    stamps are the node clock time of the measurement.
+    stamps are the node clock time of the measurement.  The contract's dead-man
+    (:mod:`lapd_msgs_py.deadman`): when no ``/lapd/laser/enable`` has arrived for
+    ``command_timeout_s`` (0.1 s) the laser is off, when no speed command has, the stage
+    stops, until the commands come back (a dead supervisor does not leave it lasing).
 ``lockstep``
     The node owns ``/clock`` (the other nodes run with ``use_sim_time``).  Per
     step k: publish ``/clock`` t_k, then one sample of each sensor stamped t_k
@@ -24,7 +27,8 @@ QoS), publishes the three sensor topics (sensor-data QoS) and ``/diagnostics``
 Parameters: ``scenario_file`` ('' = ``scenarios/paper_case_study.yaml`` of the
 config folder), ``params_file`` ('' = the scenario's parameter file or the
 default), ``cell_file`` ('' = defaults), ``mode``, ``physics_rate_hz``,
-``sample_step_m``, ``lockstep_max_dt_s``, ``lockstep_timeout_s``, ``expected_nodes``
+``sample_step_m``, ``lockstep_max_dt_s``, ``lockstep_timeout_s``, ``command_timeout_s``
+(real time: the dead-man timeout, (0, 1] s), ``expected_nodes``
 (comma-separated names: the first sample waits, at most 5 s, until these nodes are in the
 graph and every sensor subscription is matched; the launch scripts pass the nodes they
 started), ``realtime_priority``
@@ -57,7 +61,9 @@ from std_msgs.msg import Bool, Float64, Header
 from lapd_model.parameters import config_dir, load_model_parameters
 from lapd_model.scenario import load_scenario
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.deadman import COMMAND_TIMEOUT_S, CommandWatch
 from lapd_msgs_py.executor import LeanExecutor
+from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.time import seconds_to_stamp
@@ -78,6 +84,8 @@ _PARAMETERS = (
     ("lockstep_max_dt_s", 0.02, "lockstep: longest time step (slow stage), s"),
     ("lockstep_timeout_s", 1.0, "lockstep: wall time before a sample is re-published, s"),
     ("expected_nodes", "", "comma-separated node names to see in the graph before the first sample"),
+    ("command_timeout_s", COMMAND_TIMEOUT_S, "realtime: laser off and stage stopped when enable / speed commands "
+                                             "have not arrived for this long (the contract's dead-man), s"),
 )
 
 
@@ -101,6 +109,10 @@ class PlantNode(Node):
         self._power_W = 0.0
         self._speed_m_per_s = 0.0
         self._enable = False
+        # The contract's dead-man (lapd_msgs_py.deadman): in real time a command that is not
+        # refreshed expires, so a dead supervisor does not leave the laser on.
+        self._watch = CommandWatch(self.command_timeout_s)
+        self._deadman_tripped = False
         self._answered: set[int] = set()
         self.steps = 0
         self.resends = 0
@@ -146,7 +158,7 @@ class PlantNode(Node):
                 raise ConfigError(f"parameter {name} = {p[name]!r}: must be a string")
         if p["mode"] not in MODES:
             raise ConfigError(f"parameter mode = {p['mode']!r}: must be one of {', '.join(MODES)}")
-        for name in ("physics_rate_hz", "sample_step_m", "lockstep_max_dt_s", "lockstep_timeout_s"):
+        for name in ("physics_rate_hz", "sample_step_m", "lockstep_max_dt_s", "lockstep_timeout_s", "command_timeout_s"):
             value = p[name]
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
                 math.isfinite(value) and value > 0.0
@@ -159,6 +171,10 @@ class PlantNode(Node):
         self.sample_step_m = p["sample_step_m"]
         self.lockstep_max_dt_s = p["lockstep_max_dt_s"]
         self.lockstep_timeout_s = p["lockstep_timeout_s"]
+        if p["command_timeout_s"] > 1.0:
+            raise ConfigError(f"parameter command_timeout_s = {p['command_timeout_s']!r}: must be in (0, 1] s "
+                              "(the laser lases on for this long after the supervisor is gone)")
+        self.command_timeout_s = p["command_timeout_s"]
         if not isinstance(p["expected_nodes"], str):
             raise ConfigError(f"parameter expected_nodes = {p['expected_nodes']!r}: must be a string of "
                               "comma-separated node names")
@@ -191,10 +207,12 @@ class PlantNode(Node):
         if value is not None:
             with self._lock:
                 self._speed_m_per_s = value
+                self._watch.arrived("speed")
 
     def _on_enable(self, msg: Bool) -> None:
         with self._lock:
             self._enable = bool(msg.data)
+            self._watch.arrived("enable")
 
     # ------------------------------------------------------------------ publishing
     def _publish(self, sensor: str, stamp_s: float, value) -> None:
@@ -222,6 +240,8 @@ class PlantNode(Node):
             "power_cmd_W": cmd[0],
             "speed_cmd_m_per_s": cmd[1],
             "enable_cmd": cmd[2],
+            "deadman_tripped": self._deadman_tripped,
+            "deadman_expirations": self._watch.expirations,
         }
         if self.mode == "lockstep":
             values.update(steps=self.steps, resends=self.resends)
@@ -239,8 +259,26 @@ class PlantNode(Node):
         dt = 0.0 if self._last_s is None else min(max(now_s - self._last_s, 0.0), self._cap_s)
         self._last_s = now_s
         with self._lock:
-            self.cell.advance(dt, self._power_W, self._speed_m_per_s, self._enable)
+            enable, speed = self._enable, self._speed_m_per_s
+            # The dead-man: no enable refresh within command_timeout_s -> laser off; no speed
+            # refresh -> stage stopped (under its acceleration limit), until commands return.
+            fresh_enable, fresh_speed = self._watch.fresh("enable"), self._watch.fresh("speed")
+            if not fresh_enable:
+                enable = False
+            if not fresh_speed:
+                speed = 0.0
+            tripped = (self._enable and not fresh_enable) or (self._speed_m_per_s > 0.0 and not fresh_speed)
+            self.cell.advance(dt, self._power_W, speed, enable)
             ready = self.cell.poll_sensors(now_s)
+        if tripped != self._deadman_tripped:
+            self._deadman_tripped = tripped
+            if tripped:
+                self.get_logger().error(
+                    f"dead-man: no actuator command for {self.command_timeout_s:g} s (enable "
+                    f"{self._watch.age_s('enable'):.3f} s, speed {self._watch.age_s('speed'):.3f} s ago): "
+                    "laser off, stage stopping")
+            else:
+                self.get_logger().info("dead-man: actuator commands are back")
         for sensor, samples in ready.items():
             for stamp_s, value in samples:
                 self._publish(sensor, stamp_s, value)
@@ -364,6 +402,7 @@ class PlantNode(Node):
 
 def main(args=None) -> int:
     """Entry point of ``lapd-plant-node``; returns the exit code (2 on a bad parameter or file)."""
+    die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
     rclpy.init(args=args)
     node = executor = None
     code = 0

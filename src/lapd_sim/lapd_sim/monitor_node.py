@@ -31,6 +31,7 @@ from lapd_model.config_files import load_scenario_and_parameters
 from lapd_model.model import InputBox
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.executor import LeanExecutor
+from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters
 from lapd_sim.figures import write_figures
@@ -176,6 +177,7 @@ def _int(value) -> int | None:
 
 
 def main(args=None) -> int:
+    die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
     rclpy.init(args=args)
     node = executor = None
     code = 0

@@ -48,7 +48,9 @@ from std_srvs.srv import Trigger
 from lapd_model.parameters import config_dir, load_model_parameters
 from lapd_model.scenario import load_scenario
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.deadman import COMMAND_REFRESH_PERIOD_S
 from lapd_msgs_py.executor import LeanExecutor
+from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority
 from lapd_msgs_py import packing, qos, topics
 from lapd_supervisor.loop_latency import LoopLatency
@@ -63,8 +65,9 @@ from lapd_supervisor.state_machine import (
 
 NODE_NAME = "lapd_supervisor"
 DEFAULT_SCENARIO = Path("scenarios") / "paper_case_study.yaml"
-#: Real time: held actuator commands are re-sent at least this often [s].
-COMMAND_REFRESH_S = 0.05
+#: Real time: all three actuator commands (enable too) are re-sent at least this often, in
+#: every state: the refresh a driver's dead-man watches (lapd_msgs_py.deadman) [s].
+COMMAND_REFRESH_S = COMMAND_REFRESH_PERIOD_S
 #: Lockstep: wall time the supervisor waits for the stage sample and proposal answering a sample.
 LOCKSTEP_ANSWER_TIMEOUT_S = 5.0
 #: Stamps closer than this are the same sample [s].
@@ -199,6 +202,8 @@ class SupervisorNode(Node):
         self._auto_started = False
         self._auto_start_refusal = ""
         self._bad_messages = 0
+        self._rogue_seen = False
+        self._rogue_count = 0
         self.publish_counts = collections.Counter()
         self.loop_latency = LoopLatency()
         # Lockstep bookkeeping.
@@ -233,25 +238,32 @@ class SupervisorNode(Node):
         def callback(request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
             ok, message = handler(self._now())
             self.get_logger().info(f"{handler.__name__}: {'accepted' if ok else 'refused'}: {message}")
-            self._tick()
+            # Every request re-asserts the command in force at once, laser off included (an
+            # abort or reset in IDLE too, whatever another node published meanwhile).
+            self._tick(assert_all=True)
             response.success, response.message = bool(ok), str(message)
             return response
         return callback
 
-    def _publish_command(self, command: Command, force: bool = False) -> bool:
+    def _publish_command(self, command: Command, force: bool = False, assert_all: bool = False) -> bool:
         """Publish what changed, what is forced, and a periodic refresh; laser off first.
         Returns whether a power or speed command went out.
 
         Only changes go out at the watchdog rate, so a new proposal reaches the
         actuators at once without flooding every subscriber of the command
         topics; in lockstep the answer to each sample is forced: one command
-        per sample, as in lapd-sim.
+        per sample, as in lapd-sim.  ``assert_all`` sends all three now, the
+        enable included.
         """
         now = time.monotonic()
-        # Held commands are repeated at COMMAND_REFRESH_S so a late-joining driver gets them.
-        refresh = not self._lockstep and now - self._last_command_wall >= COMMAND_REFRESH_S
-        enable_changed = command.laser_enable != self._last_enable
-        if enable_changed and not command.laser_enable:
+        # In real time all three are repeated at COMMAND_REFRESH_S in every state, the enable
+        # too (true or false): a driver's dead-man expires the commands of a supervisor that
+        # is gone (lapd_msgs_py.deadman), and a late-joining driver gets them.  The lockstep
+        # plant waits for each answer instead: the handshake is its dead-man.
+        refresh = assert_all or (not self._lockstep and now - self._last_command_wall >= COMMAND_REFRESH_S)
+        force = force or assert_all
+        send_enable = refresh or command.laser_enable != self._last_enable
+        if send_enable and not command.laser_enable:
             self._publish_enable(False)
         send_power = force or refresh or command.power_W != self._last_power
         send_speed = force or refresh or command.speed_m_per_s != self._last_speed
@@ -263,9 +275,9 @@ class SupervisorNode(Node):
             self._speed_pub.publish(packing.speed_cmd_msg(command.speed_m_per_s))
             self._last_speed = command.speed_m_per_s
             self.publish_counts["speed"] += 1
-        if send_power or send_speed:
+        if refresh:
             self._last_command_wall = now
-        if enable_changed and command.laser_enable:
+        if send_enable and command.laser_enable:
             self._publish_enable(True)
         return send_power or send_speed
 
@@ -304,7 +316,7 @@ class SupervisorNode(Node):
                 self.get_logger().warn(f"auto_start: {message}")
         return self._auto_started
 
-    def _tick(self, force: bool = False) -> bool:
+    def _tick(self, force: bool = False, assert_all: bool = False) -> bool:
         """Step the state machine now and publish the command and the state; returns
         whether a power or speed command went out."""
         now = self._now()
@@ -313,7 +325,7 @@ class SupervisorNode(Node):
             sup.set_nmpc_alive(self.count_publishers(topics.NMPC_REFERENCE_TOPIC) > 0)
             self._next_liveness_s = now + NMPC_LIVENESS_PERIOD_S
         self._try_auto_start(now)
-        sent = self._publish_command(sup.step(now), force)
+        sent = self._publish_command(sup.step(now), force, assert_all)
         self._publish_state()
         return sent
 
@@ -379,7 +391,35 @@ class SupervisorNode(Node):
         self._plan_seen = True
         self.supervisor.on_plan(self._now())
 
+    def _watch_actuator_publishers(self) -> bool:
+        """FAULT, laser off re-asserted, while any other node publishes an actuator topic.
+
+        The supervisor is the only publisher of the three actuator topics (docs/interfaces.md);
+        a driver obeys the latest command, so a second publisher (a stray test tool, a bag
+        played into the live graph, a rogue process) would command the laser.  Checked at
+        every watchdog tick, in every state; while one is there, the safe command goes out at
+        every tick, not only at the refresh.  Returns whether one is there.
+        """
+        foreign = [topic for topic, count in ((t, self.count_publishers(t)) for t in topics.ACTUATOR_TOPICS)
+                   if count > 1]
+        if not foreign:
+            self._rogue_seen = False
+            return False
+        if not self._rogue_seen:
+            me = (self.get_name(), self.get_namespace())
+            names = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" for t in foreign
+                            for i in self.get_publishers_info_by_topic(t) if (i.node_name, i.node_namespace) != me})
+            self._rogue_seen = True
+            self._rogue_count += 1
+            self.supervisor.fault(self._now(), f"another publisher of {', '.join(foreign)} "
+                                               f"({', '.join(names) or 'a node named like this one'}): "
+                                               "the supervisor must be the only one")
+        self._tick(assert_all=True)
+        return True
+
     def _on_timer(self) -> None:
+        if self._watch_actuator_publishers():
+            return
         # A timer that fires late means this process was not scheduled: the executor runs
         # timers before the messages queued meanwhile, so judge staleness on the next tick,
         # once those samples are in (otherwise a CPU stall reads as a dead sensor).
@@ -418,6 +458,8 @@ class SupervisorNode(Node):
         self._pending_stamp = None
 
     def _lockstep_watchdog(self) -> None:
+        if self._watch_actuator_publishers():
+            return
         stamp = self._pending_stamp
         if stamp is None or time.monotonic() - self._pending_since < LOCKSTEP_ANSWER_TIMEOUT_S:
             self._tick()  # liveness and requests while the simulated clock waits for the graph
@@ -448,6 +490,7 @@ class SupervisorNode(Node):
             "position_m": sup.position_m if sup.position_m is not None else "",
             "transitions": len(sup.transitions),
             "bad_messages": self._bad_messages,
+            "foreign_actuator_publishers": self._rogue_count,
             "lockstep": self._lockstep,
         }
         values.update({f"{k}_count": v for k, v in sup.counters.items()})
@@ -502,6 +545,7 @@ def _spin(node: Node, request: _ShutdownRequest) -> None:
 def main(args: list[str] | None = None) -> int:
     """Console script ``lapd-supervisor-node``; exit 2 on a bad parameter."""
     # Own signal handling: rclpy's would shut the context down before the laser-off publish.
+    die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     request = _ShutdownRequest()
     signal.signal(signal.SIGTERM, request)
