@@ -50,6 +50,7 @@ from lapd_model.validation import ConfigError
 from lapd_msgs_py import qos as lapd_qos
 from lapd_msgs_py import topics as lapd_topics
 from lapd_msgs_py.executor import LeanExecutor
+from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_params import NODE_OPTIONS
 
 NODE_NAME = "lapd_live"
@@ -142,6 +143,7 @@ def main(args: list[str] | None = None) -> int:
     stop = _Stop()
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
+    die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
     node = executor = None
     rc = 0
     try:
