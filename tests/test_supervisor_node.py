@@ -232,6 +232,8 @@ def test_sigterm_in_deposit_switches_laser_off(graph, tmp_path):
 @pytest.mark.parametrize("param, message", [
     ("sensor_timeout_s:=-1.0", "sensor_timeout_s = -1.0"),
     ("realtime_priority:=-3", "realtime_priority = -3: must be an integer in [0, 99]"),
+    # in real time nobody publishes /clock: a supervisor on sim time would never time out
+    ("use_sim_time:=true", "use_sim_time = True: refused in real time"),
 ])
 def test_bad_parameter_exits_naming_it(tmp_path, param, message):
     proc, log = _supervisor(tmp_path, param)

@@ -78,3 +78,21 @@ def enter_realtime_priority(node, priority: int) -> int:
         return 0
     node.get_logger().info(f"running under SCHED_FIFO priority {priority} ({threads} threads)")
     return priority
+
+
+def refuse_sim_time_in_real_time(node, lockstep: bool) -> None:
+    """Refuse ``use_sim_time:=true`` unless the node runs in lockstep.
+
+    In real time nobody publishes ``/clock``: a node on sim time would see its clock stand
+    at 0, and every timeout and watchdog on it would never expire (a supervisor whose
+    sensor watchdog never fires).
+
+    Raises
+    ------
+    ConfigError
+        When ``use_sim_time`` is true and ``lockstep`` is false.
+    """
+    if not lockstep and node.get_parameter("use_sim_time").value is True:
+        raise ConfigError("parameter use_sim_time = True: refused in real time (nobody publishes /clock, so the "
+                          "node's clock, and every timeout and watchdog on it, would stand still); only the "
+                          "lockstep simulation runs on sim time")

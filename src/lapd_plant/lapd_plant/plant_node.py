@@ -64,7 +64,8 @@ from lapd_model.validation import ConfigError
 from lapd_msgs_py.deadman import COMMAND_TIMEOUT_S, CommandWatch
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
-from lapd_msgs_py.node_params import NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority
+from lapd_msgs_py.node_params import (NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority,
+                                      refuse_sim_time_in_real_time)
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.time import seconds_to_stamp
 from lapd_plant.cell import Cell, load_cell_config, lockstep_step_duration
@@ -166,6 +167,7 @@ class PlantNode(Node):
                 raise ConfigError(f"parameter {name} = {value!r}: must be a number > 0")
             p[name] = float(value)
         self.mode = p["mode"]
+        refuse_sim_time_in_real_time(self, self.mode == "lockstep")
         self.realtime_priority = declare_realtime_priority(self)
         self.physics_rate_hz = p["physics_rate_hz"]
         self.sample_step_m = p["sample_step_m"]

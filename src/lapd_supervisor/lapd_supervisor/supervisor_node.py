@@ -51,7 +51,8 @@ from lapd_model.validation import ConfigError
 from lapd_msgs_py.deadman import COMMAND_REFRESH_PERIOD_S
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
-from lapd_msgs_py.node_params import NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority
+from lapd_msgs_py.node_params import (NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority,
+                                      refuse_sim_time_in_real_time)
 from lapd_msgs_py import packing, qos, topics
 from lapd_supervisor.loop_latency import LoopLatency
 from lapd_supervisor.state_machine import (
@@ -135,6 +136,7 @@ class SupervisorNode(Node):
         self._lockstep = self._check_type("lockstep", self._declare(
             "lockstep", False, "answer every pyrometer sample on /lapd/sim/step_done"), bool)
         self.realtime_priority = declare_realtime_priority(self)
+        refuse_sim_time_in_real_time(self, self._lockstep)
         # 125 Hz: a lost sensor is seen within sensor_timeout_s + 8 ms (40 + 8 < 50 ms), and
         # the 250 Hz of before took CPU the control loop needed on a 2-core machine.
         rate = self._declare("watchdog_rate_hz", 125.0, "rate of the watchdog/command timer, Hz")
