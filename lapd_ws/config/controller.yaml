@@ -32,3 +32,16 @@ ancillary:
   disturbance_height_m: 2.0e-4       # W: |w_H| <= 0.2 mm per Delta s
   disturbance_temperature_K: 100.0   # W: |w_T| <= 100 K per Delta s
   saturate: true              # saturate the applied input to U
+
+# Drift estimator of the offset-free controller (--controller offset-free): an EKF on
+# (H, T, eta_m scale, eta_q scale); docs/controller.md, "Offset-free".
+estimator:
+  measurement_noise_height_m: 5.0e-6      # R: CCD height std dev per sample
+  measurement_noise_temperature_K: 2.0    # R: pyrometer std dev per sample
+  process_noise_height_m: 2.0e-5          # Q: model error of H per sqrt(m) of track
+  process_noise_temperature_K: 20.0       # Q: model error of T per sqrt(m) of track
+  scale_random_walk: 1.0                  # Q: random walk of each scale per sqrt(m) of track
+  initial_scale_std: 0.2                  # P_0 of each scale at the start of a track
+  scale_min: 0.5                          # admissible box of the scales
+  scale_max: 1.5
+  tube_sigmas: 3.0                        # the tube holds this many std devs of the scale error

@@ -58,6 +58,7 @@ import scipy.linalg
 
 from lapd_model.integrators import build_error_integrator, reference_matrix, reference_nodes
 from lapd_model.model import (
+    NOMINAL_SCALES,
     InputBox,
     ReferencePoint,
     errors_from_state,
@@ -272,22 +273,26 @@ def reduce_generators(generators: np.ndarray, max_generators: int) -> np.ndarray
 
 
 def build_linearisation(params: ModelParameters) -> ca.Function:
-    """CasADi function ``(z[2], u[2], r[4]) -> (F[2], A = dF/dz, B = dF/du)``.
+    """CasADi function ``(z[2], u[2], r[4], theta[2]) -> (F[2], A = dF/dz, B = dF/du, G = dF/dtheta)``.
 
     ``r = (H_d, dH_d/ds, T_d, dT_d/ds)``; F is
-    :func:`lapd_model.model.tracking_error_dynamics` (Eqs. 13-15).
+    :func:`lapd_model.model.tracking_error_dynamics` (Eqs. 13-15) of the model
+    ``params.scaled(*theta)`` (theta = (1, 1): the nominal model; an estimate of
+    the plant's eta_m, eta_q scales otherwise).  G says how much an error of
+    theta moves e' (the tube of the offset-free controller).
     """
     z = ca.SX.sym("z", 2)
     u = ca.SX.sym("u", 2)
     r = ca.SX.sym("r", 4)
+    theta = ca.SX.sym("theta", 2)
     f1, f2 = tracking_error_dynamics(
-        z[0], z[1], u[0], u[1], ReferencePoint(r[0], r[1], r[2], r[3]), params
+        z[0], z[1], u[0], u[1], ReferencePoint(r[0], r[1], r[2], r[3]), params.scaled(theta[0], theta[1])
     )
     F = ca.vertcat(f1, f2)
     return ca.Function(
-        "lapd_ancillary_linearisation", [z, u, r],
-        [F, ca.jacobian(F, z), ca.jacobian(F, u)],
-        ["z", "u", "r"], ["F", "A", "B"],
+        "lapd_ancillary_linearisation", [z, u, r, theta],
+        [F, ca.jacobian(F, z), ca.jacobian(F, u), ca.jacobian(F, theta)],
+        ["z", "u", "r", "theta"], ["F", "A", "B", "G"],
     )
 
 
@@ -426,21 +431,23 @@ class AncillaryController:
         self._plan: NominalPlan | None = None
 
     # ----------------------------------------------------------------- model
-    def linearise(self, errors, inputs, reference: ReferencePoint):
-        """(F, A, B) of Eq. (22) at a point, as numpy arrays ((2,), (2, 2), (2, 2))."""
-        F, A, B = self._linearisation(
-            np.asarray(errors, dtype=float), np.asarray(inputs, dtype=float), _reference_vector(reference)
+    def linearise(self, errors, inputs, reference: ReferencePoint, scales=NOMINAL_SCALES):
+        """(F, A, B) of Eq. (22) at a point, as numpy arrays ((2,), (2, 2), (2, 2)), of the
+        model with eta_m0, eta_q0 scaled by ``scales`` (the nominal model by default)."""
+        F, A, B, _ = self._linearisation(
+            np.asarray(errors, dtype=float), np.asarray(inputs, dtype=float), _reference_vector(reference),
+            np.asarray(scales, dtype=float),
         )
         return np.asarray(F).reshape(2), np.asarray(A), np.asarray(B)
 
-    def _linearise_steps(self, errors: np.ndarray, inputs: np.ndarray, refs: np.ndarray):
-        """:meth:`linearise` at K points at once: errors, inputs (K, 2), refs (K, 4) ->
-        F (K, 2), A (K, 2, 2), B (K, 2, 2)."""
+    def _linearise_steps(self, errors: np.ndarray, inputs: np.ndarray, refs: np.ndarray, scales: np.ndarray):
+        """:meth:`linearise` at K points at once: errors, inputs (K, 2), refs (K, 4), scales (2,) ->
+        F (K, 2), A (K, 2, 2), B (K, 2, 2), G = dF/dtheta (K, 2, 2)."""
         count = errors.shape[0]
-        F, A, B = self._mapped(self._linearisation, count)(errors.T, inputs.T, refs.T)
+        F, A, B, G = self._mapped(self._linearisation, count)(errors.T, inputs.T, refs.T, scales)
         # CasADi's map stacks the outputs side by side: (2, 2 K) -> (K, 2, 2)
         unstack = lambda m: np.asarray(m).reshape(2, count, 2).transpose(1, 0, 2)  # noqa: E731
-        return np.asarray(F).T, unstack(A), unstack(B)
+        return np.asarray(F).T, unstack(A), unstack(B), unstack(G)
 
     def _mapped(self, function: ca.Function, count: int) -> ca.Function:
         """``function.map(count)``, built once per count."""
@@ -467,6 +474,8 @@ class AncillaryController:
         plan: NominalPlan,
         reference_points: Sequence[ReferencePoint] | None = None,
         reference_at: Callable[[float], ReferencePoint] | None = None,
+        scales=NOMINAL_SCALES,
+        scale_uncertainty=None,
     ) -> None:
         """Take a new nominal plan (Table 2, steps 1-2): gains, nominal samples, tube.
 
@@ -482,6 +491,15 @@ class AncillaryController:
             measurements into errors and to integrate the nominal model).
             When omitted, the reference of step k is extended linearly from
             ``reference_points[k]`` with its slopes.
+        scales : (2,) float, optional
+            Scales of eta_m0 and eta_q0 of the model the plan was made with
+            (the offset-free controller's estimate, :mod:`lapd_ancillary.estimator`):
+            the linearisations and the nominal samples use the same model.
+        scale_uncertainty : (2,) float, optional
+            Half-widths of what remains uncertain about ``scales``.  When given,
+            the tube's disturbance set per sample is what that uncertainty can
+            do to e' over one sample, ``|dF/dtheta| scale_uncertainty delta s``
+            at each reference step, instead of the configured W / M.
 
         Raises
         ------
@@ -534,7 +552,10 @@ class AncillaryController:
         # one batched expm and one batched doubling DARE per plan, not N of each (the gains of
         # a plan cost 1.3 instead of 3.3 ms at N = 4, M = 1, and a sensor sample that arrives
         # meanwhile waits).
-        F, A, B = self._linearise_steps(errors[:steps], inputs, step_refs)
+        scales = np.asarray(scales, dtype=float).reshape(2)
+        if not (np.all(np.isfinite(scales)) and np.all(scales > 0.0)):
+            raise ValueError(f"scales = {scales.tolist()}: must be finite and > 0")
+        F, A, B, G = self._linearise_steps(errors[:steps], inputs, step_refs, scales)
         c = F - np.einsum("kij,kj->ki", A, errors[:steps]) - np.einsum("kij,kj->ki", B, inputs)
         A_d, B_d, c_d = discretise_steps(A, B, c, delta)
         gains, _, gain_ok = lqr_gains(A_d, B_d, self.Q, self.R)  # K = 0: feed-forward only there
@@ -547,17 +568,26 @@ class AncillaryController:
         for j in range(M):
             samples = np.arange(steps) * M + j
             nominal[samples] = state
-            state = np.asarray(integrate(state.T, inputs.T, node_refs[:, samples, :].reshape(4, -1))).T
+            state = np.asarray(integrate(state.T, inputs.T, node_refs[:, samples, :].reshape(4, -1), scales)).T
         end_mismatch = np.max(np.abs(state - errors[1:steps + 1]), axis=1)
         nominal[P] = errors[steps]
         if not np.all(np.isfinite(nominal)):
             raise ValueError("nominal trajectory is not finite (model integration failed)")
 
         # Tube, Eq. (30): R_0 = {0}, R_{i+1} = A_K,i R_i (+) W_sub.
+        if scale_uncertainty is None:
+            step_disturbance = np.broadcast_to(self.disturbance_generators, (steps, 2, 2))
+        else:
+            spread = np.asarray(scale_uncertainty, dtype=float).reshape(2)
+            if not (np.all(np.isfinite(spread)) and np.all(spread >= 0.0)):
+                raise ValueError(f"scale_uncertainty = {spread.tolist()}: must be finite and >= 0")
+            # The box hull of G dtheta delta s over |dtheta_j| <= spread_j, one per step.
+            step_disturbance = np.zeros((steps, 2, 2))
+            step_disturbance[:, [0, 1], [0, 1]] = np.abs(G) @ spread * delta
         widths = np.zeros((P + 1, 2))
         generators = np.zeros((2, 0))
         for i in range(P):
-            generators = np.hstack([closed[i // M] @ generators, self.disturbance_generators])
+            generators = np.hstack([closed[i // M] @ generators, step_disturbance[i // M]])
             generators = reduce_generators(generators, self.max_generators)
             widths[i + 1] = np.sum(np.abs(generators), axis=1)
 
@@ -567,6 +597,7 @@ class AncillaryController:
             self.params,
         )
         self._plan = plan
+        self._scales = scales
         self._step_refs = step_refs
         self._sample_s = sample_s
         self._sample_refs = sample_refs

@@ -20,7 +20,7 @@ DEFAULT_SCENARIO = Path("scenarios") / "paper_case_study.yaml"
 #: File name of the default controller settings in the configuration folder.
 DEFAULT_CONTROLLER_FILE = "controller.yaml"
 #: Sections of a controller settings file.
-CONTROLLER_SECTIONS = ("nmpc", "ancillary")
+CONTROLLER_SECTIONS = ("nmpc", "ancillary", "estimator")
 
 
 def load_scenario_and_parameters(scenario_file: str | Path = "",
@@ -47,7 +47,8 @@ def load_scenario_and_parameters(scenario_file: str | Path = "",
 
 
 def load_controller_sections(controller_file: str | Path = "") -> dict[str, Mapping[str, Any]]:
-    """The ``nmpc`` and ``ancillary`` sections of a controller settings file ('' = the default file).
+    """The ``nmpc``, ``ancillary`` and ``estimator`` sections of a controller settings file ('' = the
+    default file).
 
     Sections are returned unvalidated (each controller validates its own);
     an absent section is an empty mapping, an unknown one is refused.

@@ -4,6 +4,12 @@ The NMPC's shooting intervals (length Delta s) and the ancillary loop's
 nominal samples (length Delta s / M) both integrate
 ``e' = F(e, u; reference(s))`` with the input held, by classic RK4 with the
 reference sampled at the RK4 nodes (start, middle, end of each step).
+
+Both take the model's scales ``theta = (eta_m scale, eta_q scale)`` as an
+input: the model is ``params.scaled(*theta)`` (Eqs. 2 and 5 are proportional
+to eta_m0 and eta_q0), so an estimate of the plant's scales reaches the
+controllers as a number, without rebuilding a CasADi function (theta = (1, 1)
+is the nominal model).
 """
 
 from __future__ import annotations
@@ -28,17 +34,20 @@ def rk4_step(dynamics: Callable, z, u, refs, h):
 
 def build_error_integrator(params: ModelParameters, length_m: float, rk4_steps: int,
                            name: str = "lapd_error_integrator") -> ca.Function:
-    """CasADi function ``(z[2], u[2], refs[4, 2 n + 1]) -> z_end`` over ``length_m`` in ``n`` RK4 steps.
+    """CasADi function ``(z[2], u[2], refs[4, 2 n + 1], theta[2]) -> z_end`` over ``length_m`` in
+    ``n`` RK4 steps.
 
-    ``refs`` holds (H_d, dH_d/ds, T_d, dT_d/ds) at the nodes
+    ``theta`` scales eta_m0 and eta_q0 of ``params`` (module notes); ``refs`` holds (H_d, dH_d/ds, T_d, dT_d/ds) at the nodes
     ``s_start + j length / (2 n)``, j = 0..2n (see :func:`reference_nodes`).
     """
     z = ca.SX.sym("z", 2)
     u = ca.SX.sym("u", 2)
     refs = ca.SX.sym("refs", 4, 2 * rk4_steps + 1)
+    theta = ca.SX.sym("theta", 2)
+    model = params.scaled(theta[0], theta[1])
 
     def dynamics(state, inputs, ref):
-        f1, f2 = tracking_error_dynamics(state[0], state[1], inputs[0], inputs[1], ref, params)
+        f1, f2 = tracking_error_dynamics(state[0], state[1], inputs[0], inputs[1], ref, model)
         return ca.vertcat(f1, f2)
 
     h = length_m / rk4_steps
@@ -46,7 +55,7 @@ def build_error_integrator(params: ModelParameters, length_m: float, rk4_steps: 
     for j in range(rk4_steps):
         nodes = [ReferencePoint(*ca.vertsplit(refs[:, 2 * j + i])) for i in range(3)]
         state = rk4_step(dynamics, state, u, nodes, h)
-    return ca.Function(name, [z, u, refs], [state])
+    return ca.Function(name, [z, u, refs, theta], [state])
 
 
 def reference_nodes(length_m: float, rk4_steps: int, intervals: int = 1) -> np.ndarray:

@@ -34,6 +34,10 @@ import numpy as np
 
 from lapd_model.parameters import ModelParameters
 
+#: Scales (eta_m0, eta_q0) of the nominal model: ``params.scaled(*NOMINAL_SCALES)`` is ``params``.
+#: The offset-free controller replaces them by its estimate of the plant's.
+NOMINAL_SCALES = (1.0, 1.0)
+
 def _scalar_exp(x: float) -> float:
     try:
         return math.exp(x)

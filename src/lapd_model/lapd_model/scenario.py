@@ -9,7 +9,9 @@ fields of :class:`Scenario`.
 Plant disturbances (used by :mod:`lapd_plant.simulated_plant`):
 
 * ``plant.eta_m_scale`` / ``plant.eta_q_scale``: the true plant's eta_m0 and
-  eta_q0 are the nominal ones times these (paper Sec. 4: 1.1 each);
+  eta_q0 are the nominal ones times these (paper Sec. 4: 1.1 each); a number,
+  or a schedule along the track (steps, ramps, piecewise linear:
+  :mod:`lapd_model.scale_schedule`);
 * ``plant.noise``: zero-mean Gaussian measurement noise with the given
   standard deviations, from a numpy Generator seeded with ``seed``;
 * ``plant.additive`` (optional): a bounded additive disturbance on dH/dt and
@@ -29,6 +31,7 @@ import numpy as np
 from lapd_model.model import InputBox
 from lapd_model.parameters import ModelParameters, load_model_parameters
 from lapd_model.reference import ReferencePair, profile_from_mapping
+from lapd_model.scale_schedule import ScaleSchedule, scale_schedule_from_value
 from lapd_model.steady_state import inverse_steady_state
 from lapd_model.validation import (
     ConfigError,
@@ -49,10 +52,10 @@ _INITIAL = (
     Number("power_W", low=0.0, doc="laser power applied before the first control move, W"),
     Number("speed_mm_s", low=0.0, doc="scanning speed applied before the first control move, mm/s"),
 )
-_PLANT_SCALES = (
-    positive("eta_m_scale", "true/nominal powder catch efficiency eta_m0, 1", default=1.0),
-    positive("eta_q_scale", "true/nominal laser absorptivity eta_q0, 1", default=1.0),
-)
+_PLANT_SCALES = {
+    "eta_m_scale": "true/nominal powder catch efficiency eta_m0, 1",
+    "eta_q_scale": "true/nominal laser absorptivity eta_q0, 1",
+}
 _NOISE = (
     Number("height_mm", low=0.0, doc="std dev of the height measurement noise, mm", default=0.0),
     Number("temperature_K", low=0.0, doc="std dev of the temperature measurement noise, K", default=0.0),
@@ -81,7 +84,10 @@ class Scenario:
     initial_power_W, initial_speed_m_per_s : float
         Inputs applied before the first control move.
     eta_m_scale, eta_q_scale : float
-        True plant's eta_m0, eta_q0 relative to the nominal model.
+        True plant's eta_m0, eta_q0 relative to the nominal model at s = 0.
+    eta_m_schedule, eta_q_schedule : ScaleSchedule or None
+        The same along the track when they move (None: constant); see
+        :meth:`plant_scales_at`.
     noise_height_m, noise_temperature_K : float
         Measurement noise standard deviations; ``noise_seed`` seeds its generator.
     additive_height_m_per_s, additive_temperature_K_per_s : float
@@ -104,6 +110,8 @@ class Scenario:
     initial_speed_m_per_s: float
     eta_m_scale: float = 1.0
     eta_q_scale: float = 1.0
+    eta_m_schedule: ScaleSchedule | None = None
+    eta_q_schedule: ScaleSchedule | None = None
     noise_height_m: float = 0.0
     noise_temperature_K: float = 0.0
     noise_seed: int = 0
@@ -119,6 +127,20 @@ class Scenario:
     def has_additive(self) -> bool:
         """Whether the additive disturbance is switched on (a bound > 0)."""
         return self.additive_height_m_per_s > 0.0 or self.additive_temperature_K_per_s > 0.0
+
+    @property
+    def has_moving_scales(self) -> bool:
+        """Whether eta_m or eta_q of the true plant moves along the track."""
+        return self.eta_m_schedule is not None or self.eta_q_schedule is not None
+
+    def plant_scales_at(self, s_m):
+        """True plant's (eta_m0, eta_q0) scales at track position(s) ``s_m`` [m]."""
+        m = self.eta_m_scale if self.eta_m_schedule is None else self.eta_m_schedule.value(s_m)
+        q = self.eta_q_scale if self.eta_q_schedule is None else self.eta_q_schedule.value(s_m)
+        if np.ndim(s_m) > 0:
+            shape = np.shape(s_m)
+            return np.broadcast_to(m, shape).astype(float), np.broadcast_to(q, shape).astype(float)
+        return float(m), float(q)
 
     def nominal_parameters(self) -> ModelParameters:
         """The controllers' nominal model: ``parameter_file`` or the default file."""
@@ -242,9 +264,9 @@ def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | No
         initial = read_numbers(data["initial"], _INITIAL, "initial.")
 
         plant = require_mapping(data.get("plant", {}) or {}, "plant")
-        check_keys(plant, [f.name for f in _PLANT_SCALES] + ["noise", "additive"], "plant.")
-        scales = read_numbers({k: v for k, v in plant.items() if k not in ("noise", "additive")},
-                              _PLANT_SCALES, "plant.")
+        check_keys(plant, list(_PLANT_SCALES) + ["noise", "additive"], "plant.")
+        schedules = {key: scale_schedule_from_value(plant.get(key, 1.0), "plant.", key, doc)
+                     for key, doc in _PLANT_SCALES.items()}
         noise, noise_seed = _numbers_and_seed(plant.get("noise", {}) or {}, _NOISE, "plant.noise.")
         additive, additive_seed = _numbers_and_seed(plant.get("additive", {}) or {}, _ADDITIVE, "plant.additive.")
 
@@ -275,8 +297,10 @@ def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | No
             initial_temperature_K=initial["temperature_K"],
             initial_power_W=initial["power_W"],
             initial_speed_m_per_s=initial["speed_mm_s"] * 1e-3,
-            eta_m_scale=scales["eta_m_scale"],
-            eta_q_scale=scales["eta_q_scale"],
+            eta_m_scale=float(schedules["eta_m_scale"].value(0.0)),
+            eta_q_scale=float(schedules["eta_q_scale"].value(0.0)),
+            eta_m_schedule=None if schedules["eta_m_scale"].is_constant else schedules["eta_m_scale"],
+            eta_q_schedule=None if schedules["eta_q_scale"].is_constant else schedules["eta_q_scale"],
             noise_height_m=noise["height_mm"] * 1e-3,
             noise_temperature_K=noise["temperature_K"],
             noise_seed=noise_seed,

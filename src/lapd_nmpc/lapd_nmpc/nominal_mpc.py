@@ -13,8 +13,10 @@ Constraints: shooting continuity; gamma_k in V (U shrunk about its centre by
 alpha_2); rate limits |gamma_k - gamma_{k-1}| <= Delta V with gamma_{-1} the
 last applied input; optionally the terminal half-space (21).
 
-The NLP is built once (with the reference samples, the measured state and the
-last input as parameters), optionally compiled to C, and each solve is warm
+The NLP is built once (with the reference samples, the measured state, the
+last input and the model's scales theta of eta_m0 and eta_q0 as parameters:
+theta = (1, 1) is the nominal model, the offset-free controller passes its
+estimate of the plant's, so planning with the estimated model needs no rebuild), optionally compiled to C, and each solve is warm
 started from the previous solution shifted by the N steps that elapsed.
 
 Solvers: the default ``sqp`` is CasADi's sqpmethod with the qrqp QP solver and
@@ -43,7 +45,7 @@ import casadi as ca
 import numpy as np
 
 from lapd_model.integrators import build_error_integrator, reference_matrix, reference_nodes
-from lapd_model.model import InputBox, ReferencePoint, errors_from_state, state_from_errors
+from lapd_model.model import NOMINAL_SCALES, InputBox, ReferencePoint, errors_from_state, state_from_errors
 from lapd_model.parameters import ModelParameters
 from lapd_model.plan import NominalPlan, PlanRequest
 from lapd_model.stability import require_parameter_conditions, terminal_constraint
@@ -139,6 +141,7 @@ class NominalMPC:
         z0 = ca.SX.sym("z0", 2)
         last_input = ca.SX.sym("u_last", 2)
         refs = ca.SX.sym("refs", 4, n_ref)
+        theta = ca.SX.sym("theta", 2)  # scales of eta_m0, eta_q0 of the model planned with
         Q = ca.diag(ca.DM([c.q11, c.q22]))
         R = ca.diag(ca.DM([c.r11, c.r22]))
 
@@ -150,7 +153,7 @@ class NominalMPC:
             window = refs[:, 2 * n_sub * k: 2 * n_sub * (k + 1) + 1]
             # Eq. (17): integral of the stage cost by the rectangle rule on Delta s.
             cost += c.step_m * (ca.bilin(Q, previous_state) + ca.bilin(R, gamma))
-            gaps.append(self._interval(previous_state, gamma, window) - states[:, k])
+            gaps.append(self._interval(previous_state, gamma, window, theta) - states[:, k])
             rates.append(gamma - previous_input)
             previous_state, previous_input = states[:, k], gamma
         terminal = states[:, Np - 1]
@@ -161,15 +164,14 @@ class NominalMPC:
         ubg = [np.zeros(2 * Np), np.tile(self.rate_limit, Np)]
         if c.terminal_constraint:
             terminal_ref = ReferencePoint(*ca.vertsplit(refs[:, n_ref - 1]))
-            constraints.append(
-                terminal_constraint(terminal[0], terminal[1], inputs[0, Np - 1], terminal_ref, c.r22, c.K2, p)
-            )
+            constraints.append(terminal_constraint(terminal[0], terminal[1], inputs[0, Np - 1], terminal_ref,
+                                                   c.r22, c.K2, p.scaled(theta[0], theta[1])))
             lbg.append([-np.inf])
             ubg.append([0.0])
         self._terminal_index = 4 * Np if c.terminal_constraint else None
 
         decision = ca.vertcat(ca.vec(states), ca.vec(inputs))
-        parameters = ca.vertcat(z0, last_input, ca.vec(refs))
+        parameters = ca.vertcat(z0, last_input, ca.vec(refs), theta)
         nlp = {"x": decision, "p": parameters, "f": cost, "g": ca.vertcat(*constraints)}
         self._lbg = np.concatenate(lbg)
         self._ubg = np.concatenate(ubg)
@@ -292,7 +294,8 @@ class NominalMPC:
 
     def plan(self, s0_m: float, height_m: float, temperature_K: float,
              last_power_W: float, last_speed_m_per_s: float,
-             reference_at: ReferenceFunction, source_stamp_s: float = float("nan")) -> NominalPlan:
+             reference_at: ReferenceFunction, source_stamp_s: float = float("nan"),
+             scales=NOMINAL_SCALES) -> NominalPlan:
         """Solve Eq. (19) from the measured state and return the whole prediction.
 
         The first N steps (``plan.head(config.reference_steps)``) are the
@@ -311,6 +314,10 @@ class NominalMPC:
             Desired profile at an array of positions [m].
         source_stamp_s : float, optional
             Stamp of the measurement, carried in the plan.
+        scales : (2,) float, optional
+            Scales of eta_m0 and eta_q0 of the model to plan with (NLP
+            parameters): the nominal model by default, the estimate of the
+            plant's for the offset-free controller.
         """
         c, p = self.config, self.params
         Np = c.prediction_steps
@@ -321,8 +328,11 @@ class NominalMPC:
         last_input = np.array([last_power_W / p.power_max_W, last_speed_m_per_s / p.speed_max_m_per_s])
         last_input = np.clip(np.nan_to_num(last_input, nan=0.5), self.input_low - self.rate_limit,
                              self.input_high + self.rate_limit)
-        guess = self._initial_guess(z0, last_input, ref_matrix)
-        parameters = np.concatenate([z0, last_input, ref_matrix.T.ravel()])
+        scales = np.asarray(scales, dtype=float).reshape(2)
+        if not (np.all(np.isfinite(scales)) and np.all(scales > 0.0)):
+            raise ValueError(f"scales = {scales.tolist()}: must be finite and > 0")
+        guess = self._initial_guess(z0, last_input, ref_matrix, scales)
+        parameters = np.concatenate([z0, last_input, ref_matrix.T.ravel(), scales])
 
         arguments = dict(x0=guess, p=parameters, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
         started = time.perf_counter()
@@ -344,7 +354,7 @@ class NominalMPC:
             if self._terminal_index is not None:
                 self.statistics.terminal_infeasible += 1
             inputs = self._fallback_inputs(last_input)
-            states = self._simulate(z0, inputs, ref_matrix)
+            states = self._simulate(z0, inputs, ref_matrix, scales)
         elif terminal_active:
             self.statistics.terminal_active += 1
         self._previous = (states, inputs)
@@ -375,23 +385,25 @@ class NominalMPC:
         inputs = np.vstack([inputs[N:], np.repeat(inputs[-1:], N, axis=0)])
         return states, inputs
 
-    def _initial_guess(self, z0, last_input, ref_matrix) -> np.ndarray:
+    def _initial_guess(self, z0, last_input, ref_matrix, scales) -> np.ndarray:
         shifted = self._shifted()
         if shifted is not None:
             _, inputs = shifted
         else:
-            inputs = self._feedforward_inputs(ref_matrix, last_input)
+            inputs = self._feedforward_inputs(ref_matrix, last_input, scales)
         inputs = self._respect_limits(inputs, last_input)
-        states = self._simulate(z0, inputs, ref_matrix)
+        states = self._simulate(z0, inputs, ref_matrix, scales)
         return np.concatenate([states.ravel(), inputs.ravel()])
 
-    def _feedforward_inputs(self, ref_matrix, last_input) -> np.ndarray:
-        """Cold-start guess: the inputs whose steady state is the reference at each step."""
+    def _feedforward_inputs(self, ref_matrix, last_input, scales) -> np.ndarray:
+        """Cold-start guess: the inputs whose steady state (of the model planned with) is the
+        reference at each step."""
         n2 = 2 * self.config.integrator_substeps
+        model = self.params if tuple(scales) == NOMINAL_SCALES else self.params.scaled(*scales)
         inputs = []
         for k in range(self.config.prediction_steps):
             height, temperature = ref_matrix[0, n2 * (k + 1)], ref_matrix[2, n2 * (k + 1)]
-            inverse = inverse_steady_state(height, temperature, self.params, self.tightened_box)
+            inverse = inverse_steady_state(height, temperature, model, self.tightened_box)
             if inverse.feasible:
                 inputs.append([inverse.power_W / self.params.power_max_W,
                                inverse.speed_m_per_s / self.params.speed_max_m_per_s])
@@ -417,12 +429,12 @@ class NominalMPC:
             inputs = shifted[1]
         return self._respect_limits(np.nan_to_num(inputs, nan=0.5), last_input)
 
-    def _simulate(self, z0, inputs, ref_matrix) -> np.ndarray:
+    def _simulate(self, z0, inputs, ref_matrix, scales) -> np.ndarray:
         """Nominal states z_1..z_Np under ``inputs`` (the shooting integrator)."""
         n2 = 2 * self.config.integrator_substeps
         states, z = [], z0
         for k, gamma in enumerate(inputs):
-            z = np.asarray(self._interval(z, gamma, ref_matrix[:, n2 * k: n2 * (k + 1) + 1])).ravel()
+            z = np.asarray(self._interval(z, gamma, ref_matrix[:, n2 * k: n2 * (k + 1) + 1], scales)).ravel()
             states.append(z)
         states = np.array(states)
         return np.nan_to_num(states, nan=0.0, posinf=0.0, neginf=0.0)

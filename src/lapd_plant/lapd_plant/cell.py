@@ -356,7 +356,8 @@ class Cell:
     def __init__(self, scenario, params: ModelParameters, config: CellConfig | None = None) -> None:
         self.config = config = config if config is not None else CellConfig()
         self.scenario = scenario
-        self.plant = plant_from_scenario(scenario, params)
+        # The plant's track position is the stage's: a moving scale follows the stage.
+        self.plant = plant_from_scenario(scenario, params, position_offset_m=config.stage_start_m)
         self._ambient_K = self.plant.params.ambient_temperature_K
         self.plant.reset_state(0.0, self._ambient_K)  # cold start, laser off
         self.stage = Stage(config.stage_start_m, config.max_acceleration_m_per_s2)

@@ -31,6 +31,11 @@ Modelling choices outside the paper's equations (documented here once):
   ambient temperature T_0 of Eq. (7) is the part's lumped temperature, held
   over each :meth:`SimulatedPlant.advance` call (it moves by millikelvin per
   millisecond), and the part takes the laser power of the call.
+* **Moving scales** (optional, ``scale_schedule``): the true eta_m0 and eta_q0
+  are the nominal ones times ``scale_schedule(s)`` at the track position s
+  of each RK4 step's midpoint (``position_offset_m`` plus the stage travel),
+  so a ramp or a step of a scenario's ``plant.eta_*_scale`` is followed to
+  within one step (at most ``max_step_s`` of travel).
 """
 
 from __future__ import annotations
@@ -87,6 +92,11 @@ class SimulatedPlant:
     part : PartHeat, optional
         The part's heat (multi-layer builds): its temperature is T_0 of Eq. (7).
         None: T_0 is ``params_true.ambient_temperature_K`` (the paper's single track).
+    scale_schedule : callable s [m] -> (eta_m scale, eta_q scale), optional
+        Scales of ``params_true``'s eta_m0, eta_q0 that move along the track
+        (see the module notes); ``params_true`` is then the unscaled model.
+    position_offset_m : float
+        Track position [m] at construction (the cell's stage starts before s = 0).
     """
 
     def __init__(
@@ -102,6 +112,8 @@ class SimulatedPlant:
         noise_temperature_K: float = 0.0,
         measurement_rng: np.random.Generator | None = None,
         part: PartHeat | None = None,
+        scale_schedule=None,
+        position_offset_m: float = 0.0,
     ) -> None:
         if not max_step_s > 0.0:
             raise ValueError(f"max_step_s = {max_step_s!r}: must be > 0")
@@ -111,6 +123,10 @@ class SimulatedPlant:
             raise ValueError("noise standard deviations must be >= 0")
         self.params = params_true
         self.part = part
+        self._unscaled_params = params_true
+        self._scale_schedule = scale_schedule
+        self._scales: tuple[float, ...] = ()  # of the schedule, last applied
+        self.position_offset_m = float(position_offset_m)
         self.max_step_s = float(max_step_s)
         self.noise_height_m = float(noise_height_m)
         self.noise_temperature_K = float(noise_temperature_K)
@@ -147,6 +163,17 @@ class SimulatedPlant:
         return self._distance
 
     @property
+    def track_position_m(self) -> float:
+        """Track position s [m]: ``position_offset_m`` plus the stage travel."""
+        return self.position_offset_m + self._distance
+
+    def _follow_schedule(self, s_m: float) -> None:
+        scales = tuple(float(x) for x in self._scale_schedule(s_m))
+        if scales != self._scales:
+            self._scales = scales
+            self.params = self._unscaled_params.scaled(*scales)
+
+    @property
     def disturbance(self) -> tuple[float, float]:
         """Current additive disturbance (w_H [m/s], w_T [K/s])."""
         return self._disturbance
@@ -181,12 +208,14 @@ class SimulatedPlant:
             dtemperature = (p.ambient_temperature_K - temperature) / p.tau_T_s
         return float(dheight) + self._disturbance[0], float(dtemperature) + self._disturbance[1]
 
-    def _integrate(self, power, speed, duration, laser_on) -> None:
+    def _integrate(self, power, speed, duration, laser_on, travelled=0.0) -> None:
         steps = max(1, int(math.ceil(duration / self.max_step_s - 1e-9)))
         h = duration / steps
         H, T = self._height, self._temperature
         f = self._derivatives
-        for _ in range(steps):
+        for step in range(steps):
+            if self._scale_schedule is not None:  # the scales at the step's midpoint
+                self._follow_schedule(self.track_position_m + travelled + speed * h * (step + 0.5))
             k1 = f(H, T, power, speed, laser_on)
             k2 = f(H + 0.5 * h * k1[0], T + 0.5 * h * k1[1], power, speed, laser_on)
             k3 = f(H + 0.5 * h * k2[0], T + 0.5 * h * k2[1], power, speed, laser_on)
@@ -209,12 +238,14 @@ class SimulatedPlant:
                 raise ValueError(f"{label} = {value!r}: must be finite and >= 0")
         if self.part is not None:  # the part's temperature is the pool's surrounding T_0, Eq. (7)
             self.params = self.params.replace(ambient_temperature_K=self.part.temperature_K)
+            self._unscaled_params = self._unscaled_params.replace(ambient_temperature_K=self.part.temperature_K)
+        start = self._time
         end = self._time + duration
         while self._time < end - _TIME_EPS:
             segment_end = end
             if self._additive is not None:
                 segment_end = min(end, self._next_draw_s)
-            self._integrate(power, speed, segment_end - self._time, laser_on)
+            self._integrate(power, speed, segment_end - self._time, laser_on, speed * (self._time - start))
             self._time = segment_end
             if self._additive is not None and self._time >= self._next_draw_s - _TIME_EPS:
                 self._draw()
@@ -240,10 +271,12 @@ class SimulatedPlant:
 
 
 def plant_from_scenario(scenario, params: ModelParameters, *, max_step_s: float = 1e-3,
-                        part: PartHeat | None = None) -> SimulatedPlant:
+                        part: PartHeat | None = None, position_offset_m: float = 0.0) -> SimulatedPlant:
     """The true plant of a scenario: ``params.scaled(eta_m_scale, eta_q_scale)``.
 
-    Initial state, measurement noise (generator seeded with ``noise_seed``) and
+    Scales that move along the track (``scenario.has_moving_scales``) are
+    followed at the plant's track position, which starts at
+    ``position_offset_m`` [m].  Initial state, measurement noise (generator seeded with ``noise_seed``) and
     the optional additive disturbance (generator seeded with ``additive_seed``)
     come from the :class:`~lapd_model.scenario.Scenario`.
     """
@@ -252,8 +285,9 @@ def plant_from_scenario(scenario, params: ModelParameters, *, max_step_s: float 
         additive = AdditiveDisturbance(
             scenario.additive_height_m_per_s, scenario.additive_temperature_K_per_s, scenario.additive_hold_s
         )
+    moving = getattr(scenario, "has_moving_scales", False)
     return SimulatedPlant(
-        params.scaled(scenario.eta_m_scale, scenario.eta_q_scale),
+        params if moving else params.scaled(scenario.eta_m_scale, scenario.eta_q_scale),
         scenario.initial_height_m,
         scenario.initial_temperature_K,
         max_step_s=max_step_s,
@@ -263,4 +297,6 @@ def plant_from_scenario(scenario, params: ModelParameters, *, max_step_s: float 
         noise_temperature_K=scenario.noise_temperature_K,
         measurement_rng=np.random.default_rng(scenario.noise_seed),
         part=part,
+        scale_schedule=scenario.plant_scales_at if moving else None,
+        position_offset_m=position_offset_m,
     )

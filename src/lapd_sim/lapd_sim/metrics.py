@@ -34,7 +34,18 @@ CSV_COLUMNS: dict[str, tuple[str, float]] = {
     "tube_temperature_low_K": ("T_tube_low_K", 1.0),
     "tube_temperature_high_K": ("T_tube_high_K", 1.0),
     "time_s": ("t_s", 1.0),
+    # The offset-free controller's drift estimate (NaN for the others) and, where the run
+    # knows it (lapd-sim, a simulated cell), the true plant's scales.
+    "eta_m_scale_est": ("eta_m_scale_est", 1.0),
+    "eta_q_scale_est": ("eta_q_scale_est", 1.0),
+    "eta_m_scale_std": ("eta_m_scale_std", 1.0),
+    "eta_q_scale_std": ("eta_q_scale_std", 1.0),
+    "eta_m_scale_true": ("eta_m_scale_true", 1.0),
+    "eta_q_scale_true": ("eta_q_scale_true", 1.0),
 }
+#: Columns a trace may lack (files written before the estimator existed): NaN then.
+OPTIONAL_COLUMNS = ("eta_m_scale_est", "eta_q_scale_est", "eta_m_scale_std", "eta_q_scale_std",
+                    "eta_m_scale_true", "eta_q_scale_true")
 
 #: Keys of :func:`compute_metrics`, in order.
 METRIC_KEYS = (
@@ -70,6 +81,9 @@ class Trace:
     tube_height_low_m, tube_height_high_m, tube_temperature_low_K, tube_temperature_high_K :
         tube bounds (NaN when there is no tube)
     time_s : plant time [s]
+    eta_m_scale_est, eta_q_scale_est, eta_m_scale_std, eta_q_scale_std :
+        the drift estimate of the offset-free controller and its std devs (NaN otherwise)
+    eta_m_scale_true, eta_q_scale_true : the true plant's scales where known (NaN otherwise)
     """
 
     s_m: np.ndarray
@@ -88,11 +102,20 @@ class Trace:
     tube_temperature_low_K: np.ndarray
     tube_temperature_high_K: np.ndarray
     time_s: np.ndarray
+    eta_m_scale_est: np.ndarray | None = None
+    eta_q_scale_est: np.ndarray | None = None
+    eta_m_scale_std: np.ndarray | None = None
+    eta_q_scale_std: np.ndarray | None = None
+    eta_m_scale_true: np.ndarray | None = None
+    eta_q_scale_true: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         lengths = set()
         for f in fields(self):
-            column = np.asarray(getattr(self, f.name), dtype=float).ravel()
+            value = getattr(self, f.name)
+            if value is None:  # an optional column left out
+                value = np.full(np.asarray(self.s_m).size, np.nan)
+            column = np.asarray(value, dtype=float).ravel()
             object.__setattr__(self, f.name, column)
             lengths.add(column.size)
         if len(lengths) > 1:
@@ -138,7 +161,7 @@ def read_trace_csv(path: str | Path) -> Trace:
     with path.open() as handle:
         header = handle.readline().strip().split(",")
     by_label = {label: (name, scale) for name, (label, scale) in CSV_COLUMNS.items()}
-    missing = sorted(set(by_label) - set(header))
+    missing = sorted(set(by_label) - set(header) - set(OPTIONAL_COLUMNS))
     if missing:
         raise ValueError(f"{path}: missing columns {missing}")
     data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)

@@ -1,0 +1,302 @@
+"""Online estimate of the cell's drift: an extended Kalman filter on the state augmented with
+the plant's eta_m and eta_q scales (the offset-free tube NMPC; docs/controller.md).
+
+The paper's tube NMPC bounds the error a model mismatch causes but keeps it: on its own case
+(eta_m and eta_q 10 % high) the error is ten times the disturbance-free one.  This module
+estimates the mismatch at every ancillary sample so that the NMPC, the ancillary
+linearisation and the inverse steady state use the estimated model instead.
+
+Disturbance model.  The augmented state is ``x = (H [m], T [K], theta_m, theta_q)``, where
+``theta`` scales eta_m0 and eta_q0 of the nominal model (Eqs. 2 and 5 are proportional to them,
+:meth:`~lapd_model.parameters.ModelParameters.scaled`), driven by a random walk along the track:
+
+    dH/dt, dT/dt = Eq. (7) of ``params.scaled(theta_m, theta_q)``,   d theta / ds = w_theta
+
+and both outputs are measured, ``y = (H, T) + v`` (the CCD and the pyrometer).  Why scales
+(and not additive input or output disturbances) and why they are observable at the ancillary
+rate: docs/controller.md, "Offset-free".
+
+Discretisation.  Between two samples the applied input is held for ``duration_s`` (the
+ancillary sample, delta s / v of travel); the state is integrated by RK4 with a fixed number of
+steps chosen from the longest sample (at the lowest speed of U) so that a step never exceeds a
+quarter of the shorter time constant.  The transition and its Jacobian are one CasADi function
+built once from :func:`lapd_model.model.time_derivatives`, the model of the plant and of the
+controllers; nothing is derived by hand here.
+
+Noise.  The process noise is given per square root of track length (a random walk in s), so
+the filter behaves the same at every ancillary rate M; the measurement noise per sample.
+Settings: the ``estimator`` section of ``controller.yaml`` (:class:`EstimatorConfig`).
+
+Admissible box.  The scale estimates are kept in ``[scale_min, scale_max]`` (projection after
+each update): outside it the plant is not the model any more, and the controllers would plan
+with a model the cell cannot be.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any, Mapping
+
+import casadi as ca
+import numpy as np
+
+from lapd_model.model import NOMINAL_SCALES, time_derivatives
+from lapd_model.parameters import ModelParameters
+from lapd_model.validation import ConfigError, Number, check_keys, positive, require_mapping
+
+#: Labels of the augmented state, in order.
+STATE_LABELS = ("height_m", "temperature_K", "eta_m_scale", "eta_q_scale")
+
+
+# --------------------------------------------------------------------------- #
+# Settings                                                                     #
+# --------------------------------------------------------------------------- #
+_NUMBERS = {
+    "measurement_noise_height_m": positive(
+        "measurement_noise_height_m", "std dev of the CCD height measurement assumed by the filter, m"),
+    "measurement_noise_temperature_K": positive(
+        "measurement_noise_temperature_K", "std dev of the pyrometer measurement assumed by the filter, K"),
+    "process_noise_height_m": Number(
+        "process_noise_height_m", low=0.0,
+        doc="model error of the height per sqrt(m) of track, m/sqrt(m)"),
+    "process_noise_temperature_K": Number(
+        "process_noise_temperature_K", low=0.0,
+        doc="model error of the temperature per sqrt(m) of track, K/sqrt(m)"),
+    "scale_random_walk": positive(
+        "scale_random_walk", "random walk of the eta_m and eta_q scales per sqrt(m) of track, 1/sqrt(m)"),
+    "initial_scale_std": positive("initial_scale_std", "std dev of the scales at the start of a track, 1"),
+    "scale_min": Number("scale_min", low=0.0, high=1.0, low_open=True,
+                        doc="lower edge of the admissible box of the scales, 1"),
+    "scale_max": Number("scale_max", low=1.0, doc="upper edge of the admissible box of the scales, 1"),
+    "tube_sigmas": Number("tube_sigmas", low=0.0, doc="the tube holds this many std devs of the scale error"),
+}
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Settings of the drift estimator (``estimator`` section of ``controller.yaml``).
+
+    Attributes
+    ----------
+    measurement_noise_height_m, measurement_noise_temperature_K : float
+        Standard deviations of the CCD [m] and pyrometer [K] samples (R).
+    process_noise_height_m, process_noise_temperature_K : float
+        Model error of H [m] and T [K] per sqrt(m) of track (Q of the state).
+    scale_random_walk : float
+        Random walk of each scale per sqrt(m) of track: how fast the filter lets the cell drift.
+    initial_scale_std : float
+        Standard deviation of each scale at the start of a track (around 1).
+    scale_min, scale_max : float
+        Admissible box of the scales.
+    tube_sigmas : float
+        The offset-free tube is sized for this many standard deviations of the scale estimate.
+    """
+
+    measurement_noise_height_m: float = 5.0e-6
+    measurement_noise_temperature_K: float = 2.0
+    process_noise_height_m: float = 2.0e-5
+    process_noise_temperature_K: float = 20.0
+    scale_random_walk: float = 1.0
+    initial_scale_std: float = 0.2
+    scale_min: float = 0.5
+    scale_max: float = 1.5
+    tube_sigmas: float = 3.0
+
+    def __post_init__(self) -> None:
+        for name, field in _NUMBERS.items():
+            object.__setattr__(self, name, field.check(getattr(self, name), "estimator."))
+        if not self.scale_min < 1.0 < self.scale_max:
+            raise ConfigError(f"estimator.scale_min = {self.scale_min!r}, scale_max = {self.scale_max!r}: "
+                              "the box must hold the nominal scale 1.0 inside")
+
+
+def estimator_config_from_mapping(mapping: Mapping[str, Any] | None, where: str = "estimator.") -> EstimatorConfig:
+    """Validate the ``estimator`` section; absent keys take the defaults.
+
+    Raises
+    ------
+    ConfigError
+        On an unknown key, a non-number or a value out of range, naming the field.
+    """
+    mapping = require_mapping(mapping or {}, where.rstrip("."))
+    check_keys(mapping, [f.name for f in fields(EstimatorConfig)], where)
+    values = {key: _NUMBERS[key].check(value, where) for key, value in mapping.items()}
+    try:
+        return EstimatorConfig(**values)
+    except ConfigError as exc:
+        raise ConfigError(str(exc).replace("estimator.", where, 1)) from None
+
+
+# --------------------------------------------------------------------------- #
+# The model of the filter                                                      #
+# --------------------------------------------------------------------------- #
+def build_augmented_transition(params: ModelParameters, rk4_steps: int) -> ca.Function:
+    """CasADi function ``(x[4], u[2] = (q [W], v [m/s]), dt [s]) -> (x_next[4], F = dx_next/dx)``.
+
+    Eq. (7) of ``params.scaled(x[2], x[3])`` integrated over ``dt`` by ``rk4_steps`` RK4 steps
+    with the input held; the scales are constant over the step (their random walk enters as
+    process noise).  The Jacobian is CasADi's of the same expression.
+    """
+    x = ca.SX.sym("x", 4)
+    u = ca.SX.sym("u", 2)
+    dt = ca.SX.sym("dt")
+    model = params.scaled(x[2], x[3])
+
+    def rate(state):
+        dheight, dtemperature = time_derivatives(state[0], state[1], u[0], u[1], model)
+        return ca.vertcat(dheight, dtemperature)
+
+    h = dt / rk4_steps
+    state = x[:2]
+    for _ in range(rk4_steps):
+        k1 = rate(state)
+        k2 = rate(state + 0.5 * h * k1)
+        k3 = rate(state + 0.5 * h * k2)
+        k4 = rate(state + h * k3)
+        state = state + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    x_next = ca.vertcat(state, x[2], x[3])
+    return ca.Function("lapd_estimator_transition", [x, u, dt], [x_next, ca.jacobian(x_next, x)],
+                       ["x", "u", "dt"], ["x_next", "F"])
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The filter's estimate after a measurement.
+
+    Attributes
+    ----------
+    state : (4,) H [m], T [K], eta_m scale, eta_q scale (:data:`STATE_LABELS`)
+    covariance : (4, 4) its covariance (SI units squared)
+    innovation : (2,) measurement minus prediction (H [m], T [K]) of the last update
+    """
+
+    state: np.ndarray
+    covariance: np.ndarray
+    innovation: np.ndarray
+
+    @property
+    def scales(self) -> tuple[float, float]:
+        """Estimated (eta_m scale, eta_q scale)."""
+        return float(self.state[2]), float(self.state[3])
+
+    @property
+    def scale_std(self) -> tuple[float, float]:
+        """Standard deviations of the two scale estimates."""
+        return float(math.sqrt(max(self.covariance[2, 2], 0.0))), float(math.sqrt(max(self.covariance[3, 3], 0.0)))
+
+
+class DriftEstimator:
+    """EKF on (H, T, theta_m, theta_q): one :meth:`update` per measurement, one :meth:`predict`
+    per applied input.
+
+    Parameters
+    ----------
+    params : ModelParameters
+        The nominal model (the scales multiply its eta_m0 and eta_q0).
+    config : EstimatorConfig, optional
+        Noise covariances and the admissible box.
+    sample_step_m : float
+        The ancillary sample length delta s [m]: the longest sample (at the lowest speed of U)
+        sets the number of RK4 steps.
+    """
+
+    def __init__(self, params: ModelParameters, config: EstimatorConfig | None = None,
+                 sample_step_m: float = 0.25e-3 / 8) -> None:
+        if not (math.isfinite(sample_step_m) and sample_step_m > 0.0):
+            raise ValueError(f"sample_step_m = {sample_step_m!r}: must be a finite number > 0")
+        self.params = params
+        self.config = config = config if config is not None else EstimatorConfig()
+        longest_s = sample_step_m / params.speed_min_m_per_s
+        shortest_tau = min(params.tau_H_s, params.tau_T_s)
+        self.rk4_steps = max(1, int(math.ceil(longest_s / (0.25 * shortest_tau))))
+        self._transition = build_augmented_transition(params, self.rk4_steps)
+        self._R = np.diag([config.measurement_noise_height_m ** 2, config.measurement_noise_temperature_K ** 2])
+        self._q_per_m = np.array([config.process_noise_height_m ** 2, config.process_noise_temperature_K ** 2,
+                                  config.scale_random_walk ** 2, config.scale_random_walk ** 2])
+        self._C = np.hstack([np.eye(2), np.zeros((2, 2))])
+        self._x: np.ndarray | None = None
+        self._P: np.ndarray | None = None
+        self._innovation = np.zeros(2)
+        self._predicted = False
+
+    # ------------------------------------------------------------------ state
+    @property
+    def started(self) -> bool:
+        """Whether a track's first measurement has been taken."""
+        return self._x is not None
+
+    @property
+    def estimate(self) -> Estimate | None:
+        """The current estimate (None before the first measurement of a track)."""
+        if self._x is None:
+            return None
+        return Estimate(self._x.copy(), self._P.copy(), self._innovation.copy())
+
+    @property
+    def scales(self) -> tuple[float, float]:
+        """The scales to plan with: the estimate, or the nominal (1, 1) before a track starts."""
+        return NOMINAL_SCALES if self._x is None else (float(self._x[2]), float(self._x[3]))
+
+    @property
+    def scale_uncertainty(self) -> np.ndarray:
+        """``tube_sigmas`` standard deviations of the scale estimates (what the tube must hold)."""
+        if self._P is None:
+            return np.full(2, self.config.tube_sigmas * self.config.initial_scale_std)
+        return self.config.tube_sigmas * np.sqrt(np.maximum(np.diag(self._P)[2:], 0.0))
+
+    def reset(self) -> None:
+        """Forget the track (laser off): the next measurement starts a new one."""
+        self._x = self._P = None
+        self._innovation = np.zeros(2)
+        self._predicted = False
+
+    # ------------------------------------------------------------------ the filter
+    def predict(self, power_W: float, speed_m_per_s: float, duration_s: float) -> None:
+        """Time update: the input (q [W], v [m/s]) held for ``duration_s`` [s] since the last
+        measurement.  Ignored before the first measurement, for a non-positive duration, or at a
+        non-finite input (the next update then corrects from the last estimate)."""
+        if self._x is None:
+            return
+        values = (float(power_W), float(speed_m_per_s), float(duration_s))
+        if not all(math.isfinite(v) for v in values) or values[1] <= 0.0 or values[2] <= 0.0:
+            return
+        x_next, F = self._transition(self._x, values[:2], values[2])
+        x_next = np.asarray(x_next, dtype=float).ravel()
+        F = np.asarray(F, dtype=float)
+        if not (np.all(np.isfinite(x_next)) and np.all(np.isfinite(F))):
+            return
+        travelled_m = values[1] * values[2]
+        self._x = x_next
+        self._P = F @ self._P @ F.T + np.diag(self._q_per_m * travelled_m)
+        self._predicted = True
+
+    def update(self, height_m: float, temperature_K: float) -> Estimate:
+        """Measurement update with one (H [m], T [K]) sample; starts the track on the first one.
+
+        A non-finite sample leaves the estimate as predicted.
+        """
+        y = np.array([float(height_m), float(temperature_K)])
+        if self._x is None:
+            if not np.all(np.isfinite(y)):
+                return Estimate(np.array([*y, *NOMINAL_SCALES]), np.diag([np.nan] * 4), np.zeros(2))
+            c = self.config
+            self._x = np.array([y[0], y[1], *NOMINAL_SCALES])
+            self._P = np.diag([c.measurement_noise_height_m ** 2, c.measurement_noise_temperature_K ** 2,
+                               c.initial_scale_std ** 2, c.initial_scale_std ** 2])
+            self._innovation = np.zeros(2)
+            return self.estimate
+        if np.all(np.isfinite(y)):
+            C, P = self._C, self._P
+            innovation = y - self._x[:2]
+            S = C @ P @ C.T + self._R
+            K = np.linalg.solve(S, C @ P).T  # P C' S^-1 (S symmetric)
+            x = self._x + K @ innovation
+            I_KC = np.eye(4) - K @ C
+            P = I_KC @ P @ I_KC.T + K @ self._R @ K.T  # Joseph form: stays symmetric positive
+            x[2:] = np.clip(x[2:], self.config.scale_min, self.config.scale_max)
+            x[0] = max(x[0], 0.0)  # the model floors H at 0 too
+            self._x, self._P = x, 0.5 * (P + P.T)
+            self._innovation = innovation
+        self._predicted = False
+        return self.estimate

@@ -1,0 +1,151 @@
+"""Plant scales that move along the track: ``plant.eta_m_scale`` / ``plant.eta_q_scale``.
+
+A real cell drifts: the powder catchment changes as the nozzle heats and
+clogs, the emissivity and the absorptivity as the part heats up under earlier
+passes.  A scenario gives each of the two scales of the true plant (its
+eta_m0 and eta_q0 relative to the nominal model, Eqs. 2 and 5) either as a
+number (constant, the paper's Sec. 4) or as a schedule over the track
+position s (see ``docs/scenarios.md``):
+
+* ``{type: step, initial: 1.0, steps_mm: [[s, value], ...]}``: ``initial``
+  before the first step, ``value`` from ``s`` on (s strictly increasing);
+* ``{type: ramp, start_mm, end_mm, from, to}``: ``from`` up to ``start_mm``,
+  linear to ``to`` at ``end_mm``, ``to`` after;
+* ``{type: piecewise_linear, points_mm: [[s, value], ...]}``: linear
+  between points, constant outside (as the reference profiles).
+
+Every value must be > 0.  A schedule is evaluated at the track position of the
+plant (the stage position in the cell), so it is the same in ``lapd-sim`` and
+in the graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+from lapd_model.reference import PiecewiseLinearProfile, _piecewise_from_points
+from lapd_model.validation import ConfigError, Number, check_keys, positive, require_mapping
+
+#: Schedule types accepted by :func:`scale_schedule_from_value`.
+SCHEDULE_TYPES = ("step", "ramp", "piecewise_linear")
+
+
+@dataclass(frozen=True)
+class ScaleSchedule:
+    """A positive scale of s [m], piecewise linear with optional jumps.
+
+    Attributes
+    ----------
+    points_s_m : (n,) positions [m], non-decreasing (a repeated position is a jump)
+    values : (n,) scale there (right-continuous at a jump: the later value holds from s on)
+    """
+
+    points_s_m: tuple[float, ...]
+    values: tuple[float, ...]
+
+    @classmethod
+    def constant(cls, value: float) -> "ScaleSchedule":
+        """A scale that does not move."""
+        return cls((0.0,), (float(value),))
+
+    @property
+    def is_constant(self) -> bool:
+        """Whether the scale is the same everywhere."""
+        return len(set(self.values)) == 1
+
+    def value(self, s_m):
+        """The scale at track position(s) ``s_m`` [m] (float or array)."""
+        s = np.asarray(s_m, dtype=float)
+        points = np.asarray(self.points_s_m)
+        values = np.asarray(self.values)
+        # np.interp is left-continuous at a repeated abscissa; the last of equal points wins
+        # by searching from the right: the jump takes effect at s itself.
+        index = np.searchsorted(points, s, side="right")
+        lo = np.clip(index - 1, 0, points.size - 1)
+        hi = np.clip(index, 0, points.size - 1)
+        span = points[hi] - points[lo]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            weight = np.where(span > 0.0, (s - points[lo]) / np.where(span > 0.0, span, 1.0), 0.0)
+        out = np.where(index == 0, values[0], values[lo] + weight * (values[hi] - values[lo]))
+        return float(out) if out.ndim == 0 else out
+
+
+def _positive_values(values: Sequence[float], label: str) -> None:
+    for i, v in enumerate(values):
+        if not v > 0.0:
+            raise ConfigError(f"{label}: value {float(v)!r} at point {i}: must be > 0 (a scale of eta)")
+
+
+def scale_schedule_from_value(value: Any, section: str, name: str,
+                              doc: str = "true/nominal scale, 1") -> ScaleSchedule:
+    """A :class:`ScaleSchedule` from a scenario's ``plant.eta_m_scale`` (number or mapping).
+
+    Parameters
+    ----------
+    value : number or mapping
+        The YAML value.
+    section, name : str
+        Where it is, for messages: ``"plant."`` and ``"eta_m_scale"``.
+    doc : str
+        What a constant value means, for messages.
+
+    Raises
+    ------
+    ConfigError
+        Naming the field, e.g. ``plant.eta_q_scale.end_mm = 3.0: must be > start_mm = 5.0``.
+    """
+    where = f"{section}{name}"
+    if not isinstance(value, dict):
+        return ScaleSchedule.constant(positive(name, doc).check(value, section))
+    mapping = require_mapping(value, where)
+    kind = mapping.get("type")
+    if kind not in SCHEDULE_TYPES:
+        raise ConfigError(f"{where}.type = {kind!r}: must be one of {', '.join(SCHEDULE_TYPES)} "
+                          "(or give a number)")
+    prefix = f"{where}."
+    if kind == "piecewise_linear":
+        check_keys(mapping, ["type", "points_mm"], prefix)
+        if "points_mm" not in mapping:
+            raise ConfigError(f"missing key {prefix}points_mm (list of [s_mm, value] pairs)")
+        profile: PiecewiseLinearProfile = _piecewise_from_points(mapping["points_mm"], 1.0, where)
+        _positive_values(profile.values, f"{prefix}points_mm")
+        return ScaleSchedule(tuple(profile.points_s_m.tolist()), tuple(profile.values.tolist()))
+    if kind == "ramp":
+        fields = (Number("start_mm", low=0.0, doc="where the ramp starts, mm"),
+                  Number("end_mm", low=0.0, doc="where the ramp ends, mm"),
+                  positive("from", "scale up to start_mm, 1"), positive("to", "scale from end_mm on, 1"))
+        check_keys(mapping, ["type"] + [f.name for f in fields], prefix)
+        got = {}
+        for f in fields:
+            if f.name not in mapping:
+                raise ConfigError(f"missing key {prefix}{f.name} ({f.doc})")
+            got[f.name] = f.check(mapping[f.name], prefix)
+        if not got["end_mm"] > got["start_mm"]:
+            raise ConfigError(f"{prefix}end_mm = {got['end_mm']!r}: must be > start_mm = {got['start_mm']!r}")
+        return ScaleSchedule((got["start_mm"] * 1e-3, got["end_mm"] * 1e-3), (got["from"], got["to"]))
+    # step
+    check_keys(mapping, ["type", "initial", "steps_mm"], prefix)
+    for key in ("initial", "steps_mm"):
+        if key not in mapping:
+            raise ConfigError(f"missing key {prefix}{key}")
+    initial = positive("initial", "scale before the first step, 1").check(mapping["initial"], prefix)
+    steps = mapping["steps_mm"]
+    if isinstance(steps, (str, bytes)) or not isinstance(steps, Sequence) or len(steps) == 0:
+        raise ConfigError(f"{prefix}steps_mm = {steps!r}: must be a non-empty list of [s_mm, value] pairs")
+    points, values = [0.0], [initial]
+    last_s = -np.inf
+    for i, pair in enumerate(steps):
+        if isinstance(pair, (str, bytes)) or not isinstance(pair, Sequence) or len(pair) != 2:
+            raise ConfigError(f"{prefix}steps_mm[{i}] = {pair!r}: must be a pair [s_mm, value]")
+        s = Number(f"steps_mm[{i}][0]", low=0.0, doc="step position, mm").check(pair[0], prefix)
+        v = positive(f"steps_mm[{i}][1]", "scale from there on, 1").check(pair[1], prefix)
+        if s <= last_s:
+            raise ConfigError(f"{prefix}steps_mm[{i}][0] = {s!r}: must be > previous s = {last_s!r} mm")
+        last_s = s
+        # a jump: the old value up to s, the new one from s on
+        points += [s * 1e-3, s * 1e-3]
+        values += [values[-1], v]
+    return ScaleSchedule(tuple(points), tuple(values))
