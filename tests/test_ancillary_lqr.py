@@ -105,15 +105,16 @@ def test_batched_gains_and_zoh_equal_one_system_at_a_time():
             np.testing.assert_allclose(riccati[k], P, rtol=1e-10, atol=1e-12)
 
 
-def test_set_plan_linearises_every_step_as_linearise_does(params):
+@pytest.mark.parametrize("scales", [(1.0, 1.0), (1.2, 0.85)])
+def test_set_plan_linearises_every_step_as_linearise_does(params, scales):
     """The mapped CasADi call of set_plan: per step the same (F, A, B) as linearise."""
     controller = AncillaryController(params, AncillaryConfig(), STEP_M)
     rng = np.random.default_rng(5)
     errors, inputs = rng.uniform(-0.1, 0.1, (6, 2)), rng.uniform(0.4, 0.9, (6, 2))
     refs = np.tile([8e-4, 0.01, 2100.0, -5.0], (6, 1))
-    F, A, B = controller._linearise_steps(errors, inputs, refs)
+    F, A, B, _ = controller._linearise_steps(errors, inputs, refs, np.array(scales))
     for k in range(6):
-        one = controller.linearise(errors[k], inputs[k], ReferencePoint(*refs[k]))
+        one = controller.linearise(errors[k], inputs[k], ReferencePoint(*refs[k]), scales)
         for batched, single in zip((F[k], A[k], B[k]), one):
             np.testing.assert_allclose(batched, single, rtol=1e-14)
 

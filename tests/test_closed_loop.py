@@ -72,11 +72,11 @@ def test_case_study_writes_figures_and_json(case_study):
     for name in ("fig10_outputs_tube_vs_nominal", "fig11_errors_tube_vs_nominal",
                  "fig12_outputs_ancillary1_vs_2", "fig13_errors_ancillary1_vs_2"):
         assert (out / f"{name}.png").read_bytes()[:8] == PNG
-    for run in ("tube_M1", "nominal_M1", "tube_M1_ancillary2", "tube_fast"):
+    for run in ("tube_M1", "nominal_M1", "tube_M1_ancillary2", "tube_fast", "offset_free_fast"):
         for fig in ("fig7_outputs", "fig8_power", "fig9_speed"):
             assert (out / run / f"{fig}.png").read_bytes()[:8] == PNG
     data = json.loads((out / "case_study.json").read_text())
-    assert set(data["runs"]) == {"tube_M1", "nominal_M1", "tube_M1_ancillary2", "tube_fast"}
+    assert set(data["runs"]) == {"tube_M1", "nominal_M1", "tube_M1_ancillary2", "tube_fast", "offset_free_fast"}
 
 
 def test_noisy_run_is_seeded_and_finite(paper_scenario):

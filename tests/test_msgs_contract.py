@@ -218,7 +218,7 @@ def test_proposal_round_trip():
 def test_sample_round_trip_and_missing_keys():
     row = {name: 0.5 + i for i, name in enumerate(pk.SAMPLE_FIELDS)}
     msg = pk.sample_msg(row)
-    assert [(d.label, d.size) for d in msg.layout.dim] == [('field', 17)]
+    assert [(d.label, d.size) for d in msg.layout.dim] == [('field', 23)]
     back = pk.sample_from_msg(msg)
     assert list(back) == list(pk.SAMPLE_FIELDS)
     assert_allclose([back[k] for k in pk.SAMPLE_FIELDS], [row[k] for k in pk.SAMPLE_FIELDS], rtol=0)

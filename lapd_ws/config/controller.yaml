@@ -40,7 +40,7 @@ estimator:
   measurement_noise_temperature_K: 2.0    # R: pyrometer std dev per sample
   process_noise_height_m: 2.0e-5          # Q: model error of H per sqrt(m) of track
   process_noise_temperature_K: 20.0       # Q: model error of T per sqrt(m) of track
-  scale_random_walk: 1.0                  # Q: random walk of each scale per sqrt(m) of track
+  scale_random_walk: 0.3                  # Q: random walk of each scale per sqrt(m) of track
   initial_scale_std: 0.2                  # P_0 of each scale at the start of a track
   scale_min: 0.5                          # admissible box of the scales
   scale_max: 1.5

@@ -97,7 +97,7 @@ class EstimatorConfig:
     measurement_noise_temperature_K: float = 2.0
     process_noise_height_m: float = 2.0e-5
     process_noise_temperature_K: float = 20.0
-    scale_random_walk: float = 1.0
+    scale_random_walk: float = 0.3
     initial_scale_std: float = 0.2
     scale_min: float = 0.5
     scale_max: float = 1.5
@@ -207,6 +207,7 @@ class DriftEstimator:
             raise ValueError(f"sample_step_m = {sample_step_m!r}: must be a finite number > 0")
         self.params = params
         self.config = config = config if config is not None else EstimatorConfig()
+        self.sample_step_m = float(sample_step_m)
         longest_s = sample_step_m / params.speed_min_m_per_s
         shortest_tau = min(params.tau_H_s, params.tau_T_s)
         self.rk4_steps = max(1, int(math.ceil(longest_s / (0.25 * shortest_tau))))
@@ -244,6 +245,20 @@ class DriftEstimator:
         if self._P is None:
             return np.full(2, self.config.tube_sigmas * self.config.initial_scale_std)
         return self.config.tube_sigmas * np.sqrt(np.maximum(np.diag(self._P)[2:], 0.0))
+
+    def tube_terms(self) -> dict[str, np.ndarray]:
+        """What remains uncertain, for the tube (keyword arguments of
+        :meth:`~lapd_ancillary.lqr_tube.AncillaryController.set_plan`): ``tube_sigmas``
+        standard deviations of the scale estimates, of the filter's model error over one
+        sample and of the sensor noise."""
+        c = self.config
+        root = math.sqrt(self.sample_step_m)
+        return {
+            "scale_uncertainty": self.scale_uncertainty,
+            "model_error": c.tube_sigmas * root * np.array([c.process_noise_height_m, c.process_noise_temperature_K]),
+            "measurement_error": c.tube_sigmas * np.array([c.measurement_noise_height_m,
+                                                           c.measurement_noise_temperature_K]),
+        }
 
     def reset(self) -> None:
         """Forget the track (laser off): the next measurement starts a new one."""

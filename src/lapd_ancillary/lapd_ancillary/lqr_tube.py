@@ -440,7 +440,8 @@ class AncillaryController:
         )
         return np.asarray(F).reshape(2), np.asarray(A), np.asarray(B)
 
-    def _linearise_steps(self, errors: np.ndarray, inputs: np.ndarray, refs: np.ndarray, scales: np.ndarray):
+    def _linearise_steps(self, errors: np.ndarray, inputs: np.ndarray, refs: np.ndarray,
+                         scales=NOMINAL_SCALES):
         """:meth:`linearise` at K points at once: errors, inputs (K, 2), refs (K, 4), scales (2,) ->
         F (K, 2), A (K, 2, 2), B (K, 2, 2), G = dF/dtheta (K, 2, 2)."""
         count = errors.shape[0]
@@ -476,6 +477,8 @@ class AncillaryController:
         reference_at: Callable[[float], ReferencePoint] | None = None,
         scales=NOMINAL_SCALES,
         scale_uncertainty=None,
+        model_error=None,
+        measurement_error=None,
     ) -> None:
         """Take a new nominal plan (Table 2, steps 1-2): gains, nominal samples, tube.
 
@@ -500,6 +503,13 @@ class AncillaryController:
             the tube's disturbance set per sample is what that uncertainty can
             do to e' over one sample, ``|dF/dtheta| scale_uncertainty delta s``
             at each reference step, instead of the configured W / M.
+        model_error : (2,) float, optional
+            With ``scale_uncertainty``: half-widths (H [m], T [K]) of the rest of the model
+            error over one sample, added to that disturbance set.
+        measurement_error : (2,) float, optional
+            Half-widths (H [m], T [K]) of the sensor noise: added to every R_i but R_0, so
+            that the tube bounds the measured outputs around the nominal ones (the state's
+            tube plus the noise on its measurement).
 
         Raises
         ------
@@ -584,12 +594,16 @@ class AncillaryController:
             # The box hull of G dtheta delta s over |dtheta_j| <= spread_j, one per step.
             step_disturbance = np.zeros((steps, 2, 2))
             step_disturbance[:, [0, 1], [0, 1]] = np.abs(G) @ spread * delta
+            if model_error is not None:
+                step_disturbance[:, [0, 1], [0, 1]] += self._normalised_halfwidths(model_error, "model_error")
+        noise = (np.zeros(2) if measurement_error is None
+                 else self._normalised_halfwidths(measurement_error, "measurement_error"))
         widths = np.zeros((P + 1, 2))
         generators = np.zeros((2, 0))
         for i in range(P):
             generators = np.hstack([closed[i // M] @ generators, step_disturbance[i // M]])
             generators = reduce_generators(generators, self.max_generators)
-            widths[i + 1] = np.sum(np.abs(generators), axis=1)
+            widths[i + 1] = np.sum(np.abs(generators), axis=1) + noise
 
         heights, temperatures = state_from_errors(
             nominal[:, 0], nominal[:, 1],
@@ -612,6 +626,13 @@ class AncillaryController:
         self.gain_ok = gain_ok
         #: max |integrated end of step k - plan.errors[k+1]| (normalised): plan consistency.
         self.end_mismatch = end_mismatch
+
+    def _normalised_halfwidths(self, halfwidths, label: str) -> np.ndarray:
+        """(H [m], T [K]) half-widths in the normalised errors of Eq. (12)."""
+        values = np.asarray(halfwidths, dtype=float).reshape(2)
+        if not (np.all(np.isfinite(values)) and np.all(values >= 0.0)):
+            raise ValueError(f"{label} = {values.tolist()}: must be finite and >= 0")
+        return values / np.array([self.params.height_scale_m, self.params.melting_temperature_K])
 
     @staticmethod
     def _references(s_m, step, s_grid, step_refs, reference_at) -> np.ndarray:

@@ -376,6 +376,12 @@ SAMPLE_FIELDS = (
     "tube_temperature_low_K",
     "tube_temperature_high_K",
     "time_s",
+    "eta_m_scale_est",
+    "eta_q_scale_est",
+    "eta_m_scale_std",
+    "eta_q_scale_std",
+    "eta_m_scale_true",
+    "eta_q_scale_true",
 )
 
 
@@ -422,7 +428,7 @@ def sample_msg(row: Mapping[str, float]) -> Float64MultiArray:
     Returns
     -------
     std_msgs.msg.Float64MultiArray
-        One dim ``"field"`` of size 17, values in :data:`SAMPLE_FIELDS` order.
+        One dim ``"field"`` of size ``len(SAMPLE_FIELDS)``, values in :data:`SAMPLE_FIELDS` order.
 
     Raises
     ------

@@ -5,7 +5,9 @@ Runs, all on the same scenario:
 * ``tube_M1``: tube MPC, ancillary 1, M = 1 (paper-faithful, Figs. 7-9);
 * ``nominal_M1``: the NMPC alone, the paper's "non-tube MPC" (Figs. 10-11);
 * ``tube_M1_ancillary2``: tube MPC with ancillary 2 (identity weights, Figs. 12-13);
-* ``tube_fast``: tube MPC, ancillary 1, the fast default M.
+* ``tube_fast``: tube MPC, ancillary 1, the fast default M;
+* ``offset_free_fast``: the same with the drift estimator (beyond the paper: the NMPC, the
+  ancillary linearisation and the tube on the estimated eta_m, eta_q; docs/controller.md).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ PAPER = {
     "nominal_M1": {"max_abs_height_error_mm": 0.08, "mean_abs_temperature_error_K": 10.0},
     "tube_M1_ancillary2": {"max_abs_height_error_mm": None, "mean_abs_temperature_error_K": None},
     "tube_fast": {"max_abs_height_error_mm": None, "mean_abs_temperature_error_K": None},
+    "offset_free_fast": {"max_abs_height_error_mm": None, "mean_abs_temperature_error_K": None},
 }
 
 
@@ -49,12 +52,14 @@ class CaseRun:
 
 
 def case_runs(fast_substeps: int) -> list[CaseRun]:
-    """The four runs of the case study."""
+    """The five runs of the case study."""
     return [
         CaseRun("tube_M1", "tube MPC, ancillary 1, M = 1", "tube", 1, ANCILLARY_1),
         CaseRun("nominal_M1", "non-tube MPC (NMPC alone)", "nominal", 1, ANCILLARY_1),
         CaseRun("tube_M1_ancillary2", "tube MPC, ancillary 2, M = 1", "tube", 1, ANCILLARY_2),
         CaseRun("tube_fast", f"tube MPC, ancillary 1, M = {fast_substeps}", "tube", fast_substeps, ANCILLARY_1),
+        CaseRun("offset_free_fast", f"offset-free tube MPC, M = {fast_substeps}", "offset-free", fast_substeps,
+                ANCILLARY_1),
     ]
 
 
@@ -131,9 +136,11 @@ def paper_checks(metrics: dict[str, dict]) -> dict[str, bool]:
         "ancillary 1 better than ancillary 2 (temperature)": tube[T] < anc2[T],
         "fast max height error <= 0.015 mm": fast[H] <= 0.015,
         "fast mean temperature error <= 1.5 K": fast[T] <= 1.5,
+        "offset-free fast max height error <= 0.004 mm": metrics["offset_free_fast"][H] <= 0.004,
+        "offset-free fast mean temperature error <= 0.2 K": metrics["offset_free_fast"][T] <= 0.2,
         "tube containment >= 99 % (all tube runs)": all(
             metrics[name]["tube_containment_fraction"] >= 0.99
-            for name in ("tube_M1", "tube_M1_ancillary2", "tube_fast")
+            for name in ("tube_M1", "tube_M1_ancillary2", "tube_fast", "offset_free_fast")
         ),
         "inputs inside U, no NaN (all runs)": all(
             m["inputs_within_bounds"] and not m["any_nan"] for m in metrics.values()

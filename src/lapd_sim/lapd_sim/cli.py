@@ -6,6 +6,7 @@ Examples
 ``lapd-sim --scenario ... --out out/nominal --controller nominal --ancillary-substeps 1``
 ``lapd-sim --case-study out/case_study``
 ``lapd-sim --build lapd_ws/config/builds/wall_10.yaml --out out/wall`` (a multi-layer build, docs/builds.md)
+``lapd-sim --offset-free-benchmark out/offset_free`` (tube against offset-free on the drift scenarios)
 """
 
 from __future__ import annotations
@@ -45,8 +46,12 @@ def _parser() -> argparse.ArgumentParser:
                         help="cell settings whose part_heat the build's plant uses (default cell.yaml)")
     parser.add_argument("--case-study", type=Path, metavar="DIR",
                         help="run the paper's comparisons into DIR and print the table")
+    parser.add_argument("--offset-free-benchmark", type=Path, metavar="DIR",
+                        help="run every drift scenario with the tube and the offset-free controller into DIR "
+                             "and print one table")
     parser.add_argument("--controller", choices=MODES, default="tube",
-                        help="tube: NMPC + ancillary; nominal: the NMPC alone (the paper's non-tube MPC)")
+                        help="tube: NMPC + ancillary; nominal: the NMPC alone (the paper's non-tube MPC); "
+                             "offset-free: the tube MPC on the drift estimate")
     parser.add_argument("--ancillary-substeps", type=int, metavar="M",
                         help="ancillary samples per NMPC step (1 is the paper; default from the controller file)")
     parser.add_argument("--solver", choices=SOLVERS, help="NMPC solver (default from the controller file)")
@@ -72,13 +77,22 @@ def _controller(args: argparse.Namespace) -> ControllerConfig:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    if (args.out is None) == (args.case_study is None):
-        _parser().error("give exactly one of --out DIR or --case-study DIR")
+    if sum(x is not None for x in (args.out, args.case_study, args.offset_free_benchmark)) != 1:
+        _parser().error("give exactly one of --out DIR, --case-study DIR or --offset-free-benchmark DIR")
     if args.build is not None:
         if args.out is None or args.scenario is not None:
             _parser().error("--build FILE takes --out DIR and no --scenario")
         return _run_build(args)
     try:
+        if args.offset_free_benchmark is not None:
+            from lapd_sim.offset_free_benchmark import format_benchmark, run_benchmark
+
+            params = load_model_parameters(args.params) if args.params else None
+            summary = run_benchmark(params, _controller(args), args.offset_free_benchmark)
+            print("offset-free benchmark (metrics over s >= 5 mm; o-f = the tube MPC on the drift estimate):\n")
+            print(format_benchmark(summary))
+            print(f"\nwrote runs and offset_free_benchmark.json to {args.offset_free_benchmark}")
+            return 0 if summary["all_met"] else 1
         scenario = load_scenario(args.scenario or config_dir() / DEFAULT_SCENARIO)
         params = load_model_parameters(args.params) if args.params else scenario.nominal_parameters()
         controller = _controller(args)

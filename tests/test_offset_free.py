@@ -1,0 +1,273 @@
+"""The offset-free tube NMPC: the drift estimator, its settings, the controllers on the
+estimated model, and scales that move along the track (docs/controller.md, "Offset-free")."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import yaml
+from numpy.testing import assert_allclose
+
+from lapd_ancillary.estimator import (DriftEstimator, EstimatorConfig, build_augmented_transition,
+                                      estimator_config_from_mapping)
+from lapd_ancillary.lqr_tube import AncillaryController
+from lapd_model.model import NOMINAL_SCALES, time_derivatives
+from lapd_model.parameters import load_model_parameters
+from lapd_model.scale_schedule import ScaleSchedule, scale_schedule_from_value
+from lapd_model.scenario import load_scenario, scenario_from_mapping
+from lapd_model.steady_state import coupled_steady_state
+from lapd_model.validation import ConfigError
+from lapd_nmpc.nominal_mpc import NominalMPC
+from lapd_plant.simulated_plant import SimulatedPlant, plant_from_scenario
+from lapd_sim.closed_loop import load_controller_config, run_closed_loop
+
+
+@pytest.fixture(scope="module")
+def params():
+    return load_model_parameters()
+
+
+@pytest.fixture(scope="module")
+def controller():
+    return load_controller_config()
+
+
+def _constant_scenario(eta_m_scale, eta_q_scale, length_mm=20.0):
+    """A flat reference (0.8 mm, 2100 K), the paper's start, a constant plant mismatch."""
+    return scenario_from_mapping({
+        "name": "constant", "track_length_mm": length_mm,
+        "reference": {"height_mm": {"type": "piecewise_linear", "points_mm": [[0.0, 0.8]]},
+                      "temperature_K": {"type": "piecewise_linear", "points_mm": [[0.0, 2100.0]]}},
+        "initial": {"height_mm": 0.7, "temperature_K": 2000.0, "power_W": 840.0, "speed_mm_s": 5.0},
+        "plant": {"eta_m_scale": eta_m_scale, "eta_q_scale": eta_q_scale},
+        "metrics": {"skip_mm": 5.0},
+    })
+
+
+# --------------------------------------------------------------------------- settings
+def test_shipped_controller_file_has_the_estimator(controller):
+    assert controller.estimator == estimator_config_from_mapping(
+        yaml.safe_load(open(_config_file()))["estimator"])
+    assert controller.estimator.scale_min < 1.0 < controller.estimator.scale_max
+
+
+def _config_file():
+    from lapd_model.parameters import config_dir
+    return config_dir() / "controller.yaml"
+
+
+@pytest.mark.parametrize("mapping, message", [
+    ({"scale_randm_walk": 1.0}, "unknown key estimator.'scale_randm_walk'"),
+    ({"measurement_noise_temperature_K": 0.0}, "estimator.measurement_noise_temperature_K = 0.0: must be in (0, inf)"),
+    ({"process_noise_height_m": -1.0}, "estimator.process_noise_height_m = -1.0: must be in [0, inf)"),
+    ({"scale_min": 1.2}, "estimator.scale_min = 1.2: must be in (0, 1]"),
+    ({"scale_max": "1.5"}, "estimator.scale_max = '1.5': must be a number"),
+    ({"scale_max": 1.0}, "the box must hold the nominal scale 1.0 inside"),
+])
+def test_bad_estimator_settings_are_refused_naming_the_field(mapping, message):
+    with pytest.raises(ConfigError, match=None) as info:
+        estimator_config_from_mapping(mapping)
+    assert message in str(info.value)
+
+
+def test_controller_file_with_a_bad_estimator_key_is_refused(tmp_path):
+    path = tmp_path / "controller.yaml"
+    path.write_text("estimator:\n  tube_sigma: 3.0\n")
+    with pytest.raises(ConfigError, match="unknown key estimator.'tube_sigma'"):
+        load_controller_config(path)
+
+
+# --------------------------------------------------------------------------- the filter's model
+def test_transition_is_the_plants_model(params):
+    """The filter's CasADi transition integrates Eq. (7) of the scaled model as the plant does."""
+    sample_step_m = 0.25e-3 / 8
+    estimator = DriftEstimator(params, EstimatorConfig(), sample_step_m)
+    transition = build_augmented_transition(params, estimator.rk4_steps)
+    power, speed, scales = 900.0, 6e-3, (1.1, 0.9)
+    duration = sample_step_m / speed
+    plant = SimulatedPlant(params.scaled(*scales), 0.75e-3, 2080.0, max_step_s=duration / 50)
+    plant.advance(power, speed, duration)
+    x_next, jacobian = transition([0.75e-3, 2080.0, *scales], [power, speed], duration)
+    assert_allclose(np.asarray(x_next).ravel()[:2], plant.state, rtol=1e-9)
+    assert_allclose(np.asarray(x_next).ravel()[2:], scales)
+    # The Jacobian is CasADi's of the same expression: check it against central differences.
+    x0 = np.array([0.75e-3, 2080.0, *scales])
+    for j, h in enumerate((1e-9, 1e-3, 1e-6, 1e-6)):
+        step = np.zeros(4)
+        step[j] = h
+        plus = np.asarray(transition(x0 + step, [power, speed], duration)[0]).ravel()
+        minus = np.asarray(transition(x0 - step, [power, speed], duration)[0]).ravel()
+        assert_allclose(np.asarray(jacobian)[:, j], (plus - minus) / (2 * h), rtol=1e-5, atol=1e-9)
+
+
+def test_scales_are_observable_through_both_sensors(params):
+    """d(dH/dt)/d eta_m and d(dT/dt)/d eta_q are far from 0 over the melt-pool range: the
+    disturbance-to-output matrix is triangular with a non-singular diagonal (docs/controller.md)."""
+    for power, speed, height, temperature in [(500.0, 3e-3, 0.5e-3, 1900.0), (1300.0, 9e-3, 1.0e-3, 2300.0)]:
+        base = np.array(time_derivatives(height, temperature, power, speed, params))
+        dm = np.array(time_derivatives(height, temperature, power, speed, params.scaled(1.01, 1.0))) - base
+        dq = np.array(time_derivatives(height, temperature, power, speed, params.scaled(1.0, 1.01))) - base
+        gain = np.column_stack([dm, dq]) / 0.01
+        assert gain[1, 0] == 0.0 and abs(gain[0, 0]) > 1e-4  # m/s per unit scale
+        assert abs(gain[1, 1]) > 100.0  # K/s per unit scale
+        assert abs(np.linalg.det(gain)) > 0.0
+
+
+def test_estimator_finds_constant_scales_open_loop(params):
+    """Measurements of a mismatched plant under a held input: the scales within 0.5 %."""
+    estimator = DriftEstimator(params, EstimatorConfig(), 0.25e-3 / 8)
+    plant = SimulatedPlant(params.scaled(0.85, 1.2), 0.7e-3, 2000.0)
+    power, speed = 800.0, 5e-3
+    duration = 0.25e-3 / 8 / speed
+    for _ in range(400):  # 12.5 mm
+        estimator.update(*plant.measure())
+        plant.advance(power, speed, duration)
+        estimator.predict(power, speed, duration)
+    assert_allclose(estimator.estimate.scales, (0.85, 1.2), rtol=5e-3)
+    assert all(std < 0.05 for std in estimator.estimate.scale_std)
+
+
+def test_estimator_keeps_the_scales_in_the_admissible_box(params):
+    config = EstimatorConfig(scale_min=0.9, scale_max=1.1)
+    estimator = DriftEstimator(params, config, 0.25e-3 / 8)
+    plant = SimulatedPlant(params.scaled(1.0, 1.4), 0.7e-3, 2000.0)
+    for _ in range(200):
+        estimator.update(*plant.measure())
+        plant.advance(800.0, 5e-3, 0.25e-3 / 8 / 5e-3)
+        estimator.predict(800.0, 5e-3, 0.25e-3 / 8 / 5e-3)
+    assert estimator.scales[1] == 1.1
+    assert np.all(np.isfinite(estimator.estimate.covariance))
+
+
+def test_estimator_ignores_non_finite_samples_and_inputs(params):
+    estimator = DriftEstimator(params, EstimatorConfig(), 0.25e-3 / 8)
+    assert estimator.scales == NOMINAL_SCALES and estimator.estimate is None
+    estimator.update(0.7e-3, 2000.0)
+    before = estimator.estimate
+    estimator.predict(math.nan, 5e-3, 0.006)
+    estimator.update(math.nan, 2000.0)
+    assert_allclose(estimator.estimate.state, before.state)
+    estimator.reset()
+    assert estimator.estimate is None and estimator.scales == NOMINAL_SCALES
+
+
+# --------------------------------------------------------------------------- the controllers
+def test_nmpc_plans_with_the_scales_as_parameters(params, controller):
+    """No rebuild: the same NLP with theta = (1, 1) gives the nominal plan; with the plant's
+    scales its feed-forward is the inverse steady state of the scaled model."""
+    mpc = NominalMPC(params, controller.nmpc)
+    scenario = _constant_scenario(1.0, 1.0)
+    solver = mpc._solver
+    nominal = mpc.plan(0.0, 0.8e-3, 2100.0, 840.0, 5e-3, scenario.reference.at)
+    mpc.reset()
+    again = mpc.plan(0.0, 0.8e-3, 2100.0, 840.0, 5e-3, scenario.reference.at, scales=NOMINAL_SCALES)
+    assert_allclose(again.inputs, nominal.inputs)
+    mpc.reset()
+    scaled = mpc.plan(0.0, 0.8e-3, 2100.0, 840.0, 5e-3, scenario.reference.at, scales=(1.2, 0.9))
+    assert mpc._solver is solver
+    assert not np.allclose(scaled.inputs, nominal.inputs)
+    # Holding the last planned input, the scaled model stays near the reference.
+    steady = coupled_steady_state(scaled.power_W[-1], scaled.speed_m_per_s[-1], params.scaled(1.2, 0.9))
+    assert abs(steady.height_m - 0.8e-3) < 0.02e-3 and abs(steady.temperature_K - 2100.0) < 5.0
+    with pytest.raises(ValueError, match="scales"):
+        mpc.plan(0.0, 0.8e-3, 2100.0, 840.0, 5e-3, scenario.reference.at, scales=(0.0, 1.0))
+
+
+def test_ancillary_linearises_the_estimated_model(params, controller):
+    ancillary = AncillaryController(params, controller.ancillary, controller.nmpc.step_m)
+    ref = _constant_scenario(1.0, 1.0).reference.at(0.0)
+    F_nominal, A_nominal, _ = ancillary.linearise([0.0, 0.0], [0.6, 0.5], ref)
+    F_scaled, A_scaled, _ = ancillary.linearise([0.0, 0.0], [0.6, 0.5], ref, scales=(1.1, 1.1))
+    assert not np.allclose(F_nominal, F_scaled)
+    assert_allclose(ancillary.linearise([0.0, 0.0], [0.6, 0.5], ref, scales=NOMINAL_SCALES)[0], F_nominal)
+
+
+@pytest.mark.parametrize("eta_m_scale, eta_q_scale", [
+    (0.5, 0.5), (0.5, 1.5), (1.5, 0.5), (1.5, 1.5), (0.9, 1.1),
+])
+def test_constant_disturbance_in_the_box_leaves_no_steady_error(params, controller, eta_m_scale, eta_q_scale):
+    """Corners of the admissible box (EstimatorConfig: [0.5, 1.5] each) and a mixed-sign
+    point: at the end of a flat track the offset-free controller's error is that of the
+    disturbance-free plant (the NMPC's input weight R leaves ~1e-6 mm, ~1e-3 K), and the
+    scales are found; the tube MPC keeps an offset."""
+    assert controller.estimator.scale_min == 0.5 and controller.estimator.scale_max == 1.5
+    scenario = _constant_scenario(eta_m_scale, eta_q_scale)
+    result = run_closed_loop(scenario, params, controller, "offset-free")
+    trace = result.trace
+    end = trace.s_m >= trace.s_m[-1] - 2e-3  # the last 2 mm
+    assert np.max(np.abs(trace.height_m[end] - trace.height_ref_m[end])) < 1e-6  # m: 0.001 mm
+    assert np.max(np.abs(trace.temperature_K[end] - trace.temperature_ref_K[end])) < 0.05
+    assert_allclose(trace.eta_m_scale_est[-1], eta_m_scale, rtol=1e-3)
+    assert_allclose(trace.eta_q_scale_est[-1], eta_q_scale, rtol=1e-3)
+    tube = run_closed_loop(scenario, params, controller, "tube").trace
+    offset = max(np.max(np.abs(tube.height_m[end] - tube.height_ref_m[end])) / 1e-6,
+                 np.max(np.abs(tube.temperature_K[end] - tube.temperature_ref_K[end])) / 0.05)
+    assert offset > 5.0
+
+
+def test_paper_scenario_scales_found_by_5_mm(params, controller, config_dir):
+    scenario = load_scenario(config_dir / "scenarios" / "paper_case_study.yaml")
+    trace = run_closed_loop(scenario, params, controller, "offset-free").trace
+    at = np.searchsorted(trace.s_m, 5e-3 - 1e-12)
+    assert_allclose([trace.eta_m_scale_est[at], trace.eta_q_scale_est[at]], [1.1, 1.1], rtol=0.02)
+    assert_allclose(trace.eta_m_scale_true, 1.1)
+    assert np.all(np.isnan(run_closed_loop(scenario, params, controller, "tube").trace.eta_m_scale_est))
+
+
+# --------------------------------------------------------------------------- moving scales
+@pytest.mark.parametrize("value, s_mm, expected", [
+    ({"type": "ramp", "start_mm": 10.0, "end_mm": 30.0, "from": 1.0, "to": 1.2}, [0, 10, 20, 30, 40],
+     [1.0, 1.0, 1.1, 1.2, 1.2]),
+    ({"type": "step", "initial": 1.0, "steps_mm": [[10.0, 0.9], [20.0, 1.1]]}, [0, 9.999, 10, 15, 20, 50],
+     [1.0, 1.0, 0.9, 0.9, 1.1, 1.1]),
+    ({"type": "piecewise_linear", "points_mm": [[0.0, 1.0], [10.0, 1.1], [20.0, 0.95]]}, [0, 5, 10, 15, 30],
+     [1.0, 1.05, 1.1, 1.025, 0.95]),
+    (1.1, [0, 50], [1.1, 1.1]),
+])
+def test_scale_schedules(value, s_mm, expected):
+    schedule = scale_schedule_from_value(value, "plant.", "eta_q_scale")
+    assert_allclose(schedule.value(np.array(s_mm) * 1e-3), expected)
+    assert_allclose([schedule.value(s * 1e-3) for s in s_mm], expected)
+
+
+@pytest.mark.parametrize("value, message", [
+    ({"type": "ramp", "start_mm": 10.0, "end_mm": 5.0, "from": 1.0, "to": 1.2},
+     "plant.eta_q_scale.end_mm = 5.0: must be > start_mm = 10.0"),
+    ({"type": "ramp", "start_mm": 0.0, "end_mm": 5.0, "from": 1.0}, "missing key plant.eta_q_scale.to"),
+    ({"type": "step", "initial": 1.0, "steps_mm": [[10.0, -0.9]]}, "plant.eta_q_scale.steps_mm[0][1] = -0.9"),
+    ({"type": "step", "initial": 1.0, "steps_mm": [[10.0, 0.9], [5.0, 1.0]]},
+     "plant.eta_q_scale.steps_mm[1][0] = 5.0: must be > previous s = 10.0 mm"),
+    ({"type": "sine"}, "plant.eta_q_scale.type = 'sine': must be one of step, ramp, piecewise_linear"),
+    ({"type": "ramp", "start_mm": 0.0, "end_mm": 5.0, "from": 1.0, "to": 1.2, "slope": 1.0},
+     "unknown key plant.eta_q_scale.'slope'"),
+    ("1.1", "plant.eta_q_scale = '1.1': must be a number"),
+])
+def test_bad_scale_schedules_are_refused_naming_the_field(value, message, config_dir):
+    data = yaml.safe_load((config_dir / "scenarios" / "drift.yaml").read_text())
+    data["plant"]["eta_q_scale"] = value
+    with pytest.raises(ConfigError) as info:
+        scenario_from_mapping(data, "drift.yaml")
+    assert message in str(info.value)
+
+
+def test_plant_follows_a_moving_scale(params, config_dir):
+    """The drift scenario's plant at s has the absorptivity of the ramp there: its state
+    after a long hold at s matches the steady state of the model scaled as at s."""
+    scenario = load_scenario(config_dir / "scenarios" / "drift.yaml")
+    assert scenario.has_moving_scales and scenario.eta_q_scale == 1.0
+    assert_allclose(scenario.plant_scales_at(np.array([0.0, 25e-3, 50e-3]))[1], [1.0, 1.075, 1.15])
+    plant = plant_from_scenario(scenario, params, position_offset_m=25e-3)  # starts at mid-track
+    for _ in range(200):  # 2 s at the lowest speed: 4 mm, eta_q from 1.075 to 1.081
+        plant.advance(900.0, 2e-3, 0.01)
+    steady = coupled_steady_state(900.0, 2e-3, params.scaled(1.0, float(scenario.plant_scales_at(plant.track_position_m)[1])))
+    assert abs(plant.state[1] - steady.temperature_K) < 2.0
+    constant = plant_from_scenario(dataclasses.replace(scenario, eta_q_schedule=None, eta_q_scale=1.0), params)
+    for _ in range(200):
+        constant.advance(900.0, 2e-3, 0.01)
+    assert plant.state[1] - constant.state[1] > 30.0  # 8 % more absorbed power shows
+
+
+def test_constant_schedule_is_not_a_moving_one():
+    assert ScaleSchedule.constant(1.1).is_constant
+    assert not ScaleSchedule((0.0, 0.05), (1.0, 1.15)).is_constant
