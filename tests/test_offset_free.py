@@ -271,3 +271,29 @@ def test_plant_follows_a_moving_scale(params, config_dir):
 def test_constant_schedule_is_not_a_moving_one():
     assert ScaleSchedule.constant(1.1).is_constant
     assert not ScaleSchedule((0.0, 0.05), (1.0, 1.15)).is_constant
+
+
+# --------------------------------------------------------------------------- the benchmark
+def test_offset_free_benchmark_meets_its_targets(tmp_path):
+    """``lapd-sim --offset-free-benchmark``: one table, tube and offset-free on every drift
+    scenario, every target of docs/controller.md met (exit 0)."""
+    import json
+    import shutil
+    import subprocess
+
+    exe = shutil.which("lapd-sim")
+    assert exe, "lapd-sim is not on PATH: run scripts/setup.sh"
+    result = subprocess.run([exe, "--offset-free-benchmark", str(tmp_path)], capture_output=True, text=True,
+                            timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "FAIL" not in result.stdout
+    for scenario in ("paper_case_study", "mixed_sign", "drift", "paper_no_disturbance"):
+        assert scenario in result.stdout
+    summary = json.loads((tmp_path / "offset_free_benchmark.json").read_text())
+    rows = {row["name"]: row for row in summary["rows"]}
+    paper = rows["paper_case_study_M8"]["runs"]
+    assert paper["offset-free"]["metrics"]["max_abs_height_error_mm"] <= 0.004
+    assert paper["offset-free"]["metrics"]["mean_abs_temperature_error_K"] <= 0.2
+    assert paper["tube"]["metrics"]["max_abs_height_error_mm"] > 0.01  # the tube MPC alone keeps the offset
+    assert rows["drift_M8"]["runs"]["offset-free"]["metrics"]["mean_abs_temperature_error_K"] <= 1.0
+    assert (tmp_path / "drift_M8" / "offset-free" / "trace.csv").is_file()
