@@ -30,7 +30,7 @@ def _type(name):
 # --------------------------------------------------------------------------- names, types, QoS
 
 def test_topic_tables_cover_every_topic():
-    assert len(set(topics.ALL_TOPICS)) == len(topics.ALL_TOPICS) == 15
+    assert len(set(topics.ALL_TOPICS)) == len(topics.ALL_TOPICS) == 16
     assert set(topics.SENSOR_TOPICS) | set(topics.ACTUATOR_TOPICS) <= set(topics.ALL_TOPICS)
     assert set(topics.TOPIC_TYPES) == set(topics.ALL_TOPICS) == set(qos.TOPIC_QOS)
     assert topics.STAGE_JOINT_NAME == 'track'

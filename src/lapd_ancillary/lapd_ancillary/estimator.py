@@ -41,12 +41,12 @@ from typing import Any, Mapping
 import casadi as ca
 import numpy as np
 
-from lapd_model.model import NOMINAL_SCALES, time_derivatives
+from lapd_model.model import AUGMENTED_STATE_LABELS, NOMINAL_SCALES, time_derivatives
 from lapd_model.parameters import ModelParameters
 from lapd_model.validation import ConfigError, Number, check_keys, positive, require_mapping
 
 #: Labels of the augmented state, in order.
-STATE_LABELS = ("height_m", "temperature_K", "eta_m_scale", "eta_q_scale")
+STATE_LABELS = AUGMENTED_STATE_LABELS
 
 
 # --------------------------------------------------------------------------- #

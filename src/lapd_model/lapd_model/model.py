@@ -37,6 +37,8 @@ from lapd_model.parameters import ModelParameters
 #: Scales (eta_m0, eta_q0) of the nominal model: ``params.scaled(*NOMINAL_SCALES)`` is ``params``.
 #: The offset-free controller replaces them by its estimate of the plant's.
 NOMINAL_SCALES = (1.0, 1.0)
+#: The model's state augmented with those scales (the drift estimator's state), in order.
+AUGMENTED_STATE_LABELS = ("height_m", "temperature_K", "eta_m_scale", "eta_q_scale")
 
 def _scalar_exp(x: float) -> float:
     try:

@@ -18,6 +18,7 @@ from geometry_msgs.msg import Point, PointStamped, Vector3, Vector3Stamped
 from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import Bool, Float64, Float64MultiArray, Header, MultiArrayDimension, String
 
+from lapd_model.model import AUGMENTED_STATE_LABELS
 from lapd_model.plan import NominalPlan, PlanRequest
 from lapd_msgs_py import topics
 from lapd_msgs_py.time import seconds_to_stamp, stamp_to_seconds
@@ -448,6 +449,44 @@ def sample_from_msg(msg: Float64MultiArray) -> dict[str, float]:
     if values.size != len(SAMPLE_FIELDS):
         raise ValueError(f"{topics.ANCILLARY_SAMPLE_TOPIC}: {values.size} fields, expected {len(SAMPLE_FIELDS)}")
     return {name: float(v) for name, v in zip(SAMPLE_FIELDS, values)}
+
+
+#: Labels of the drift estimator's state.
+ESTIMATE_STATE = AUGMENTED_STATE_LABELS
+#: Fields of one ``/lapd/estimator/state``: the sample it answers, the EKF's state, the last
+#: innovation, and its covariance row by row (``P_<row>_<column>``, SI units squared).
+ESTIMATE_FIELDS = (
+    ("stamp_s", "s_m")
+    + ESTIMATE_STATE
+    + ("innovation_height_m", "innovation_temperature_K")
+    + tuple(f"P_{row}_{column}" for row in ESTIMATE_STATE for column in ESTIMATE_STATE)
+)
+
+
+def estimate_msg(stamp_s: float, s_m: float, state, innovation, covariance) -> Float64MultiArray:
+    """The drift estimate after one sample (one dim ``"field"``, :data:`ESTIMATE_FIELDS`).
+
+    Parameters
+    ----------
+    stamp_s, s_m : float
+        Stamp [s] and track position [m] of the measurement it answers.
+    state : (4,) H [m], T [K], eta_m scale, eta_q scale
+    innovation : (2,) measurement minus prediction (H [m], T [K])
+    covariance : (4, 4) the state's covariance
+    """
+    values = np.concatenate([[stamp_s, s_m], np.asarray(state, dtype=float).reshape(4),
+                             np.asarray(innovation, dtype=float).reshape(2),
+                             np.asarray(covariance, dtype=float).reshape(16)])
+    return _multiarray(values, ("field",))
+
+
+def estimate_from_msg(msg: Float64MultiArray) -> dict:
+    """An estimate as ``{"stamp_s", "s_m", "state" (4,), "innovation" (2,), "covariance" (4, 4)}``."""
+    values = _from_multiarray(msg, ("field",), topics.ESTIMATOR_TOPIC)
+    if values.size != len(ESTIMATE_FIELDS):
+        raise ValueError(f"{topics.ESTIMATOR_TOPIC}: {values.size} fields, expected {len(ESTIMATE_FIELDS)}")
+    return {"stamp_s": float(values[0]), "s_m": float(values[1]), "state": values[2:6].copy(),
+            "innovation": values[6:8].copy(), "covariance": values[8:].reshape(4, 4).copy()}
 
 
 #: Columns of ``/lapd/ancillary/tube`` (one row per s sample).

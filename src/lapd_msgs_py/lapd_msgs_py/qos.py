@@ -69,6 +69,7 @@ TOPIC_QOS: dict[str, Callable[[], QoSProfile]] = {
     t.ANCILLARY_PROPOSAL_TOPIC: command_qos,
     t.ANCILLARY_SAMPLE_TOPIC: sample_qos,
     t.TUBE_TOPIC: latched_qos,
+    t.ESTIMATOR_TOPIC: sample_qos,
     t.SUPERVISOR_STATE_TOPIC: latched_qos,
     t.STEP_DONE_TOPIC: command_qos,
     t.CLOCK_TOPIC: clock_qos,

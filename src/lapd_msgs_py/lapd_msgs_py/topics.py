@@ -19,6 +19,8 @@ PLAN_REQUEST_TOPIC = "/lapd/nmpc/request"
 ANCILLARY_PROPOSAL_TOPIC = "/lapd/ancillary/proposal"
 ANCILLARY_SAMPLE_TOPIC = "/lapd/ancillary/sample"
 TUBE_TOPIC = "/lapd/ancillary/tube"
+#: The offset-free controller's drift estimate: state and covariance of its EKF, per sample.
+ESTIMATOR_TOPIC = "/lapd/estimator/state"
 SUPERVISOR_STATE_TOPIC = "/lapd/supervisor/state"
 
 # Lockstep simulation only.
@@ -43,6 +45,7 @@ INTERNAL_TOPICS = (
     ANCILLARY_PROPOSAL_TOPIC,
     ANCILLARY_SAMPLE_TOPIC,
     TUBE_TOPIC,
+    ESTIMATOR_TOPIC,
     SUPERVISOR_STATE_TOPIC,
     STEP_DONE_TOPIC,
     CLOCK_TOPIC,
@@ -64,6 +67,7 @@ TOPIC_TYPES: dict[str, str] = {
     ANCILLARY_PROPOSAL_TOPIC: "geometry_msgs/msg/Vector3Stamped",
     ANCILLARY_SAMPLE_TOPIC: "std_msgs/msg/Float64MultiArray",
     TUBE_TOPIC: "std_msgs/msg/Float64MultiArray",
+    ESTIMATOR_TOPIC: "std_msgs/msg/Float64MultiArray",
     SUPERVISOR_STATE_TOPIC: "std_msgs/msg/String",
     STEP_DONE_TOPIC: "std_msgs/msg/Header",
     CLOCK_TOPIC: "rosgraph_msgs/msg/Clock",
