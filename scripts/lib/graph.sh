@@ -6,13 +6,14 @@
 usage() {
     cat <<USAGE
 usage: $(basename "$0") [--scenario FILE] [--params FILE] [--mode realtime|lockstep] [--out DIR]
-                        [--controller tube|nominal] [--controller-config FILE] [--timeout S]${LAUNCH_EXTRA_USAGE:-}
+                        [--controller tube|nominal|offset-free] [--controller-config FILE] [--timeout S]${LAUNCH_EXTRA_USAGE:-}
   --scenario FILE           scenario YAML (default: lapd_ws/config/scenarios/paper_case_study.yaml)
   --params FILE             model parameter YAML of the controllers (default: the scenario's or the default)
   --mode MODE               realtime (wall clock) or lockstep (the plant owns /clock; simulation only)
   --out DIR                 run folder: logs/, bag/, metrics.json, trace.csv, figures (default
                             lapd_ws/runs/<time>); must not hold a bag yet
-  --controller KIND         tube (NMPC + ancillary) or nominal (the NMPC alone)
+  --controller KIND         tube (NMPC + ancillary), nominal (the NMPC alone) or offset-free (the tube
+                            MPC on the drift estimate, docs/controller.md)
   --controller-config FILE  controller settings (default lapd_ws/config/controller.yaml in lockstep,
                             controller_realtime.yaml in real time)
   --timeout S               give up after S seconds of wall time (default 600)
@@ -39,7 +40,7 @@ parse_args() {
             --params) params="${2:?--params needs a file}"; shift 2 ;;
             --mode) mode="${2:?--mode needs realtime or lockstep}"; shift 2 ;;
             --out) out="${2:?--out needs a directory}"; shift 2 ;;
-            --controller) controller="${2:?--controller needs tube or nominal}"; shift 2 ;;
+            --controller) controller="${2:?--controller needs tube, nominal or offset-free}"; shift 2 ;;
             --controller-config) controller_config="${2:?--controller-config needs a file}"; shift 2 ;;
             --timeout) timeout_s="${2:?--timeout needs seconds}"; shift 2 ;;
             --cell) cell_file="${2:?--cell needs a file}"; shift 2 ;;
@@ -54,7 +55,7 @@ parse_args() {
     done
     case "$mode" in realtime|lockstep) ;; *) echo "$(basename "$0"): --mode must be realtime or lockstep, got '$mode'" >&2; exit 2 ;; esac
     case "${LAPD_SCHED:-fifo}" in fifo|nice) ;; *) echo "$(basename "$0"): LAPD_SCHED must be fifo or nice, got '${LAPD_SCHED}'" >&2; exit 2 ;; esac
-    case "$controller" in tube|nominal) ;; *) echo "$(basename "$0"): --controller must be tube or nominal, got '$controller'" >&2; exit 2 ;; esac
+    case "$controller" in tube|nominal|offset-free) ;; *) echo "$(basename "$0"): --controller must be tube, nominal or offset-free, got '$controller'" >&2; exit 2 ;; esac
     for f in "$scenario" "$params" "$controller_config" "$cell_file"; do
         if [ -n "$f" ] && [ ! -f "$f" ]; then echo "$(basename "$0"): file not found: $f" >&2; exit 2; fi
     done
@@ -226,6 +227,7 @@ controller_topics() {
         /lapd/nmpc/reference \
         /lapd/supervisor/state /lapd/laser/enable /lapd/laser/power_cmd /lapd/stage/speed_cmd
     [ "$mode" = lockstep ] && echo /lapd/sim/step_done
+    [ "$controller" = offset-free ] && echo /lapd/estimator/state
     return 0
 }
 

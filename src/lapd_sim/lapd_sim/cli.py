@@ -49,6 +49,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--offset-free-benchmark", type=Path, metavar="DIR",
                         help="run every drift scenario with the tube and the offset-free controller into DIR "
                              "and print one table")
+    parser.add_argument("--graph", action="store_true",
+                        help="with --offset-free-benchmark: run every offset-free case on the lockstep graph too "
+                             "and compare it with lapd-sim")
     parser.add_argument("--controller", choices=MODES, default="tube",
                         help="tube: NMPC + ancillary; nominal: the NMPC alone (the paper's non-tube MPC); "
                              "offset-free: the tube MPC on the drift estimate")
@@ -88,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
             from lapd_sim.offset_free_benchmark import format_benchmark, run_benchmark
 
             params = load_model_parameters(args.params) if args.params else None
-            summary = run_benchmark(params, _controller(args), args.offset_free_benchmark)
+            summary = run_benchmark(params, _controller(args), args.offset_free_benchmark, graph=args.graph)
             print("offset-free benchmark (metrics over s >= 5 mm; o-f = the tube MPC on the drift estimate):\n")
             print(format_benchmark(summary))
             print(f"\nwrote runs and offset_free_benchmark.json to {args.offset_free_benchmark}")

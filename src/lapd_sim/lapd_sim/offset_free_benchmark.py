@@ -19,6 +19,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import shutil
+import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,8 +31,12 @@ import numpy as np
 from lapd_model.parameters import config_dir
 from lapd_model.scenario import load_scenario
 from lapd_sim.closed_loop import ControllerConfig, RunResult, run_closed_loop
+from lapd_sim.metrics import Trace, read_trace_csv
 
 H, T = "max_abs_height_error_mm", "mean_abs_temperature_error_K"
+#: Agreement asked of the lockstep graph: relative, and absolute at the table's resolution.
+GRAPH_RTOL = 0.05
+GRAPH_ATOL = {H: 1e-4, T: 0.005, "scale_error_at_5mm": 1e-4}
 
 
 @dataclass(frozen=True)
@@ -65,20 +72,22 @@ CASES = (
 CONTROLLERS = ("tube", "offset-free")
 
 
-def scale_error_at(result: RunResult, s_m: float) -> float | None:
+def scale_error_at(trace: Trace, s_m: float, scenario=None) -> float | None:
     """Largest relative error of the estimated scales at the first sample at or past ``s_m``
-    (None without an estimate)."""
-    trace = result.trace
+    (None without an estimate).  The truth is the trace's, or the scenario's where the trace
+    does not know it (a graph run)."""
     if not np.isfinite(trace.eta_m_scale_est).any():
         return None
     i = min(int(np.searchsorted(trace.s_m, s_m - 1e-12)), len(trace) - 1)
-    errors = [abs(trace.eta_m_scale_est[i] / trace.eta_m_scale_true[i] - 1.0),
-              abs(trace.eta_q_scale_est[i] / trace.eta_q_scale_true[i] - 1.0)]
+    truth = (trace.eta_m_scale_true[i], trace.eta_q_scale_true[i])
+    if not np.all(np.isfinite(truth)) and scenario is not None:
+        truth = scenario.plant_scales_at(float(trace.s_m[i]))
+    errors = [abs(trace.eta_m_scale_est[i] / truth[0] - 1.0), abs(trace.eta_q_scale_est[i] / truth[1] - 1.0)]
     return float(max(errors))
 
 
 def run_benchmark(params, controller: ControllerConfig, out_dir: str | Path,
-                  scenario_dir: str | Path | None = None) -> dict[str, Any]:
+                  scenario_dir: str | Path | None = None, graph: bool = False) -> dict[str, Any]:
     """Run :data:`CASES` with both controllers; write the runs and the summary JSON.
 
     Parameters
@@ -91,6 +100,8 @@ def run_benchmark(params, controller: ControllerConfig, out_dir: str | Path,
         Where every run and ``offset_free_benchmark.json`` go.
     scenario_dir : path, optional
         Folder of the scenario files (default: the configuration folder's ``scenarios``).
+    graph : bool
+        Also run every offset-free case on the lockstep graph and compare (module notes).
     """
     from lapd_sim.case_study import write_run
 
@@ -108,13 +119,58 @@ def run_benchmark(params, controller: ControllerConfig, out_dir: str | Path,
         for mode in CONTROLLERS:
             result = run_closed_loop(scenario, model, settings, mode)
             write_run(result, out / case.name(fast) / mode, f"{mode} MPC, {scenario.name}, M = {substeps}")
-            runs[mode] = {"metrics": result.metrics, "scale_error_at_5mm": scale_error_at(result, 5e-3)}
+            runs[mode] = {"metrics": result.metrics, "scale_error_at_5mm": scale_error_at(result.trace, 5e-3)}
+        checks = _checks(case, runs)
+        if graph:
+            runs["graph"] = run_lockstep(scenario, settings, out / case.name(fast) / "graph")
+            checks.update(_graph_checks(runs["offset-free"], runs["graph"]))
         rows.append({"case": dataclasses.asdict(case), "name": case.name(fast), "scenario": scenario.name,
-                     "substeps": substeps, "runs": runs, "checks": _checks(case, runs)})
+                     "substeps": substeps, "runs": runs, "checks": checks})
     summary = {"rows": rows, "all_met": all(all(r["checks"].values()) for r in rows)}
     out.mkdir(parents=True, exist_ok=True)
     (out / "offset_free_benchmark.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return summary
+
+
+def run_lockstep(scenario, settings: ControllerConfig, out_dir: Path) -> dict[str, Any]:
+    """One offset-free run of ``scenario`` on the lockstep graph (the real launch script, the
+    real nodes, a controller file with ``settings``' M); its metrics and scale error at 5 mm."""
+    import yaml
+
+    repo = Path(os.environ.get("LAPD_REPO", Path(__file__).resolve().parents[3]))
+    script = repo / "scripts" / "launch_cell.sh"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    controller_file = out_dir.parent / "controller_graph.yaml"
+    data = yaml.safe_load((config_dir() / "controller.yaml").read_text())
+    data.setdefault("ancillary", {})["substeps"] = int(settings.ancillary.substeps)
+    controller_file.write_text(yaml.safe_dump(data, sort_keys=False))
+    command = ["bash", str(script), "--mode", "lockstep", "--scenario", str(Path(scenario.source).resolve()),
+               "--controller", "offset-free", "--controller-config", str(controller_file),
+               "--out", str(out_dir / "run")]
+    if shutil.which("flock"):  # real-time and graph runs never overlap on a shared machine
+        command = ["flock", "/tmp/lapd-rt.lock"] + command
+    done = subprocess.run(command, capture_output=True, text=True, timeout=1800)
+    if done.returncode != 0:
+        raise RuntimeError(f"lockstep graph run of {scenario.name} failed (exit {done.returncode}):\n"
+                           + done.stdout[-2000:] + done.stderr[-2000:])
+    metrics = json.loads((out_dir / "run" / "metrics.json").read_text())
+    trace = read_trace_csv(out_dir / "run" / "trace.csv")
+    return {"metrics": metrics, "scale_error_at_5mm": scale_error_at(trace, 5e-3, scenario)}
+
+
+def _close(a, b, key) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    return abs(a - b) <= GRAPH_RTOL * max(abs(a), abs(b)) + GRAPH_ATOL[key]
+
+
+def _graph_checks(offline: dict, graph: dict) -> dict[str, bool]:
+    return {
+        "graph max|e_H| within 5 % of lapd-sim": _close(offline["metrics"][H], graph["metrics"][H], H),
+        "graph mean|e_T| within 5 % of lapd-sim": _close(offline["metrics"][T], graph["metrics"][T], T),
+        "graph scale error @5mm within 5 % of lapd-sim": _close(
+            offline["scale_error_at_5mm"], graph["scale_error_at_5mm"], "scale_error_at_5mm"),
+    }
 
 
 def _checks(case: BenchmarkCase, runs: dict) -> dict[str, bool]:
@@ -135,20 +191,27 @@ def _checks(case: BenchmarkCase, runs: dict) -> dict[str, bool]:
 
 def format_benchmark(summary: dict[str, Any]) -> str:
     """The benchmark table: per case, the tube MPC and the offset-free tube MPC side by side."""
+    graph = any("graph" in row["runs"] for row in summary["rows"])
     header = ("scenario", "M", "tube max|e_H| mm", "tube mean|e_T| K", "o-f max|e_H| mm", "o-f mean|e_T| K",
-              "scale err @5mm %", "o-f tube %", "o-f solve p99 ms", "targets")
+              "scale err @5mm %", "o-f tube %", "o-f solve p99 ms")
+    if graph:
+        header += ("graph max|e_H| mm", "graph mean|e_T| K", "graph scale err %")
+    header += ("targets",)
     table = [header]
     for row in summary["rows"]:
         tube, of = row["runs"]["tube"]["metrics"], row["runs"]["offset-free"]["metrics"]
         error = row["runs"]["offset-free"]["scale_error_at_5mm"]
-        table.append((
+        cells = (
             row["scenario"], str(row["substeps"]),
-            f"{tube[H]:.4f}", f"{tube[T]:.3f}", f"{of[H]:.4f}", f"{of[T]:.3f}",
-            "-" if error is None else f"{100 * error:.3f}",
+            f"{tube[H]:.4f}", f"{tube[T]:.3f}", f"{of[H]:.4f}", f"{of[T]:.3f}", _percent(error),
             "-" if of["tube_containment_fraction"] is None else f"{100 * of['tube_containment_fraction']:.1f}",
             f"{of['nmpc_solve_ms']['p99']:.2f}",
-            "met" if all(row["checks"].values()) else "NOT MET",
-        ))
+        )
+        if graph:
+            lockstep = row["runs"]["graph"]
+            cells += (f"{lockstep['metrics'][H]:.4f}", f"{lockstep['metrics'][T]:.3f}",
+                      _percent(lockstep["scale_error_at_5mm"]))
+        table.append(cells + ("met" if all(row["checks"].values()) else "NOT MET",))
     widths = [max(len(r[i]) for r in table) for i in range(len(header))]
     lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
              for r in table]
@@ -158,3 +221,7 @@ def format_benchmark(summary: dict[str, Any]) -> str:
         for check, ok in row["checks"].items():
             lines.append(f"  [{'ok' if ok else 'FAIL'}] {row['name']}: {check}")
     return "\n".join(lines)
+
+
+def _percent(error) -> str:
+    return "-" if error is None else f"{100 * error:.3f}"
