@@ -20,7 +20,8 @@ from lapd_model.steady_state import coupled_steady_state
 from lapd_model.validation import ConfigError
 from lapd_nmpc.nominal_mpc import NominalMPC
 from lapd_plant.simulated_plant import SimulatedPlant, plant_from_scenario
-from lapd_sim.closed_loop import load_controller_config, run_closed_loop
+from lapd_ancillary.tube_loop import load_controller_config
+from lapd_sim.closed_loop import run_closed_loop
 
 
 @pytest.fixture(scope="module")

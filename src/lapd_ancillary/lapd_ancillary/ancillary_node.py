@@ -9,7 +9,9 @@ and the fallback on the shifted plan, and applies u = gamma + K eps (Eqs.
 NMPC on ``/lapd/nmpc/request``, one proposal to the supervisor on
 ``/lapd/ancillary/proposal`` (stamped with the measurement it answers), the
 tube of the current plan (latched) and one trace row per sample on
-``/lapd/ancillary/sample`` for the run monitor and the bags.
+``/lapd/ancillary/sample`` for the run monitor and the bags; with
+``controller:=offset-free`` also the drift estimator's state and covariance on
+``/lapd/estimator/state`` at every sample that has a melt pool.
 
 Timing is the node's: in lockstep (``wait_for_plans``) a sample that asked
 for a plan is answered when the NMPC's plan from it arrives; in real time a
@@ -18,7 +20,8 @@ gap before the following sample.  Laser off ends the track: the next plan is
 the first of a new one.
 
 Parameters: ``scenario_file``, ``params_file``, ``controller_file``,
-``lockstep``, ``controller`` ('tube' or 'nominal': the NMPC alone), ``max_sample_skew_s``
+``lockstep``, ``controller`` ('tube', 'nominal': the NMPC alone, or 'offset-free': the tube MPC on
+the drift estimate, docs/controller.md), ``max_sample_skew_s``
 (real time, 0.03 s: a pyrometer sample is answered only when the latest CCD and stage
 samples are this close to it; raise it for a camera slower than about 50 Hz),
 ``realtime_priority``
@@ -85,6 +88,8 @@ class AncillaryNode(Node):
         self.proposal_pub = self.create_publisher(Vector3Stamped, topics.ANCILLARY_PROPOSAL_TOPIC, qos.command_qos())
         self.sample_pub = self.create_publisher(Float64MultiArray, topics.ANCILLARY_SAMPLE_TOPIC, qos.sample_qos())
         self.tube_pub = self.create_publisher(Float64MultiArray, topics.TUBE_TOPIC, qos.latched_qos())
+        self.estimate_pub = (self.create_publisher(Float64MultiArray, topics.ESTIMATOR_TOPIC, qos.sample_qos())
+                             if mode == "offset-free" else None)
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, qos.diagnostics_qos())
         sensor = qos.sensor_qos()
         self.create_subscription(Temperature, topics.PYROMETER_TOPIC, self._on_temperature, sensor)
@@ -153,6 +158,12 @@ class AncillaryNode(Node):
             self._publish_tube()
         if answer is not None and answer.row is not None:
             self.sample_pub.publish(packing.sample_msg({"stamp_s": answer.measurement.stamp_s, **answer.row}))
+        if answer is not None and self.estimate_pub is not None:
+            found = getattr(answer.estimate, "filter", None)  # the drift filter's, once there is a melt pool
+            if found is not None:
+                m = answer.measurement
+                self.estimate_pub.publish(packing.estimate_msg(m.stamp_s, m.position_m, found.state,
+                                                               found.innovation, found.covariance))
 
     def _publish_tube(self) -> None:
         samples = self.loop.plan_samples()

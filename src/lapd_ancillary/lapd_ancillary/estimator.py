@@ -35,97 +35,23 @@ with a model the cell cannot be.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
-from typing import Any, Mapping
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
 from lapd_model.model import AUGMENTED_STATE_LABELS, NOMINAL_SCALES, time_derivatives
 from lapd_model.parameters import ModelParameters
-from lapd_model.validation import ConfigError, Number, check_keys, positive, require_mapping
+from lapd_model.sampling import Measurement
+
+from lapd_ancillary.estimator_config import EstimatorConfig, estimator_config_from_mapping
+from lapd_ancillary.tube_loop import Estimate
+
+__all__ = ["DriftEstimate", "DriftEstimator", "DriftStateEstimator", "EstimatorConfig", "FilterEstimate",
+           "STATE_LABELS", "build_augmented_transition", "estimator_config_from_mapping"]
 
 #: Labels of the augmented state, in order.
 STATE_LABELS = AUGMENTED_STATE_LABELS
-
-
-# --------------------------------------------------------------------------- #
-# Settings                                                                     #
-# --------------------------------------------------------------------------- #
-_NUMBERS = {
-    "measurement_noise_height_m": positive(
-        "measurement_noise_height_m", "std dev of the CCD height measurement assumed by the filter, m"),
-    "measurement_noise_temperature_K": positive(
-        "measurement_noise_temperature_K", "std dev of the pyrometer measurement assumed by the filter, K"),
-    "process_noise_height_m": Number(
-        "process_noise_height_m", low=0.0,
-        doc="model error of the height per sqrt(m) of track, m/sqrt(m)"),
-    "process_noise_temperature_K": Number(
-        "process_noise_temperature_K", low=0.0,
-        doc="model error of the temperature per sqrt(m) of track, K/sqrt(m)"),
-    "scale_random_walk": positive(
-        "scale_random_walk", "random walk of the eta_m and eta_q scales per sqrt(m) of track, 1/sqrt(m)"),
-    "initial_scale_std": positive("initial_scale_std", "std dev of the scales at the start of a track, 1"),
-    "scale_min": Number("scale_min", low=0.0, high=1.0, low_open=True,
-                        doc="lower edge of the admissible box of the scales, 1"),
-    "scale_max": Number("scale_max", low=1.0, doc="upper edge of the admissible box of the scales, 1"),
-    "tube_sigmas": Number("tube_sigmas", low=0.0, doc="the tube holds this many std devs of the scale error"),
-}
-
-
-@dataclass(frozen=True)
-class EstimatorConfig:
-    """Settings of the drift estimator (``estimator`` section of ``controller.yaml``).
-
-    Attributes
-    ----------
-    measurement_noise_height_m, measurement_noise_temperature_K : float
-        Standard deviations of the CCD [m] and pyrometer [K] samples (R).
-    process_noise_height_m, process_noise_temperature_K : float
-        Model error of H [m] and T [K] per sqrt(m) of track (Q of the state).
-    scale_random_walk : float
-        Random walk of each scale per sqrt(m) of track: how fast the filter lets the cell drift.
-    initial_scale_std : float
-        Standard deviation of each scale at the start of a track (around 1).
-    scale_min, scale_max : float
-        Admissible box of the scales.
-    tube_sigmas : float
-        The offset-free tube is sized for this many standard deviations of the scale estimate.
-    """
-
-    measurement_noise_height_m: float = 5.0e-6
-    measurement_noise_temperature_K: float = 2.0
-    process_noise_height_m: float = 2.0e-5
-    process_noise_temperature_K: float = 20.0
-    scale_random_walk: float = 0.3
-    initial_scale_std: float = 0.2
-    scale_min: float = 0.5
-    scale_max: float = 1.5
-    tube_sigmas: float = 3.0
-
-    def __post_init__(self) -> None:
-        for name, field in _NUMBERS.items():
-            object.__setattr__(self, name, field.check(getattr(self, name), "estimator."))
-        if not self.scale_min < 1.0 < self.scale_max:
-            raise ConfigError(f"estimator.scale_min = {self.scale_min!r}, scale_max = {self.scale_max!r}: "
-                              "the box must hold the nominal scale 1.0 inside")
-
-
-def estimator_config_from_mapping(mapping: Mapping[str, Any] | None, where: str = "estimator.") -> EstimatorConfig:
-    """Validate the ``estimator`` section; absent keys take the defaults.
-
-    Raises
-    ------
-    ConfigError
-        On an unknown key, a non-number or a value out of range, naming the field.
-    """
-    mapping = require_mapping(mapping or {}, where.rstrip("."))
-    check_keys(mapping, [f.name for f in fields(EstimatorConfig)], where)
-    values = {key: _NUMBERS[key].check(value, where) for key, value in mapping.items()}
-    try:
-        return EstimatorConfig(**values)
-    except ConfigError as exc:
-        raise ConfigError(str(exc).replace("estimator.", where, 1)) from None
 
 
 # --------------------------------------------------------------------------- #
@@ -161,7 +87,7 @@ def build_augmented_transition(params: ModelParameters, rk4_steps: int) -> ca.Fu
 
 
 @dataclass(frozen=True)
-class Estimate:
+class FilterEstimate:
     """The filter's estimate after a measurement.
 
     Attributes
@@ -228,11 +154,11 @@ class DriftEstimator:
         return self._x is not None
 
     @property
-    def estimate(self) -> Estimate | None:
+    def estimate(self) -> FilterEstimate | None:
         """The current estimate (None before the first measurement of a track)."""
         if self._x is None:
             return None
-        return Estimate(self._x.copy(), self._P.copy(), self._innovation.copy())
+        return FilterEstimate(self._x.copy(), self._P.copy(), self._innovation.copy())
 
     @property
     def scales(self) -> tuple[float, float]:
@@ -286,7 +212,7 @@ class DriftEstimator:
         self._P = F @ self._P @ F.T + np.diag(self._q_per_m * travelled_m)
         self._predicted = True
 
-    def update(self, height_m: float, temperature_K: float) -> Estimate:
+    def update(self, height_m: float, temperature_K: float) -> FilterEstimate:
         """Measurement update with one (H [m], T [K]) sample; starts the track on the first one.
 
         A non-finite sample leaves the estimate as predicted.
@@ -294,7 +220,7 @@ class DriftEstimator:
         y = np.array([float(height_m), float(temperature_K)])
         if self._x is None:
             if not np.all(np.isfinite(y)):
-                return Estimate(np.array([*y, *NOMINAL_SCALES]), np.diag([np.nan] * 4), np.zeros(2))
+                return FilterEstimate(np.array([*y, *NOMINAL_SCALES]), np.diag([np.nan] * 4), np.zeros(2))
             c = self.config
             self._x = np.array([y[0], y[1], *NOMINAL_SCALES])
             self._P = np.diag([c.measurement_noise_height_m ** 2, c.measurement_noise_temperature_K ** 2,
@@ -315,3 +241,56 @@ class DriftEstimator:
             self._innovation = innovation
         self._predicted = False
         return self.estimate
+
+
+# --------------------------------------------------------------------------- #
+# The loop's estimator                                                         #
+# --------------------------------------------------------------------------- #
+@dataclass(frozen=True)
+class DriftEstimate(Estimate):
+    """The loop's :class:`~lapd_ancillary.tube_loop.Estimate` from the drift filter.
+
+    ``height_m``, ``temperature_K`` are the filtered state, ``disturbance`` the scales
+    (eta_m, eta_q) to plan with; ``filter`` the whole estimate (None before the melt pool).
+    """
+
+    filter: FilterEstimate | None = None
+
+    @property
+    def scale_std(self) -> tuple[float, float]:
+        """Standard deviations of the two scales (NaN before the melt pool)."""
+        return self.filter.scale_std if self.filter is not None else (math.nan, math.nan)
+
+
+class DriftStateEstimator:
+    """:class:`DriftEstimator` as the loop's state estimator (``TubeLoop``'s ``estimator``).
+
+    Each sample is one predict (the input the loop applied since the previous sample, held
+    for the time between their stamps) and one update.  The filter runs only while there is a
+    melt pool (T > T_m): Eq. (7) with the laser on is its model, and before ignition or after
+    the laser went off that model is not the cell; such a sample restarts the filter, and the
+    estimate is the measurement with the nominal scales.
+    """
+
+    def __init__(self, params: ModelParameters, config: EstimatorConfig | None, sample_step_m: float) -> None:
+        self.filter = DriftEstimator(params, config, sample_step_m)
+        self.melting_temperature_K = params.melting_temperature_K
+        self._last_stamp_s = math.nan
+
+    def reset(self) -> None:
+        self.filter.reset()
+        self._last_stamp_s = math.nan
+
+    def update(self, measurement: Measurement, applied_power_W: float, applied_speed_m_per_s: float) -> DriftEstimate:
+        if not measurement.temperature_K > self.melting_temperature_K:
+            self.reset()
+            return DriftEstimate(measurement.height_m, measurement.temperature_K, NOMINAL_SCALES)
+        if self.filter.started:
+            self.filter.predict(applied_power_W, applied_speed_m_per_s, measurement.stamp_s - self._last_stamp_s)
+        self._last_stamp_s = measurement.stamp_s
+        estimate = self.filter.update(measurement.height_m, measurement.temperature_K)
+        return DriftEstimate(float(estimate.state[0]), float(estimate.state[1]), estimate.scales, estimate)
+
+    def tube_terms(self) -> dict[str, np.ndarray]:
+        """What remains uncertain, for the tube (:meth:`DriftEstimator.tube_terms`)."""
+        return self.filter.tube_terms()

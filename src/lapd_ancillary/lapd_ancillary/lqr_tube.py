@@ -507,9 +507,10 @@ class AncillaryController:
             With ``scale_uncertainty``: half-widths (H [m], T [K]) of the rest of the model
             error over one sample, added to that disturbance set.
         measurement_error : (2,) float, optional
-            Half-widths (H [m], T [K]) of the sensor noise: added to every R_i but R_0, so
-            that the tube bounds the measured outputs around the nominal ones (the state's
-            tube plus the noise on its measurement).
+            Half-widths (H [m], T [K]) of the sensor noise: added to every R_i, R_0
+            included, so that the tube bounds the measured outputs around the nominal ones
+            (the state's tube plus the noise on its measurement; the plan starts from the
+            estimated state, not the measured one).
 
         Raises
         ------
@@ -599,6 +600,7 @@ class AncillaryController:
         noise = (np.zeros(2) if measurement_error is None
                  else self._normalised_halfwidths(measurement_error, "measurement_error"))
         widths = np.zeros((P + 1, 2))
+        widths[0] = noise
         generators = np.zeros((2, 0))
         for i in range(P):
             generators = np.hstack([closed[i // M] @ generators, step_disturbance[i // M]])

@@ -64,9 +64,10 @@ from typing import Protocol
 import numpy as np
 
 from lapd_ancillary.config import AncillaryConfig, ancillary_config_from_mapping
+from lapd_ancillary.estimator_config import EstimatorConfig, estimator_config_from_mapping
 from lapd_ancillary.lqr_tube import AncillaryController, AncillaryOutput, AncillaryPlanSamples
 from lapd_model.config_files import DEFAULT_CONTROLLER_FILE, load_controller_sections
-from lapd_model.model import InputBox
+from lapd_model.model import NOMINAL_SCALES, InputBox
 from lapd_model.parameters import ModelParameters
 from lapd_model.plan import NominalPlan, PlanRequest
 from lapd_model.reference import ReferencePair
@@ -88,18 +89,20 @@ __all__ = [
     "load_controller_config",
 ]
 
-#: Controller modes: the tube MPC, or the NMPC alone ("non-tube MPC").
-MODES = ("tube", "nominal")
+#: Controller modes: the tube MPC, the NMPC alone ("non-tube MPC"), and the tube MPC on the
+#: drift estimate (:mod:`lapd_ancillary.estimator`; docs/controller.md, "Offset-free").
+MODES = ("tube", "nominal", "offset-free")
 #: Plans kept while waiting to be matched to the request they answer.
 PLAN_MEMORY = 8
 
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """NMPC and ancillary settings, as in ``lapd_ws/config/controller.yaml``."""
+    """NMPC, ancillary and drift-estimator settings, as in ``lapd_ws/config/controller.yaml``."""
 
     nmpc: NmpcConfig = field(default_factory=NmpcConfig)
     ancillary: AncillaryConfig = field(default_factory=AncillaryConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
 
     @property
     def sample_step_m(self) -> float:
@@ -115,6 +118,7 @@ def load_controller_config(path: str | Path | None = None) -> ControllerConfig:
         return ControllerConfig(
             nmpc_config_from_mapping(sections["nmpc"]),
             ancillary_config_from_mapping(sections["ancillary"]),
+            estimator_config_from_mapping(sections["estimator"]),
         )
     except ConfigError as exc:
         raise ConfigError(where + str(exc)) from None
@@ -203,12 +207,15 @@ class LoopAnswer:
     row : dict or None
         The trace row (SI units, :class:`lapd_sim.metrics.Trace` columns);
         None for a start-up input (no plan yet).
+    estimate : Estimate or None
+        The estimator's estimate at the sample.
     """
 
     measurement: Measurement
     power_W: float
     speed_m_per_s: float
     row: dict[str, float] | None
+    estimate: Estimate | None = None
 
 
 @dataclass(frozen=True)
@@ -308,6 +315,10 @@ class TubeLoop:
         self.actuator = InputBox.actuator(params)
         self.initial_input = (float(initial_power_W), float(initial_speed_m_per_s))
         self.startup: StartupInput = startup or HeldInitialInput(*self.initial_input)
+        if estimator is None and mode == "offset-free":
+            from lapd_ancillary.estimator import DriftStateEstimator  # it builds on this module's Estimate
+
+            estimator = DriftStateEstimator(params, controller.estimator, self.sample_step_m)
         self.estimator: StateEstimator = estimator or MeasuredState()
         self.counters = {"samples": 0, "plans": 0, "late_plans": 0, "shifted_plans": 0, "no_plan": 0,
                          "saturated": 0, "fallback": 0, "nmpc_deadline_misses": 0}
@@ -459,16 +470,23 @@ class TubeLoop:
         disturbance enters the model passes ``self.plan_estimate`` on from here.
         """
         steps = min(self.reference_steps, plan.steps)
-        self.controller.set_plan(plan.head(steps), reference_at=self.reference.at)
+        if self.mode == "offset-free":
+            # The plan was made with the estimated scales (the request's disturbance): the
+            # ancillary linearises the same model, and its tube holds what remains uncertain.
+            scales = self.plan_estimate.disturbance if self.plan_estimate is not None else NOMINAL_SCALES
+            self.controller.set_plan(plan.head(steps), reference_at=self.reference.at, scales=scales,
+                                     **self.estimator.tube_terms())
+        else:
+            self.controller.set_plan(plan.head(steps), reference_at=self.reference.at)
         self.active, self.active_end_m, self._fell_back = source, float(plan.s_m[steps]), False
 
     def _answer(self, measurement: Measurement, estimate: Estimate) -> LoopAnswer:
         if self.active is None or not math.isfinite(measurement.position_m):
             self.counters["no_plan"] += 1
             power, speed = self.startup.input_at(measurement)
-            return self._applied(measurement, float(power), float(speed), None)
+            return self._applied(measurement, float(power), float(speed), None, estimate)
         out = self.controller.control(measurement.position_m, estimate.height_m, estimate.temperature_K)
-        if self.mode == "tube":
+        if self.mode != "nominal":
             power, speed = out.power_W, out.speed_m_per_s
             tube = self.controller.tube_half_width(out.sample_index)
         else:
@@ -478,10 +496,13 @@ class TubeLoop:
         self.counters["saturated"] += int(out.saturated)
         self.counters["fallback"] += int(out.fallback)
         power, speed = float(power), float(speed)
-        return self._applied(measurement, power, speed,
-                             trace_row(measurement, out, power, speed, tube, self.reference))
+        row = trace_row(measurement, out, power, speed, tube, self.reference)
+        if self.mode == "offset-free":
+            row.update(eta_m_scale_est=estimate.disturbance[0], eta_q_scale_est=estimate.disturbance[1])
+            row.update(zip(("eta_m_scale_std", "eta_q_scale_std"), estimate.scale_std))
+        return self._applied(measurement, power, speed, row, estimate)
 
     def _applied(self, measurement: Measurement, power_W: float, speed_m_per_s: float,
-                 row: dict[str, float] | None) -> LoopAnswer:
+                 row: dict[str, float] | None, estimate: Estimate | None = None) -> LoopAnswer:
         self.last_power_W, self.last_speed_m_per_s = power_W, speed_m_per_s
-        return LoopAnswer(measurement, power_W, speed_m_per_s, row)
+        return LoopAnswer(measurement, power_W, speed_m_per_s, row, estimate)

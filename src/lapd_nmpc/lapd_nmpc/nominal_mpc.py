@@ -285,12 +285,17 @@ class NominalMPC:
     def answer(self, request: PlanRequest, reference_at: ReferenceFunction) -> NominalPlan:
         """The plan a :class:`~lapd_model.plan.PlanRequest` asks for (Table 2, step 1).
 
-        The first request of a track forgets the warm start of the last track.
+        The first request of a track forgets the warm start of the last track; a request
+        with a two-entry ``disturbance`` (the offset-free controller's) plans with those scales.
         """
         if request.first_of_track:
             self.reset()
+        # A disturbance of two entries is the offset-free estimator's: the scales of eta_m0 and
+        # eta_q0 to plan with (lapd_ancillary.estimator); none means the nominal model.
+        scales = tuple(request.disturbance) if len(request.disturbance) == 2 else NOMINAL_SCALES
         return self.plan(request.position_m, request.height_m, request.temperature_K, request.last_power_W,
-                         request.last_speed_m_per_s, reference_at, source_stamp_s=request.stamp_s)
+                         request.last_speed_m_per_s, reference_at, source_stamp_s=request.stamp_s,
+                         scales=scales)
 
     def plan(self, s0_m: float, height_m: float, temperature_K: float,
              last_power_W: float, last_speed_m_per_s: float,

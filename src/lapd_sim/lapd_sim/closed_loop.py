@@ -6,7 +6,8 @@ call into :class:`~lapd_ancillary.tube_loop.TubeLoop`, the same core the
 ancillary node of the ROS graph drives.  It decides when the NMPC re-plans
 (the first plan once the melt pool shows, T > T_m, then every N Delta s) and
 applies the ancillary law (tube mode) or the nominal input alone (nominal
-mode, the paper's "non-tube MPC").  A plan request is answered here by a
+mode, the paper's "non-tube MPC"); in offset-free mode the loop's drift
+estimator corrects the model the NMPC and the ancillary law use.  A plan request is answered here by a
 direct call of the NMPC, and the input is held while the stage travels
 ``delta s``, which the plant integrates in time (``delta s / v`` seconds, RK4
 steps of at most 1 ms).  The lockstep graph waits for every plan in the same
@@ -76,8 +77,9 @@ def run_closed_loop(
         The controllers' nominal model (the plant uses it scaled by the scenario).
     controller : ControllerConfig
         NMPC and ancillary settings.
-    mode : {"tube", "nominal"}
-        Apply the ancillary law, or the nominal input alone.
+    mode : {"tube", "nominal", "offset-free"}
+        Apply the ancillary law, the nominal input alone, or the ancillary law on the drift
+        estimate.  The trace also holds the true plant's scales (``eta_*_scale_true``).
     """
     nmpc_config = controller.nmpc
     mpc = NominalMPC(params, nmpc_config)
@@ -125,8 +127,9 @@ def run_track(loop: TubeLoop, mpc: NominalMPC, plant: SimulatedPlant, scenario: 
         height, temperature = plant.measure()
         measurement = Measurement(plant.time_s, i * sample_step_m, speed, height, temperature)
         answer = _answer(loop, loop.step(measurement), mpc, scenario)
-        if answer.row is not None:
-            recorder.add(**answer.row)
+        if answer.row is not None:  # with the true plant's scales where the plant is (they may move)
+            true_m, true_q = scenario.plant_scales_at(plant.track_position_m)
+            recorder.add(**answer.row, eta_m_scale_true=true_m, eta_q_scale_true=true_q)
         speed = answer.speed_m_per_s
         if i + 1 < samples:
             plant.advance(answer.power_W, speed, sample_step_m / speed)

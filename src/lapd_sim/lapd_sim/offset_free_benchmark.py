@@ -30,7 +30,8 @@ import numpy as np
 
 from lapd_model.parameters import config_dir
 from lapd_model.scenario import load_scenario
-from lapd_sim.closed_loop import ControllerConfig, RunResult, run_closed_loop
+from lapd_ancillary.tube_loop import ControllerConfig
+from lapd_sim.closed_loop import run_closed_loop
 from lapd_sim.metrics import Trace, read_trace_csv
 
 H, T = "max_abs_height_error_mm", "mean_abs_temperature_error_K"
