@@ -265,8 +265,9 @@ class DriftEstimate(Estimate):
 class DriftStateEstimator:
     """:class:`DriftEstimator` as the loop's state estimator (``TubeLoop``'s ``estimator``).
 
-    Each sample is one predict (the input the loop applied since the previous sample, held
-    for the time between their stamps) and one update.  The filter runs only while there is a
+    Each sample is one predict (the power the loop applied since the previous sample and the
+    stage's mean speed between the two samples, their distance over the time between their
+    stamps, held) and one update.  The filter runs only while there is a
     melt pool (T > T_m): Eq. (7) with the laser on is its model, and before ignition or after
     the laser went off that model is not the cell; such a sample restarts the filter, and the
     estimate is the measurement with the nominal scales.
@@ -275,19 +276,25 @@ class DriftStateEstimator:
     def __init__(self, params: ModelParameters, config: EstimatorConfig | None, sample_step_m: float) -> None:
         self.filter = DriftEstimator(params, config, sample_step_m)
         self.melting_temperature_K = params.melting_temperature_K
-        self._last_stamp_s = math.nan
+        self._last_stamp_s = self._last_position_m = math.nan
 
     def reset(self) -> None:
         self.filter.reset()
-        self._last_stamp_s = math.nan
+        self._last_stamp_s = self._last_position_m = math.nan
 
     def update(self, measurement: Measurement, applied_power_W: float, applied_speed_m_per_s: float) -> DriftEstimate:
         if not measurement.temperature_K > self.melting_temperature_K:
             self.reset()
             return DriftEstimate(measurement.height_m, measurement.temperature_K, NOMINAL_SCALES)
         if self.filter.started:
-            self.filter.predict(applied_power_W, applied_speed_m_per_s, measurement.stamp_s - self._last_stamp_s)
+            duration_s = measurement.stamp_s - self._last_stamp_s
+            travelled_m = measurement.position_m - self._last_position_m
+            # The stage's mean speed over the interval where the stage says it (a real stage
+            # follows a new speed command under its acceleration limit); the command otherwise.
+            speed = travelled_m / duration_s if duration_s > 0.0 and travelled_m > 0.0 else applied_speed_m_per_s
+            self.filter.predict(applied_power_W, speed, duration_s)
         self._last_stamp_s = measurement.stamp_s
+        self._last_position_m = measurement.position_m
         estimate = self.filter.update(measurement.height_m, measurement.temperature_K)
         return DriftEstimate(float(estimate.state[0]), float(estimate.state[1]), estimate.scales, estimate)
 
