@@ -199,7 +199,9 @@ class RampStartup:
 
 
 class OffsetEstimator:
-    """Sees every measurement and the input held before it; reports a fixed offset."""
+    """Sees every measurement and the input held before it; reports a fixed offset and a fixed
+    disturbance (two entries: the eta_m, eta_q scales the NMPC plans with, as the offset-free
+    controller's)."""
 
     def __init__(self):
         self.seen = []
@@ -209,7 +211,7 @@ class OffsetEstimator:
 
     def update(self, measurement, applied_power_W, applied_speed_m_per_s):
         self.seen.append((measurement.position_m, applied_power_W, applied_speed_m_per_s))
-        return Estimate(measurement.height_m + 1e-5, measurement.temperature_K - 10.0, (0.5, -0.25))
+        return Estimate(measurement.height_m + 1e-5, measurement.temperature_K - 10.0, (1.05, 0.95))
 
 
 def test_startup_input_until_the_melt_pool(setup):
@@ -234,9 +236,9 @@ def test_estimator_sees_every_sample_and_reaches_the_request(setup):
     step = loop.step(m)
     assert step.request.height_m == pytest.approx(0.8e-3 + 1e-5)
     assert step.request.temperature_K == pytest.approx(2090.0)
-    assert step.request.disturbance == (0.5, -0.25)
+    assert step.request.disturbance == (1.05, 0.95)
     answered = loop.offer_plan(solve(setup, step.request))
-    assert loop.plan_estimate.disturbance == (0.5, -0.25)
+    assert loop.plan_estimate.disturbance == (1.05, 0.95)
     loop.step(sample(1e-5))
     scenario = setup[0]
     assert estimator.seen == [(0.0, scenario.initial_power_W, scenario.initial_speed_m_per_s),
