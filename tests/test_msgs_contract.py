@@ -30,7 +30,7 @@ def _type(name):
 # --------------------------------------------------------------------------- names, types, QoS
 
 def test_topic_tables_cover_every_topic():
-    assert len(set(topics.ALL_TOPICS)) == len(topics.ALL_TOPICS) == 15
+    assert len(set(topics.ALL_TOPICS)) == len(topics.ALL_TOPICS) == 16
     assert set(topics.SENSOR_TOPICS) | set(topics.ACTUATOR_TOPICS) <= set(topics.ALL_TOPICS)
     assert set(topics.TOPIC_TYPES) == set(topics.ALL_TOPICS) == set(qos.TOPIC_QOS)
     assert topics.STAGE_JOINT_NAME == 'track'
@@ -218,7 +218,7 @@ def test_proposal_round_trip():
 def test_sample_round_trip_and_missing_keys():
     row = {name: 0.5 + i for i, name in enumerate(pk.SAMPLE_FIELDS)}
     msg = pk.sample_msg(row)
-    assert [(d.label, d.size) for d in msg.layout.dim] == [('field', 17)]
+    assert [(d.label, d.size) for d in msg.layout.dim] == [('field', 23)]
     back = pk.sample_from_msg(msg)
     assert list(back) == list(pk.SAMPLE_FIELDS)
     assert_allclose([back[k] for k in pk.SAMPLE_FIELDS], [row[k] for k in pk.SAMPLE_FIELDS], rtol=0)
