@@ -226,3 +226,27 @@ def test_lapd_sim_refuses_a_bad_build(wall_data, tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
     assert "direction = 'up'" in done.stderr
+
+
+def test_build_table_compares_layers_with_the_single_track(wall_data, tmp_path):
+    from lapd_sim.build_run import format_build_table, run_build_table
+
+    build = build_from_mapping(_short(wall_data, layers=3))
+    summary = run_build_table(build, build.scenario.nominal_parameters(), load_controller_config(), tmp_path,
+                              modes=("tube",))
+    tube = summary["modes"]["tube"]
+    assert [row["layer"] for row in tube["layers"]] == [0, 1, 2]
+    for row in tube["layers"]:
+        assert row["mean_abs_temperature_error_K_vs_single"] == pytest.approx(
+            row["mean_abs_temperature_error_K"] / tube["single"]["mean_abs_temperature_error_K"])
+    assert summary["checks"]["tube_temperature_error_grows"]
+    assert json.loads((tmp_path / "build_table.json").read_text())["build"] == build.name
+    assert (tmp_path / "tube" / "build" / "wall.png").read_bytes().startswith(PNG)
+    text = format_build_table(summary)
+    assert "single track" in text and "tube_temperature_error_grows: pass" in text
+
+
+def test_build_table_needs_a_build(tmp_path):
+    done = subprocess.run([_lapd_sim(), "--build-table", "--out", str(tmp_path)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2 and "--build-table needs --build" in done.stderr

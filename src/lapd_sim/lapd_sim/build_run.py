@@ -29,18 +29,20 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from lapd_ancillary.tube_loop import ControllerConfig, TubeLoop
+from lapd_ancillary.tube_loop import MODES, ControllerConfig, TubeLoop
 from lapd_model.build import Build
 from lapd_model.model import InputBox
 from lapd_model.parameters import ModelParameters
 from lapd_nmpc.nominal_mpc import NominalMPC
 from lapd_plant.part_heat import PartHeat, PartHeatConfig
 from lapd_plant.simulated_plant import plant_from_scenario
-from lapd_sim.closed_loop import run_track
+from lapd_sim.case_study import write_run
+from lapd_sim.closed_loop import run_closed_loop, run_track
 from lapd_sim.figures import write_wall_figure
 from lapd_sim.metrics import Trace, compute_metrics, write_metrics_json, write_trace_csv
 
-__all__ = ["BuildResult", "LayerRun", "build_metrics", "format_layer_table", "run_build", "write_build"]
+__all__ = ["BuildResult", "LayerRun", "build_metrics", "format_build_table", "format_layer_table", "run_build",
+           "run_build_table", "write_build"]
 
 
 @dataclass
@@ -191,4 +193,80 @@ def format_layer_table(layers: Sequence[Mapping[str, Any]]) -> str:
             f"  {m['max_abs_height_error_mm']:12.4f}  {m['mean_abs_height_error_mm']:13.4f}"
             f"  {m['max_abs_temperature_error_K']:11.2f}  {m['mean_abs_temperature_error_K']:12.2f}"
         )
+    return "\n".join(lines)
+
+
+#: Controllers of the build table: the paper's tube MPC, and the offset-free one where it exists.
+TABLE_MODES = tuple(mode for mode in ("tube", "offset-free") if mode in MODES)
+#: How far above its single-track figure a layer of the offset-free controller may be.
+OFFSET_FREE_FACTOR = 1.5
+_TABLE_KEYS = ("max_abs_height_error_mm", "mean_abs_temperature_error_K")
+
+
+def run_build_table(build: Build, params: ModelParameters, controller: ControllerConfig, out_dir: str | Path,
+                    part_heat: PartHeatConfig | None = None, modes: Sequence[str] = TABLE_MODES) -> dict[str, Any]:
+    """Each controller on the build and on its single track: one table, every layer.
+
+    For each mode: the single track (the build's first layer as a scenario, the
+    part at T_0: the paper's case) and the build, written to ``out_dir/<mode>/``
+    (``single/`` and ``build/``).  Every layer's figure is also given relative to
+    the single-track one.  Checks: the offset-free controller keeps every
+    layer's max height error and mean temperature error within
+    :data:`OFFSET_FREE_FACTOR` of its single track; the tube MPC's mean
+    temperature error grows with the layers (its least-squares slope over the
+    layer index is positive and the last layer is above the single track).
+
+    Returns
+    -------
+    dict
+        ``{"modes": {mode: {"single": metrics, "layers": [...]}}, "checks": {...}}``, also written
+        as ``out_dir/build_table.json``.
+    """
+    out = Path(out_dir)
+    summary: dict[str, Any] = {"build": build.name, "modes": {}, "checks": {}}
+    for mode in modes:
+        single = run_closed_loop(build.scenario, params, controller, mode)
+        write_run(single, out / mode / "single", f"{mode} MPC, single track")
+        result = run_build(build, params, controller, mode, part_heat)
+        write_build(result, out / mode / "build", f"{build.name}: {mode} MPC")
+        layers = []
+        for entry in result.metrics["layers"]:
+            row = {"layer": entry["layer"], "part_temperature_start_K": entry["part_temperature_start_K"]}
+            for key in _TABLE_KEYS:
+                row[key] = entry[key]
+                row[f"{key}_vs_single"] = entry[key] / single.metrics[key] if single.metrics[key] else None
+            layers.append(row)
+        summary["modes"][mode] = {"single": {key: single.metrics[key] for key in _TABLE_KEYS}, "layers": layers}
+        if mode == "offset-free":
+            summary["checks"]["offset_free_within_1.5x_of_single"] = all(
+                row[f"{key}_vs_single"] is not None and row[f"{key}_vs_single"] <= OFFSET_FREE_FACTOR
+                for row in layers for key in _TABLE_KEYS)
+        if mode == "tube":
+            errors = np.array([row["mean_abs_temperature_error_K"] for row in layers])
+            slope = float(np.polyfit(np.arange(errors.size), errors, 1)[0]) if errors.size > 1 else 0.0
+            summary["checks"]["tube_temperature_error_grows"] = bool(
+                slope > 0.0 and errors[-1] > single.metrics["mean_abs_temperature_error_K"])
+    out.mkdir(parents=True, exist_ok=True)
+    write_metrics_json(summary, out / "build_table.json")
+    return summary
+
+
+def format_build_table(summary: Mapping[str, Any]) -> str:
+    """The build table: per layer and controller, max |e_H| and mean |e_T| and their ratio to the single track."""
+    modes = list(summary["modes"])
+    lines = ["  layer   T_part0 [K]" + "".join(f"  | {mode + ' max|eH| [mm]':>26s}  {'mean|eT| [K]':>14s}"
+                                               for mode in modes)]
+    single = "  single track        "
+    for mode in modes:
+        values = summary["modes"][mode]["single"]
+        single += f"  | {values['max_abs_height_error_mm']:19.4f}        {values['mean_abs_temperature_error_K']:7.2f}       "
+    lines.append(single)
+    for i, first in enumerate(summary["modes"][modes[0]]["layers"]):
+        line = f"  {first['layer']:5d}  {first['part_temperature_start_K']:12.1f}"
+        for mode in modes:
+            row = summary["modes"][mode]["layers"][i]
+            line += (f"  | {row['max_abs_height_error_mm']:19.4f} ({row['max_abs_height_error_mm_vs_single']:4.2f}x)"
+                     f" {row['mean_abs_temperature_error_K']:7.2f} ({row['mean_abs_temperature_error_K_vs_single']:4.2f}x)")
+        lines.append(line)
+    lines += [f"  check {name}: {'pass' if ok else 'FAIL'}" for name, ok in summary["checks"].items()]
     return "\n".join(lines)

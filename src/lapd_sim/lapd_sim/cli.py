@@ -23,7 +23,7 @@ from lapd_model.validation import ConfigError
 from lapd_nmpc.config import SOLVERS
 from lapd_sim.case_study import format_table, run_case_study, write_run
 from lapd_ancillary.tube_loop import MODES, ControllerConfig, load_controller_config
-from lapd_sim.build_run import format_layer_table, run_build, write_build
+from lapd_sim.build_run import format_build_table, format_layer_table, run_build, run_build_table, write_build
 from lapd_sim.closed_loop import run_closed_loop
 from lapd_model.build import load_build
 from lapd_plant.cell import load_cell_config
@@ -41,6 +41,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, help="output folder of a single run")
     parser.add_argument("--build", type=Path, metavar="FILE",
                         help="a multi-layer build file (docs/builds.md) instead of a scenario; needs --out")
+    parser.add_argument("--build-table", action="store_true",
+                        help="with --build: the paper's tube MPC and the offset-free one, each on the build and on "
+                             "its single track, one table over every layer (into --out DIR)")
     parser.add_argument("--cell", type=Path, metavar="FILE",
                         help="cell settings whose part_heat the build's plant uses (default cell.yaml)")
     parser.add_argument("--case-study", type=Path, metavar="DIR",
@@ -70,6 +73,17 @@ def _controller(args: argparse.Namespace) -> ControllerConfig:
     return ControllerConfig(nmpc, ancillary)
 
 
+def _refuse(exc: Exception) -> int:
+    """A bad file or setting: one line on stderr, exit status 2."""
+    print(f"lapd-sim: {exc}", file=sys.stderr)
+    return 2
+
+
+def _warn_infeasible(warnings: list[str]) -> None:
+    for warning in warnings:
+        print(f"lapd-sim: warning: desired profile cannot be held in V at {warning}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if (args.out is None) == (args.case_study is None):
@@ -78,6 +92,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.out is None or args.scenario is not None:
             _parser().error("--build FILE takes --out DIR and no --scenario")
         return _run_build(args)
+    if args.build_table:
+        _parser().error("--build-table needs --build FILE")
     try:
         scenario = load_scenario(args.scenario or config_dir() / DEFAULT_SCENARIO)
         params = load_model_parameters(args.params) if args.params else scenario.nominal_parameters()
@@ -95,10 +111,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0 if all(summary["checks"].values()) else 1
         result = run_closed_loop(scenario, params, controller, args.controller)
     except (ConfigError, StabilityConditionError) as exc:
-        print(f"lapd-sim: {exc}", file=sys.stderr)
-        return 2
-    for warning in result.warnings:
-        print(f"lapd-sim: warning: desired profile cannot be held in V at {warning}", file=sys.stderr)
+        return _refuse(exc)
+    _warn_infeasible(result.warnings)
     write_run(result, args.out, f"{args.controller} MPC, M = {result.substeps}")
     print(f"{scenario.name}: controller={args.controller} M={result.substeps} solver={controller.nmpc.solver}")
     print(format_summary(result.metrics))
@@ -112,12 +126,17 @@ def _run_build(args: argparse.Namespace) -> int:
         params = load_model_parameters(args.params) if args.params else build.scenario.nominal_parameters()
         controller = _controller(args)
         cell = load_cell_config(args.cell or config_dir() / "cell.yaml")
+        if args.build_table:
+            summary = run_build_table(build, params, controller, args.out, cell.part_heat)
+            print(f"{build.name}: {len(build.layers)} layers, direction {build.direction}, dwell {build.dwell_s:g} s "
+                  f"(metrics over s >= {build.scenario.metrics_skip_m * 1e3:g} mm of every layer):\n")
+            print(format_build_table(summary))
+            print(f"\nwrote {args.out}/build_table.json and each controller's single track and build")
+            return 0 if all(summary["checks"].values()) else 1
         result = run_build(build, params, controller, args.controller, cell.part_heat)
     except (ConfigError, StabilityConditionError) as exc:
-        print(f"lapd-sim: {exc}", file=sys.stderr)
-        return 2
-    for warning in result.warnings:
-        print(f"lapd-sim: warning: desired profile cannot be held in V at {warning}", file=sys.stderr)
+        return _refuse(exc)
+    _warn_infeasible(result.warnings)
     write_build(result, args.out, f"{build.name}: {args.controller} MPC, M = {result.substeps}")
     print(f"{build.name}: {len(build.layers)} layers, direction {build.direction}, dwell {build.dwell_s:g} s, "
           f"controller={args.controller} M={result.substeps}")
