@@ -10,6 +10,9 @@ on one simulated plant whose part stores heat
 2. the track is one :func:`~lapd_sim.closed_loop.run_track` with a fresh
    :class:`~lapd_ancillary.tube_loop.TubeLoop` on the layer's reference (in
    the layer's own track coordinate s, reversed on a layer that runs back);
+   every layer's loop has the same state estimator, and one that learns a
+   drift (``carry_over``, the offset-free controller's) starts layer k + 1 from
+   what it learned on layer k;
 3. the laser goes off and the part cools for ``dwell_s`` while the head
    returns (or turns).
 
@@ -99,13 +102,16 @@ def run_build(build: Build, params: ModelParameters, controller: ControllerConfi
     warnings = []
     runs: list[LayerRun] = []
     history: list[tuple[float, float]] = [(0.0, part.temperature_K)]
+    estimator = None
     for layer in build.layers:
         layer_scenario = layer.scenario
         warnings += [f"layer {layer.index}: {w}" for w in layer_scenario.feasibility_warnings(params, mpc.tightened_box)]
         if layer.index > 0:  # ignition: the pool forms at the initial state on top of the previous layer
             plant.reset_state(layer_scenario.initial_height_m, layer_scenario.initial_temperature_K)
         loop = TubeLoop(params, controller, layer_scenario.reference, layer_scenario.initial_power_W,
-                        layer_scenario.initial_speed_m_per_s, mode=mode, wait_for_plans=True)
+                        layer_scenario.initial_speed_m_per_s, mode=mode, wait_for_plans=True, estimator=estimator)
+        # one estimator for the whole build: what it learned on layer k is where layer k + 1 starts
+        estimator = loop.estimator
         solves, failures = len(mpc.statistics.solve_times_s), mpc.statistics.failures
         part_start, time_start = part.temperature_K, plant.time_s
         started = time.perf_counter()
@@ -115,6 +121,9 @@ def run_build(build: Build, params: ModelParameters, controller: ControllerConfi
         runs.append(LayerRun(layer.index, layer.reversed, trace, part_start, part.temperature_K,
                              list(mpc.statistics.solve_times_s[solves:]), mpc.statistics.failures - failures,
                              wall, plant.time_s - time_start))
+        carry_over = getattr(estimator, "carry_over", None)  # the offset-free estimator's scales
+        if carry_over is not None:
+            carry_over()
         if layer.index + 1 < len(build.layers) and build.dwell_s > 0.0:
             plant.advance(0.0, 0.0, build.dwell_s, laser_on=False)  # the dwell: laser off, the part cools
             history.append((plant.time_s, part.temperature_K))
