@@ -18,11 +18,17 @@ from lapd_model.validation import (
     require_mapping,
 )
 
-#: Solvers offered.  ``sqp`` (sqpmethod with CasADi's qrqp QP solver) is the
-#: fast default; ``sqp-qpoases`` (sqpmethod with qpOASES) converges from poor
-#: starts where qrqp stalls, at about twice the cost; ``ipopt`` is the
-#: interior-point reference.
-SOLVERS = ("sqp", "sqp-qpoases", "ipopt")
+#: Solvers offered.  ``sqp-condensed`` (the Gauss-Newton SQP on the condensed
+#: QP: a compiled linearisation and DAQP, :mod:`lapd_nmpc.condensed_sqp`) is
+#: the fast converged solver; ``rti`` its real-time iteration (one step per
+#: plan, split into preparation and feedback); ``sqp`` (sqpmethod with CasADi's
+#: qrqp QP solver) the general-purpose one; ``sqp-qpoases`` (sqpmethod with
+#: qpOASES) converges from poor starts where qrqp stalls, at about twice the
+#: cost; ``ipopt`` is the interior-point reference.
+SOLVERS = ("sqp-condensed", "rti", "sqp", "sqp-qpoases", "ipopt")
+
+#: The solvers built on :class:`~lapd_nmpc.condensed_sqp.CondensedGaussNewton`.
+CONDENSED_SOLVERS = ("sqp-condensed", "rti")
 
 #: What may re-solve a failed solve before the shifted plan is used.
 RESCUE_SOLVERS = ("ipopt", "sqp-qpoases", "none")

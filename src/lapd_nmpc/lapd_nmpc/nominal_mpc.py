@@ -28,17 +28,21 @@ rescue solver (ipopt by default, with the exact Hessian) from the same
 guess.  Only if that fails too is the shifted previous plan used,
 re-simulated from the measured state, so a plan is always available and never
 contains NaN.
+
+``sqp-condensed`` is the full-step Gauss-Newton SQP on the condensed QP of
+:mod:`lapd_nmpc.condensed_sqp` (a compiled preparation function and DAQP):
+the same optimum, at about a fifth of the ``sqp`` time.  ``rti`` is its real-time
+iteration: one step per plan, linearised about the previous plan shifted by N
+steps before the measurement arrives (:meth:`NominalMPC.prepare`), the QP
+solved right after it (the feedback phase); ``solve_times_s`` then holds the
+feedback phase and ``preparation_times_s`` the preparation.
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
-import subprocess
+import math
 import time
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Callable
 
 import casadi as ca
@@ -50,15 +54,11 @@ from lapd_model.parameters import ModelParameters
 from lapd_model.plan import NominalPlan, PlanRequest
 from lapd_model.stability import require_parameter_conditions, terminal_constraint
 from lapd_model.steady_state import inverse_steady_state
-from lapd_nmpc.config import NmpcConfig
+from lapd_nmpc.condensed_sqp import CondensedGaussNewton, compiled_library
+from lapd_nmpc.config import CONDENSED_SOLVERS, NmpcConfig
 
 #: Callable giving the desired profile at an array of track positions [m].
 ReferenceFunction = Callable[[np.ndarray], ReferencePoint]
-
-
-def cache_dir() -> Path:
-    """Where compiled NLPs are kept between runs (``$LAPD_CACHE_DIR`` or ~/.cache/lapd)."""
-    return Path(os.environ.get("LAPD_CACHE_DIR", Path.home() / ".cache" / "lapd"))
 
 
 @dataclass
@@ -67,7 +67,10 @@ class SolverStatistics:
 
     ``rescues`` counts failed primary solves handed to the rescue solver,
     ``rescued`` those it solved; ``failures`` are solves that fell back to the
-    shifted plan.
+    shifted plan.  ``preparation_times_s`` are the real-time iteration's
+    preparation phases (``solve_times_s`` its feedback phases); ``reprepared``
+    counts feedbacks whose plan did not start where the preparation predicted
+    (linearised again at the measured position, inside the preparation time).
     """
 
     solves: int = 0
@@ -76,11 +79,9 @@ class SolverStatistics:
     rescued: int = 0
     terminal_active: int = 0
     terminal_infeasible: int = 0
-    solve_times_s: list | None = None
-
-    def __post_init__(self) -> None:
-        if self.solve_times_s is None:
-            self.solve_times_s = []
+    reprepared: int = 0
+    solve_times_s: list = field(default_factory=list)
+    preparation_times_s: list = field(default_factory=list)
 
 
 class NominalMPC:
@@ -118,6 +119,8 @@ class NominalMPC:
         self.rate_limit = np.array([config.rate_limit_power, config.rate_limit_speed])
         self.statistics = SolverStatistics()
         self._previous: tuple[np.ndarray, np.ndarray] | None = None  # (z_1..z_Np, gamma_0..Np-1)
+        self._prepared: tuple | None = None  # rti: (s0, linearisation, z0, last input, scales)
+        self._previous_s0_m = math.nan
         self._build()
 
     # ------------------------------------------------------------------ build
@@ -179,7 +182,20 @@ class NominalMPC:
         self._lbx = np.concatenate([np.full(2 * Np, -big), np.tile(self.input_low, Np)])
         self._ubx = np.concatenate([np.full(2 * Np, big), np.tile(self.input_high, Np)])
         self._gauss_newton_hessian = self._build_gauss_newton_hessian(nlp)
-        self._solver = self._make_solver(nlp, c.solver, c.hessian, c.compile)
+        self._constraints = ca.Function("nmpc_g", [decision, parameters], [nlp["g"]])
+        self._condensed = None
+        if c.solver in CONDENSED_SOLVERS:
+            terminal = None
+            if c.terminal_constraint:
+                def terminal(z_end, gamma_end, ref_end, scales):  # Eq. (21) at the horizon's end
+                    return terminal_constraint(z_end[0], z_end[1], gamma_end[0], ReferencePoint(*ca.vertsplit(ref_end)),
+                                               c.r22, c.K2, p.scaled(scales[0], scales[1]))
+            self._condensed = CondensedGaussNewton(
+                self._interval, Np, c.step_m, n_sub, [c.q11, c.q22], [c.r11, c.r22], self.input_low,
+                self.input_high, self.rate_limit, terminal, compile=c.compile)
+            self._solver = None
+        else:
+            self._solver = self._make_solver(nlp, c.solver, c.hessian, c.compile)
         # The rescue solver is rarely called, so it is never compiled.
         self._rescue_solver = (None if c.rescue_solver == "none"
                                else self._make_solver(nlp, c.rescue_solver, "exact", False))
@@ -242,45 +258,16 @@ class NominalMPC:
         solver = ca.nlpsol("nmpc", plugin, nlp, options)
         if not compile_:
             return solver
-        library = self._compiled_library(solver)
+        library, _ = compiled_library(solver, "nlp", dependencies=True)
         if library is None:
             return solver
         return ca.nlpsol("nmpc", plugin, str(library), options)
-
-    def _compiled_library(self, solver: ca.Function) -> Path | None:
-        """Compile the NLP's functions to a shared library, cached by source hash."""
-        compiler = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-        if compiler is None:
-            return None
-        folder = cache_dir() / "nmpc"
-        folder.mkdir(parents=True, exist_ok=True)
-        source_name = f"nlp_{os.getpid()}_{id(self)}.c"
-        cwd = os.getcwd()
-        try:
-            os.chdir(folder)
-            solver.generate_dependencies(source_name)
-        finally:
-            os.chdir(cwd)
-        source = folder / source_name
-        digest = hashlib.sha256(source.read_bytes()).hexdigest()[:16]
-        library = folder / f"nlp_{digest}.so"
-        if not library.exists():
-            partial = folder / f".{library.name}.{os.getpid()}"
-            result = subprocess.run(
-                [compiler, "-O2", "-fPIC", "-shared", str(source), "-o", str(partial), "-lm"],
-                capture_output=True, text=True,
-            )
-            if result.returncode != 0:
-                source.unlink(missing_ok=True)
-                return None
-            partial.replace(library)  # atomic: parallel runs never load half a file
-        source.unlink(missing_ok=True)
-        return library
 
     # ------------------------------------------------------------------ solve
     def reset(self) -> None:
         """Forget the warm start (a new track)."""
         self._previous = None
+        self._prepared = None
 
     def answer(self, request: PlanRequest, reference_at: ReferenceFunction) -> NominalPlan:
         """The plan a :class:`~lapd_model.plan.PlanRequest` asks for (Table 2, step 1).
@@ -336,15 +323,22 @@ class NominalMPC:
         scales = np.asarray(scales, dtype=float).reshape(2)
         if not (np.all(np.isfinite(scales)) and np.all(scales > 0.0)):
             raise ValueError(f"scales = {scales.tolist()}: must be finite and > 0")
-        guess = self._initial_guess(z0, last_input, ref_matrix, scales)
         parameters = np.concatenate([z0, last_input, ref_matrix.T.ravel(), scales])
-
-        arguments = dict(x0=guess, p=parameters, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
-        started = time.perf_counter()
-        x, g, stats, success = self._solve(self._solver, arguments)
+        if c.solver == "rti":
+            started = self._feedback_ready(s0_m, z0, last_input, ref_matrix, reference_at, scales)
+            x, g, stats, success = self._rti_feedback(z0, last_input, parameters)
+        elif self._condensed is not None:
+            guess = self._initial_guess(z0, last_input, ref_matrix, scales, simulate=False)
+            started = time.perf_counter()
+            x, g, stats, success = self._condensed_solve(guess, z0, last_input, ref_matrix, scales, parameters)
+        else:
+            guess = self._initial_guess(z0, last_input, ref_matrix, scales)
+            started = time.perf_counter()
+            x, g, stats, success = self._solve(self._solver, dict(x0=guess, p=parameters))
         if not success and self._rescue_solver is not None:
             self.statistics.rescues += 1
-            x, g, stats, success = self._solve(self._rescue_solver, arguments)
+            rescue_guess = self._initial_guess(z0, last_input, ref_matrix, scales)
+            x, g, stats, success = self._solve(self._rescue_solver, dict(x0=rescue_guess, p=parameters))
             self.statistics.rescued += int(success)
         elapsed = time.perf_counter() - started
         states = x[: 2 * Np].reshape(Np, 2)
@@ -363,12 +357,95 @@ class NominalMPC:
         elif terminal_active:
             self.statistics.terminal_active += 1
         self._previous = (states, inputs)
+        self._previous_s0_m = s0_m
         return self._make_plan(s0_m, z0, states, inputs, ref_matrix, success, elapsed, stats,
                                terminal_active, source_stamp_s)
 
+    # ------------------------------------------------------------ condensed and rti
+    def prepare(self, reference_at: ReferenceFunction, scales=NOMINAL_SCALES) -> None:
+        """Real-time iteration, preparation phase: linearise for the next plan before its measurement.
+
+        The next plan starts N Delta s past the last one; its initial state is
+        predicted by the last plan (z_N) and its guess is that plan shifted by N
+        steps.  Timed into ``statistics.preparation_times_s``.  Does nothing
+        unless ``solver`` is ``rti`` and a plan was made since the last reset;
+        :meth:`plan` prepares by itself when this was not called.
+        """
+        if self.config.solver != "rti" or self._previous is None:
+            return
+        started = time.perf_counter()
+        self._prepare_at(self._previous_s0_m + self.config.reference_steps * self.config.step_m, None,
+                         reference_at, scales)
+        self.statistics.preparation_times_s.append(time.perf_counter() - started)
+
+    def _prepare_at(self, s0_m: float, measured: tuple | None, reference_at: ReferenceFunction, scales) -> None:
+        """Linearise at ``s0_m``: about the shifted last plan, or, with ``measured`` = (z0,
+        last input, reference matrix) and no plan yet, about the cold-start guess."""
+        c = self.config
+        offsets = self.reference_offsets_m
+        scales = np.asarray(scales, dtype=float).reshape(2)
+        shifted = self._shifted()
+        if shifted is not None:
+            ref_matrix = reference_matrix(reference_at(s0_m + offsets), offsets.size)
+            N = c.reference_steps
+            z0 = self._previous[0][N - 1]
+            last_input = self._previous[1][N - 1]
+            guess = np.concatenate([shifted[0].ravel(), shifted[1].ravel()])
+        else:
+            z0, last_input, ref_matrix = measured
+            guess = self._initial_guess(z0, last_input, ref_matrix, scales)
+        fixed = CondensedGaussNewton.fixed_vector(z0, ref_matrix, scales, last_input)
+        self._prepared = (s0_m, self._condensed.prepare(guess, fixed), z0, last_input, tuple(scales))
+
+    def _feedback_ready(self, s0_m: float, z0, last_input, ref_matrix, reference_at: ReferenceFunction,
+                        scales) -> float:
+        """Make sure a preparation for ``s0_m`` exists (timed as preparation); the feedback's start time.
+
+        Without a plan since the last reset, the preparation is at the measured
+        state about the cold-start guess, after the measurement.
+        """
+        prepared = self._prepared
+        if prepared is None or abs(prepared[0] - s0_m) > 1e-3 * self.config.step_m:
+            started = time.perf_counter()
+            if self._previous is not None:
+                self.statistics.reprepared += int(prepared is not None)
+                self._previous_s0_m = s0_m - self.config.reference_steps * self.config.step_m
+                self._prepare_at(s0_m, None, reference_at, scales)
+            else:
+                self._prepare_at(s0_m, (z0, last_input, ref_matrix), reference_at, scales)
+            self.statistics.preparation_times_s.append(time.perf_counter() - started)
+        return time.perf_counter()
+
+    def _rti_feedback(self, z0, last_input, parameters):
+        """Real-time iteration, feedback phase: the prepared QP from the measured state."""
+        _, linearisation, z0_prepared, last_prepared, _ = self._prepared
+        self._prepared = None
+        x, violation = self._condensed.feedback(linearisation,
+                                                np.concatenate([z0 - z0_prepared, last_input - last_prepared]))
+        success = violation <= 1e-6 and bool(np.all(np.isfinite(x)))
+        return self._condensed_result(x, parameters, {"iter_count": 1, "return_status": "rti"}, success)
+
+    def _condensed_solve(self, guess, z0, last_input, ref_matrix, scales, parameters):
+        """The converged Gauss-Newton SQP on the condensed QP."""
+        c = self.config
+        fixed = CondensedGaussNewton.fixed_vector(z0, ref_matrix, scales, last_input)
+        x, iterations, converged = self._condensed.solve(guess, fixed, c.tolerance, c.max_iterations)
+        status = "converged" if converged else "not converged"
+        return self._condensed_result(x, parameters, {"iter_count": iterations, "return_status": status},
+                                      converged and bool(np.all(np.isfinite(x))))
+
+    def _condensed_result(self, x, parameters, stats, success):
+        """The constraint values (for Eq. 21, when on: the continuity rows of rti hold the
+        linearisation's residual, V and Delta V are checked by the QP step)."""
+        g = np.full(self._lbg.size, np.nan)
+        if success and self._terminal_index is not None:
+            g = np.asarray(self._constraints(x, parameters)).ravel()
+            success = bool(g[self._terminal_index] <= 1e-6)
+        return x, g, {**stats, "success": success}, success
+
     def _solve(self, solver: ca.Function, arguments: dict) -> tuple[np.ndarray, np.ndarray, dict, bool]:
         """One NLP solve: the decision vector, the constraints, the solver's statistics, success."""
-        solution = solver(**arguments)
+        solution = solver(lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg, **arguments)
         stats = solver.stats()
         x = np.asarray(solution["x"]).ravel()
         g = np.asarray(solution["g"]).ravel()
@@ -390,10 +467,14 @@ class NominalMPC:
         inputs = np.vstack([inputs[N:], np.repeat(inputs[-1:], N, axis=0)])
         return states, inputs
 
-    def _initial_guess(self, z0, last_input, ref_matrix, scales) -> np.ndarray:
+    def _initial_guess(self, z0, last_input, ref_matrix, scales, simulate: bool = True) -> np.ndarray:
+        """The previous plan shifted by N steps, or the steady-state inputs on a cold start; the
+        states simulated from z0 (``simulate``, always on a cold start) or shifted too."""
         shifted = self._shifted()
         if shifted is not None:
-            _, inputs = shifted
+            states, inputs = shifted
+            if not simulate:
+                return np.concatenate([states.ravel(), inputs.ravel()])
         else:
             inputs = self._feedforward_inputs(ref_matrix, last_input, scales)
         inputs = self._respect_limits(inputs, last_input)
