@@ -67,7 +67,7 @@ def test_tightened_box_is_papers_V(params):
     assert_allclose(mpc.input_high, [0.96428571, 0.96], rtol=1e-6)
 
 
-@pytest.mark.parametrize("solver", ["sqp", "ipopt"])
+@pytest.mark.parametrize("solver", ["sqp-condensed", "rti", "sqp", "ipopt"])
 def test_plan_respects_V_and_rate_limits(params, solver):
     mpc = NominalMPC(params, NmpcConfig(solver=solver))
     last = (500.0, 9.0e-3)  # far from what the reference needs, so the rate limits bind
@@ -147,7 +147,7 @@ def test_terminal_constraint_off_and_on_both_track(params):
 
 
 def test_failed_solve_keeps_shifted_plan(params):
-    mpc = NominalMPC(params, NmpcConfig(rescue_solver="none"))
+    mpc = NominalMPC(params, NmpcConfig(solver="sqp", rescue_solver="none"))
     first = mpc.plan(0.0, 0.8e-3, 2100.0, 880.0, 5e-3, sine_reference)
     previous_inputs = mpc._previous[1].copy()
     real_solver = mpc._solver
@@ -169,7 +169,7 @@ def test_failed_solve_keeps_shifted_plan(params):
 
 
 def test_rescue_solver_takes_over_a_failed_solve(params):
-    mpc = NominalMPC(params)
+    mpc = NominalMPC(params, NmpcConfig(solver="sqp"))
     real_solver = mpc._solver
 
     def failing_solver(**kwargs):
@@ -187,11 +187,12 @@ def test_rescue_solver_takes_over_a_failed_solve(params):
     assert_allclose(plan.inputs, reference.inputs, atol=1e-4)
 
 
-def test_cold_starts_far_from_the_reference_converge(params):
-    """Random measured states and last inputs over the operating range: the default solver with its
-    rescue finds ipopt's optimum every time (qrqp alone stalls on about a third of these)."""
+@pytest.mark.parametrize("solver", ["sqp-condensed", "sqp"])
+def test_cold_starts_far_from_the_reference_converge(params, solver):
+    """Random measured states and last inputs over the operating range: the solver with its rescue
+    finds ipopt's optimum every time (qrqp alone stalls on about a third of these)."""
     rng = np.random.default_rng(0)
-    mpc = NominalMPC(params)
+    mpc = NominalMPC(params, NmpcConfig(solver=solver))
     reference = NominalMPC(params, NmpcConfig(solver="ipopt"))
     for _ in range(25):
         mpc.reset()
@@ -228,3 +229,125 @@ def test_default_controller_file_matches_defaults(config_dir):
 
     data = yaml.safe_load((config_dir / "controller.yaml").read_text())
     assert nmpc_config_from_mapping(data["nmpc"]) == NmpcConfig()
+
+
+# ---------------------------------------------------------------- condensed SQP and RTI
+CASES = [(2e-3, 0.8e-3, 2090.0, 880.0, 5e-3), (0.0, 0.7e-3, 2000.0, 500.0, 9.0e-3),
+         (13e-3, 1.1e-3, 2250.0, 1200.0, 3e-3)]
+
+
+@pytest.mark.parametrize("terminal", [False, True])
+def test_condensed_sqp_reaches_ipopts_optimum(params, terminal):
+    """Tight tolerances on all: the Gauss-Newton fixed point is the NLP's KKT point, ipopt's optimum
+    and the exact-Hessian SQP's.  With Eq. (21) active ipopt, an interior-point method, stops about
+    6e-6 inside the half-space."""
+    def mpc(solver, **options):
+        return NominalMPC(params, NmpcConfig(solver=solver, tolerance=1e-10, terminal_constraint=terminal,
+                                             **options))
+    condensed, ipopt, sqp = mpc("sqp-condensed", rescue_solver="none"), mpc("ipopt"), mpc("sqp", hessian="exact")
+    for case in CASES:
+        plans = []
+        for solver in (condensed, ipopt, sqp):
+            solver.reset()
+            plans.append(solver.plan(*case, sine_reference))
+            assert plans[-1].solved, (case, solver.config.solver)
+        # With Eq. (21) active the optimum is flat along the half-space's boundary (the three
+        # stop 1e-5 apart in the last input, where the boundary is): 1e-4 of the input range there.
+        atol = 1e-4 if terminal else 1e-6
+        assert_allclose(plans[0].inputs, plans[1].inputs, atol=atol)
+        assert_allclose(plans[0].inputs, plans[2].inputs, atol=atol)
+        assert_allclose(plans[0].errors, plans[2].errors, atol=atol)
+    assert condensed.statistics.rescues == 0
+
+
+def test_condensed_sqp_is_compiled_here(params):
+    """This machine has a C compiler and the CasADi wheel ships DAQP: the step runs compiled."""
+    mpc = NominalMPC(params)
+    assert mpc.config.solver == "sqp-condensed" and mpc._condensed.compiled, mpc._condensed.compile_note
+
+
+def test_condensed_sqp_without_a_compiler_runs_interpreted(params, monkeypatch, caplog):
+    """No C compiler: the same solver, interpreted, and the reason in the log."""
+    from lapd_nmpc import condensed_sqp
+
+    monkeypatch.setattr(condensed_sqp.shutil, "which", lambda name: None)
+    mpc = NominalMPC(params)
+    assert not mpc._condensed.compiled
+    assert "no C compiler" in mpc._condensed.compile_note
+    assert "runs interpreted: no C compiler" in caplog.text
+    compiled = NominalMPC(params)
+    for case in CASES[:1]:
+        assert_allclose(mpc.plan(*case, sine_reference).inputs, compiled.plan(*case, sine_reference).inputs,
+                        atol=1e-9)
+
+
+def test_rti_splits_preparation_and_feedback(params):
+    """The preparation made after a plan is used by the next one (no re-preparation), and each
+    phase is timed on its own."""
+    mpc = NominalMPC(params, NmpcConfig(solver="rti"))
+    N, step = mpc.config.reference_steps, mpc.config.step_m
+    first = mpc.plan(0.0, 0.8e-3, 2100.0, 880.0, 5e-3, sine_reference)
+    assert len(mpc.statistics.preparation_times_s) == 1  # cold start: prepared at the measurement
+    mpc.prepare(sine_reference)
+    assert len(mpc.statistics.preparation_times_s) == 2
+    second = mpc.plan(N * step, first.height_m[N], first.temperature_K[N], first.power_W[N - 1],
+                      first.speed_m_per_s[N - 1], sine_reference)
+    assert first.solved and second.solved and second.iterations == 1
+    assert mpc.statistics.reprepared == 0
+    assert len(mpc.statistics.preparation_times_s) == 2 and len(mpc.statistics.solve_times_s) == 2
+    # Off the predicted position: linearised again where the plan starts, and counted.
+    mpc.plan(2 * N * step + 0.3 * step, 0.8e-3, 2100.0, 880.0, 5e-3, sine_reference)
+    assert mpc.statistics.reprepared == 0  # no preparation was pending
+    mpc.prepare(sine_reference)
+    mpc.plan(3 * N * step + 0.3 * step + 0.5 * step, 0.8e-3, 2100.0, 880.0, 5e-3, sine_reference)
+    assert mpc.statistics.reprepared == 1
+
+
+def test_rti_feedback_embeds_the_measured_state(params):
+    """Initial value embedding: prepared at the optimum for a predicted state, the feedback for a
+    measured state is the step prepared at the measured state up to second order (error ~ |dz0|^2)."""
+    from lapd_model.integrators import reference_matrix
+    from lapd_nmpc.condensed_sqp import CondensedGaussNewton
+
+    mpc = NominalMPC(params)
+    condensed = mpc._condensed
+    s0, height, temperature, power, speed = CASES[0]
+    mpc.plan(*CASES[0], sine_reference)
+    offsets = mpc.reference_offsets_m
+    refs = reference_matrix(sine_reference(s0 + offsets), offsets.size)
+    last = np.array([power / params.power_max_W, speed / params.speed_max_m_per_s])
+    z_predicted = np.array([0.02, -0.01])
+    w, _, converged = condensed.solve(np.concatenate([mpc._previous[0].ravel(), mpc._previous[1].ravel()]),
+                                      CondensedGaussNewton.fixed_vector(z_predicted, refs, np.ones(2), last),
+                                      1e-12, 50)
+    assert converged
+    errors = []
+    for size in (1e-2, 1e-3):
+        z_measured = z_predicted + size * np.array([1.0, -1.0])
+        prepared = condensed.prepare(w, CondensedGaussNewton.fixed_vector(z_predicted, refs, np.ones(2), last))
+        embedded, _ = condensed.feedback(prepared, np.concatenate([z_measured - z_predicted, np.zeros(2)]))
+        exact = condensed.prepare(w, CondensedGaussNewton.fixed_vector(z_measured, refs, np.ones(2), last))
+        direct, _ = condensed.feedback(exact, np.zeros(4))
+        errors.append(np.max(np.abs(embedded - direct)))
+    assert errors[1] < 0.02 * errors[0] + 1e-12
+
+
+def test_rti_tracks_like_the_converged_mode(params):
+    """On the nominal plant the one-step-per-plan iteration tracks as the converged solve does."""
+    results = {}
+    for solver in ("sqp-condensed", "rti"):
+        mpc = NominalMPC(params, NmpcConfig(solver=solver))
+        height_errors, temperature_errors = run_nominal_loop(mpc, params)
+        results[solver] = np.max(np.abs(height_errors[8:])), np.mean(np.abs(temperature_errors[8:]))
+        assert mpc.statistics.failures == 0 and mpc.statistics.rescues == 0
+    assert results["rti"][0] < 0.01e-3 and results["rti"][1] < 1.0
+    assert results["rti"][0] <= 1.1 * results["sqp-condensed"][0] + 1e-7
+
+
+def test_failed_condensed_step_is_rescued(params):
+    mpc = NominalMPC(params)
+    real_step = mpc._condensed._step
+    mpc._condensed._step = lambda w, fixed: tuple(o * np.nan for o in real_step(w, fixed))
+    plan = mpc.plan(0.0, 0.8e-3, 2100.0, 880.0, 5e-3, sine_reference)
+    assert plan.solved
+    assert (mpc.statistics.rescues, mpc.statistics.rescued, mpc.statistics.failures) == (1, 1, 0)

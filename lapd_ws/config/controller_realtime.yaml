@@ -24,12 +24,13 @@ nmpc:
   rate_limit_speed: 0.20      # Delta V on v / v_bar per step
   terminal_constraint: false  # Eq. (21); see docs/controller.md
   integrator_substeps: 2      # RK4 steps per Delta s
-  solver: sqp                 # sqp (sqpmethod + qrqp, fast), sqp-qpoases or ipopt
-  hessian: gauss-newton       # sqp: the cost's Hessian (17)-(18), constant; or exact
+  solver: sqp-condensed       # compiled Gauss-Newton SQP + DAQP (fastest converged); rti (one step per
+                              # plan: preparation before the measurement, feedback after); sqp, sqp-qpoases, ipopt
+  hessian: gauss-newton       # sqp, sqp-qpoases: the cost's Hessian (17)-(18), constant; or exact
   rescue_solver: ipopt        # re-solves a failed solve from the same guess; or sqp-qpoases, none
   max_iterations: 50
   tolerance: 1.0e-6           # primal and dual; tighter costs p99 time, not accuracy
-  compile: false              # compile the NLP to C (cached); ~25 s once per NLP
+  compile: true               # compile to C (cached, ~10 s once); without a C compiler: interpreted, logged
 
 # Ancillary LQR loop and its tube, Eqs. (22)-(30).
 ancillary:

@@ -72,12 +72,11 @@ def casadi_daqp() -> tuple[Path | None, Path | None]:
     return (include, library) if ok else (None, None)
 
 
-def compiled_library(functions: ca.Function | list[ca.Function], prefix: str, dependencies: bool = False,
-                     link_daqp: bool = False) -> tuple[Path | None, str]:
+def compiled_library(functions: list[ca.Function], prefix: str, link_daqp: bool = False
+                     ) -> tuple[Path | None, str]:
     """Generate C for ``functions`` (into one file) and compile it to a shared library.
 
-    ``dependencies``: generate an nlpsol's functions (for ``nlpsol(name, plugin, library)``)
-    instead of the function itself.  ``link_daqp``: the code calls DAQP (a QP in
+    ``link_daqp``: the code calls DAQP (a QP in
     the functions); its headers and static library come from the CasADi wheel.
     Cached under :func:`cache_dir` by a hash of the source, so a second run
     loads the library without compiling.  Returns the library's path, or None
@@ -92,7 +91,6 @@ def compiled_library(functions: ca.Function | list[ca.Function], prefix: str, de
         if daqp is None:
             return None, "this CasADi installation ships no DAQP headers and libdaqpstat.a"
         flags = [f"-I{include}", str(daqp)]
-    functions = functions if isinstance(functions, list) else [functions]
     folder = cache_dir() / "nmpc"
     folder.mkdir(parents=True, exist_ok=True)
     # The file name is part of the generated code (symbol prefix), so every run
@@ -102,13 +100,10 @@ def compiled_library(functions: ca.Function | list[ca.Function], prefix: str, de
         cwd = os.getcwd()
         try:
             os.chdir(scratch)
-            if dependencies:
-                functions[0].generate_dependencies(source.name)
-            else:
-                generator = ca.CodeGenerator(source.name)
-                for function in functions:
-                    generator.add(function)
-                generator.generate()
+            generator = ca.CodeGenerator(source.name)
+            for function in functions:
+                generator.add(function)
+            generator.generate()
         finally:
             os.chdir(cwd)
         digest = hashlib.sha256(source.read_bytes() + " ".join(flags).encode()).hexdigest()[:16]
@@ -210,7 +205,10 @@ class CondensedGaussNewton:
         ]
         if terminal is not None:
             c = terminal(terminal_state, gbar[:, Np - 1] + dg[:, Np - 1], refs[:, n_ref - 1], theta)
-            pieces += [at0(c), ca.jacobian(c, dgv), ca.jacobian(c, dz0)]
+            # Eq. (21) linearised, its row scaled to unit largest coefficient (DAQP's tolerances are absolute).
+            row = at0(ca.jacobian(c, dgv))
+            scale = 1.0 / ca.fmax(ca.mmax(ca.fabs(row)), 1e-12)
+            pieces += [scale * at0(c), scale * row, scale * at0(ca.jacobian(c, dz0))]
         layout = [p.shape for p in pieces]
         flat = ca.vertcat(*[ca.vec(ca.densify(p)) for p in pieces])
         prepare = ca.Function("lapd_nmpc_prepare", [w, fixed], [flat])
@@ -291,14 +289,14 @@ class CondensedGaussNewton:
         """
         fixed_dm = ca.DM(fixed)
         w_dm = ca.DM(w)
-        previous = math.inf
+        previous = math.inf  # no contraction estimate before the second step
         for iteration in range(1, max_iterations + 1):
             w_dm, size, violation = self._step(w_dm, fixed_dm)
             size, violation = float(size), float(violation)
             if not (math.isfinite(size) and violation <= 1e-6):
                 return np.asarray(w_dm).ravel(), iteration, False
-            rho = size / previous
-            if size <= tolerance or (rho < 0.5 and size * rho / (1.0 - rho) <= tolerance):
+            rho = size / previous  # nan on the first step (inf / inf is not taken)
+            if size <= tolerance or (iteration > 1 and rho < 0.5 and size * rho / (1.0 - rho) <= tolerance):
                 return np.asarray(w_dm).ravel(), iteration, True
             previous = size
         return np.asarray(w_dm).ravel(), max_iterations, False

@@ -72,7 +72,8 @@ class NmpcConfig:
         One of :data:`SOLVERS`.
     hessian : str
         One of :data:`HESSIANS`, for ``sqp`` and ``sqp-qpoases`` (ipopt
-        always uses the exact one).
+        always uses the exact one; ``sqp-condensed`` and ``rti`` always the
+        Gauss-Newton one).
     rescue_solver : str
         One of :data:`RESCUE_SOLVERS`: the solver, with the exact Hessian,
         that re-solves from the same guess when the primary solver fails;
@@ -83,10 +84,13 @@ class NmpcConfig:
     tolerance : float
         Solver optimality tolerance.
     compile : bool
-        Compile the NLP to C with the system C compiler when one exists,
-        cached by content hash under ``$LAPD_CACHE_DIR`` (about 25 s per new
-        NLP, then a faster solve).  Off by default: with the Gauss-Newton
-        Hessian the interpreted solve meets the 2 ms budget.
+        Compile to C with the system C compiler (``$CC``, gcc or cc) when one
+        exists, cached by content hash under ``$LAPD_CACHE_DIR`` (about 10 s
+        once per new problem, then loaded in well under a second): the
+        ``sqp-condensed`` and ``rti`` step with DAQP (linked from the CasADi
+        wheel).  Without a compiler the same solver runs interpreted, with the
+        reason logged.  ``sqp``, ``sqp-qpoases`` and ``ipopt`` always run
+        interpreted (a compiled NLP took 16-25 s per variant to build).
     """
 
     step_m: float = 0.25e-3
@@ -103,12 +107,12 @@ class NmpcConfig:
     rate_limit_speed: float = 0.20
     terminal_constraint: bool = False
     integrator_substeps: int = 2
-    solver: str = "sqp"
+    solver: str = "sqp-condensed"
     hessian: str = "gauss-newton"
     rescue_solver: str = "ipopt"
     max_iterations: int = 50
     tolerance: float = 1e-6
-    compile: bool = False
+    compile: bool = True
 
     def __post_init__(self) -> None:
         if self.reference_steps > self.prediction_steps:

@@ -11,9 +11,14 @@ from.  The ancillary node uses its first N steps, and the rest while a later
 solve is late.  So the NMPC wakes once per millimetre of track instead of for
 every sensor sample.
 
-Solve times and failures go to ``/diagnostics`` (deadline misses, a solve
-slower than the stage's travel over one ancillary sample, are counted by the
-ancillary loop, which knows that sample).
+With ``solver: rti`` the plan is the feedback phase of a real-time
+iteration, and the preparation of the next one runs right after the plan is
+published, while the stage travels to the next re-planning point.
+
+Solve times (rti: the feedback phase), preparation times and failures go to
+``/diagnostics`` (deadline misses, a solve slower than the stage's travel over
+one ancillary sample, are counted by the ancillary loop, which knows that
+sample).
 
 Parameters: ``scenario_file``, ``params_file``, ``controller_file`` ('' =
 defaults in the configuration folder).  A bad file or value stops the node
@@ -91,6 +96,8 @@ class NmpcNode(Node):
             return
         plan = self.mpc.answer(request, self.scenario.reference.at)
         self.plan_pub.publish(packing.plan_to_msg(plan))
+        # rti: linearise for the next plan now, while the stage travels to it (no-op otherwise).
+        self.mpc.prepare(self.scenario.reference.at)
         self.last_solve_ms = plan.solve_time_s * 1e3
         self.last_plan_at_m = request.position_m
 
@@ -107,6 +114,8 @@ class NmpcNode(Node):
             "last_solve_ms": self.last_solve_ms,
             "median_solve_ms": float(np.median(times)) if times.size else math.nan,
             "max_solve_ms": float(times.max()) if times.size else math.nan,
+            "median_preparation_ms": (float(np.median(stats.preparation_times_s)) * 1e3
+                                      if stats.preparation_times_s else math.nan),
             "last_plan_at_m": self.last_plan_at_m,
         }
         message = f"{stats.solves} solves, {stats.failures} failures"

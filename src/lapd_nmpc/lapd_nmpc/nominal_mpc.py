@@ -16,7 +16,7 @@ last applied input; optionally the terminal half-space (21).
 The NLP is built once (with the reference samples, the measured state, the
 last input and the model's scales theta of eta_m0 and eta_q0 as parameters:
 theta = (1, 1) is the nominal model, the offset-free controller passes its
-estimate of the plant's, so planning with the estimated model needs no rebuild), optionally compiled to C, and each solve is warm
+estimate of the plant's, so planning with the estimated model needs no rebuild), and each solve is warm
 started from the previous solution shifted by the N steps that elapsed.
 
 Solvers: the default ``sqp`` is CasADi's sqpmethod with the qrqp QP solver and
@@ -54,7 +54,7 @@ from lapd_model.parameters import ModelParameters
 from lapd_model.plan import NominalPlan, PlanRequest
 from lapd_model.stability import require_parameter_conditions, terminal_constraint
 from lapd_model.steady_state import inverse_steady_state
-from lapd_nmpc.condensed_sqp import CondensedGaussNewton, compiled_library
+from lapd_nmpc.condensed_sqp import CondensedGaussNewton
 from lapd_nmpc.config import CONDENSED_SOLVERS, NmpcConfig
 
 #: Callable giving the desired profile at an array of track positions [m].
@@ -121,6 +121,7 @@ class NominalMPC:
         self._previous: tuple[np.ndarray, np.ndarray] | None = None  # (z_1..z_Np, gamma_0..Np-1)
         self._prepared: tuple | None = None  # rti: (s0, linearisation, z0, last input, scales)
         self._previous_s0_m = math.nan
+        self._previous_scales = np.asarray(NOMINAL_SCALES, dtype=float)
         self._build()
 
     # ------------------------------------------------------------------ build
@@ -195,10 +196,9 @@ class NominalMPC:
                 self.input_high, self.rate_limit, terminal, compile=c.compile)
             self._solver = None
         else:
-            self._solver = self._make_solver(nlp, c.solver, c.hessian, c.compile)
-        # The rescue solver is rarely called, so it is never compiled.
+            self._solver = self._make_solver(nlp, c.solver, c.hessian)
         self._rescue_solver = (None if c.rescue_solver == "none"
-                               else self._make_solver(nlp, c.rescue_solver, "exact", False))
+                               else self._make_solver(nlp, c.rescue_solver, "exact"))
 
     @staticmethod
     def _build_gauss_newton_hessian(nlp: dict) -> ca.Function:
@@ -253,15 +253,9 @@ class NominalMPC:
             del options["convexify_strategy"]  # positive definite by construction
         return "sqpmethod", options
 
-    def _make_solver(self, nlp: dict, solver_name: str, hessian: str, compile_: bool) -> ca.Function:
+    def _make_solver(self, nlp: dict, solver_name: str, hessian: str) -> ca.Function:
         plugin, options = self._solver_options(solver_name, hessian)
-        solver = ca.nlpsol("nmpc", plugin, nlp, options)
-        if not compile_:
-            return solver
-        library, _ = compiled_library(solver, "nlp", dependencies=True)
-        if library is None:
-            return solver
-        return ca.nlpsol("nmpc", plugin, str(library), options)
+        return ca.nlpsol("nmpc", plugin, nlp, options)
 
     # ------------------------------------------------------------------ solve
     def reset(self) -> None:
@@ -358,16 +352,18 @@ class NominalMPC:
             self.statistics.terminal_active += 1
         self._previous = (states, inputs)
         self._previous_s0_m = s0_m
+        self._previous_scales = scales
         return self._make_plan(s0_m, z0, states, inputs, ref_matrix, success, elapsed, stats,
                                terminal_active, source_stamp_s)
 
     # ------------------------------------------------------------ condensed and rti
-    def prepare(self, reference_at: ReferenceFunction, scales=NOMINAL_SCALES) -> None:
+    def prepare(self, reference_at: ReferenceFunction, scales=None) -> None:
         """Real-time iteration, preparation phase: linearise for the next plan before its measurement.
 
         The next plan starts N Delta s past the last one; its initial state is
         predicted by the last plan (z_N) and its guess is that plan shifted by N
-        steps.  Timed into ``statistics.preparation_times_s``.  Does nothing
+        steps; ``scales`` default to the last plan's.  Timed into
+        ``statistics.preparation_times_s``.  Does nothing
         unless ``solver`` is ``rti`` and a plan was made since the last reset;
         :meth:`plan` prepares by itself when this was not called.
         """
@@ -375,7 +371,7 @@ class NominalMPC:
             return
         started = time.perf_counter()
         self._prepare_at(self._previous_s0_m + self.config.reference_steps * self.config.step_m, None,
-                         reference_at, scales)
+                         reference_at, self._previous_scales if scales is None else scales)
         self.statistics.preparation_times_s.append(time.perf_counter() - started)
 
     def _prepare_at(self, s0_m: float, measured: tuple | None, reference_at: ReferenceFunction, scales) -> None:

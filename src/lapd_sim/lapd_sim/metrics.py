@@ -182,6 +182,16 @@ def _stats(errors: np.ndarray, scale: float) -> tuple[Any, Any, Any]:
     return float(np.max(a)), float(np.mean(a)), float(math.sqrt(np.mean(a**2)))
 
 
+def time_summary_ms(times_s: Iterable[float]) -> dict[str, Any]:
+    """Median, p99 and max [ms] of the finite ``times_s`` [s]; None values without any."""
+    times_ms = np.asarray(list(times_s), dtype=float) * 1e3
+    times_ms = times_ms[np.isfinite(times_ms)]
+    if not times_ms.size:
+        return {"median": None, "p99": None, "max": None}
+    return {"median": float(np.median(times_ms)), "p99": float(np.percentile(times_ms, 99)),
+            "max": float(np.max(times_ms))}
+
+
 def compute_metrics(
     trace: Trace,
     skip_m: float,
@@ -246,16 +256,7 @@ def compute_metrics(
             trace.applied_power_W[mask], trace.applied_speed_m_per_s[mask], tolerance=1e-9
         )))
 
-    times_ms = np.asarray(list(solve_times_s), dtype=float) * 1e3
-    times_ms = times_ms[np.isfinite(times_ms)]
-    if times_ms.size:
-        solve_ms = {
-            "median": float(np.median(times_ms)),
-            "p99": float(np.percentile(times_ms, 99)),
-            "max": float(np.max(times_ms)),
-        }
-    else:
-        solve_ms = {"median": None, "p99": None, "max": None}
+    solve_ms = time_summary_ms(solve_times_s)
 
     checked = (
         trace.s_m, trace.height_m, trace.temperature_K, trace.height_ref_m, trace.temperature_ref_K,
