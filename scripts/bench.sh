@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # lapd benchmarks: scripts/bench.sh [--out DIR] [--offline-only | --live-overhead]
 # Writes, with the machine described in each file (default DIR: lapd_ws/runs/bench):
-#   DIR/bench_offline.json  NMPC solve time per solver (median, p99, max), offline real-time factor
+#   DIR/bench_offline.json  NMPC solve time per solver (median, p99, max; rti: feedback and
+#                           preparation), the tracking each gives, offline real-time factor; lapd's
+#                           solvers and do-mpc (requirements-bench.txt, installed on demand)
 #   DIR/bench_graph.json    the graph: lockstep wall time and real-time factor of the paper track,
 #                           real-time sensor-to-actuator latency (p50, p99: measurement -> the
 #                           supervisor's answering command; and the command's DDS delivery) and
@@ -33,6 +35,8 @@ done
 bash scripts/setup.sh --quiet
 # shellcheck source=../lapd_ws/env.sh
 source lapd_ws/env.sh
+# The benchmark extra (do-mpc, the outside reference), into the venv on demand.
+python -c 'import do_mpc' 2>/dev/null || python -m pip install -q -r requirements-bench.txt -c constraints.txt
 out="${out:-${LAPD_WS}/runs/bench}"
 mkdir -p "$out"
 

@@ -57,6 +57,19 @@ def test_fast_ancillary_beats_the_paper(case_study):
     assert fast["mean_abs_temperature_error_K"] <= 1.5
 
 
+def test_rti_tracks_within_10_percent_of_the_converged_solve(case_study):
+    """The real-time iteration (one SQP step per plan) against the converged solve, same run."""
+    runs = case_study[0]["runs"]
+    rti, converged = runs["tube_fast_rti"], runs["tube_fast"]
+    assert rti["solver"] == "rti" and converged["solver"] == "sqp-condensed"
+    for key in ("max_abs_height_error_mm", "mean_abs_temperature_error_K"):
+        assert rti[key] <= 1.10 * converged[key], key
+    assert rti["nmpc_rescues"] == 0 and converged["nmpc_rescues"] == 0
+    # rti times both phases; the converged solve has no preparation phase
+    assert rti["nmpc_preparation_ms"]["median"] > 0.0
+    assert converged["nmpc_preparation_ms"]["median"] is None
+
+
 def test_tube_contains_samples_and_inputs_in_U(case_study):
     for name, m in case_study[0]["runs"].items():
         assert m["inputs_within_bounds"], name
@@ -72,11 +85,12 @@ def test_case_study_writes_figures_and_json(case_study):
     for name in ("fig10_outputs_tube_vs_nominal", "fig11_errors_tube_vs_nominal",
                  "fig12_outputs_ancillary1_vs_2", "fig13_errors_ancillary1_vs_2"):
         assert (out / f"{name}.png").read_bytes()[:8] == PNG
-    for run in ("tube_M1", "nominal_M1", "tube_M1_ancillary2", "tube_fast", "offset_free_fast"):
+    for run in ("tube_M1", "nominal_M1", "tube_M1_ancillary2", "tube_fast", "offset_free_fast", "tube_fast_rti"):
         for fig in ("fig7_outputs", "fig8_power", "fig9_speed"):
             assert (out / run / f"{fig}.png").read_bytes()[:8] == PNG
     data = json.loads((out / "case_study.json").read_text())
-    assert set(data["runs"]) == {"tube_M1", "nominal_M1", "tube_M1_ancillary2", "tube_fast", "offset_free_fast"}
+    assert set(data["runs"]) == {"tube_M1", "nominal_M1", "tube_M1_ancillary2", "tube_fast", "offset_free_fast",
+                                 "tube_fast_rti"}
 
 
 def test_noisy_run_is_seeded_and_finite(paper_scenario):
@@ -94,6 +108,17 @@ def lapd_sim(*args, cwd=None):
     exe = shutil.which("lapd-sim")
     assert exe, "lapd-sim is not on PATH: run scripts/setup.sh"
     return subprocess.run([exe, *map(str, args)], capture_output=True, text=True, timeout=300, cwd=cwd)
+
+
+def test_lapd_sim_rti_writes_both_phases(config_dir, tmp_path):
+    out = tmp_path / "rti"
+    result = lapd_sim("--scenario", config_dir / "scenarios" / "paper_case_study.yaml", "--out", out,
+                      "--solver", "rti")
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["solver"] == "rti" and metrics["nmpc_failures"] == 0
+    # one preparation per plan; nmpc_solve_ms is the feedback phase
+    assert metrics["nmpc_preparation_ms"]["median"] > 0.0 and metrics["nmpc_solve_ms"]["median"] > 0.0
 
 
 def test_lapd_sim_single_run_outputs(config_dir, tmp_path):

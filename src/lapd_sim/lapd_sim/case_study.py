@@ -7,7 +7,9 @@ Runs, all on the same scenario:
 * ``tube_M1_ancillary2``: tube MPC with ancillary 2 (identity weights, Figs. 12-13);
 * ``tube_fast``: tube MPC, ancillary 1, the fast default M;
 * ``offset_free_fast``: the same with the drift estimator (beyond the paper: the NMPC, the
-  ancillary linearisation and the tube on the estimated eta_m, eta_q; docs/controller.md).
+  ancillary linearisation and the tube on the estimated eta_m, eta_q; docs/controller.md);
+* ``tube_fast_rti``: ``tube_fast`` with the NMPC's real-time iteration (``solver: rti``, one
+  SQP step per plan) in place of the converged solve, to compare their tracking.
 """
 
 from __future__ import annotations
@@ -37,7 +39,10 @@ PAPER = {
     "tube_M1_ancillary2": {"max_abs_height_error_mm": None, "mean_abs_temperature_error_K": None},
     "tube_fast": {"max_abs_height_error_mm": None, "mean_abs_temperature_error_K": None},
     "offset_free_fast": {"max_abs_height_error_mm": None, "mean_abs_temperature_error_K": None},
+    "tube_fast_rti": {"max_abs_height_error_mm": None, "mean_abs_temperature_error_K": None},
 }
+#: The RTI run may track this much worse than the converged solve of the same run (relative).
+RTI_TRACKING_TOLERANCE = 0.10
 
 
 @dataclass(frozen=True)
@@ -49,10 +54,11 @@ class CaseRun:
     mode: str
     substeps: int
     weights: dict
+    solver: str | None = None  # None: the controller file's
 
 
 def case_runs(fast_substeps: int) -> list[CaseRun]:
-    """The five runs of the case study."""
+    """The six runs of the case study."""
     return [
         CaseRun("tube_M1", "tube MPC, ancillary 1, M = 1", "tube", 1, ANCILLARY_1),
         CaseRun("nominal_M1", "non-tube MPC (NMPC alone)", "nominal", 1, ANCILLARY_1),
@@ -60,6 +66,8 @@ def case_runs(fast_substeps: int) -> list[CaseRun]:
         CaseRun("tube_fast", f"tube MPC, ancillary 1, M = {fast_substeps}", "tube", fast_substeps, ANCILLARY_1),
         CaseRun("offset_free_fast", f"offset-free tube MPC, M = {fast_substeps}", "offset-free", fast_substeps,
                 ANCILLARY_1),
+        CaseRun("tube_fast_rti", f"tube MPC, ancillary 1, M = {fast_substeps}, NMPC rti", "tube", fast_substeps,
+                ANCILLARY_1, solver="rti"),
     ]
 
 
@@ -93,7 +101,8 @@ def run_case_study(scenario: Scenario, params: ModelParameters, controller: Cont
         if progress is not None:
             progress(done, len(runs), run.label)
         ancillary = dataclasses.replace(controller.ancillary, substeps=run.substeps, **run.weights)
-        result = run_closed_loop(scenario, params, ControllerConfig(controller.nmpc, ancillary), run.mode)
+        nmpc = controller.nmpc if run.solver is None else dataclasses.replace(controller.nmpc, solver=run.solver)
+        result = run_closed_loop(scenario, params, ControllerConfig(nmpc, ancillary), run.mode)
         write_run(result, out / run.name, run.label)
         results[run.name] = result
         labels[run.name] = run.label
@@ -138,9 +147,13 @@ def paper_checks(metrics: dict[str, dict]) -> dict[str, bool]:
         "fast mean temperature error <= 1.5 K": fast[T] <= 1.5,
         "offset-free fast max height error <= 0.004 mm": metrics["offset_free_fast"][H] <= 0.004,
         "offset-free fast mean temperature error <= 0.2 K": metrics["offset_free_fast"][T] <= 0.2,
+        "rti within 10 % of the converged solve (height)":
+            metrics["tube_fast_rti"][H] <= (1 + RTI_TRACKING_TOLERANCE) * fast[H],
+        "rti within 10 % of the converged solve (temperature)":
+            metrics["tube_fast_rti"][T] <= (1 + RTI_TRACKING_TOLERANCE) * fast[T],
         "tube containment >= 99 % (all tube runs)": all(
             metrics[name]["tube_containment_fraction"] >= 0.99
-            for name in ("tube_M1", "tube_M1_ancillary2", "tube_fast", "offset_free_fast")
+            for name in ("tube_M1", "tube_M1_ancillary2", "tube_fast", "offset_free_fast", "tube_fast_rti")
         ),
         "inputs inside U, no NaN (all runs)": all(
             m["inputs_within_bounds"] and not m["any_nan"] for m in metrics.values()

@@ -30,7 +30,7 @@ from lapd_model.sampling import Measurement
 from lapd_model.scenario import Scenario
 from lapd_nmpc.nominal_mpc import NominalMPC
 from lapd_plant.simulated_plant import SimulatedPlant, plant_from_scenario
-from lapd_sim.metrics import Trace, compute_metrics
+from lapd_sim.metrics import Trace, compute_metrics, time_summary_ms
 
 __all__ = ["RunResult", "TraceRecorder", "run_closed_loop", "run_track"]
 
@@ -45,6 +45,7 @@ class RunResult:
     mode: str
     substeps: int
     solve_times_s: list[float] = field(default_factory=list)
+    preparation_times_s: list[float] = field(default_factory=list)
 
 
 class TraceRecorder:
@@ -66,6 +67,7 @@ def run_closed_loop(
     params: ModelParameters,
     controller: ControllerConfig,
     mode: str = "tube",
+    planner: Any = None,
 ) -> RunResult:
     """Run one track of a scenario in closed loop.
 
@@ -80,9 +82,13 @@ def run_closed_loop(
     mode : {"tube", "nominal", "offset-free"}
         Apply the ancillary law, the nominal input alone, or the ancillary law on the drift
         estimate.  The trace also holds the true plant's scales (``eta_*_scale_true``).
+    planner : optional
+        What answers the plan requests, with the interface of :class:`NominalMPC`
+        (``answer``, ``statistics``, ``tightened_box``); default ``NominalMPC(params,
+        controller.nmpc)``.  The benchmark passes outside references (do-mpc) here.
     """
     nmpc_config = controller.nmpc
-    mpc = NominalMPC(params, nmpc_config)
+    mpc = planner if planner is not None else NominalMPC(params, nmpc_config)
     loop = TubeLoop(params, controller, scenario.reference, scenario.initial_power_W,
                     scenario.initial_speed_m_per_s, mode=mode, wait_for_plans=True)
     plant = plant_from_scenario(scenario, params)
@@ -103,12 +109,14 @@ def run_closed_loop(
         hessian=nmpc_config.hessian,
         nmpc_solves=mpc.statistics.solves,
         nmpc_rescues=mpc.statistics.rescues,
+        # rti: nmpc_solve_ms is the feedback phase, this the preparation (before the measurement).
+        nmpc_preparation_ms=time_summary_ms(mpc.statistics.preparation_times_s),
         terminal_constraint=nmpc_config.terminal_constraint,
         terminal_active=mpc.statistics.terminal_active,
         scenario=scenario.name,
     )
     return RunResult(trace, metrics, warnings, mode, controller.ancillary.substeps,
-                     list(mpc.statistics.solve_times_s))
+                     list(mpc.statistics.solve_times_s), list(mpc.statistics.preparation_times_s))
 
 
 def run_track(loop: TubeLoop, mpc: NominalMPC, plant: SimulatedPlant, scenario: Scenario,

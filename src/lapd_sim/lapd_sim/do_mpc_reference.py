@@ -6,8 +6,8 @@ parameters, the stage and terminal costs (17)-(18), V as input bounds and the
 rate limits Delta V as nonlinear constraints on an augmented state holding the
 last input) and plans through ``do_mpc.controller.MPC`` with ipopt, warm
 started from its own previous solution as do-mpc does.  It has the planner
-interface of :class:`~lapd_nmpc.nominal_mpc.NominalMPC` (``plan``, ``reset``,
-``prepare``, ``statistics``, ``tightened_box``), so the offline closed loop
+interface of :class:`~lapd_nmpc.nominal_mpc.NominalMPC` (``answer``, ``plan``,
+``reset``, ``prepare``, ``statistics``, ``tightened_box``), so the offline closed loop
 runs it unchanged and the benchmark compares solve time and tracking on the
 same problem.  do-mpc is in ``requirements-bench.txt``, not a runtime
 dependency; ``scripts/bench.sh`` installs it on demand.
@@ -95,6 +95,14 @@ class DoMpcPlanner:
 
     def prepare(self, *_args, **_kwargs) -> None:
         """No preparation phase (interface of :class:`NominalMPC`)."""
+
+    def answer(self, request, reference_at) -> NominalPlan:
+        """The plan a :class:`~lapd_model.plan.PlanRequest` asks for (as :meth:`NominalMPC.answer`)."""
+        if request.first_of_track:
+            self.reset()
+        scales = tuple(request.disturbance) if len(request.disturbance) == 2 else (1.0, 1.0)
+        return self.plan(request.position_m, request.height_m, request.temperature_K, request.last_power_W,
+                         request.last_speed_m_per_s, reference_at, source_stamp_s=request.stamp_s, scales=scales)
 
     def plan(self, s0_m: float, height_m: float, temperature_K: float, last_power_W: float,
              last_speed_m_per_s: float, reference_at, source_stamp_s: float = float("nan"),
