@@ -18,7 +18,7 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")  # do-mpc warns about its optional features at import
     pytest.importorskip("do_mpc")
 
-from lapd_sim.do_mpc_reference import DoMpcPlanner  # noqa: E402
+from lapd_sim.do_mpc_reference import DoMpcPlanner
 
 
 @pytest.mark.parametrize("case", CASES)

@@ -311,7 +311,7 @@ def test_rti_feedback_embeds_the_measured_state(params):
 
     mpc = NominalMPC(params)
     condensed = mpc._condensed
-    s0, height, temperature, power, speed = CASES[0]
+    s0, _, _, power, speed = CASES[0]
     mpc.plan(*CASES[0], sine_reference)
     offsets = mpc.reference_offsets_m
     refs = reference_matrix(sine_reference(s0 + offsets), offsets.size)

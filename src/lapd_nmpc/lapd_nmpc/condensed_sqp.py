@@ -112,7 +112,7 @@ def compiled_library(functions: list[ca.Function], prefix: str, link_daqp: bool 
             partial = Path(scratch) / library.name
             result = subprocess.run(
                 [compiler, "-O2", "-fPIC", "-shared", str(source), "-o", str(partial), *flags, "-lm"],
-                capture_output=True, text=True,
+                capture_output=True, text=True, check=False,
             )
             if result.returncode != 0:
                 return None, f"{compiler} failed: {result.stderr.strip()[:300]}"
