@@ -346,8 +346,8 @@ def test_rti_tracks_like_the_converged_mode(params):
 
 def test_failed_condensed_step_is_rescued(params):
     mpc = NominalMPC(params)
-    real_step = mpc._condensed._step
-    mpc._condensed._step = lambda w, fixed: tuple(o * np.nan for o in real_step(w, fixed))
+    real_solve = mpc._condensed.solve
+    mpc._condensed.solve = lambda *args: (real_solve(*args)[0] * np.nan, 1, False)
     plan = mpc.plan(0.0, 0.8e-3, 2100.0, 880.0, 5e-3, sine_reference)
     assert plan.solved
     assert (mpc.statistics.rescues, mpc.statistics.rescued, mpc.statistics.failures) == (1, 1, 0)

@@ -257,7 +257,7 @@ class CondensedGaussNewton:
             else:
                 prepare, feedback, step = (ca.external(f.name(), str(library)) for f in (prepare, feedback, step))
                 self.compiled, self.compile_note = True, str(library)
-        self._prepare, self._feedback, self._step = prepare, feedback, step
+        self._prepare, self._feedback, self._step = (BufferedCall(f) for f in (prepare, feedback, step))
 
     @staticmethod
     def fixed_vector(z0: np.ndarray, refs: np.ndarray, theta: np.ndarray, last_input: np.ndarray) -> np.ndarray:
@@ -265,18 +265,19 @@ class CondensedGaussNewton:
         return np.concatenate([z0, refs.T.ravel(), theta, last_input])
 
     # ------------------------------------------------------------------ phases
-    def prepare(self, w: np.ndarray, fixed: np.ndarray) -> ca.DM:
+    def prepare(self, w: np.ndarray, fixed: np.ndarray) -> np.ndarray:
         """Linearise and condense about the guess ``w`` and the initial state in ``fixed``."""
-        return self._prepare(w, fixed)
+        (data,) = self._prepare(w, fixed)
+        return data.copy()
 
-    def feedback(self, linearisation: ca.DM, measured_change: np.ndarray) -> tuple[np.ndarray, float]:
+    def feedback(self, linearisation: np.ndarray, measured_change: np.ndarray) -> tuple[np.ndarray, float]:
         """The QP for the measured initial state and last input: the new iterate and the
         largest violation of V and Delta V (> 0 only when the QP failed).
 
         ``measured_change`` is (z0, last input) minus the values the preparation assumed.
         """
         w, violation = self._feedback(linearisation, measured_change)
-        return np.asarray(w).ravel(), float(violation)
+        return w.copy(), float(violation[0])
 
     def solve(self, w: np.ndarray, fixed: np.ndarray, tolerance: float, max_iterations: int
               ) -> tuple[np.ndarray, int, bool]:
@@ -287,16 +288,41 @@ class CondensedGaussNewton:
         point, |step| rho / (1 - rho), is.  Returns the iterate, the iteration
         count and whether it converged with V and Delta V respected.
         """
-        fixed_dm = ca.DM(fixed)
-        w_dm = ca.DM(w)
         previous = math.inf  # no contraction estimate before the second step
         for iteration in range(1, max_iterations + 1):
-            w_dm, size, violation = self._step(w_dm, fixed_dm)
-            size, violation = float(size), float(violation)
+            w, size, violation = self._step(w, fixed)
+            size, violation = float(size[0]), float(violation[0])
             if not (math.isfinite(size) and violation <= 1e-6):
-                return np.asarray(w_dm).ravel(), iteration, False
+                return w.copy(), iteration, False
             rho = size / previous  # nan on the first step (inf / inf is not taken)
             if size <= tolerance or (iteration > 1 and rho < 0.5 and size * rho / (1.0 - rho) <= tolerance):
-                return np.asarray(w_dm).ravel(), iteration, True
+                return w.copy(), iteration, True
             previous = size
-        return np.asarray(w_dm).ravel(), max_iterations, False
+        return w.copy(), max_iterations, False
+
+
+class BufferedCall:
+    """A CasADi function called through its buffer: numpy arrays bound once, no conversions.
+
+    A plain call converts each argument to a DM and each result back (about 15 us each on
+    the 2-core machine, more than DAQP's solve); ``Function.buffer`` evaluates on memory
+    bound once (about 4 us for the feedback phase).  The results are views into that memory,
+    valid until the next call.
+    """
+
+    def __init__(self, function: ca.Function) -> None:
+        self.function = function
+        self.args = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
+        self.results = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        self._buffer, self._evaluate = function.buffer()
+        for i, array in enumerate(self.args):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self.results):
+            self._buffer.set_res(i, memoryview(array))
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        for target, value in zip(self.args, args):
+            if value is not target:
+                target[:] = np.ravel(value)
+        self._evaluate()
+        return self.results
