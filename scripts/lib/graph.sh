@@ -152,7 +152,9 @@ declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5 [nmpc]=-5 [reco
 # itself there once it is up (parameter realtime_priority), so imports, warm-up and discovery
 # run at the nice levels above; the spin is event-driven (no busy loop), and the kernel's RT
 # throttling keeps 5 % of every core for the rest.  LAPD_SCHED=nice: nice levels only.
-declare -A RT_PRIORITY=([supervisor]=30 [plant]=25 [ancillary]=20)
+# The NMPC below them: its solve yields to the loop but not to the recorder, the monitor or
+# other work on the machine (the solve's p99 inside the graph, docs/graph.md).
+declare -A RT_PRIORITY=([supervisor]=30 [plant]=25 [ancillary]=20 [nmpc]=10)
 sched_prefix() {
     local n="${NICENESS[$1]:-0}"
     # nice runs the command (exit 0) even when it may not raise the priority: test for its warning

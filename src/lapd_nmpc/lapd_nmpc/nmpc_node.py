@@ -21,7 +21,10 @@ one ancillary sample, are counted by the ancillary loop, which knows that
 sample).
 
 Parameters: ``scenario_file``, ``params_file``, ``controller_file`` ('' =
-defaults in the configuration folder).  A bad file or value stops the node
+defaults in the configuration folder), ``realtime_priority`` (0 = the normal
+scheduler; 1-99: SCHED_FIFO once up, below the control loop's in the launch
+scripts, so that a solve is preempted by the loop only, not by the recorder,
+the monitor or anything else on the machine).  A bad file or value stops the node
 at start with a message naming the field.
 """
 
@@ -43,7 +46,12 @@ from lapd_model.stability import StabilityConditionError
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py import packing, qos, topics
-from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters
+from lapd_msgs_py.node_params import (
+    NODE_OPTIONS,
+    declare_realtime_priority,
+    declare_run_parameters,
+    enter_realtime_priority,
+)
 from lapd_nmpc.config import nmpc_config_from_mapping
 from lapd_nmpc.nominal_mpc import NominalMPC, SolverStatistics
 
@@ -57,6 +65,7 @@ class NmpcNode(Node):
         super().__init__(NODE_NAME, **NODE_OPTIONS)
         files = declare_run_parameters(self)
         self.declare_parameter("lockstep", False)  # accepted like every node's; plans are event-driven
+        self.realtime_priority = declare_realtime_priority(self)
         self.scenario, self.params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
         sections = load_controller_sections(files["controller_file"])
         config = nmpc_config_from_mapping(sections["nmpc"])
@@ -129,6 +138,7 @@ def main(args=None) -> int:
     try:
         node = NmpcNode()
         executor = LeanExecutor(node)
+        enter_realtime_priority(node, node.realtime_priority)
         executor.spin()
     except (ConfigError, StabilityConditionError) as exc:
         print(f"lapd-nmpc-node: {exc}", file=sys.stderr)
