@@ -125,6 +125,7 @@ class NmpcNode(Node):
             "max_solve_ms": float(times.max()) if times.size else math.nan,
             "median_preparation_ms": (float(np.median(stats.preparation_times_s)) * 1e3
                                       if stats.preparation_times_s else math.nan),
+            "reprepared": stats.reprepared,
             "last_plan_at_m": self.last_plan_at_m,
         }
         message = f"{stats.solves} solves, {stats.failures} failures"
