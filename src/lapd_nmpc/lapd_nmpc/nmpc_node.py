@@ -11,12 +11,20 @@ from.  The ancillary node uses its first N steps, and the rest while a later
 solve is late.  So the NMPC wakes once per millimetre of track instead of for
 every sensor sample.
 
-Solve times and failures go to ``/diagnostics`` (deadline misses, a solve
-slower than the stage's travel over one ancillary sample, are counted by the
-ancillary loop, which knows that sample).
+With ``solver: rti`` the plan is the feedback phase of a real-time
+iteration, and the preparation of the next one runs right after the plan is
+published, while the stage travels to the next re-planning point.
+
+Solve times (rti: the feedback phase), preparation times and failures go to
+``/diagnostics`` (deadline misses, a solve slower than the stage's travel over
+one ancillary sample, are counted by the ancillary loop, which knows that
+sample).
 
 Parameters: ``scenario_file``, ``params_file``, ``controller_file`` ('' =
-defaults in the configuration folder).  A bad file or value stops the node
+defaults in the configuration folder), ``realtime_priority`` (0 = the normal
+scheduler; 1-99: SCHED_FIFO once up, below the control loop's in the launch
+scripts, so that a solve is preempted by the loop only, not by the recorder,
+the monitor or anything else on the machine).  A bad file or value stops the node
 at start with a message naming the field.
 """
 
@@ -39,7 +47,12 @@ from lapd_model.validation import ConfigError
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py import packing, qos, topics
-from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters
+from lapd_msgs_py.node_params import (
+    NODE_OPTIONS,
+    declare_realtime_priority,
+    declare_run_parameters,
+    enter_realtime_priority,
+)
 from lapd_nmpc.config import nmpc_config_from_mapping
 from lapd_nmpc.nominal_mpc import NominalMPC, SolverStatistics
 
@@ -53,6 +66,7 @@ class NmpcNode(Node):
         super().__init__(NODE_NAME, **NODE_OPTIONS)
         files = declare_run_parameters(self)
         self.declare_parameter("lockstep", False)  # accepted like every node's; plans are event-driven
+        self.realtime_priority = declare_realtime_priority(self)
         self.scenario, self.params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
         sections = load_controller_sections(files["controller_file"])
         config = nmpc_config_from_mapping(sections["nmpc"])
@@ -92,6 +106,8 @@ class NmpcNode(Node):
             return
         plan = self.mpc.answer(request, self.scenario.reference.at)
         self.plan_pub.publish(packing.plan_to_msg(plan))
+        # rti: linearise for the next plan now, while the stage travels to it (no-op otherwise).
+        self.mpc.prepare(self.scenario.reference.at)
         self.last_solve_ms = plan.solve_time_s * 1e3
         self.last_plan_at_m = request.position_m
 
@@ -108,6 +124,9 @@ class NmpcNode(Node):
             "last_solve_ms": self.last_solve_ms,
             "median_solve_ms": float(np.median(times)) if times.size else math.nan,
             "max_solve_ms": float(times.max()) if times.size else math.nan,
+            "median_preparation_ms": (float(np.median(stats.preparation_times_s)) * 1e3
+                                      if stats.preparation_times_s else math.nan),
+            "reprepared": stats.reprepared,
             "last_plan_at_m": self.last_plan_at_m,
         }
         message = f"{stats.solves} solves, {stats.failures} failures"
@@ -122,6 +141,7 @@ def main(args=None) -> int:
     try:
         node = NmpcNode()
         executor = LeanExecutor(node)
+        enter_realtime_priority(node, node.realtime_priority)
         executor.spin()
     except (ConfigError, StabilityConditionError) as exc:
         print(f"lapd-nmpc-node: {exc}", file=sys.stderr)
