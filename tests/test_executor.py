@@ -164,3 +164,30 @@ def test_a_node_with_a_service_client_is_refused(context):
     finally:
         executor.shutdown()
         node.destroy_node()
+
+
+def test_drain_takes_every_queued_message_without_waiting(context):
+    """The live bridge's batches: all that queued since the last batch, in order, one call."""
+    node = rclpy.create_node("lean_drained", context=context)
+    peer = rclpy.create_node("lean_drain_peer", context=context)
+    executor = LeanExecutor(node)
+    try:
+        received, raw = [], []
+        node.create_subscription(Float64, "/lean/drain", lambda m: received.append(m.data), RELIABLE)
+        node.create_subscription(Float64, "/lean/drain", lambda data, info: raw.append(bytes(data)), RELIABLE,
+                                 raw=True)
+        pub = peer.create_publisher(Float64, "/lean/drain", RELIABLE)
+        wait_matched(pub, executor, count=2)
+        for k in range(20):
+            pub.publish(Float64(data=float(k)))
+        deadline = time.monotonic() + 10.0
+        while (len(received) < 20 or len(raw) < 20) and time.monotonic() < deadline:
+            time.sleep(0.05)
+            executor.drain_subscriptions()
+        assert received == [float(k) for k in range(20)]
+        assert len(raw) == 20
+        assert executor.drain_subscriptions() == 0  # nothing queued: returns at once
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        peer.destroy_node()

@@ -1,5 +1,8 @@
-"""The live bridge's pure parts (lapd_foxglove.channels) and the Foxglove/Lichtblick layout."""
+"""The live bridge: its pure parts (lapd_foxglove.channels), its refusal of bad parameters, and the
+Foxglove/Lichtblick layout."""
 import json
+import socket
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -166,3 +169,44 @@ def test_layout_sample_indices_match_the_contract():
                 assert field.endswith("_ref_m") or field.endswith("_ref_K")
                 checked += 1
     assert checked >= 6
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["-p", "port:=99999"], "parameter port = 99999: must be an integer in [1, 65535]"),
+    (["-p", "host:=not a host"], "parameter host = 'not a host'"),
+    (["-p", "topics:=['/lapd/no_such_topic']"], "parameter topics: /lapd/no_such_topic not in the lapd contract"),
+])
+def test_node_refuses_a_bad_parameter_at_start(args, message):
+    proc = subprocess.run(["lapd-foxglove-node", "--ros-args", *args], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr
+
+
+def test_node_refuses_a_busy_port():
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = subprocess.run(["lapd-foxglove-node", "--ros-args", "-p", f"port:={port}"],
+                              capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert f"parameters host/port = 127.0.0.1:{port}: cannot listen there" in proc.stderr
+
+
+def test_client_subscriptions_follow_every_client():
+    from types import SimpleNamespace as NS
+
+    from lapd_foxglove.channels import ClientSubscriptions
+
+    subs = ClientSubscriptions()
+    a, b = NS(id=1), NS(id=2)
+    power, pyro = NS(id=7, topic=topics.POWER_CMD_TOPIC), NS(id=8, topic=topics.PYROMETER_TOPIC)
+    subs.on_subscribe(a, power)
+    subs.on_subscribe(b, power)
+    subs.on_subscribe(b, pyro)
+    assert subs.topics() == {topics.POWER_CMD_TOPIC, topics.PYROMETER_TOPIC}
+    subs.on_unsubscribe(a, power)  # b still watches it
+    assert subs.topics() == {topics.POWER_CMD_TOPIC, topics.PYROMETER_TOPIC}
+    subs.on_unsubscribe(b, power)
+    subs.on_unsubscribe(b, pyro)  # b disconnected
+    assert subs.topics() == set()

@@ -9,12 +9,20 @@ the CDR bytes as received (raw subscriptions, never re-serialised), log times fr
 message stamps.  The WebSocket server is ``foxglove-sdk``'s (Rust, its own threads): the
 Python side only hands bytes over, and only to channels a client subscribed.
 
-It must not slow the control loop: it runs at normal priority (no nice level, no
-SCHED_FIFO), and subscribes best effort to every volatile topic, so no writer of the loop
-waits for its acknowledgements or repairs what it missed (a best-effort reader matches a
-reliable writer).  Latched topics (laser enable, plan, tube, supervisor state) keep the
-contract's reliable, transient-local profile, so a bridge or a viewer that joins late still
-shows the state in force; their writers keep the last sample only and never block.
+It must not slow the control loop:
+
+* it subscribes on demand, as ``foxglove_bridge`` does: a topic gets its ROS subscription
+  when a client subscribes to its channel, and loses it when the last client leaves, so
+  with no viewer the loop's writers have no extra reader to serve;
+* it subscribes best effort to every volatile topic, so no writer of the loop waits for its
+  acknowledgements or repairs what it missed (a best-effort reader matches a reliable
+  writer).  Latched topics (laser enable, plan, tube, supervisor state) keep the contract's
+  reliable, transient-local profile, so a viewer that joins late still sees the state in
+  force; their writers keep the last sample only and never block;
+* it takes messages in batches, every :data:`BATCH_PERIOD_S`, not one wake-up per message
+  (about 500 messages per second in real time): fewer context switches on the loop's cores;
+  log times come from the stamps, so the batching does not show in the viewer;
+* it runs at normal priority (no nice level, no SCHED_FIFO).
 
 Parameters: ``host`` (string, default ``127.0.0.1``: this machine only; any other address
 serves the run to whoever reaches the port, with no authentication), ``port`` (int,
@@ -26,6 +34,7 @@ from __future__ import annotations
 
 import signal
 import sys
+import time
 
 import foxglove
 import rclpy
@@ -38,6 +47,7 @@ from lapd_foxglove.channels import (
     MESSAGE_ENCODING,
     SCHEMA_ENCODING,
     ChannelSpec,
+    ClientSubscriptions,
     channel_spec,
     is_loopback,
     log_time_ns,
@@ -56,6 +66,8 @@ NODE_NAME = "lapd_live"
 #: Reader history of the best-effort subscriptions: a stall of the bridge of up to this many
 #: samples per topic loses nothing (200 Hz pyrometer: 0.25 s).
 LIVE_DEPTH = 50
+#: Period of the bridge's batches [s]: a viewer draws at most at 60 Hz, the loop runs at 200 Hz.
+BATCH_PERIOD_S = 0.02
 
 
 def bridge_qos(topic: str) -> QoSProfile:
@@ -83,6 +95,9 @@ class LiveBridgeNode(Node):
         self.foxglove_context = foxglove.Context()
         self.specs = [channel_spec(t, lapd_topics.TOPIC_TYPES[t]) for t in wanted]
         self.channels = {}
+        self.by_topic = {spec.topic: spec for spec in self.specs}
+        self.client_subscriptions = ClientSubscriptions()
+        self.readers: dict = {}  # topic -> rclpy subscription, while a client subscribes it
         for spec in self.specs:
             schema = foxglove.Schema(name=spec.schema_name, encoding=SCHEMA_ENCODING,
                                      data=spec.schema_text.encode())
@@ -91,19 +106,26 @@ class LiveBridgeNode(Node):
                                                          context=self.foxglove_context)
         try:
             self.server = foxglove.start_server(name="lapd", host=self.host, port=self.requested_port,
-                                                context=self.foxglove_context)
+                                                context=self.foxglove_context, server_listener=self.client_subscriptions)
         except Exception as exc:  # noqa: BLE001 - the SDK raises its own error types
             raise ConfigError(f"parameters host/port = {self.host}:{self.requested_port}: "
                               f"cannot listen there ({exc})") from None
         self.port = int(self.server.port)
-        for spec in self.specs:
-            self.create_subscription(message_class(spec.msgtype), spec.topic, self._callback(spec),
-                                     bridge_qos(spec.topic), raw=True)
         self.url = websocket_url(self.host, self.port)
         self.get_logger().info(f"serving {len(self.specs)} topics live at {self.url}")
         if not is_loopback(self.host):
             self.get_logger().warning(f"host {self.host} is not loopback: anyone who reaches port "
                                       f"{self.port} sees the run (no authentication)")
+
+    def sync_subscriptions(self) -> None:
+        """One ROS subscription per topic some client subscribed to; none for the others."""
+        wanted = self.client_subscriptions.topics()
+        for topic in sorted(wanted - self.readers.keys()):
+            spec = self.by_topic[topic]
+            self.readers[topic] = self.create_subscription(
+                message_class(spec.msgtype), topic, self._callback(spec), bridge_qos(topic), raw=True)
+        for topic in sorted(self.readers.keys() - wanted):
+            self.destroy_subscription(self.readers.pop(topic))
 
     def _callback(self, spec: ChannelSpec):
         channel = self.channels[spec.topic].base
@@ -111,8 +133,6 @@ class LiveBridgeNode(Node):
         sim_time = self.sim_time
 
         def on_message(data: bytes, info) -> None:
-            if not channel.has_sinks():  # nobody subscribed: nothing to do
-                return
             # Without a stamp: the publisher's DDS source time (the bag's publish time), on the
             # simulated clock the time of reception (the stamps' time base).
             publish_ns = clock.now().nanoseconds if sim_time else int(info["source_timestamp"])
@@ -150,7 +170,9 @@ def main(args: list[str] | None = None) -> int:
               "open connection, Foxglove WebSocket)", flush=True)
         executor = LeanExecutor(node)
         while not stop.requested and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
+            node.sync_subscriptions()
+            executor.drain_subscriptions()
+            time.sleep(BATCH_PERIOD_S)
     except ConfigError as exc:
         print(f"lapd-foxglove-node: invalid configuration: {exc}", file=sys.stderr, flush=True)
         rc = 2

@@ -16,6 +16,7 @@ from __future__ import annotations
 import ipaddress
 import re
 import struct
+import threading
 from dataclasses import dataclass
 
 from lapd_bag import msgdefs
@@ -146,3 +147,30 @@ def websocket_url(host: str, port: int) -> str:
     """``ws://host:port`` (IPv6 literals in brackets): what to open in Foxglove or Lichtblick."""
     shown = f"[{host}]" if ":" in host else host
     return f"ws://{shown}:{port}"
+
+
+class ClientSubscriptions:
+    """Which topics some client subscribed to, fed from the server's threads.
+
+    ``foxglove-sdk`` calls ``on_subscribe`` and ``on_unsubscribe`` (the latter also when a
+    client disconnects) from its own threads; the bridge's loop reads :meth:`topics` and
+    keeps one ROS subscription per topic in it, as ``foxglove_bridge`` subscribes on demand:
+    with no client, the graph's writers have no extra reader to serve.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._pairs: set[tuple[int, str]] = set()
+
+    def on_subscribe(self, client, channel) -> None:
+        with self._lock:
+            self._pairs.add((int(client.id), str(channel.topic)))
+
+    def on_unsubscribe(self, client, channel) -> None:
+        with self._lock:
+            self._pairs.discard((int(client.id), str(channel.topic)))
+
+    def topics(self) -> set[str]:
+        """Topics with at least one subscribed client."""
+        with self._lock:
+            return {topic for _, topic in self._pairs}

@@ -140,6 +140,19 @@ class LeanExecutor:
             data = waitable.take_data()
             _call(waitable.execute, data)
 
+    def drain_subscriptions(self) -> int:
+        """Run the callback of every message queued in the node's subscriptions, without waiting.
+
+        For a node that polls in batches (the live bridge: one wake-up per batch instead of one
+        per message); subscriptions in creation order (rclpy's ``/clock`` reader first).
+        Returns the number of messages taken.
+        """
+        taken = 0
+        for sub in list(self.node.subscriptions):
+            while self._run_subscription(sub):
+                taken += 1
+        return taken
+
     # ------------------------------------------------------------------ entities
     @staticmethod
     def _run_timer(tmr) -> None:
@@ -153,17 +166,19 @@ class LeanExecutor:
             _call(tmr.callback)
 
     @staticmethod
-    def _run_subscription(sub) -> None:
+    def _run_subscription(sub) -> bool:
+        """Take one message of ``sub`` and run its callback; False if there was none."""
         try:
             taken = sub.handle.take_message(sub.msg_type, sub.raw)
         except InvalidHandle:
-            return
+            return False
         if taken is None:
-            return
+            return False
         if sub._callback_type is Subscription.CallbackType.MessageOnly:
             _call(sub.callback, taken[0])
         else:
             _call(sub.callback, *taken)
+        return True
 
     @staticmethod
     def _run_service(srv) -> None:
