@@ -47,10 +47,8 @@ cleanup() {
     probe_pid="" client_pid=""
 }
 trap 'cleanup; exit 130' INT TERM
-# Lenient interlock timeouts: a CPU stall must not end the measurement (the graph tests check
-# the default timeouts).
-LENIENT=(--supervisor-param sensor_timeout_s:=0.3 --supervisor-param proposal_timeout_s:=2.0
-         --supervisor-param nmpc_timeout_s:=3.0)
+# The real-time runs use the shipped timeouts: a CPU stall holds the commands and does not end
+# the measurement (docs/graph.md, "A late sample is not a lost sensor").
 
 if [ "$live_overhead" -eq 1 ]; then
     client="$REPO/tests/js/live_client.mjs"
@@ -64,7 +62,7 @@ if [ "$live_overhead" -eq 1 ]; then
     # subscribed to everything (decoding every message, as a viewer does).
     python -m lapd_sim.latency_probe --out "$out/latency_plain.json" &
     probe_pid=$!
-    bash scripts/launch_cell.sh --mode realtime --out "$out/realtime_plain" "${LENIENT[@]}" \
+    bash scripts/launch_cell.sh --mode realtime --out "$out/realtime_plain" \
         > "$out/realtime_plain.log" 2>&1 || echo "bench: real-time run failed (see $out/realtime_plain.log)" >&2
     cleanup
     node "$client" --url "ws://127.0.0.1:${port}" --topics all --timeout 900 --connect-timeout 120 \
@@ -72,7 +70,7 @@ if [ "$live_overhead" -eq 1 ]; then
     client_pid=$!
     python -m lapd_sim.latency_probe --out "$out/latency_live.json" &
     probe_pid=$!
-    bash scripts/launch_cell.sh --mode realtime --out "$out/realtime_live" --live-port "$port" "${LENIENT[@]}" \
+    bash scripts/launch_cell.sh --mode realtime --out "$out/realtime_live" --live-port "$port" \
         > "$out/realtime_live.log" 2>&1 || echo "bench: real-time run with the bridge failed (see $out/realtime_live.log)" >&2
     kill -INT "$probe_pid" 2>/dev/null; wait "$probe_pid" || true; probe_pid=""
     wait "$client_pid" || true; client_pid=""  # the bridge stopped with the graph: the client ends
@@ -115,7 +113,7 @@ lockstep_wall=$(python -c "import time; print(round(time.time() - $start, 2))")
 
 python -m lapd_sim.latency_probe --out "$out/latency.json" &
 probe_pid=$!
-bash scripts/launch_cell.sh --mode realtime --out "$out/realtime" "${LENIENT[@]}" \
+bash scripts/launch_cell.sh --mode realtime --out "$out/realtime" \
     > "$out/realtime.log" 2>&1 || echo "bench: real-time run failed (see $out/realtime.log)" >&2
 cleanup
 

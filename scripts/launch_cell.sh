@@ -28,7 +28,7 @@ start_node ancillary lapd-ancillary-node "${common[@]}" "${sim[@]}" -p "controll
 # it starts the track as soon as it sees the sensors, so the controllers must be up.
 wait_for_nodes
 start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p auto_start:=true \
-    -p "stop_lookahead_m:=${sample_step_m}" "${supervisor_params[@]}"
+    "${supervisor_params[@]}"
 # The plant starts the track clock: start it only when the controllers and the monitor are up,
 # and the recorder listens to every topic they publish.
 mapfile -t topics_to_record < <(controller_topics)

@@ -31,7 +31,7 @@ start_node ancillary lapd-ancillary-node "${common[@]}" "${sim[@]}" -p "controll
 # it starts the track as soon as it sees the sensors, so the controllers must be up.
 wait_for_nodes
 start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p "auto_start:=${start_flag}" \
-    -p "stop_lookahead_m:=${sample_step_m}" "${supervisor_params[@]}"
+    "${supervisor_params[@]}"
 # Tell the cell (or lapd-bag play --lockstep) when the controllers listen and the recorder
 # records everything they publish.
 mapfile -t topics_to_record < <(controller_topics)

@@ -1,7 +1,8 @@
 """A stand-in for a real cladding cell that speaks only the interface contract.
 
 Not the plant node: its own stage (first-order speed response) and its own
-melt pool (Eq. 7 with eta_m and eta_q 10 % above the model, integrated here),
+melt pool (Eq. 7 with eta_m and eta_q 10 % above the model, integrated here from
+a cold part: the pool forms under the model after laser-on),
 publishing the three sensor topics with the contract's message types, units
 (degrees Celsius on sensor_msgs/Temperature) and QoS, and obeying the three
 actuator topics.  Nothing else: no handshake, no extra topic.
@@ -70,7 +71,8 @@ def main() -> int:
     node.create_subscription(Float64, "/lapd/stage/speed_cmd", on_speed, command)
     node.create_subscription(Bool, "/lapd/laser/enable", on_enable, latched)
 
-    state = {"s": STAGE_START_M, "v": 0.0, "H": 0.0, "T": params.ambient_temperature_K, "was_on": False}
+    # Cold, like a real cell: nothing deposited, the part at ambient; the pool forms under Eq. (7).
+    state = {"s": STAGE_START_M, "v": 0.0, "H": 0.0, "T": params.ambient_temperature_K}
     period = 1.0 / RATE_HZ
     started = last = time.monotonic()
 
@@ -80,9 +82,6 @@ def main() -> int:
         dt, last = min(now - last, 0.05), now
         state["v"] += (cmd["speed"] - state["v"]) * min(dt / STAGE_TIME_CONSTANT_S, 1.0)
         state["s"] += state["v"] * dt
-        if cmd["laser"] and not state["was_on"]:
-            state["H"], state["T"] = 0.7e-3, 2000.0  # a pre-heated pool forms
-        state["was_on"] = cmd["laser"]
         for _ in range(5):
             if cmd["laser"] and state["v"] > 1e-4:
                 dH, dT = time_derivatives(state["H"], state["T"], cmd["power"], state["v"], params)

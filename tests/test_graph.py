@@ -28,13 +28,9 @@ LAUNCH_CELL = REPO / "scripts" / "launch_cell.sh"
 LAUNCH_CONTROLLERS = REPO / "scripts" / "launch_controllers.sh"
 TRACK_MM = 50.0
 
-# Tests that are not about the interlock timeouts run the real-time graph with lenient ones:
-# on this 2-core machine, with field checks on (ROS_PYTHON_CHECK_FIELDS=1) and seven Python
-# processes, a CPU stall of 40 ms is not rare, and the default 40 ms sensor timeout would
-# read it as a dead sensor.  The timeouts themselves are tested with their defaults
-# (test_supervisor_node.py, test_pyrometer_loss_... below).
-LENIENT = ("--supervisor-param", "sensor_timeout_s:=1.0", "--supervisor-param", "proposal_timeout_s:=2.0",
-           "--supervisor-param", "nmpc_timeout_s:=3.0")
+# Every test runs the graph with the shipped supervisor defaults: a late sample holds the
+# commands (sensor_timeout_s), only a sensor silent for 0.5 mm of stage travel faults
+# (docs/graph.md, "A late sample is not a lost sensor").
 
 
 def started_pids(output: str) -> dict[str, int]:
@@ -108,7 +104,7 @@ def test_lockstep_graph_reproduces_lapd_sim(tmp_path, config_dir):
 
 
 def _realtime_run(run: Path):
-    result = launch(LAUNCH_CELL, "--mode", "realtime", "--out", str(run), *LENIENT)
+    result = launch(LAUNCH_CELL, "--mode", "realtime", "--out", str(run))
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert_all_gone(started_pids(result.stdout))
     return json.loads((run / "metrics.json").read_text())
@@ -116,23 +112,15 @@ def _realtime_run(run: Path):
 
 def test_realtime_graph_close_to_lapd_sim(tmp_path, config_dir):
     """The issue's bound: max height and mean temperature error within 30 % of lapd-sim (same
-    controller, M = 1).  This VM is no real-time machine: a CPU stall of a few hundred ms can
-    still spoil one run, so a second run is allowed (both are printed)."""
+    controller, M = 1), with the default timeouts."""
     sim = offline(config_dir / "controller_realtime.yaml")  # what launch_cell.sh uses in real time
-
-    def within(graph):
-        return all(abs(graph[k] - sim[k]) <= 0.30 * sim[k]
-                   for k in ("max_abs_height_error_mm", "mean_abs_temperature_error_K"))
-
-    for attempt in (1, 2):
-        run = tmp_path / f"realtime{attempt}"
-        graph = _realtime_run(run)
-        print(f"real time, run {attempt}: max |e_H| {graph['max_abs_height_error_mm']:.4f} mm (lapd-sim "
-              f"{sim['max_abs_height_error_mm']:.4f}), mean |e_T| {graph['mean_abs_temperature_error_K']:.2f} K "
-              f"(lapd-sim {sim['mean_abs_temperature_error_K']:.2f}), ancillary {graph['ancillary_rate_hz']:.0f} Hz")
-        if within(graph):
-            break
-    assert within(graph), "two real-time runs outside 30 % of lapd-sim"
+    run = tmp_path / "realtime"
+    graph = _realtime_run(run)
+    print(f"real time: max |e_H| {graph['max_abs_height_error_mm']:.4f} mm (lapd-sim "
+          f"{sim['max_abs_height_error_mm']:.4f}), mean |e_T| {graph['mean_abs_temperature_error_K']:.2f} K "
+          f"(lapd-sim {sim['mean_abs_temperature_error_K']:.2f}), ancillary {graph['ancillary_rate_hz']:.0f} Hz")
+    for key in ("max_abs_height_error_mm", "mean_abs_temperature_error_K"):
+        assert abs(graph[key] - sim[key]) <= 0.30 * sim[key], f"{key}: graph {graph[key]:.5g} vs lapd-sim {sim[key]:.5g}"
     assert graph["nmpc_deadline_misses"] is not None  # counted and reported
     # the loop answers the 200 Hz pyrometer (Build 3: at least 200 Hz; 199.9 Hz measured, a CPU
     # stall on this VM may cost a few samples); bench.sh reports the rate too
@@ -150,8 +138,7 @@ def test_controllers_close_the_loop_on_a_cell_that_speaks_only_the_contract(tmp_
     report = tmp_path / "cell.json"
     cell = fake_cell(report, "--duration", "60")
     try:
-        result = launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--auto-start", "--out", str(tmp_path / "run"),
-                        *LENIENT)
+        result = launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--auto-start", "--out", str(tmp_path / "run"))
     finally:
         cell.send_signal(signal.SIGINT)
         cell.wait(timeout=10)
@@ -170,8 +157,7 @@ def test_controllers_wait_for_the_start_service(tmp_path):
     """Without --auto-start nothing moves: the laser stays off, the stage at rest."""
     report = tmp_path / "cell.json"
     cell = fake_cell(report, "--duration", "20")
-    proc = subprocess.Popen(["bash", str(LAUNCH_CONTROLLERS), "--mode", "realtime", "--out", str(tmp_path / "run"),
-                             *LENIENT],
+    proc = subprocess.Popen(["bash", str(LAUNCH_CONTROLLERS), "--mode", "realtime", "--out", str(tmp_path / "run")],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
                             start_new_session=True)
     lines = []
@@ -201,10 +187,9 @@ def test_controllers_wait_for_the_start_service(tmp_path):
 
 def _pyrometer_loss_run(base: Path):
     report = base / "cell.json"
-    cell = fake_cell(report, "--duration", "25", "--stop-pyrometer-at-mm", "1.0")
+    cell = fake_cell(report, "--duration", "25", "--stop-pyrometer-at-mm", "4.0")
     try:
         result = launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--auto-start", "--out", str(base / "run"),
-                        "--supervisor-param", "proposal_timeout_s:=2.0", "--supervisor-param", "nmpc_timeout_s:=3.0",
                         timeout=120)
     finally:
         cell.send_signal(signal.SIGINT)
@@ -213,22 +198,19 @@ def _pyrometer_loss_run(base: Path):
     return result, json.loads(report.read_text()), log
 
 
-def test_pyrometer_loss_turns_the_laser_off_within_50_ms(tmp_path):
-    """The default 40 ms sensor timeout, end to end through the launch script and a contract-only cell."""
-    for attempt in range(3):
-        base = tmp_path / f"attempt{attempt}"
-        base.mkdir()
-        result, data, log = _pyrometer_loss_run(base)
-        fault = [line for line in log.splitlines() if "-> FAULT" in line]
-        # A CPU stall of the whole machine can make another sensor look stale first; that run
-        # tests nothing about the pyrometer, so it is repeated (at most twice).
-        if fault and "pyrometer" in fault[0]:
-            break
+def test_pyrometer_loss_turns_the_laser_off_at_the_trip_limit(tmp_path):
+    """The default two-level sensor policy, end to end through the launch script and a
+    contract-only cell: a pyrometer that stops is held for, then lost after, the time the
+    stage needs to travel 0.5 mm (0.1 s at the paper's 5 mm/s)."""
+    result, data, log = _pyrometer_loss_run(tmp_path)
+    fault = [line for line in log.splitlines() if "-> FAULT" in line]
     assert result.returncode != 0  # the track did not complete
-    assert fault and "pyrometer temperature stale" in fault[0], log[-2000:]
+    assert fault and "pyrometer temperature silent" in fault[0], log[-2000:]
     assert data["laser_off_wall_s"] is not None, "the laser was never switched off"
     delay_ms = (data["laser_off_wall_s"] - data["last_pyrometer_wall_s"]) * 1e3
-    assert 0.0 < delay_ms <= 50.0, f"laser off {delay_ms:.1f} ms after the last pyrometer sample"
+    trip_ms = float(re.search(r"trip limit ([0-9.]+) s", fault[0]).group(1)) * 1e3
+    assert 100.0 <= trip_ms <= 250.0
+    assert trip_ms <= delay_ms <= trip_ms + 50.0, f"laser off {delay_ms:.1f} ms after the last pyrometer sample"
     assert_all_gone(started_pids(result.stdout))
 
 
@@ -236,7 +218,7 @@ def test_killing_the_nmpc_mid_track_faults_with_the_laser_off(tmp_path):
     run = tmp_path / "run"
     # The NMPC's plan timeout keeps its default: a SIGKILLed process leaves its publisher in the
     # DDS graph until its lease expires, so plan silence is what reveals it.
-    proc = subprocess.Popen(["bash", str(LAUNCH_CELL), "--mode", "realtime", "--out", str(run), *LENIENT[:4]],
+    proc = subprocess.Popen(["bash", str(LAUNCH_CELL), "--mode", "realtime", "--out", str(run)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
                             start_new_session=True)
     lines = []
@@ -267,7 +249,7 @@ def test_killing_the_nmpc_mid_track_faults_with_the_laser_off(tmp_path):
 
 def test_sigint_stops_everything_laser_first(tmp_path):
     run = tmp_path / "run"
-    proc = subprocess.Popen(["bash", str(LAUNCH_CELL), "--mode", "realtime", "--out", str(run), *LENIENT],
+    proc = subprocess.Popen(["bash", str(LAUNCH_CELL), "--mode", "realtime", "--out", str(run)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
                             start_new_session=True)
     pids: dict[str, int] = {}

@@ -16,6 +16,7 @@ from lapd_model.reference import (
     profile_from_mapping,
 )
 from lapd_model.scenario import load_scenario, scenario_from_mapping
+from lapd_model.steady_state import inverse_steady_state
 from lapd_model.validation import ConfigError
 
 
@@ -215,8 +216,27 @@ def test_other_ranges_refused(paper_data, tmp_path):
     data["reference"]["height_mm"]["amplitude"] = 0.9
     _refused(data, tmp_path, "reference.height_mm: value -0.1 mm")
     data = copy.deepcopy(paper_data)
+    data["reference"]["temperature_K"] = {"type": "sine", "offset": 1700.0, "amplitude": 0.0, "period_mm": 1.0}
     del data["initial"]
-    _refused(data, tmp_path, "missing key initial")
+    _refused(data, tmp_path, "no start-up input: the reference at s = 0")
+
+
+def test_without_initial_the_cell_starts_cold(paper_data, config_dir):
+    """No `initial:` is the default physics of a real cell: nothing deposited, the part at
+    ambient, and the model's start-up input (the inverse steady state of the reference at s = 0)."""
+    data = copy.deepcopy(paper_data)
+    del data["initial"]
+    cold = scenario_from_mapping(data, "cold")
+    hot = load_scenario(config_dir / "scenarios" / "paper_case_study.yaml")
+    params = load_model_parameters()
+    assert cold.cold_start and not hot.cold_start
+    assert cold.initial_height_m == 0.0 and cold.initial_temperature_K == params.ambient_temperature_K
+    inverse = inverse_steady_state(0.8e-3, 2050.0, params)
+    assert cold.initial_power_W == pytest.approx(inverse.power_W)
+    assert cold.initial_speed_m_per_s == pytest.approx(inverse.speed_m_per_s)
+    bundled = load_scenario(config_dir / "scenarios" / "cold_start.yaml")
+    assert bundled.cold_start
+    assert (bundled.eta_m_scale, bundled.eta_q_scale, bundled.track_length_m) == (1.1, 1.1, 0.05)
 
 
 def test_optional_additive_and_parameters(paper_data, tmp_path, config_dir):

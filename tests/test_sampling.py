@@ -1,9 +1,9 @@
-"""MeasurementAssembler: how the ancillary loop joins the three sensor streams (no ROS)."""
+"""MeasurementAssembler and ReplanSchedule: how the ancillary loop joins the sensor streams and when it plans (no ROS)."""
 
 import pytest
 from numpy.testing import assert_allclose
 
-from lapd_model.sampling import MeasurementAssembler
+from lapd_model.sampling import MeasurementAssembler, ReplanSchedule
 
 V = 5e-3  # stage speed [m/s]
 
@@ -56,3 +56,14 @@ def test_without_a_limit_every_temperature_completes():
 def test_skew_limit_must_be_positive(bad):
     with pytest.raises(ValueError, match="max_skew_s"):
         MeasurementAssembler(by_stamp=False, max_skew_s=bad)
+
+
+def test_no_plan_starts_without_a_melt_pool_or_past_the_track_end():
+    schedule = ReplanSchedule(2.5e-4, 4, 1809.0, 2.5e-4, end_m=0.05)
+    assert not schedule.due(0.0, 300.0)  # cold: no pool yet
+    assert schedule.due(1.2e-3, 1810.0)  # the first melt-pool sample on the track
+    schedule.planned(0.05)
+    assert schedule.due(0.05, 2000.0) is False  # next one due at 51 mm, past L
+    schedule.reset()
+    assert schedule.due(0.05, 2000.0)  # the last sample, s = L
+    assert not schedule.due(0.05001, 2000.0)  # the run-out: the pool is still hot, no plan

@@ -183,7 +183,9 @@ def test_auto_start_deposit_clamp_and_pyrometer_loss(graph, tmp_path):
                                 "loop latency on /diagnostics")[-1]
         p50, p99, worst = (float(latency[f"loop_latency_{k}_ms"]) for k in ("p50", "p99", "max"))
         assert 0.0 < p50 <= p99 <= worst < 1000.0
-        # Pyrometer stops: laser off within 50 ms of the last sample.
+        # Pyrometer stops: after sensor_timeout_s (40 ms) the commands are held; beyond the trip
+        # limit (the time to travel 0.5 mm at the stage's speed, at least 0.1 s) it is lost:
+        # FAULT, laser off.
         with cell.lock:
             cell.pyrometer_on = False
         time.sleep(0.01)
@@ -193,13 +195,17 @@ def test_auto_start_deposit_clamp_and_pyrometer_loss(graph, tmp_path):
         with cell.lock:
             sent_on = [t for t, v in cell.sent["enable"] if v is True][0]
             sent_off = [t for t, v in cell.sent["enable"] if v is False and t > sent_on][0]
-        # The supervisor published laser off within 50 ms of the last sample (source timestamp;
-        # this process's own executor may deliver it a little later under load).
-        assert sent_off - last_system <= 0.05, f"laser off {1e3 * (sent_off - last_system):.1f} ms after the last sample"
+        # The supervisor published laser off at the trip limit after the last sample, within a
+        # watchdog tick (source timestamp; this process's own executor may deliver it a little
+        # later under load).
+        trip = max(0.5e-3 / SPEED, 0.1)
+        assert trip - 0.01 <= sent_off - last_system <= trip + 0.05, \
+            f"laser off {1e3 * (sent_off - last_system):.1f} ms after the last sample (trip {trip * 1e3:.0f} ms)"
         assert off[0] - last <= 0.5
         diag = cell.wait_for(lambda r: [d for _, d in r["diagnostics"] if d.get("state") == "FAULT"], 3.0,
                              "FAULT on /diagnostics")[-1]
-        assert "pyrometer temperature stale" in diag["fault_reason"]
+        assert "pyrometer temperature silent" in diag["fault_reason"], diag
+        assert int(diag["holds_count"]) >= 1 and float(diag["hold_time_s"]) > 0.0  # held before it tripped
         assert cell.wait_for(lambda r: r["state"][-1][1] == "FAULT", 1.0, "FAULT state")
         with cell.lock:
             assert cell.received["power"][-1][1] == 0.0 and cell.received["speed"][-1][1] == 0.0
@@ -231,6 +237,8 @@ def test_sigterm_in_deposit_switches_laser_off(graph, tmp_path):
 
 @pytest.mark.parametrize("param, message", [
     ("sensor_timeout_s:=-1.0", "sensor_timeout_s = -1.0"),
+    ("ignition_margin:=0.5", "ignition_margin = 0.5: must be a number >= 1"),
+    ("sensor_trip_min_s:=0.01", "sensor_trip_min_s = 0.01: must be at least sensor_timeout_s"),
     ("realtime_priority:=-3", "realtime_priority = -3: must be an integer in [0, 99]"),
     # in real time nobody publishes /clock: a supervisor on sim time would never time out
     ("use_sim_time:=true", "use_sim_time = True: refused in real time"),
@@ -247,6 +255,7 @@ def test_bad_parameter_exits_naming_it(tmp_path, param, message):
 def test_lockstep_answers_each_sample_after_its_proposal(graph, tmp_path):
     cell = graph
     proc, log = _supervisor(tmp_path, "auto_start:=true", "lockstep:=true", "sensor_timeout_s:=10.0",
+                            "sensor_trip_min_s:=10.0", "sensor_trip_max_s:=10.0",
                             "proposal_timeout_s:=10.0", "nmpc_timeout_s:=10.0")
 
     def sample(stamp, position):

@@ -1,4 +1,5 @@
-"""Supervisor state machine (pure Python): sequencing, clamping, rate limits, every FAULT trigger."""
+"""Supervisor state machine (pure Python): sequencing, exact start/stop and run-out, ignition,
+two-level sensor loss, clamping, rate limits, every FAULT trigger."""
 import math
 
 import pytest
@@ -15,7 +16,8 @@ from lapd_supervisor.state_machine import (
 DT = 0.004  # 250 Hz sensors
 L = 0.01  # 10 mm track
 V = 5e-3
-LOOKAHEAD = V * DT  # one sample's travel
+SAMPLE_TRAVEL = V * DT  # one sample's travel
+RUN_OUT = 2e-3  # the default run-out
 BASE = dict(
     track_length_m=L, run_up_speed_m_per_s=V, initial_power_W=840.0,
     power_min_W=400.0, power_max_W=1400.0, speed_min_m_per_s=2e-3, speed_max_m_per_s=10e-3,
@@ -23,7 +25,7 @@ BASE = dict(
 
 
 def make(**overrides) -> Supervisor:
-    return Supervisor(supervisor_config_from_mapping({**BASE, "stop_lookahead_m": LOOKAHEAD, **overrides}))
+    return Supervisor(supervisor_config_from_mapping({**BASE, **overrides}))
 
 
 class Rig:
@@ -54,7 +56,9 @@ class Rig:
     def advance(self) -> Command:
         self.t = round(self.t + DT, 9)
         self.position += self.velocity * DT
-        return self.sample()
+        command = self.sample()
+        self.velocity = command.speed_m_per_s  # an ideal stage
+        return command
 
     def run_to(self, state: State, limit: int = 10000) -> Command:
         for _ in range(limit):
@@ -89,28 +93,75 @@ def test_full_sequence_laser_on_exactly_on_the_track():
     assert_safe(rig.sample())
     assert rig.sup.state is State.IDLE
     rig.sup.start(rig.t)
-    on_positions = []
+    on_positions, run_out_positions = [], []
     while rig.sup.state is not State.DONE:
         command = rig.advance()
-        expected_on = 0.0 <= rig.position and rig.position + LOOKAHEAD <= L + 1e-12
+        expected_on = 0.0 <= rig.position <= L + 1e-12
         assert command.laser_enable == expected_on, (rig.position, rig.sup.state)
         assert command.laser_enable == (rig.sup.state is State.DEPOSIT)
         if rig.sup.state is State.RUN_UP:
             assert command == Command(False, 0.0, V)
         if rig.sup.state is State.RUN_OUT:
-            assert_safe(command)
-            rig.velocity = 0.0  # the stage stops
+            assert not command.laser_enable and command.power_W == 0.0
+            if command.speed_m_per_s > 0.0:
+                run_out_positions.append(rig.position)
         if command.laser_enable:
             on_positions.append(rig.position)
         assert rig.t < 10.0
     assert_safe(rig.sup.step(rig.t))
-    assert min(on_positions) >= 0.0 and max(on_positions) + LOOKAHEAD <= L + 1e-12
-    assert max(on_positions) > L - 2 * LOOKAHEAD - 1e-12  # laser stayed on to the last full sample
+    # On from the first sample at s >= 0 to the last one at s <= L: not one Delta s early.
+    assert 0.0 <= min(on_positions) < SAMPLE_TRAVEL and L - SAMPLE_TRAVEL < max(on_positions) <= L + 1e-12
+    # The run-out: at speed, laser off, for run_out_m past the stop point, then to rest.
+    assert max(run_out_positions) == pytest.approx(L + RUN_OUT, abs=SAMPLE_TRAVEL + 1e-12)
+    events = rig.sup.track_events()
+    assert events["laser_on_position_m"] == pytest.approx(min(on_positions))
+    assert L < events["laser_off_position_m"] <= L + SAMPLE_TRAVEL + 1e-12
     assert [(a.value, b.value) for _, a, b, _ in rig.sup.transitions] == [
         ("IDLE", "RUN_UP"), ("RUN_UP", "DEPOSIT"), ("DEPOSIT", "RUN_OUT"), ("RUN_OUT", "DONE")]
     # DONE -> RUN_UP again, or reset to IDLE.
     assert rig.sup.reset(rig.t) == (True, "IDLE")
     assert rig.sup.state is State.IDLE
+
+
+@pytest.mark.parametrize("run_out_m", [0.0, 5e-3])
+def test_run_out_distance_is_configurable(run_out_m):
+    rig = in_deposit(run_out_m=run_out_m)
+    rig.run_to(State.RUN_OUT)
+    at_speed = []
+    while rig.sup.state is State.RUN_OUT:
+        if rig.advance().speed_m_per_s > 0.0:
+            at_speed.append(rig.position)
+    assert rig.sup.state is State.DONE
+    assert max(at_speed, default=L) == pytest.approx(L + run_out_m, abs=SAMPLE_TRAVEL + 1e-12)
+
+
+def test_start_and_stop_points_between_samples_use_the_stage_velocity():
+    """Between two stage samples the position is the last one moved on by its velocity, so a
+    step between samples (a watchdog tick) switches the laser at the right place."""
+    sup = make()
+    for name in ("temperature", "height"):
+        getattr(sup, f"on_{name}")(2000.0 if name == "temperature" else 7e-4, 0.0)
+    sup.on_stage(-1e-5, V, 0.0)
+    sup.on_proposal(900.0, V, 0.0)
+    assert sup.start(0.0)[0]
+    assert sup.step(0.001).laser_enable is False  # s = -5 um
+    assert sup.step(0.0021).laser_enable is True  # s = +0.5 um, no new stage sample yet
+    assert sup.track_events()["laser_on_position_m"] == pytest.approx(0.5e-6)
+    sup.on_temperature(2000.0, 0.003)
+    sup.on_height(7e-4, 0.003)
+    sup.on_stage(L - 1e-5, V, 0.003)
+    sup.on_plan(0.003)
+    sup.on_proposal(900.0, V, 0.003)
+    assert sup.step(0.003).laser_enable is True
+    assert sup.step(0.0051).laser_enable is False and sup.state is State.RUN_OUT  # s = L + 0.5 um
+
+
+def test_lockstep_takes_the_stage_sample_as_it_is():
+    """In lockstep a step's samples carry its time; the clock may stand still or jump between
+    steps, so the position is not moved on."""
+    sup = Supervisor(supervisor_config_from_mapping(BASE), extrapolate_position=False)
+    sup.on_stage(-1e-5, V, 0.0)
+    assert sup.position_at(1.0) == -1e-5
 
 
 def test_deposit_starts_with_initial_power_and_run_up_speed_before_first_proposal():
@@ -123,8 +174,7 @@ def test_deposit_starts_with_initial_power_and_run_up_speed_before_first_proposa
 def test_stop_goes_to_run_out_then_done():
     rig = in_deposit()
     assert rig.sup.stop(rig.t) == (True, "RUN_OUT")
-    assert_safe(rig.sup.step(rig.t))
-    rig.velocity = 0.0
+    assert_safe(rig.sup.step(rig.t))  # stop: decelerate at once, no run-out
     rig.run_to(State.DONE)
     assert rig.sup.stop(rig.t)[0] is False
 
@@ -182,9 +232,9 @@ def test_repeated_step_at_same_time_uses_same_rate_base():
 # ----------------------------------------------------------------- faults
 
 
-def _stale_pyrometer(rig):
+def _silent_pyrometer(rig):
     rig.sensors.discard("temperature")
-    for _ in range(int(0.04 / DT) + 2):
+    for _ in range(int(0.1 / DT) + 2):  # 0.5 mm of travel at 5 mm/s
         rig.advance()
 
 
@@ -213,7 +263,7 @@ def _plan_silent(rig):
     rig.plan = False
     for _ in range(int(0.6 / DT) + 2):
         rig.advance()
-        if rig.position + LOOKAHEAD > L - 2e-3:
+        if rig.position > L - 2e-3:
             rig.position -= 5e-3  # keep the stage on the track
 
 
@@ -238,7 +288,7 @@ def _position_out_of_range(rig):
 
 
 @pytest.mark.parametrize("trigger, words", [
-    (_stale_pyrometer, "pyrometer temperature stale"),
+    (_silent_pyrometer, "pyrometer temperature silent"),
     (_nan_temperature, "not finite"),
     (_over_temperature, "temperature_limit_K"),
     (_proposal_silent, "proposal silent"),
@@ -302,23 +352,117 @@ def test_start_needs_the_nmpc_connected():
     assert rig.sup.start(rig.t) == (True, "RUN_UP")
 
 
-def test_no_proposal_ever_in_deposit_faults_after_grace():
+def test_no_proposal_ever_in_deposit_faults():
     rig = started()
     rig.propose = False
     rig.run_to(State.DEPOSIT)
     entered = rig.t
     rig.run_to(State.FAULT)
-    assert "no ancillary proposal within" in rig.sup.fault_reason
-    assert rig.t - entered == pytest.approx(0.5 + 0.6, abs=2 * DT)  # proposal_timeout_s + nmpc_timeout_s
+    assert "no ancillary proposal since laser-on" in rig.sup.fault_reason
+    assert rig.t - entered == pytest.approx(0.5, abs=2 * DT)  # proposal_timeout_s
 
 
-def test_stale_sensor_timing():
+# ----------------------------------------------------------------- two-level sensor loss
+
+
+@pytest.mark.parametrize("speed, trip", [(5e-3, 0.1), (2e-3, 0.25), (10e-3, 0.1), (4e-3, 0.125), (0.0, 0.25)])
+def test_trip_limit_is_the_time_to_travel_half_a_millimetre(speed, trip):
+    sup = make()
+    sup.on_stage(-1e-3, speed, 0.0)
+    assert sup.sensor_trip_s() == pytest.approx(trip)
+
+
+@pytest.mark.parametrize("sensor", ["temperature", "height", "stage"])
+def test_a_60_ms_gap_holds_the_commands_and_does_not_fault(sensor):
+    rig = in_deposit(max_power_rate_W_per_s=1e9)
+    for _ in range(5):
+        rig.advance()
+    rig.sensors.discard(sensor)
+    for _ in range(int(0.04 / DT) + 1):  # older than sensor_timeout_s: hold
+        rig.advance()
+    assert rig.sup.holding and rig.sup.hold_sensors == (sensor,)
+    frozen = rig.sup.command
+    assert frozen.laser_enable and frozen.power_W == pytest.approx(900.0)
+    rig.proposal = (1400.0, 8e-3)  # would raise the power: must not while holding
+    held = [rig.advance() for _ in range(int(0.02 / DT) - 1)]  # the gap is 60 ms in all
+    assert rig.sup.state is State.DEPOSIT and rig.sup.holding
+    assert all(c == frozen for c in held)
+    assert rig.sup.counters["holds"] == 1
+    rig.sensors.add(sensor)
+    command = rig.advance()
+    assert not rig.sup.holding and rig.sup.state is State.DEPOSIT
+    assert command.power_W == 1400.0  # resumes
+    assert rig.sup.hold_time_s == pytest.approx(0.06 - 0.04, abs=2 * DT)
+
+
+@pytest.mark.parametrize("sensor", ["temperature", "height", "stage"])
+def test_half_a_second_of_silence_faults(sensor):
     rig = in_deposit()
     last = rig.t
-    rig.sensors.discard("stage")
+    rig.sensors.discard(sensor)
+    rig.run_to(State.FAULT, limit=int(0.5 / DT))
+    assert "silent" in rig.sup.fault_reason and "trip limit" in rig.sup.fault_reason
+    assert 0.1 < rig.t - last <= 0.1 + DT + 1e-9  # 0.5 mm at 5 mm/s
+    assert_safe(rig.sup.command)
+
+
+def test_no_laser_on_while_holding():
+    rig = started()
+    rig.position = -V * 0.05  # s = 0 is passed 50 ms from now, the hold begins after 40 ms
+    rig.sensors.discard("height")
+    for _ in range(int(0.06 / DT)):
+        command = rig.advance()
+    assert rig.position > 0.0 and rig.sup.state is State.RUN_UP and not command.laser_enable
+    rig.sensors.add("height")
+    assert rig.advance().laser_enable and rig.sup.state is State.DEPOSIT
+
+
+# ----------------------------------------------------------------- ignition
+
+
+def test_pool_that_never_forms_faults_with_the_ignition_reason():
+    rig = started(ignition_timeout_s=0.5)
+    rig.temperature = 300.0  # laser on, no pool
+    rig.run_to(State.DEPOSIT)
+    laser_on = rig.t
     rig.run_to(State.FAULT)
-    assert "stage joint state stale" in rig.sup.fault_reason
-    assert 0.04 < rig.t - last <= 0.04 + DT + 1e-9
+    assert rig.t - laser_on == pytest.approx(0.5, abs=2 * DT)
+    assert "no melt pool" in rig.sup.fault_reason and "pool never formed" in rig.sup.fault_reason
+    assert_safe(rig.sup.command)
+
+
+def test_plan_silence_is_judged_from_the_first_melt_pool_sample():
+    """A cold part: 0.5 s to form a pool, no plan before it, the first plan 0.5 s after it."""
+    rig = started(ignition_timeout_s=1.0, nmpc_timeout_s=0.6)
+    rig.temperature, rig.plan = 300.0, False
+    rig.run_to(State.DEPOSIT)
+    laser_on = rig.t
+    while rig.t < laser_on + 0.5:
+        rig.temperature = 300.0 + 3000.0 * (rig.t - laser_on)  # heating up
+        rig.advance()
+    assert not rig.sup.ignited
+    rig.temperature = 1900.0
+    rig.advance()
+    assert rig.sup.ignited
+    ignited = rig.t
+    events = rig.sup.track_events()
+    assert events["ignition_time_s"] == pytest.approx(ignited - laser_on)
+    assert events["ignition_position_m"] == pytest.approx(rig.position, abs=1e-12)
+    while rig.t < ignited + 0.5:
+        rig.advance()
+    assert rig.sup.state is State.DEPOSIT  # 1.0 s after laser-on, 0.5 s after the pool: no FAULT
+    rig.plan = True
+    rig.advance()
+    rig.plan = False
+    rig.run_to(State.FAULT)
+    assert "NMPC plan silent" in rig.sup.fault_reason
+
+
+def test_no_plan_after_the_pool_formed_faults():
+    rig = in_deposit()
+    rig.plan = False
+    rig.run_to(State.FAULT, limit=int(0.7 / DT))
+    assert "NMPC plan silent" in rig.sup.fault_reason
 
 
 def test_startup_timeout_in_idle():
@@ -398,7 +542,11 @@ def test_command_refuses_nan():
     ("power_min_W", 1500.0, "power_min_W = 1500.0: must be below power_max_W"),
     ("run_up_speed_m_per_s", 0.5, "run_up_speed_m_per_s"),
     ("bogus", 1.0, "unknown key 'bogus'"),
-    ("stop_lookahead_m", "far", "stop_lookahead_m"),
+    ("run_out_m", "far", "run_out_m"),
+    ("sensor_trip_min_s", 0.01, "sensor_trip_min_s = 0.01: must be at least sensor_timeout_s"),
+    ("sensor_trip_max_s", 0.05, "sensor_trip_max_s = 0.05: must be at least sensor_trip_min_s"),
+    ("ignition_timeout_s", 0.0, "ignition_timeout_s"),
+    ("position_range_m", [-1.0, 0.011], "track_length_m + run_out_m"),
 ])
 def test_config_errors_name_the_field(key, value, words):
     with pytest.raises(ConfigError) as info:
@@ -410,6 +558,7 @@ def test_config_defaults_and_missing_key():
     config = supervisor_config_from_mapping(BASE)
     assert isinstance(config, SupervisorConfig)
     assert config.sensor_timeout_s == 0.04 and config.temperature_range_K == (200.0, 3500.0)
-    assert config.max_power_rate_W_per_s == 20000.0 and config.stop_lookahead_m == 0.0
+    assert config.max_power_rate_W_per_s == 20000.0 and config.run_out_m == 2e-3
+    assert (config.sensor_trip_distance_m, config.sensor_trip_min_s, config.sensor_trip_max_s) == (5e-4, 0.1, 0.25)
     with pytest.raises(ConfigError, match="missing key track_length_m"):
         supervisor_config_from_mapping({k: v for k, v in BASE.items() if k != "track_length_m"})

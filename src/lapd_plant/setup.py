@@ -20,6 +20,7 @@ setup(
     entry_points={
         'console_scripts': [
             'lapd-plant-node = lapd_plant.plant_node:main',
+            'lapd-example-driver = lapd_plant.example_driver:main',
         ],
     },
 )

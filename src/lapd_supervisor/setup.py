@@ -20,6 +20,7 @@ setup(
     entry_points={
         'console_scripts': [
             'lapd-supervisor-node = lapd_supervisor.supervisor_node:main',
+            'lapd-supervisor-call = lapd_supervisor.service_client:main',
         ],
     },
 )

@@ -73,7 +73,8 @@ class AncillaryNode(Node):
             raise ConfigError(f"parameter controller = {mode!r}: must be one of {', '.join(MODES)}")
         config = load_controller_config(files["controller_file"])
         self.loop = TubeLoop(self.params, config, self.scenario.reference, self.scenario.initial_power_W,
-                             self.scenario.initial_speed_m_per_s, mode=mode, wait_for_plans=self.lockstep)
+                             self.scenario.initial_speed_m_per_s, mode=mode, wait_for_plans=self.lockstep,
+                             track_length_m=self.scenario.track_length_m)
         # Real time: samples of the three sensors more than this apart never make one
         # measurement (after a stall they arrive topic by topic; see MeasurementAssembler).
         max_skew_s = self.declare_parameter("max_sample_skew_s", 0.03).value

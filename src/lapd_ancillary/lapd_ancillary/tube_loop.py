@@ -284,6 +284,9 @@ class TubeLoop:
         Default :class:`HeldInitialInput` of the initial input.
     estimator : StateEstimator, optional
         Default :class:`MeasuredState`.
+    track_length_m : float, optional
+        The track end L: no plan starts past it (the stage runs out with the laser off
+        and the pool still hot); default no end.
 
     Attributes
     ----------
@@ -300,7 +303,7 @@ class TubeLoop:
     def __init__(self, params: ModelParameters, controller: ControllerConfig, reference: ReferencePair,
                  initial_power_W: float, initial_speed_m_per_s: float, mode: str = "tube",
                  wait_for_plans: bool = True, startup: StartupInput | None = None,
-                 estimator: StateEstimator | None = None) -> None:
+                 estimator: StateEstimator | None = None, track_length_m: float = math.inf) -> None:
         if mode not in MODES:
             raise ValueError(f"mode = {mode!r}: must be one of {', '.join(MODES)}")
         self.params = params
@@ -311,7 +314,7 @@ class TubeLoop:
         self.sample_step_m = controller.sample_step_m
         self.controller = AncillaryController(params, controller.ancillary, controller.nmpc.step_m)
         self.schedule = ReplanSchedule(controller.nmpc.step_m, self.reference_steps,
-                                       params.melting_temperature_K, self.sample_step_m)
+                                       params.melting_temperature_K, self.sample_step_m, end_m=track_length_m)
         self.actuator = InputBox.actuator(params)
         self.initial_input = (float(initial_power_W), float(initial_speed_m_per_s))
         self.startup: StartupInput = startup or HeldInitialInput(*self.initial_input)

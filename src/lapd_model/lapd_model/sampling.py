@@ -6,7 +6,9 @@ The ancillary loop decides *from the measurement alone* when a new plan starts
 * the first plan starts at the first sample at or past the start point
   (s >= 0) that shows a melt pool (T > T_m): before it, Eq. (2) deposits
   nothing and the spatial model (11) does not describe the process;
-* each next plan starts at the first sample at or past s_0 + N Delta s.
+* each next plan starts at the first sample at or past s_0 + N Delta s;
+* no plan starts past the track end L (the laser goes off there; the stage
+  runs out with the pool still hot, and a plan for it would only be recorded).
 
 :class:`MeasurementAssembler` joins the three sensor streams into one
 measurement: by equal stamps in lockstep (the plant stamps the three samples
@@ -19,6 +21,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+#: Floating-point slack on the track end (lapd-sim's last sample, k delta s, is L to ~1e-13 m).
+POSITION_SLACK_M = 1e-9
 
 
 @dataclass
@@ -35,6 +40,8 @@ class ReplanSchedule:
         T_m: no plan is started on a measurement without a melt pool.
     sample_step_m : float
         Spacing of the samples [m]; half of it is the tolerance on positions.
+    end_m : float
+        Track end L [m]: no plan starts past it.
     """
 
     step_m: float
@@ -42,13 +49,16 @@ class ReplanSchedule:
     melting_temperature_K: float
     sample_step_m: float
     next_due_m: float = 0.0
+    end_m: float = math.inf
 
     def due(self, position_m: float, temperature_K: float) -> bool:
         """Whether a plan starts at this measurement."""
         if not (math.isfinite(position_m) and math.isfinite(temperature_K)):
             return False
         tolerance = 0.5 * self.sample_step_m
-        return position_m >= self.next_due_m - tolerance and temperature_K > self.melting_temperature_K
+        # Past the end no tolerance: the laser is off there, so a plan would serve nothing.
+        return (self.next_due_m - tolerance <= position_m <= self.end_m + POSITION_SLACK_M
+                and temperature_K > self.melting_temperature_K)
 
     def planned(self, start_m: float) -> None:
         """Record that a plan started at ``start_m``: the next one is due N Delta s later."""

@@ -33,6 +33,7 @@ from lapd_model.parameters import ModelParameters, load_model_parameters
 from lapd_model.reference import ReferencePair, profile_from_mapping
 from lapd_model.scale_schedule import ScaleSchedule, scale_schedule_from_value
 from lapd_model.steady_state import inverse_steady_state
+from lapd_model.startup import reference_startup_input
 from lapd_model.validation import (
     ConfigError,
     Number,
@@ -80,9 +81,14 @@ class Scenario:
     reference : ReferencePair
         Desired height [m] and temperature [K] profiles of s [m].
     initial_height_m, initial_temperature_K : float
-        Plant state at s = 0.
+        Plant state at s = 0 (cold start: 0 and the ambient temperature T_0).
     initial_power_W, initial_speed_m_per_s : float
-        Inputs applied before the first control move.
+        Inputs applied before the first control move: the start-up input
+        (cold start: :func:`lapd_model.startup.reference_startup_input`).
+    cold_start : bool
+        True when the file has no ``initial:``: the cell starts cold and the
+        melt pool forms under the model after laser-on; False: the pre-heated
+        pool of ``initial:`` (the paper's case study) is in place at laser-on.
     eta_m_scale, eta_q_scale : float
         True plant's eta_m0, eta_q0 relative to the nominal model at s = 0.
     eta_m_schedule, eta_q_schedule : ScaleSchedule or None
@@ -108,6 +114,7 @@ class Scenario:
     initial_temperature_K: float
     initial_power_W: float
     initial_speed_m_per_s: float
+    cold_start: bool = False
     eta_m_scale: float = 1.0
     eta_q_scale: float = 1.0
     eta_m_schedule: ScaleSchedule | None = None
@@ -240,7 +247,7 @@ def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | No
     try:
         data = require_mapping(data, "scenario file")
         check_keys(data, SCENARIO_KEYS, "")
-        for key in ("name", "track_length_mm", "reference", "initial"):
+        for key in ("name", "track_length_mm", "reference"):
             if key not in data:
                 raise ConfigError(f"missing key {key}")
         name = data["name"]
@@ -261,7 +268,7 @@ def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | No
         )
         _check_profile_range(reference, track_length_m)
 
-        initial = read_numbers(data["initial"], _INITIAL, "initial.")
+        initial = read_numbers(data["initial"], _INITIAL, "initial.") if data.get("initial") is not None else None
 
         plant = require_mapping(data.get("plant", {}) or {}, "plant")
         check_keys(plant, list(_PLANT_SCALES) + ["noise", "additive"], "plant.")
@@ -289,6 +296,13 @@ def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | No
             if not parameter_file.is_file():
                 raise ConfigError(f"parameters = {value!r}: file not found ({parameter_file})")
 
+        if initial is None:
+            # A cold start, like a real cell: nothing deposited, the part at ambient, and the
+            # start-up input of the model (lapd_model.startup) until the melt pool forms.
+            nominal = load_model_parameters(parameter_file)
+            power, speed = reference_startup_input(reference, nominal)
+            initial = {"height_mm": 0.0, "temperature_K": nominal.ambient_temperature_K,
+                       "power_W": power, "speed_mm_s": speed * 1e3}
         return Scenario(
             name=name,
             track_length_m=track_length_m,
@@ -297,6 +311,7 @@ def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | No
             initial_temperature_K=initial["temperature_K"],
             initial_power_W=initial["power_W"],
             initial_speed_m_per_s=initial["speed_mm_s"] * 1e-3,
+            cold_start=data.get("initial") is None,
             eta_m_scale=float(schedules["eta_m_scale"].value(0.0)),
             eta_q_scale=float(schedules["eta_q_scale"].value(0.0)),
             eta_m_schedule=None if schedules["eta_m_scale"].is_constant else schedules["eta_m_scale"],

@@ -23,11 +23,14 @@ Laser model (also in ``docs/plant_model.md``):
   i.e. :class:`~lapd_plant.simulated_plant.SimulatedPlant` with
   ``laser_on=False`` (dH/dt = -H/tau_H, dT/dt = (T_0 - T)/tau_T).  The cell
   starts cold and off: H = 0, T = T_0.
-* **Ignition** (off -> on): the melt pool forms at the scenario's initial
-  state (``initial.height_mm``, ``initial.temperature_K``), the pre-heated
-  start of a track that the offline case study assumes; from there it follows
-  Eq. (7) with the applied power and the actual stage speed (a stationary
-  stage gives the stationary-pool rule of ``SimulatedPlant``).
+* **Ignition** (off -> on): in a cold-start scenario (no ``initial:``, the
+  default) the pool forms under the model: Eq. (7) heats the part from where
+  it is, and Eq. (2) deposits nothing until T > T_m.  A scenario with
+  ``initial:`` (the paper's case study) asks for its pre-heated start instead:
+  the pool is put at ``initial.height_mm``, ``initial.temperature_K`` at every
+  ignition, as the offline case study assumes at s = 0.  Either way it then
+  follows Eq. (7) with the applied power and the actual stage speed (a
+  stationary stage gives the stationary-pool rule of ``SimulatedPlant``).
 
 Speed commands must be >= 0 (the track is scanned in +s only), so the stage
 velocity is never negative.
@@ -404,7 +407,8 @@ class Cell:
         while self._laser_events and self._laser_events[0][0] <= t + _EPS:
             _, on = self._laser_events.popleft()
             if on and not self._laser_on:
-                self.plant.reset_state(self.scenario.initial_height_m, self.scenario.initial_temperature_K)
+                if not self.scenario.cold_start:  # the paper's pre-heated start (scenario `initial:`)
+                    self.plant.reset_state(self.scenario.initial_height_m, self.scenario.initial_temperature_K)
                 self.ignitions += 1
             self._laser_on = on
 

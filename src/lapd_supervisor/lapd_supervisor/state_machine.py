@@ -6,18 +6,42 @@ arrived, and :meth:`Supervisor.step` returns the :class:`Command` to publish.
 
 States::
 
-    IDLE --start--> RUN_UP --position >= 0--> DEPOSIT --position + lookahead > L--> RUN_OUT
-    RUN_OUT --|velocity| < 1e-6--> DONE --reset--> IDLE      (DONE --start--> RUN_UP)
+    IDLE --start--> RUN_UP --s >= 0--> DEPOSIT --s > L--> RUN_OUT
+    RUN_OUT --run-out travelled, stage at rest--> DONE --reset--> IDLE      (DONE --start--> RUN_UP)
     any --fault/abort--> FAULT --reset--> IDLE
 
-The laser is on only in DEPOSIT.  In every other state the command is
-laser off, power 0 W, speed 0 m/s, except RUN_UP (laser off, power 0, speed
-= the run-up speed).  Every fault (stale or never-seen sensor, non-finite or
-out-of-range value, over-temperature, silent ancillary or NMPC, abort) goes
-to FAULT, which holds with its reason until :meth:`Supervisor.reset`.
-Start is refused until all three sensors are fresh and the ancillary loop's
-proposals (it answers every sample, in IDLE too) are fresh: a run-up never
-begins with a control loop that does not hear the cell.
+Positions s are the latest stage sample moved on by its velocity to the time
+of the step, so the laser is on exactly for 0 <= s <= L, to within the
+travel between two steps (a watchdog tick or a proposal; less than one sensor
+sample's travel), at both ends.
+
+* **RUN_UP**: laser off, power 0, speed = the run-up speed.
+* **DEPOSIT**: laser on.  It begins with the *ignition* phase: from laser-on at
+  s = 0 until the pyrometer shows a melt pool (T > T_m; Eq. 2 deposits nothing
+  below it) the controllers command their start-up input.  A pool that has not
+  formed within ``ignition_timeout_s`` (derived from the model, see
+  :func:`lapd_model.startup.ignition_time_s`) is a FAULT: the laser, the powder
+  or the pyrometer failed.  NMPC silence is judged from the first melt-pool
+  sample, since no plan is asked for before it (``ReplanSchedule``).
+* **RUN_OUT**: laser off; the stage runs on at its last speed for
+  ``run_out_m`` past the stop point, then decelerates to rest (speed 0).
+  ``stop`` decelerates at once.
+
+Two levels of sensor loss while running (RUN_UP, DEPOSIT, RUN_OUT):
+
+* a sample older than ``sensor_timeout_s`` is *late*: the supervisor holds
+  (commands frozen as they were, so power is never raised; no laser-on; late
+  proposals ignored), counts the hold, and resumes once every sensor is fresh;
+* a sensor silent beyond the *trip limit* (the time the stage needs to travel
+  ``sensor_trip_distance_m`` at its current speed, clamped to
+  [``sensor_trip_min_s``, ``sensor_trip_max_s``]) is lost: FAULT.
+
+Every fault (lost or never-seen sensor, non-finite or out-of-range value,
+over-temperature, no melt pool, silent ancillary or NMPC, abort) goes to
+FAULT, which holds with its reason until :meth:`Supervisor.reset`.  Start is
+refused until all three sensors are fresh and the ancillary loop's proposals
+(it answers every sample, in IDLE too) are fresh: a run-up never begins with a
+control loop that does not hear the cell.
 """
 
 from __future__ import annotations
@@ -75,27 +99,35 @@ class SupervisorConfig:
     Attributes
     ----------
     track_length_m : float
-        Length L of the track; deposition runs over 0 <= s <= L - stop_lookahead_m.
+        Length L of the track; the laser is on for 0 <= s <= L.
     run_up_speed_m_per_s : float
-        Speed commanded in RUN_UP (the scenario's initial speed); also the
-        DEPOSIT speed before the first proposal.
+        Speed commanded in RUN_UP; also the DEPOSIT speed before the first proposal.
     initial_power_W : float
-        DEPOSIT power before the first proposal (the scenario's initial power);
+        DEPOSIT power before the first proposal (the controllers' start-up power);
         also the base of the power rate limit when the laser switches on.
     power_min_W, power_max_W, speed_min_m_per_s, speed_max_m_per_s : float
         The actuator box U; DEPOSIT commands are clamped to it.
     max_power_rate_W_per_s, max_speed_rate_m_per_s2 : float
         Rate limits of the DEPOSIT commands.
-    stop_lookahead_m : float
-        The laser goes off at the first sample whose position + lookahead > L.
+    run_out_m : float
+        Travel past the stop point s = L at the last speed, laser off, before the
+        stage decelerates to rest.
+    melting_temperature_K : float
+        T_m: a pyrometer sample above it shows a melt pool (Eq. 2).
+    ignition_timeout_s : float
+        Longest time from laser-on to the first melt-pool sample.
     sensor_timeout_s : float
-        Largest age of a sensor sample in RUN_UP, DEPOSIT and RUN_OUT.
+        Age of a sensor sample beyond which the supervisor holds (level 1).
+    sensor_trip_distance_m : float
+        Stage travel at the current speed after which a silent sensor is lost (level 2).
+    sensor_trip_min_s, sensor_trip_max_s : float
+        Bounds of the trip limit (the stage at rest or very fast).
     startup_timeout_s : float
         How long IDLE tolerates a sensor that was never seen.
     proposal_timeout_s : float
         Largest gap between ancillary proposals in DEPOSIT.
     nmpc_timeout_s : float
-        Largest gap between NMPC plans in DEPOSIT.
+        Largest gap between NMPC plans in DEPOSIT, counted from the first melt-pool sample.
     temperature_limit_K : float
         Over-temperature interlock.
     temperature_range_K, height_range_m, position_range_m : (float, float)
@@ -112,8 +144,13 @@ class SupervisorConfig:
     speed_max_m_per_s: float
     max_power_rate_W_per_s: float = 20000.0
     max_speed_rate_m_per_s2: float = 0.5
-    stop_lookahead_m: float = 0.0
+    run_out_m: float = 2.0e-3
+    melting_temperature_K: float = 1809.0
+    ignition_timeout_s: float = 1.0
     sensor_timeout_s: float = 0.04
+    sensor_trip_distance_m: float = 5.0e-4
+    sensor_trip_min_s: float = 0.1
+    sensor_trip_max_s: float = 0.25
     startup_timeout_s: float = 10.0
     proposal_timeout_s: float = 0.5
     nmpc_timeout_s: float = 0.6
@@ -136,8 +173,13 @@ _NUMBERS = {
     "speed_max_m_per_s": positive("speed_max_m_per_s", "upper speed bound of U, m/s"),
     "max_power_rate_W_per_s": positive("max_power_rate_W_per_s", "laser power rate limit, W/s"),
     "max_speed_rate_m_per_s2": positive("max_speed_rate_m_per_s2", "speed command rate limit, m/s^2"),
-    "stop_lookahead_m": Number("stop_lookahead_m", low=0.0, doc="laser-off lookahead before the track end, m"),
-    "sensor_timeout_s": positive("sensor_timeout_s", "largest sensor sample age while running, s"),
+    "run_out_m": Number("run_out_m", low=0.0, doc="travel past the stop point before decelerating, m"),
+    "melting_temperature_K": positive("melting_temperature_K", "T_m, melt pool above it, K"),
+    "ignition_timeout_s": positive("ignition_timeout_s", "longest laser-on time without a melt pool, s"),
+    "sensor_timeout_s": positive("sensor_timeout_s", "sample age that holds the commands, s"),
+    "sensor_trip_distance_m": positive("sensor_trip_distance_m", "stage travel after which a silent sensor faults, m"),
+    "sensor_trip_min_s": positive("sensor_trip_min_s", "lower bound of the sensor trip limit, s"),
+    "sensor_trip_max_s": positive("sensor_trip_max_s", "upper bound of the sensor trip limit, s"),
     "startup_timeout_s": positive("startup_timeout_s", "time IDLE waits for the first sensor samples, s"),
     "proposal_timeout_s": positive("proposal_timeout_s", "largest gap between ancillary proposals, s"),
     "nmpc_timeout_s": positive("nmpc_timeout_s", "largest gap between NMPC plans, s"),
@@ -148,6 +190,9 @@ _PAIRS = {
     "height_range_m": "plausible layer height range [low, high], m",
     "position_range_m": "plausible stage position range [low, high], m",
 }
+#: Fields without a default (the track and the actuator box).
+REQUIRED_FIELDS = ("track_length_m", "run_up_speed_m_per_s", "initial_power_W", "power_min_W", "power_max_W",
+                   "speed_min_m_per_s", "speed_max_m_per_s")
 
 
 def _check_pair(name: str, value: Any) -> tuple[float, float]:
@@ -179,15 +224,21 @@ def _check_config(c: SupervisorConfig) -> None:
             f"run_up_speed_m_per_s = {c.run_up_speed_m_per_s!r}: must be in the speed box "
             f"[{c.speed_min_m_per_s:g}, {c.speed_max_m_per_s:g}]"
         )
-    if c.stop_lookahead_m >= c.track_length_m:
+    if c.sensor_trip_min_s < c.sensor_timeout_s:
         raise ConfigError(
-            f"stop_lookahead_m = {c.stop_lookahead_m!r}: must be below track_length_m = {c.track_length_m!r}"
+            f"sensor_trip_min_s = {c.sensor_trip_min_s!r}: must be at least sensor_timeout_s = "
+            f"{c.sensor_timeout_s!r} (a sensor is held before it is lost)"
+        )
+    if c.sensor_trip_max_s < c.sensor_trip_min_s:
+        raise ConfigError(
+            f"sensor_trip_max_s = {c.sensor_trip_max_s!r}: must be at least sensor_trip_min_s = "
+            f"{c.sensor_trip_min_s!r}"
         )
     low, high = c.position_range_m
-    if not (low < 0.0 and high > c.track_length_m):
+    if not (low < 0.0 and high > c.track_length_m + c.run_out_m):
         raise ConfigError(
-            f"position_range_m = {list(c.position_range_m)!r}: must contain [0, track_length_m = "
-            f"{c.track_length_m:g}] with room for the run-up (low < 0)"
+            f"position_range_m = {list(c.position_range_m)!r}: must contain [0, track_length_m + run_out_m = "
+            f"{(c.track_length_m + c.run_out_m):g}] with room for the run-up (low < 0)"
         )
     if not c.temperature_range_K[0] < c.temperature_limit_K:
         raise ConfigError(
@@ -211,7 +262,7 @@ def supervisor_config_from_mapping(mapping: Mapping[str, Any], where: str = "") 
         values: dict[str, Any] = {}
         for key, value in mapping.items():
             values[key] = _check_pair(key, value) if key in _PAIRS else _NUMBERS[key].check(value, "")
-        for key in names[:7]:
+        for key in REQUIRED_FIELDS:
             if key not in values:
                 raise ConfigError(f"missing key {key} ({_NUMBERS[key].doc})")
         return SupervisorConfig(**values)
@@ -235,10 +286,19 @@ class Supervisor:
 
     All times are seconds on one clock (the node's ROS clock); inputs carry
     the time they arrived.  Inputs never raise on bad values: they fault.
+
+    Parameters
+    ----------
+    config : SupervisorConfig
+    extrapolate_position : bool
+        Move the stage sample on by its velocity to the time of a step (real time).
+        False in lockstep, where a step's samples carry its time and nothing happens
+        between samples.
     """
 
-    def __init__(self, config: SupervisorConfig) -> None:
+    def __init__(self, config: SupervisorConfig, extrapolate_position: bool = True) -> None:
         self.config = config
+        self._extrapolate = bool(extrapolate_position)
         self._state = State.IDLE
         self._fault_reason = ""
         self._transitions: list[tuple[float, State, State, str]] = []
@@ -260,7 +320,21 @@ class Supervisor:
         # Rate-limit base: the command in force before the current time instant.
         self._base_time: float | None = None
         self._base_command = SAFE_COMMAND
-        self.counters = {"temperature": 0, "height": 0, "stage": 0, "proposal": 0, "plan": 0, "step": 0}
+        # Track bookkeeping (cleared at start).
+        self._laser_on_time: float | None = None
+        self._laser_on_position_m: float | None = None
+        self._laser_off_position_m: float | None = None
+        self._ignition_time: float | None = None
+        self._ignition_position_m: float | None = None
+        self._run_out_end_m = math.inf
+        self._run_out_speed = 0.0
+        self._decelerating_since: float | None = None
+        # Degraded hold (a late sensor sample): the frozen command, since when, why.
+        self._hold_command: Command | None = None
+        self._hold_since: float | None = None
+        self._hold_sensors: tuple[str, ...] = ()
+        self.hold_time_s = 0.0
+        self.counters = {"temperature": 0, "height": 0, "stage": 0, "proposal": 0, "plan": 0, "step": 0, "holds": 0}
 
     # ---------------------------------------------------------------- properties
     @property
@@ -286,9 +360,52 @@ class Supervisor:
     def position_m(self) -> float | None:
         return self._position_m
 
+    @property
+    def holding(self) -> bool:
+        """Whether the commands are frozen because a sensor sample is late."""
+        return self._hold_command is not None
+
+    @property
+    def hold_sensors(self) -> tuple[str, ...]:
+        """The late sensors of the current (or last) hold."""
+        return self._hold_sensors
+
+    @property
+    def ignited(self) -> bool:
+        """Whether the pyrometer has shown a melt pool since laser-on."""
+        return self._ignition_time is not None
+
+    def track_events(self) -> dict[str, float | None]:
+        """Laser-on/off positions [m], ignition delay after laser-on [s] and position [m] of the last track."""
+        delay = None
+        if self._ignition_time is not None and self._laser_on_time is not None:
+            delay = self._ignition_time - self._laser_on_time
+        return {
+            "laser_on_position_m": self._laser_on_position_m,
+            "laser_off_position_m": self._laser_off_position_m,
+            "ignition_time_s": delay,
+            "ignition_position_m": self._ignition_position_m,
+        }
+
     def sensors_seen(self) -> bool:
         """Whether every sensor has delivered at least one sample."""
         return all(t is not None for t in self._seen.values())
+
+    def position_at(self, now_s: float) -> float | None:
+        """The stage position [m] at ``now_s``: the latest sample moved on by its velocity."""
+        p, v, seen = self._position_m, self._velocity_m_per_s, self._seen["stage"]
+        if p is None or v is None or seen is None or not self._extrapolate:
+            return p
+        return p + v * max(now_s - seen, 0.0)
+
+    def sensor_trip_s(self) -> float:
+        """Trip limit [s]: the time to travel ``sensor_trip_distance_m`` at the current
+        stage speed, clamped to [``sensor_trip_min_s``, ``sensor_trip_max_s``]."""
+        c = self.config
+        speed = abs(self._velocity_m_per_s or 0.0)
+        if speed * c.sensor_trip_max_s <= c.sensor_trip_distance_m:
+            return c.sensor_trip_max_s
+        return _clamp(c.sensor_trip_distance_m / speed, c.sensor_trip_min_s, c.sensor_trip_max_s)
 
     # ---------------------------------------------------------------- internals
     def _go(self, now: float, to: State, reason: str) -> None:
@@ -304,7 +421,10 @@ class Supervisor:
         if self._state is State.FAULT:
             return
         self._fault_reason = reason
+        if self._state is State.DEPOSIT:
+            self._laser_off_position_m = self.position_at(now)
         self._go(now, State.FAULT, reason)
+        self._end_hold(now)
         self._command = SAFE_COMMAND
 
     def _touch(self, now: float) -> None:
@@ -329,6 +449,10 @@ class Supervisor:
             self._fault(
                 now_s, f"pyrometer temperature {t:g} K above temperature_limit_K {self.config.temperature_limit_K:g} K"
             )
+        elif self._state is State.DEPOSIT and self._ignition_time is None and t > self.config.melting_temperature_K:
+            # The first melt-pool sample: the ignition phase ends, the controllers' plans begin.
+            self._ignition_time = now_s
+            self._ignition_position_m = self.position_at(now_s)
 
     def on_height(self, height_m: float, now_s: float) -> None:
         """A CCD layer-height sample [m] arrived at ``now_s``."""
@@ -414,14 +538,20 @@ class Supervisor:
             return False, "start refused: the NMPC's plan topic is not connected yet"
         self._proposal = None
         self._proposal_time = None
+        self._laser_on_time = self._laser_on_position_m = self._laser_off_position_m = None
+        self._ignition_time = self._ignition_position_m = None
+        self._run_out_end_m, self._decelerating_since = math.inf, None
         self._go(now_s, State.RUN_UP, "start requested")
         return True, "RUN_UP"
 
     def stop(self, now_s: float) -> tuple[bool, str]:
-        """RUN_UP or DEPOSIT -> RUN_OUT (laser off, decelerate)."""
+        """RUN_UP or DEPOSIT -> RUN_OUT (laser off, decelerate at once)."""
         if self._state not in (State.RUN_UP, State.DEPOSIT):
             return False, f"stop refused in {self._state.value}: not running"
+        if self._state is State.DEPOSIT:
+            self._laser_off_position_m = self.position_at(now_s)
         self._go(now_s, State.RUN_OUT, "stop requested")
+        self._decelerating_since = now_s
         self._command = SAFE_COMMAND
         return True, "RUN_OUT"
 
@@ -445,6 +575,37 @@ class Supervisor:
         return True, "IDLE"
 
     # ---------------------------------------------------------------- step
+    def _end_hold(self, now: float) -> None:
+        if self._hold_since is not None:
+            self.hold_time_s += max(now - self._hold_since, 0.0)
+        self._hold_command, self._hold_since = None, None
+
+    def _sensor_watch(self, now: float) -> None:
+        """Two levels: late (older than sensor_timeout_s) holds; silent beyond the trip limit faults."""
+        c = self.config
+        trip = self.sensor_trip_s()
+        late = []
+        for name in SENSORS:
+            seen = self._seen[name]
+            age = math.inf if seen is None else now - seen
+            if age > trip:
+                speed = abs(self._velocity_m_per_s or 0.0)
+                self._fault(
+                    now, f"{_SENSOR_WORDS[name]} silent: {age:.4f} s > trip limit {trip:.3f} s (stage travel "
+                         f"sensor_trip_distance_m {c.sensor_trip_distance_m * 1e3:g} mm at {speed * 1e3:.3g} mm/s, "
+                         f"within [{c.sensor_trip_min_s:g}, {c.sensor_trip_max_s:g}] s)")
+                return
+            if age > c.sensor_timeout_s:
+                late.append(name)
+        if late and self._hold_command is None:
+            self._hold_command, self._hold_since = self._command, now
+            self._hold_sensors = tuple(late)
+            self.counters["holds"] += 1
+        elif late:
+            self._hold_sensors = tuple(sorted(set(self._hold_sensors) | set(late), key=SENSORS.index))
+        elif self._hold_command is not None:
+            self._end_hold(now)
+
     def _watchdogs(self, now: float) -> None:
         c = self.config
         state = self._state
@@ -458,57 +619,66 @@ class Supervisor:
                         )
                         return
         if state in ACTIVE_STATES:
-            for name in SENSORS:
-                seen = self._seen[name]
-                age = math.inf if seen is None else now - seen
-                if age > c.sensor_timeout_s:
-                    self._fault(
-                        now, f"{_SENSOR_WORDS[name]} stale: {age:.4f} s > sensor_timeout_s {c.sensor_timeout_s:g} s"
-                    )
-                    return
+            self._sensor_watch(now)
+            if self._state is State.FAULT:
+                return
+        elif self._hold_command is not None:
+            self._end_hold(now)
         if state is State.DEPOSIT:
             entered = self._state_since if self._state_since is not None else now
             if not self._nmpc_alive:
                 self._fault(now, "NMPC not alive (no publisher of the reference plan)")
                 return
+            # The ancillary answers every sample, during the ignition too.
             pt = self._proposal_time
-            if pt is not None and pt >= entered:
-                if now - pt > c.proposal_timeout_s:
+            since = pt if pt is not None and pt >= entered else entered
+            if now - since > c.proposal_timeout_s:
+                what = "ancillary proposal silent" if since is pt else "no ancillary proposal since laser-on"
+                self._fault(now, f"{what}: {now - since:.4f} s > proposal_timeout_s {c.proposal_timeout_s:g} s")
+                return
+            ignited = self._ignition_time
+            if ignited is None:
+                if now - entered > c.ignition_timeout_s:
                     self._fault(
-                        now, f"ancillary proposal silent: {now - pt:.4f} s > proposal_timeout_s {c.proposal_timeout_s:g} s"
-                    )
-                    return
-            elif now - entered > c.proposal_timeout_s + c.nmpc_timeout_s:
-                self._fault(
-                    now,
-                    f"no ancillary proposal within {c.proposal_timeout_s + c.nmpc_timeout_s:g} s of entering DEPOSIT",
-                )
+                        now, f"no melt pool: the pyrometer stayed below T_m = {c.melting_temperature_K:g} K for "
+                             f"{now - entered:.3f} s after laser-on > ignition_timeout_s {c.ignition_timeout_s:g} s "
+                             f"(the pool never formed: laser, powder or pyrometer failure)")
                 return
+            # No plan is asked for before the first melt-pool sample (ReplanSchedule): judge from it.
             lt = self._plan_time
-            since = lt if lt is not None and lt >= entered else entered
+            since = lt if lt is not None and lt >= ignited else ignited
             if now - since > c.nmpc_timeout_s:
-                self._fault(now, f"NMPC plan silent: {now - since:.4f} s > nmpc_timeout_s {c.nmpc_timeout_s:g} s")
+                what = "NMPC plan silent" if since is lt else "NMPC plan silent since the melt pool formed"
+                self._fault(now, f"{what}: {now - since:.4f} s > nmpc_timeout_s {c.nmpc_timeout_s:g} s")
                 return
-
-    def _past_end(self) -> bool:
-        p = self._position_m
-        return p is not None and p + self.config.stop_lookahead_m > self.config.track_length_m + POSITION_TOLERANCE_M
 
     def _transitions_step(self, now: float) -> None:
-        if self._state is State.RUN_UP and self._position_m is not None:
-            if self._past_end():
+        c = self.config
+        position = self.position_at(now)
+        if position is None:
+            return
+        end = c.track_length_m + POSITION_TOLERANCE_M
+        if self._state is State.RUN_UP and self._hold_command is None:  # never switch the laser on blind
+            if position > end:
                 self._go(now, State.RUN_OUT, "stage already past the track end")
-            elif self._position_m >= 0.0:
-                self._go(now, State.DEPOSIT, f"track start reached (s = {self._position_m * 1e3:.4f} mm)")
-                # The laser switches on at the initial power: that is the rate-limit base.
-                self._base_command = Command(False, _clamp(self.config.initial_power_W, self.config.power_min_W,
-                                                           self.config.power_max_W), self._base_command.speed_m_per_s)
-        if self._state is State.DEPOSIT and self._past_end():
-            self._go(now, State.RUN_OUT, f"track end reached (s = {self._position_m * 1e3:.4f} mm)")
-        if self._state is State.RUN_OUT and self._velocity_m_per_s is not None:
-            seen, since = self._seen["stage"], self._state_since
-            fresh = seen is not None and (since is None or seen >= since)
-            if fresh and abs(self._velocity_m_per_s) < STOPPED_SPEED_M_PER_S:
+                self._decelerating_since = now
+            elif position >= 0.0:
+                self._go(now, State.DEPOSIT, f"track start reached (s = {position * 1e3:.4f} mm)")
+                self._laser_on_time, self._laser_on_position_m = now, position
+                # The laser switches on at the start-up power: that is the rate-limit base.
+                self._base_command = Command(False, _clamp(c.initial_power_W, c.power_min_W, c.power_max_W),
+                                             self._base_command.speed_m_per_s)
+        if self._state is State.DEPOSIT and position > end:
+            self._go(now, State.RUN_OUT, f"track end reached (s = {position * 1e3:.4f} mm)")
+            self._laser_off_position_m = position
+            self._run_out_end_m = c.track_length_m + c.run_out_m
+            self._run_out_speed = self._command.speed_m_per_s
+        if self._state is State.RUN_OUT:
+            if self._decelerating_since is None and position >= self._run_out_end_m:
+                self._decelerating_since = now
+            seen, since = self._seen["stage"], self._decelerating_since
+            if since is not None and seen is not None and seen >= since and self._velocity_m_per_s is not None \
+                    and abs(self._velocity_m_per_s) < STOPPED_SPEED_M_PER_S:
                 self._go(now, State.DONE, "stage stopped")
 
     def _deposit_command(self, now: float) -> Command:
@@ -548,10 +718,14 @@ class Supervisor:
         if self._state is not State.FAULT:
             self._transitions_step(now)
         state = self._state
+        hold = self._hold_command
         if state is State.DEPOSIT:
-            command = self._deposit_command(now)
+            # A late sensor: the commands stay as they were (power never raised).
+            command = hold if hold is not None and hold.laser_enable else self._deposit_command(now)
         elif state is State.RUN_UP:
             command = Command(False, 0.0, self.config.run_up_speed_m_per_s)
+        elif state is State.RUN_OUT and self._decelerating_since is None:
+            command = Command(False, 0.0, self._run_out_speed)  # run-out: at speed, laser off
         else:
             command = SAFE_COMMAND
         self._command = command

@@ -13,8 +13,11 @@ Parameters (validated at start; a bad one stops the node with a message naming i
 ``auto_start``, ``lockstep``, ``watchdog_rate_hz``,
 ``realtime_priority``
 (0 = the normal scheduler; 1-99: every thread under SCHED_FIFO at it once the node
-is up, see :mod:`lapd_msgs_py.scheduling`), and the
-:class:`~lapd_supervisor.state_machine.SupervisorConfig` timeouts and limits.
+is up, see :mod:`lapd_msgs_py.scheduling`), ``ignition_timeout_s`` (0 = ``ignition_margin``
+times the model's melt-pool formation time at the scenario's start-up input,
+:func:`lapd_model.startup.ignition_timeout_s`), and the
+:class:`~lapd_supervisor.state_machine.SupervisorConfig` timeouts and limits (the
+two-level sensor policy ``sensor_timeout_s`` / ``sensor_trip_*``, ``run_out_m``, ...).
 In real time ``/diagnostics`` also carries the loop latency
 (:mod:`lapd_supervisor.loop_latency`).
 
@@ -47,6 +50,7 @@ from std_srvs.srv import Trigger
 
 from lapd_model.parameters import config_dir, load_model_parameters
 from lapd_model.scenario import load_scenario
+from lapd_model.startup import IGNITION_MARGIN, ignition_timeout_s
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.deadman import COMMAND_REFRESH_PERIOD_S
 from lapd_msgs_py.executor import LeanExecutor
@@ -77,17 +81,21 @@ STAMP_TOLERANCE_S = 1e-7
 NMPC_LIVENESS_PERIOD_S = 0.05
 
 _DEFAULTS = {f: SupervisorConfig.__dataclass_fields__[f].default for f in (
-    "max_power_rate_W_per_s", "max_speed_rate_m_per_s2", "stop_lookahead_m", "sensor_timeout_s",
+    "max_power_rate_W_per_s", "max_speed_rate_m_per_s2", "run_out_m", "sensor_timeout_s",
+    "sensor_trip_distance_m", "sensor_trip_min_s", "sensor_trip_max_s",
     "startup_timeout_s", "proposal_timeout_s", "nmpc_timeout_s", "temperature_limit_K",
     "temperature_range_K", "height_range_m", "position_range_m")}
 _DOCS = {
     "max_power_rate_W_per_s": "laser power rate limit in DEPOSIT, W/s",
     "max_speed_rate_m_per_s2": "stage speed command rate limit in DEPOSIT, m/s^2",
-    "stop_lookahead_m": "laser off at the first sample with position + lookahead > track length, m",
-    "sensor_timeout_s": "largest sensor sample age in RUN_UP/DEPOSIT/RUN_OUT, s",
+    "run_out_m": "travel past the stop point at speed, laser off, before the stage decelerates, m",
+    "sensor_timeout_s": "sample age beyond which the commands are held (frozen) while running, s",
+    "sensor_trip_distance_m": "stage travel at the current speed after which a silent sensor faults, m",
+    "sensor_trip_min_s": "lower bound of the sensor trip limit, s",
+    "sensor_trip_max_s": "upper bound of the sensor trip limit (stage at rest or slow), s",
     "startup_timeout_s": "how long IDLE tolerates a sensor never seen, s",
     "proposal_timeout_s": "largest gap between ancillary proposals in DEPOSIT, s",
-    "nmpc_timeout_s": "largest gap between NMPC plans in DEPOSIT, s",
+    "nmpc_timeout_s": "largest gap between NMPC plans in DEPOSIT, from the first melt-pool sample, s",
     "temperature_limit_K": "over-temperature interlock, K",
     "temperature_range_K": "plausible pyrometer range [low, high], K (low applies in DEPOSIT only)",
     "height_range_m": "plausible layer height range [low, high], m",
@@ -145,6 +153,15 @@ class SupervisorNode(Node):
         self._rate_hz = float(rate)
         limits = {name: self._declare(name, list(default) if isinstance(default, tuple) else default, _DOCS[name])
                   for name, default in _DEFAULTS.items()}
+        ignition_timeout = self._declare(
+            "ignition_timeout_s", 0.0, "longest laser-on time without a melt pool, s; 0 = ignition_margin times "
+            "the model's melt-pool formation time at the start-up input")
+        ignition_margin = self._declare(
+            "ignition_margin", IGNITION_MARGIN, "ignition timeout / model's melt-pool formation time (>= 1)")
+        for name, value in (("ignition_timeout_s", ignition_timeout), ("ignition_margin", ignition_margin)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                    or value < 0.0:
+                raise ConfigError(f"parameter {name} = {value!r}: must be a number >= 0")
 
         path = Path(scenario_file) if scenario_file else config_dir() / DEFAULT_SCENARIO
         try:
@@ -155,6 +172,15 @@ class SupervisorNode(Node):
             params = load_model_parameters(params_file) if params_file else scenario.nominal_parameters()
         except ConfigError as exc:
             raise ConfigError(f"parameter params_file = {params_file!r}: {exc}") from None
+        # The start-up input (the scenario's, lapd_model.startup) sets the run-up speed, the
+        # power at laser-on and, through the model, how long a cold part takes to form a pool.
+        if ignition_timeout == 0.0:
+            try:
+                ignition_timeout = ignition_timeout_s(scenario.initial_power_W, scenario.initial_speed_m_per_s,
+                                                      params, float(ignition_margin))
+            except ConfigError as exc:
+                raise ConfigError(f"parameter ignition_margin / scenario {path}: {exc}") from None
+        self.ignition_timeout_s = float(ignition_timeout)
         mapping = dict(
             track_length_m=scenario.track_length_m,
             run_up_speed_m_per_s=scenario.initial_speed_m_per_s,
@@ -163,6 +189,8 @@ class SupervisorNode(Node):
             power_max_W=params.power_max_W,
             speed_min_m_per_s=params.speed_min_m_per_s,
             speed_max_m_per_s=params.speed_max_m_per_s,
+            melting_temperature_K=params.melting_temperature_K,
+            ignition_timeout_s=self.ignition_timeout_s,
         )
         try:
             config = supervisor_config_from_mapping({**mapping, **limits})
@@ -171,7 +199,7 @@ class SupervisorNode(Node):
             where = "parameter " if name in limits else f"scenario {path} / model parameters: "
             raise ConfigError(f"{where}{exc}") from None
         self.config = config
-        self.supervisor = Supervisor(config)
+        self.supervisor = Supervisor(config, extrapolate_position=not self._lockstep)
 
         # Publishers (laser enable latched: a late joiner learns the laser state).
         self._enable_pub = self.create_publisher(Bool, topics.LASER_ENABLE_TOPIC, qos.latched_qos())
@@ -229,7 +257,10 @@ class SupervisorNode(Node):
         self.get_logger().info(
             f"supervisor ready: track {config.track_length_m * 1e3:g} mm, U = [{config.power_min_W:g}, "
             f"{config.power_max_W:g}] W x [{config.speed_min_m_per_s * 1e3:g}, {config.speed_max_m_per_s * 1e3:g}] "
-            f"mm/s, run-up {config.run_up_speed_m_per_s * 1e3:g} mm/s, lockstep={self._lockstep}, "
+            f"mm/s, run-up {config.run_up_speed_m_per_s * 1e3:g} mm/s, start-up {config.initial_power_W:.1f} W, "
+            f"ignition timeout {config.ignition_timeout_s:.3f} s, run-out {config.run_out_m * 1e3:g} mm, "
+            f"sensor hold {config.sensor_timeout_s:g} s / trip {config.sensor_trip_distance_m * 1e3:g} mm of travel "
+            f"in [{config.sensor_trip_min_s:g}, {config.sensor_trip_max_s:g}] s, lockstep={self._lockstep}, "
             f"auto_start={self._auto_start}")
 
     # ------------------------------------------------------------ helpers
@@ -480,8 +511,10 @@ class SupervisorNode(Node):
     def _publish_diagnostics(self) -> None:
         sup = self.supervisor
         state = sup.state
-        level = "ERROR" if state is State.FAULT else "OK"
+        level = "ERROR" if state is State.FAULT else ("WARN" if sup.holding else "OK")
         message = f"FAULT: {sup.fault_reason}" if state is State.FAULT else state.value
+        if sup.holding:
+            message += f" (holding: {', '.join(sup.hold_sensors)} late)"
         command = sup.command
         values = {
             "state": state.value,
@@ -494,7 +527,14 @@ class SupervisorNode(Node):
             "bad_messages": self._bad_messages,
             "foreign_actuator_publishers": self._rogue_count,
             "lockstep": self._lockstep,
+            "holding": sup.holding,
+            "hold_sensors": " ".join(sup.hold_sensors),
+            "hold_time_s": sup.hold_time_s,
+            "sensor_trip_s": sup.sensor_trip_s(),
+            "ignition_timeout_s": self.config.ignition_timeout_s,
+            "ignited": sup.ignited,
         }
+        values.update({k: ("" if v is None else v) for k, v in sup.track_events().items()})
         values.update({f"{k}_count": v for k, v in sup.counters.items()})
         values.update({f"published_{k}": v for k, v in self.publish_counts.items()})
         if not self._lockstep:
