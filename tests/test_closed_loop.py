@@ -163,3 +163,21 @@ def test_lapd_sim_warns_about_infeasible_profile(config_dir, tmp_path):
     result = lapd_sim("--scenario", scenario, "--out", tmp_path / "out")
     assert result.returncode == 0, result.stderr
     assert "cannot be held" in result.stderr and "mm" in result.stderr
+
+
+def test_cold_start_offline(config_dir):
+    """The paper's track from a cold part: the pool forms under the model at the start-up input
+    (the inverse steady state of the reference at s = 0) after about half a second, and from
+    5 mm on the tube MPC (M = 1) holds the paper's errors."""
+    cold = load_scenario(config_dir / "scenarios" / "cold_start.yaml")
+    result = run_closed_loop(cold, cold.nominal_parameters(), load_controller_config(config_dir / "controller_realtime.yaml"))
+    m = result.metrics
+    assert 0.4 < m["ignition_time_s"] < 0.6 and 2.0 < m["ignition_position_mm"] < 3.0
+    assert m["max_abs_height_error_mm"] <= 0.05 and m["mean_abs_temperature_error_K"] <= 5.5
+    assert result.trace.s_m[0] == pytest.approx(m["ignition_position_mm"] * 1e-3)  # no plan before the pool
+
+
+def test_paper_case_starts_with_its_pool(case_study):
+    """The paper's pre-heated start: the pool is there at s = 0 (its figures are unchanged)."""
+    runs = case_study[0]["runs"]
+    assert runs["tube_M1"]["ignition_position_mm"] == 0.0 and runs["tube_M1"]["ignition_time_s"] == 0.0

@@ -29,8 +29,6 @@ from lapd_msgs_py import topics
 REPO = Path(__file__).resolve().parent.parent
 CLIENT_DIR = REPO / "tests" / "js"
 LAYOUT = REPO / "lapd_ws" / "config" / "foxglove_layout.json"
-LENIENT = ("--supervisor-param", "sensor_timeout_s:=1.0", "--supervisor-param", "proposal_timeout_s:=2.0",
-           "--supervisor-param", "nmpc_timeout_s:=3.0")
 WATCHED = topics.SENSOR_TOPICS + topics.ACTUATOR_TOPICS + (topics.SUPERVISOR_STATE_TOPIC,)
 
 pytestmark = pytest.mark.skipif(
@@ -79,7 +77,7 @@ def live_run(tmp_path_factory):
     try:
         launch = subprocess.run(
             ["bash", str(REPO / "scripts" / "launch_cell.sh"), "--mode", "realtime", "--out", str(base / "run"),
-             "--live-port", str(port), *LENIENT],
+             "--live-port", str(port)],
             capture_output=True, text=True, timeout=360)
         # The bridge stops with the graph: the server closes the connection and the client ends.
         summary_line, _ = client.communicate(timeout=30)

@@ -1,9 +1,11 @@
 """Traces, metrics and figures (lapd_sim.metrics, lapd_sim.figures)."""
+import dataclasses
 import json
 import math
 
 import numpy as np
 import pytest
+from numpy.testing import assert_allclose
 
 from lapd_model.model import InputBox
 from lapd_sim.figures import write_comparison_figures, write_figures
@@ -12,6 +14,8 @@ from lapd_sim.metrics import (
     METRIC_KEYS,
     Trace,
     compute_metrics,
+    ignition_metrics,
+    laser_on_event,
     read_trace_csv,
     write_metrics_json,
     write_trace_csv,
@@ -140,3 +144,17 @@ def test_comparison_figures_written_as_png(tmp_path):
     assert all(_is_png(p) for p in paths)
     paths = write_comparison_figures(traces, tmp_path, names=("fig12_a", "fig13_b"), title="ancillary")
     assert all(_is_png(p) for p in paths)
+
+
+def test_ignition_is_the_first_melt_pool_sample():
+    trace = make_trace()
+    cold = dataclasses.replace(trace, temperature_K=np.where(trace.s_m < 3.5e-3, 1500.0, 2000.0))
+    got = ignition_metrics(cold, 1809.0, laser_on_time_s=0.0, laser_on_position_m=0.0)
+    assert_allclose([got["ignition_position_mm"], got["ignition_distance_mm"], got["ignition_time_s"]],
+                    [4.0, 4.0, 0.8])
+    late = ignition_metrics(cold, 1809.0, laser_on_time_s=0.1, laser_on_position_m=0.5e-3)
+    assert_allclose([late["ignition_distance_mm"], late["ignition_time_s"]], [3.5, 0.7])
+    never = ignition_metrics(dataclasses.replace(trace, temperature_K=np.full(len(trace), 900.0)), 1809.0)
+    assert never == {"ignition_position_mm": None, "ignition_distance_mm": None, "ignition_time_s": None}
+    assert laser_on_event([(0.1, -1e-3, False), (0.2, 1e-5, True), (0.3, 2e-5, True)]) == (0.2, 1e-5)
+    assert all(math.isnan(v) for v in laser_on_event([(0.1, -1e-3, False)]))

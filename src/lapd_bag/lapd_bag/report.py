@@ -102,7 +102,8 @@ def build_report(bag, out_dir, scenario_file: str = "", params_file: str = "") -
     from lapd_model.config_files import load_scenario_and_parameters
     from lapd_model.model import InputBox
     from lapd_sim.figures import write_figures
-    from lapd_sim.metrics import CSV_COLUMNS, Trace, compute_metrics, write_metrics_json, write_trace_csv
+    from lapd_sim.metrics import (CSV_COLUMNS, Trace, compute_metrics, ignition_metrics, laser_on_event,
+                                  write_metrics_json, write_trace_csv)
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -129,6 +130,7 @@ def build_report(bag, out_dir, scenario_file: str = "", params_file: str = "") -
         ancillary_rate_hz=len(trace) / sim_time if sim_time and math.isfinite(sim_time) else None,
         bag=str(Path(bag).resolve()),
         bag_duration_s=read_metadata(bag)["duration"]["nanoseconds"] * 1e-9,
+        **ignition_metrics(trace, params.melting_temperature_K, *laser_on_event(got["laser_samples"])),
     )
     write_metrics_json(metrics, out / "metrics.json")
     write_trace_csv(trace, out / "trace.csv")

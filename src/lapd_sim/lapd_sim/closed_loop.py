@@ -30,7 +30,7 @@ from lapd_model.sampling import Measurement
 from lapd_model.scenario import Scenario
 from lapd_nmpc.nominal_mpc import NominalMPC
 from lapd_plant.simulated_plant import SimulatedPlant, plant_from_scenario
-from lapd_sim.metrics import Trace, compute_metrics, time_summary_ms
+from lapd_sim.metrics import Trace, compute_metrics, ignition_metrics, time_summary_ms
 
 __all__ = ["RunResult", "TraceRecorder", "run_closed_loop", "run_track"]
 
@@ -114,6 +114,8 @@ def run_closed_loop(
         terminal_constraint=nmpc_config.terminal_constraint,
         terminal_active=mpc.statistics.terminal_active,
         scenario=scenario.name,
+        # The plant starts at laser-on: t = 0 at s = 0.
+        **ignition_metrics(trace, params.melting_temperature_K),
     )
     return RunResult(trace, metrics, warnings, mode, controller.ancillary.substeps,
                      list(mpc.statistics.solve_times_s), list(mpc.statistics.preparation_times_s))

@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{metrics.get('scenario', '')}: final state {metrics.get('final_state', '-')}")
             print(format_summary(metrics))
             for key in ("nmpc_deadline_misses", "ancillary_rate_hz", "laser_on_min_position_mm",
-                        "laser_on_max_position_mm"):
+                        "laser_on_max_position_mm", "ignition_distance_mm"):
                 if key in metrics:
                     print(f"  {key} = {metrics[key]}")
     except ConfigError as exc:

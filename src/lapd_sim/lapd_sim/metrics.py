@@ -306,6 +306,48 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
+def ignition_metrics(trace: Trace, melting_temperature_K: float, laser_on_time_s: float = 0.0,
+                     laser_on_position_m: float = 0.0) -> dict[str, Any]:
+    """Where and when the melt pool formed: the first trace sample with T > T_m (Eq. 2).
+
+    Parameters
+    ----------
+    trace : Trace
+        The run's rows (time on the clock of ``laser_on_time_s``).
+    melting_temperature_K : float
+        T_m.
+    laser_on_time_s, laser_on_position_m : float
+        When [s] and where [m] the laser switched on (offline: t = 0 at s = 0).
+
+    Returns
+    -------
+    dict
+        ``ignition_position_mm`` (s of that sample: the distance from the start point),
+        ``ignition_distance_mm`` (travel since laser-on) and ``ignition_time_s`` (time since
+        laser-on); None each if no sample shows a pool.
+    """
+    pool = np.flatnonzero(trace.temperature_K > melting_temperature_K)
+    if pool.size == 0 or not (math.isfinite(laser_on_time_s) and math.isfinite(laser_on_position_m)):
+        return {"ignition_position_mm": None, "ignition_distance_mm": None, "ignition_time_s": None}
+    first = int(pool[0])
+    return {
+        "ignition_position_mm": float(trace.s_m[first]) * 1e3,
+        "ignition_distance_mm": float(trace.s_m[first] - laser_on_position_m) * 1e3,
+        "ignition_time_s": float(trace.time_s[first] - laser_on_time_s),
+    }
+
+
+def laser_on_event(laser_samples) -> tuple[float, float]:
+    """(stamp [s], position [m]) of the first stage sample taken with the laser on; NaN if none.
+
+    ``laser_samples``: (stamp, position, laser on) of every stage sample, in order.
+    """
+    for stamp, position, on in laser_samples:
+        if on:
+            return float(stamp), float(position)
+    return math.nan, math.nan
+
+
 def write_metrics_json(metrics: Mapping[str, Any], path: str | Path) -> Path:
     """Write metrics as strict JSON (indent 2; NaN and inf written as null)."""
     path = Path(path)
@@ -334,4 +376,7 @@ def format_summary(m: Mapping[str, Any]) -> str:
         f"  NMPC solve ms    median {number(solve.get('median'), '{:.3f}')}  p99 {number(solve.get('p99'), '{:.3f}')}"
         f"  max {number(solve.get('max'), '{:.3f}')}   real-time factor {number(m.get('realtime_factor'), '{:.2f}')}"
         f"   samples {m.get('samples')}",
-    ])
+    ] + ([
+        f"  melt pool formed at s = {number(m.get('ignition_position_mm'), '{:.3f}')} mm, "
+        f"{number(m.get('ignition_time_s'), '{:.3f}')} s after laser-on"
+    ] if "ignition_time_s" in m else []))

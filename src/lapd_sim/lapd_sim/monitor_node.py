@@ -35,7 +35,8 @@ from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters
 from lapd_sim.figures import write_figures
-from lapd_sim.metrics import CSV_COLUMNS, Trace, compute_metrics, write_metrics_json, write_trace_csv
+from lapd_sim.metrics import (CSV_COLUMNS, Trace, compute_metrics, ignition_metrics, laser_on_event,
+                              write_metrics_json, write_trace_csv)
 
 NODE_NAME = "lapd_monitor"
 EXIT_FAULT = 3
@@ -150,6 +151,7 @@ class MonitorNode(Node):
             nmpc_solves=len(self.solve_times_s),
             ancillary_late_plans=_int(self.ancillary_values.get("late_plans")),
             ancillary_rate_hz=len(trace) / sim_time if sim_time and math.isfinite(sim_time) else None,
+            **ignition_metrics(trace, self.params.melting_temperature_K, *laser_on_event(laser_samples)),
         )
         return metrics, trace, laser_samples
 
