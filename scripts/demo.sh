@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
 # lapd demo: scripts/demo.sh [--out DIR]   (or OUT=DIR scripts/demo.sh)
+# Maps, the offline case study, the case study on the graph in real time and its bag report,
+# then the cold-start scenario on the graph in real time.
 set -euo pipefail
 
 : "${ROS_AUTOMATIC_DISCOVERY_RANGE:=LOCALHOST}"
@@ -59,3 +61,16 @@ echo
 echo "lapd demo: the same metrics and figures again, from the run's rosbag2 (MCAP) bag alone:"
 lapd-report "${out}/graph_realtime/bag" --out "${out}/graph_realtime/report"
 python -m lapd_sim.launch_info summary "${out}/graph_realtime/report/metrics.json"
+echo
+echo "lapd demo: the paper's track started cold, as a real cell starts (cold_start.yaml: stage at"
+echo "           rest before the start point, part at ambient, nothing deposited; the pool forms"
+echo "           under the model after laser-on), on the graph in real time ..."
+rm -rf "${out}/graph_cold_start"
+bash scripts/launch_cell.sh --mode realtime --scenario "${LAPD_CONFIG_DIR}/scenarios/cold_start.yaml" \
+    --out "${out}/graph_cold_start" &
+child=$!
+rc=0
+wait "$child" || rc=$?
+child=""
+[ "$rc" -eq 0 ] || { echo "lapd demo: the cold-start run failed (exit ${rc}); logs in ${out}/graph_cold_start/logs" >&2; exit "$rc"; }
+echo "lapd demo: cold-start run metrics (with where and when the pool formed), trace and Figs. 7-9 in ${out}/graph_cold_start"

@@ -68,8 +68,8 @@ def launch(script: Path, *args: str, timeout: float = 300.0) -> subprocess.Compl
                           cwd=REPO, start_new_session=True)
 
 
-def offline(controller_file: Path):
-    scenario, params = load_scenario_and_parameters()
+def offline(controller_file: Path, scenario_file: str = ""):
+    scenario, params = load_scenario_and_parameters(scenario_file)
     return run_closed_loop(scenario, params, load_controller_config(controller_file)).metrics
 
 
@@ -77,15 +77,22 @@ def assert_close(graph: dict, sim: dict, key: str, rel: float) -> None:
     assert abs(graph[key] - sim[key]) <= rel * sim[key], f"{key}: graph {graph[key]:.5g} vs lapd-sim {sim[key]:.5g}"
 
 
-def test_lockstep_graph_reproduces_lapd_sim(tmp_path, config_dir):
-    """Same controller code, same spatial sample schedule: within 5 % of lapd-sim."""
+@pytest.mark.parametrize("scenario", ["paper_case_study", "cold_start"])
+def test_lockstep_graph_reproduces_lapd_sim(tmp_path, config_dir, scenario):
+    """Same controller code, same spatial sample schedule: within 5 % of lapd-sim; from the
+    paper's pre-heated pool and from a cold part (the pool forms under the model)."""
     run = tmp_path / "lockstep"
+    scenario_file = str(config_dir / "scenarios" / f"{scenario}.yaml")
     started = time.monotonic()
-    result = launch(LAUNCH_CELL, "--mode", "lockstep", "--out", str(run))
+    result = launch(LAUNCH_CELL, "--mode", "lockstep", "--scenario", scenario_file, "--out", str(run))
     wall = time.monotonic() - started
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     graph = json.loads((run / "metrics.json").read_text())
-    sim = offline(config_dir / "controller.yaml")
+    sim = offline(config_dir / "controller.yaml", scenario_file)
+    print(f"{scenario} lockstep: ignition {graph['ignition_position_mm']:.3f} mm / {graph['ignition_time_s']:.3f} s "
+          f"(lapd-sim {sim['ignition_position_mm']:.3f} mm / {sim['ignition_time_s']:.3f} s), max |e_H| "
+          f"{graph['max_abs_height_error_mm']:.4f} mm, mean |e_T| {graph['mean_abs_temperature_error_K']:.2f} K")
+    assert graph["ignition_position_mm"] == pytest.approx(sim["ignition_position_mm"], abs=0.07)
     assert_close(graph, sim, "max_abs_height_error_mm", 0.05)
     assert_close(graph, sim, "mean_abs_temperature_error_K", 0.05)
     assert graph["final_state"] == "DONE" and graph["nmpc_failures"] == 0
@@ -129,42 +136,66 @@ def test_realtime_graph_close_to_lapd_sim(tmp_path, config_dir):
     assert min(positions) >= 0.0 and max(positions) <= TRACK_MM + 0.05  # one sample of travel at most
 
 
-def fake_cell(report: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, str(REPO / "tests" / "fake_cell.py"), "--report", str(report), *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+def example_driver(report: Path, *params: str) -> subprocess.Popen:
+    """The example cell driver (docs/interfaces.md): its own process, the normal scheduler, the
+    contract only, a cold start (5 mm before the start point, at rest; the part at ambient)."""
+    args = sum((["-p", p] for p in (f"report_file:={report}", *params)), [])
+    return subprocess.Popen(["lapd-example-driver", "--ros-args", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+def stop_driver(driver: subprocess.Popen) -> str:
+    driver.send_signal(signal.SIGINT)
+    out, _ = driver.communicate(timeout=15)
+    return out
+
+
+def supervisor_log(run: Path) -> str:
+    return (run / "logs" / "supervisor.log").read_text()
+
+
+def faults(log: str) -> list[str]:
+    return [line for line in log.splitlines() if "-> FAULT" in line]
 
 
 def test_controllers_close_the_loop_on_a_cell_that_speaks_only_the_contract(tmp_path):
+    """The example driver, cold, 250/125/125 Hz, 0.1 m/s^2, eta 10 % above Table 1, against the
+    controllers' defaults: the track completes with the paper's errors and the laser on only over
+    [0, L] (to one pyrometer sample's travel)."""
     report = tmp_path / "cell.json"
-    cell = fake_cell(report, "--duration", "60")
+    driver = example_driver(report)
     try:
         result = launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--auto-start", "--out", str(tmp_path / "run"))
     finally:
-        cell.send_signal(signal.SIGINT)
-        cell.wait(timeout=10)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+        stop_driver(driver)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:] + supervisor_log(tmp_path / "run")
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["final_state"] == "DONE"
-    # The cell's eta_m and eta_q are 10 % off the model: the tube MPC still holds the profile
-    # (to the real-time graph's bounds of test_realtime_graph_close_to_lapd_sim).
-    assert metrics["max_abs_height_error_mm"] < 0.25 and metrics["mean_abs_temperature_error_K"] < 20.0
-    laser = json.loads(report.read_text())["laser_on_positions_mm"]
-    assert laser and min(laser) >= 0.0 and max(laser) <= TRACK_MM + 0.1
+    print(f"example driver, cold: max |e_H| {metrics['max_abs_height_error_mm']:.4f} mm, mean |e_T| "
+          f"{metrics['mean_abs_temperature_error_K']:.2f} K, pool at {metrics['ignition_position_mm']:.2f} mm, "
+          f"{metrics['ignition_time_s']:.3f} s after laser-on")
+    assert metrics["max_abs_height_error_mm"] <= 0.05 and metrics["mean_abs_temperature_error_K"] <= 5.5
+    assert 1.5 < metrics["ignition_position_mm"] < 4.0  # the pool formed under the model
+    data = json.loads(report.read_text())
+    [(on, off)] = data["laser_intervals_mm"]
+    [(v_on, v_off)] = data["laser_speeds_mm_s"]
+    travel = [v / data["rates_hz"]["pyrometer"] for v in (v_on, v_off)]
+    assert -travel[0] <= on <= travel[0] + 0.01 and TRACK_MM - 0.01 <= off <= TRACK_MM + travel[1]
+    assert data["final_position_mm"] > TRACK_MM + 2.0  # the run-out, then to rest
     assert_all_gone(started_pids(result.stdout))
 
 
 def test_controllers_wait_for_the_start_service(tmp_path):
     """Without --auto-start nothing moves: the laser stays off, the stage at rest."""
     report = tmp_path / "cell.json"
-    cell = fake_cell(report, "--duration", "20")
+    driver = example_driver(report)
     proc = subprocess.Popen(["bash", str(LAUNCH_CONTROLLERS), "--mode", "realtime", "--out", str(tmp_path / "run")],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
                             start_new_session=True)
     lines = []
     try:
-        # The graph's start-up takes from a few seconds to tens of seconds on a loaded 2-core
-        # machine: wait for the launch to say it waits, then watch that nothing moves.
-        deadline = time.monotonic() + 90
+        # The launch says when the controllers listen and the supervisor waits for the service.
+        deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             line = proc.stdout.readline()
             if not line:
@@ -172,45 +203,85 @@ def test_controllers_wait_for_the_start_service(tmp_path):
             lines.append(line)
             if "waiting for the start service" in line:
                 break
-        assert "waiting for the start service" in "".join(lines), "".join(lines)
-        time.sleep(5)
+        time.sleep(2.0)
         assert proc.poll() is None  # still waiting for /lapd/supervisor/start
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=20)
-        out = "".join(lines) + out
-        cell.send_signal(signal.SIGINT)
-        cell.wait(timeout=10)
-    assert json.loads(report.read_text())["laser_on_positions_mm"] == []
+        stop_driver(driver)
+    out = "".join(lines) + out
+    data = json.loads(report.read_text())
+    assert data["laser_intervals_mm"] == [] and data["final_position_mm"] == data["start_position_mm"]
+    assert "waiting for the start service" in out
     assert_all_gone(started_pids(out))
 
 
-def _pyrometer_loss_run(base: Path):
+def _driver_run(base: Path, *params: str, timeout: float = 120.0):
     report = base / "cell.json"
-    cell = fake_cell(report, "--duration", "25", "--stop-pyrometer-at-mm", "4.0")
+    driver = example_driver(report, *params)
     try:
         result = launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--auto-start", "--out", str(base / "run"),
-                        timeout=120)
+                        timeout=timeout)
     finally:
-        cell.send_signal(signal.SIGINT)
-        cell.wait(timeout=10)
-    log = (base / "run" / "logs" / "supervisor.log").read_text()
-    return result, json.loads(report.read_text()), log
+        stop_driver(driver)
+    return result, json.loads(report.read_text()), supervisor_log(base / "run")
 
 
 def test_pyrometer_loss_turns_the_laser_off_at_the_trip_limit(tmp_path):
     """The default two-level sensor policy, end to end through the launch script and a
     contract-only cell: a pyrometer that stops is held for, then lost after, the time the
     stage needs to travel 0.5 mm (0.1 s at the paper's 5 mm/s)."""
-    result, data, log = _pyrometer_loss_run(tmp_path)
-    fault = [line for line in log.splitlines() if "-> FAULT" in line]
+    result, data, log = _driver_run(tmp_path, "sensor_gap_topics:=pyrometer", "sensor_gap_at_m:=0.01",
+                                    "sensor_gap_s:=1000.0")
+    fault = faults(log)
     assert result.returncode != 0  # the track did not complete
     assert fault and "pyrometer temperature silent" in fault[0], log[-2000:]
+    assert "hold 1: pyrometer" in log  # held first
     assert data["laser_off_wall_s"] is not None, "the laser was never switched off"
     delay_ms = (data["laser_off_wall_s"] - data["last_pyrometer_wall_s"]) * 1e3
     trip_ms = float(re.search(r"trip limit ([0-9.]+) s", fault[0]).group(1)) * 1e3
     assert 100.0 <= trip_ms <= 250.0
     assert trip_ms <= delay_ms <= trip_ms + 50.0, f"laser off {delay_ms:.1f} ms after the last pyrometer sample"
+    assert_all_gone(started_pids(result.stdout))
+
+
+def test_a_60_ms_gap_of_every_sensor_holds_and_the_track_completes(tmp_path):
+    """A late sample is not a lost sensor: all three topics silent for 60 ms mid-track (more than
+    sensor_timeout_s, less than the 0.1 s trip at 5 mm/s): the commands are held, no FAULT."""
+    result, data, log = _driver_run(tmp_path, "sensor_gap_topics:=pyrometer ccd stage", "sensor_gap_at_m:=0.02",
+                                    "sensor_gap_s:=0.06")
+    assert result.returncode == 0, result.stdout[-2000:] + log[-3000:]
+    assert data["gap"] and 19.9 < data["gap"]["at_mm"] < 20.2
+    assert not faults(log) and re.search(r"hold \d+: .*late", log) and "hold over" in log
+    assert len(data["laser_intervals_mm"]) == 1  # the laser stayed on through the hold
+    assert_all_gone(started_pids(result.stdout))
+
+
+def test_half_a_second_of_sensor_silence_faults_with_the_laser_off(tmp_path):
+    result, data, log = _driver_run(tmp_path, "sensor_gap_topics:=ccd", "sensor_gap_at_m:=0.02", "sensor_gap_s:=0.5")
+    fault = faults(log)
+    assert result.returncode != 0
+    assert fault and "CCD layer height silent" in fault[0], log[-2000:]
+    [(on, off)] = data["laser_intervals_mm"]
+    # Off within the trip limit of the gap's start: 0.5 mm of travel, or 0.1 s at up to 9.6 mm/s.
+    assert 20.0 < off < 20.0 + 1.1
+    assert_all_gone(started_pids(result.stdout))
+
+
+def test_a_pool_that_never_forms_faults_with_the_ignition_reason_and_the_laser_off(tmp_path):
+    """A laser (or powder) failure: enabled at s = 0, the part never melts.  The supervisor goes to
+    FAULT at its ignition timeout (twice the model's melt-pool formation time, about 1.1 s) with a
+    reason that says the pool never formed, and switches the laser off."""
+    result, data, log = _driver_run(tmp_path, "laser_failure:=true")
+    fault = faults(log)
+    assert result.returncode != 0
+    assert fault and "no melt pool" in fault[0] and "pool never formed" in fault[0], log[-2000:]
+    timeout_s = float(re.search(r"ignition timeout ([0-9.]+) s", log).group(1))
+    assert 0.9 < timeout_s < 1.3
+    assert data["ignition_time_s"] is None
+    [(on, off)] = data["laser_intervals_mm"]
+    laser_on_s = data["laser_off_wall_s"] - data["laser_on_wall_s"]
+    assert timeout_s <= laser_on_s <= timeout_s + 0.1, f"laser on for {laser_on_s:.3f} s"
     assert_all_gone(started_pids(result.stdout))
 
 

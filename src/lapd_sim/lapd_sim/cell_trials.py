@@ -15,7 +15,8 @@ track, and prints one row per run:
   whether it lies in [0, L] widened by one sample's travel (one pyrometer period at the
   stage's speed at that moment);
 * where and when the pool formed (the driver's own pyrometer);
-* the driver's largest gap between two pyrometer publications.
+* the driver's largest gap between two pyrometer publications, and how often the supervisor
+  held the commands for a late sample.
 
 It writes ``trials.json`` with every row.  Exit 0 if every run met the thresholds
 (``--max-height-error-mm`` 0.05, ``--mean-temperature-error-K`` 5.5), 1 otherwise.
@@ -98,7 +99,9 @@ def one_run(index: int, out: Path, driver_params: list[str], launch_args: list[s
     metrics_file = run / "controllers" / "metrics.json"
     metrics = json.loads(metrics_file.read_text()) if metrics_file.exists() else {}
     row["final_state"] = metrics.get("final_state")
-    row["fault_reason"] = _fault_reason(run / "controllers" / "logs" / "supervisor.log")
+    log = run / "controllers" / "logs" / "supervisor.log"
+    row["fault_reason"] = _fault_reason(log)
+    row["holds"] = sum("]: hold " in line for line in log.read_text().splitlines()) if log.exists() else None
     trace = run / "controllers" / "trace.csv"
     row["max_height_error_mm"], row["mean_temperature_error_K"], row["samples"] = (
         trace_errors(trace, from_mm, track_mm) if trace.exists() else (math.nan, math.nan, 0))
@@ -136,7 +139,7 @@ def judge(row: dict, track_mm: float, max_height_mm: float, mean_temperature_K: 
 
 def table(rows: list[dict]) -> str:
     head = (f"{'run':>3} {'rc':>3} {'state':<6} {'max|e_H| mm':>11} {'mean|e_T| K':>11} {'laser on [mm]':>19} "
-            f"{'ignition':>17} {'pyro gap':>9} ok")
+            f"{'ignition':>17} {'pyro gap':>9} {'holds':>5} ok")
     lines = [head, "-" * len(head)]
     for r in rows:
         laser = " ".join(f"[{on:.3f},{off:.3f}]" if on is not None and off is not None else str([on, off])
@@ -146,7 +149,7 @@ def table(rows: list[dict]) -> str:
         gap = f"{r['pyrometer_gap_max_ms']:.1f} ms" if r["pyrometer_gap_max_ms"] is not None else "-"
         lines.append(f"{r['run']:>3} {r['launch_rc']:>3} {str(r['final_state']):<6} {r['max_height_error_mm']:>11.4f} "
                      f"{r['mean_temperature_error_K']:>11.2f} {laser:>19} {ignition:>17} {gap:>9} "
-                     f"{'yes' if r['ok'] else 'NO'}")
+                     f"{str(r['holds']):>5} {'yes' if r['ok'] else 'NO'}")
         if r["fault_reason"]:
             lines.append(f"    FAULT: {r['fault_reason']}")
     return "\n".join(lines)

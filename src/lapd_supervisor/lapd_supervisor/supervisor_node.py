@@ -228,6 +228,7 @@ class SupervisorNode(Node):
         self._published_state: State | None = None
         self._reported_transitions = 0
         self._plan_seen = False
+        self._was_holding = False
         self._next_liveness_s = 0.0
         self._auto_started = False
         self._auto_start_refusal = ""
@@ -360,6 +361,13 @@ class SupervisorNode(Node):
         self._try_auto_start(now)
         sent = self._publish_command(sup.step(now), force, assert_all)
         self._publish_state()
+        if sup.holding != self._was_holding:
+            self._was_holding = sup.holding
+            if sup.holding:
+                self.get_logger().warn(f"hold {sup.counters['holds']}: {', '.join(sup.hold_sensors)} late "
+                                       f"(> sensor_timeout_s {self.config.sensor_timeout_s:g} s): commands frozen")
+            elif sup.state is not State.FAULT:
+                self.get_logger().info(f"hold over: every sensor fresh again ({sup.hold_time_s:.3f} s held in all)")
         return sent
 
     # ------------------------------------------------------------ callbacks
