@@ -48,14 +48,20 @@ lapd-sim --case-study "${out}/case_study" || echo "lapd demo: some case-study ch
 echo
 echo "lapd demo: the paper case study on the ROS 2 graph in real time (plant, supervisor, NMPC,"
 echo "           ancillary loop, monitor; one process each) ..."
-# The demo's own run folder of an earlier demo goes (a run folder holds one run and its bag).
-rm -rf "${out}/graph_realtime"
-bash scripts/launch_cell.sh --mode realtime --out "${out}/graph_realtime" &
-child=$!
-rc=0
-wait "$child" || rc=$?
-child=""
-[ "$rc" -eq 0 ] || { echo "lapd demo: the graph run failed (exit ${rc}); logs in ${out}/graph_realtime/logs" >&2; exit "$rc"; }
+# graph_run NAME [launch_cell.sh args...]: one real-time graph run into ${out}/NAME (the demo's own
+# run folder of an earlier demo goes: a run folder holds one run and its bag); exits on failure.
+graph_run() {
+    local name="$1"
+    shift
+    rm -rf "${out:?}/${name}"
+    bash scripts/launch_cell.sh --mode realtime --out "${out}/${name}" "$@" &
+    child=$!
+    local rc=0
+    wait "$child" || rc=$?
+    child=""
+    [ "$rc" -eq 0 ] || { echo "lapd demo: the ${name} run failed (exit ${rc}); logs in ${out}/${name}/logs" >&2; exit "$rc"; }
+}
+graph_run graph_realtime
 echo "lapd demo: graph run metrics, trace and Figs. 7-9 in ${out}/graph_realtime"
 echo
 echo "lapd demo: the same metrics and figures again, from the run's rosbag2 (MCAP) bag alone:"
@@ -65,12 +71,5 @@ echo
 echo "lapd demo: the paper's track started cold, as a real cell starts (cold_start.yaml: stage at"
 echo "           rest before the start point, part at ambient, nothing deposited; the pool forms"
 echo "           under the model after laser-on), on the graph in real time ..."
-rm -rf "${out}/graph_cold_start"
-bash scripts/launch_cell.sh --mode realtime --scenario "${LAPD_CONFIG_DIR}/scenarios/cold_start.yaml" \
-    --out "${out}/graph_cold_start" &
-child=$!
-rc=0
-wait "$child" || rc=$?
-child=""
-[ "$rc" -eq 0 ] || { echo "lapd demo: the cold-start run failed (exit ${rc}); logs in ${out}/graph_cold_start/logs" >&2; exit "$rc"; }
+graph_run graph_cold_start --scenario "${LAPD_CONFIG_DIR}/scenarios/cold_start.yaml"
 echo "lapd demo: cold-start run metrics (with where and when the pool formed), trace and Figs. 7-9 in ${out}/graph_cold_start"
