@@ -236,7 +236,8 @@ class ExampleCellDriver(Node):
     # ------------------------------------------------------------ sensors
     def _physics(self) -> None:
         now = time.monotonic()
-        self.hardware.advance(min(now - self._last_physics, 0.05))
+        # The hardware does not pause when this process is not scheduled: all the time passes.
+        self.hardware.advance(min(now - self._last_physics, 1.0))
         self._last_physics = now
 
     def _silent(self, name: str, now: float) -> bool:

@@ -148,9 +148,9 @@ class SupervisorConfig:
     melting_temperature_K: float = 1809.0
     ignition_timeout_s: float = 1.0
     sensor_timeout_s: float = 0.04
-    sensor_trip_distance_m: float = 5.0e-4
-    sensor_trip_min_s: float = 0.1
-    sensor_trip_max_s: float = 0.25
+    sensor_trip_distance_m: float = 2.0e-3
+    sensor_trip_min_s: float = 0.3
+    sensor_trip_max_s: float = 0.45
     startup_timeout_s: float = 10.0
     proposal_timeout_s: float = 0.5
     nmpc_timeout_s: float = 0.6
