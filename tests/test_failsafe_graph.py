@@ -134,11 +134,6 @@ def test_sockets_on_loopback_and_nodes_die_with_a_killed_launch_script(tmp_path)
     assert "bag closed" in (run / "logs" / "recorder.log").read_text()
 
 
-# Graph cases not about the interlock timeouts run with lenient ones (see test_graph.LENIENT).
-LENIENT = ("--supervisor-param", "sensor_timeout_s:=1.0", "--supervisor-param", "proposal_timeout_s:=2.0",
-           "--supervisor-param", "nmpc_timeout_s:=3.0")
-
-
 def start_launch(script: Path, *args: str) -> subprocess.Popen:
     return subprocess.Popen(["bash", str(script), *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, cwd=REPO, start_new_session=True)
@@ -168,7 +163,7 @@ def wait_for_log(path: Path, text: str, timeout_s: float) -> None:
 
 def test_killed_recorder_ends_the_run_non_zero_and_the_bag_is_reindexed(tmp_path):
     run = tmp_path / "run"
-    proc = start_launch(LAUNCH_CELL, "--mode", "realtime", "--out", str(run), *LENIENT)
+    proc = start_launch(LAUNCH_CELL, "--mode", "realtime", "--out", str(run))  # the shipped timeouts
     lines: list[str] = []
     try:
         pids = read_until(proc, lines, lambda p: "plant" in p)
