@@ -107,6 +107,38 @@ def test_lockstep_graph_reproduces_lapd_sim(tmp_path, config_dir):
     print(f"lockstep graph wall time {wall:.1f} s")  # measured by bench.sh; reported, not asserted
 
 
+def test_lockstep_offset_free_graph_reproduces_lapd_sim(tmp_path, config_dir):
+    """--controller offset-free on the drift scenario in lockstep: lapd-sim's figures within
+    5 % (plus the table's resolution, 1e-4 mm and 0.005 K: the cell's cold start and stage
+    ramps move figures of a few hundredths of a kelvin by more than 5 %), the estimator's
+    state and covariance recorded in the bag, and its scales in trace.csv."""
+    from lapd_model.scenario import load_scenario
+    from lapd_sim.metrics import read_trace_csv
+    from lapd_sim.offset_free_benchmark import GRAPH_ATOL, scale_error_at
+
+    scenario_file = config_dir / "scenarios" / "drift.yaml"
+    run = tmp_path / "offset_free"
+    result = launch(LAUNCH_CELL, "--mode", "lockstep", "--controller", "offset-free", "--scenario",
+                    str(scenario_file), "--out", str(run))
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    graph = json.loads((run / "metrics.json").read_text())
+    scenario = load_scenario(scenario_file)
+    sim = run_closed_loop(scenario, scenario.nominal_parameters(), load_controller_config(), "offset-free")
+    for key in ("max_abs_height_error_mm", "mean_abs_temperature_error_K"):
+        assert abs(graph[key] - sim.metrics[key]) <= 0.05 * sim.metrics[key] + GRAPH_ATOL[key], \
+            f"{key}: graph {graph[key]:.5g} vs lapd-sim {sim.metrics[key]:.5g}"
+    assert graph["mean_abs_temperature_error_K"] <= 1.0 and graph["tube_containment_fraction"] >= 0.99
+    trace = read_trace_csv(run / "trace.csv")
+    assert scale_error_at(trace, 5e-3, scenario) <= 0.02
+    s_end = trace.s_m[-1]
+    assert abs(trace.eta_q_scale_est[-1] - scenario.plant_scales_at(s_end)[1]) <= 0.01
+    info = subprocess.run(["lapd-bag", "info", str(run / "bag")], capture_output=True, text=True, timeout=60)
+    assert info.returncode == 0, info.stderr
+    line = next(line for line in info.stdout.splitlines() if "/lapd/estimator/state" in line)
+    assert int(line.split()[2]) >= 1000  # one per sample of the track
+    assert_all_gone(started_pids(result.stdout))
+
+
 def _realtime_run(run: Path):
     result = launch(LAUNCH_CELL, "--mode", "realtime", "--out", str(run), *LENIENT)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
