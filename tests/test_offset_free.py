@@ -298,3 +298,29 @@ def test_offset_free_benchmark_meets_its_targets(tmp_path):
     assert paper["tube"]["metrics"]["max_abs_height_error_mm"] > 0.01  # the tube MPC alone keeps the offset
     assert rows["drift_M8"]["runs"]["offset-free"]["metrics"]["mean_abs_temperature_error_K"] <= 1.0
     assert (tmp_path / "drift_M8" / "offset-free" / "trace.csv").is_file()
+
+
+def test_loop_estimator_runs_only_with_a_melt_pool_and_uses_the_stage_travel(params):
+    """The loop's estimator: no melt pool (before ignition, after laser off) restarts it with
+    the nominal scales; between samples it predicts with the stage's mean speed (travel over
+    time), which is the held command in lapd-sim and the ramping stage in a cell."""
+    from lapd_ancillary.estimator import DriftStateEstimator
+    from lapd_model.sampling import Measurement
+
+    estimator = DriftStateEstimator(params, EstimatorConfig(), 0.25e-3 / 8)
+    cold = estimator.update(Measurement(0.0, -1e-3, 0.0, 0.0, 300.0), 0.0, 0.0)
+    assert cold.disturbance == NOMINAL_SCALES and cold.filter is None and math.isnan(cold.scale_std[0])
+    plant = SimulatedPlant(params.scaled(1.1, 0.9), 0.7e-3, 2000.0)
+    power, command = 850.0, 5e-3
+    position, estimate = 0.0, None
+    for i in range(300):
+        height, temperature = plant.measure()
+        estimate = estimator.update(Measurement(plant.time_s, position, command, height, temperature),
+                                    power, command)
+        actual = 0.8 * command  # the stage lags its command: the filter must use what it did
+        plant.advance(power, actual, 0.006)
+        position += actual * 0.006
+    assert_allclose(estimate.disturbance, (1.1, 0.9), rtol=2e-3)
+    assert estimate.filter is not None and estimate.height_m == pytest.approx(plant.state[0], rel=1e-2)
+    estimator.update(Measurement(plant.time_s, position, 0.0, 0.0, 500.0), 0.0, 0.0)  # laser off
+    assert estimator.filter.estimate is None and estimator.filter.scales == NOMINAL_SCALES
