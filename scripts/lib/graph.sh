@@ -1,5 +1,5 @@
 # shellcheck shell=bash
-# Shared by launch_cell.sh and launch_controllers.sh: argument parsing, starting the node
+# Shared by launch_cell.sh, launch_controllers.sh and identify_cell.sh: argument parsing, starting the node
 # processes (one process and one log per node), waiting for the track, and the
 # laser-first shutdown.  Only processes this script started are signalled, by PID.
 
@@ -180,7 +180,8 @@ ORDER=()
 # Raising priority needs privileges; without them the nodes run at the default priority.
 # The recorder too: a reliable reader whose process is starved delays its acknowledgements,
 # and a reliable writer with a full history then blocks (the ancillary's proposals, say).
-declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5 [nmpc]=-5 [recorder]=-5)
+# The identification experiment's input sequence (identify_cell.sh) takes the ancillary's place.
+declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5 [experiment]=-5 [nmpc]=-5 [recorder]=-5)
 # Real time: the control loop (the interlock, the simulated sensors, the fast loop) runs under
 # SCHED_FIFO where the machine allows it, as on a real-time cell controller: a waking loop
 # process preempts the NMPC's solve, the recorder and the monitor at once, instead of waiting
@@ -190,7 +191,7 @@ declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5 [nmpc]=-5 [reco
 # throttling keeps 5 % of every core for the rest.  LAPD_SCHED=nice: nice levels only.
 # The NMPC below them: its solve yields to the loop but not to the recorder, the monitor or
 # other work on the machine (the solve's p99 inside the graph, docs/graph.md).
-declare -A RT_PRIORITY=([supervisor]=30 [plant]=25 [ancillary]=20 [nmpc]=10)
+declare -A RT_PRIORITY=([supervisor]=30 [plant]=25 [ancillary]=20 [experiment]=20 [nmpc]=10)
 sched_prefix() {
     local n="${NICENESS[$1]:-0}"
     # nice runs the command (exit 0) even when it may not raise the priority: test for its warning
@@ -306,7 +307,10 @@ on_signal() {
     exit "$2"
 }
 
-# Wait until the monitor reports the track done (its exit code), a node dies, or the timeout.
+# The node whose exit ends the run, with the run's result as its exit code: the run monitor
+# (identify_cell.sh: the experiment's input sequence).
+END_NODE=monitor
+# Wait until the END_NODE reports the track done (its exit code), a node dies, or the timeout.
 wait_for_track() {
     local start=$SECONDS name pid rc
     while :; do
@@ -316,16 +320,16 @@ wait_for_track() {
             recorder_died
             return 12
         fi
-        if ! alive "${PIDS[monitor]}"; then
-            rc=0; wait "${PIDS[monitor]}" || rc=$?
-            unset 'PIDS[monitor]'
-            ORDER=("${ORDER[@]/monitor}")
+        if ! alive "${PIDS[$END_NODE]}"; then
+            rc=0; wait "${PIDS[$END_NODE]}" || rc=$?
+            unset "PIDS[$END_NODE]"
+            ORDER=("${ORDER[@]/$END_NODE}")
             return "$rc"
         fi
         for name in "${ORDER[@]}"; do
-            # The monitor's exit is the track's end, handled above: had it exited between that
+            # The END_NODE's exit is the track's end, handled above: had it exited between that
             # check and this loop, it would read here as a node that died mid-run.
-            [ -z "$name" ] || [ "$name" = monitor ] && continue
+            [ -z "$name" ] || [ "$name" = "$END_NODE" ] && continue
             pid="${PIDS[$name]}"
             if ! alive "$pid"; then
                 rc=0; wait "$pid" || rc=$?
@@ -345,13 +349,17 @@ wait_for_track() {
     done
 }
 
+# What a finished run left (a script may redefine it): the metrics table of metrics.json.
+run_succeeded() {
+    [ -f "$out/metrics.json" ] && python -m lapd_sim.launch_info summary "$out/metrics.json"
+}
+
 finish() {  # finish RC
     local rc="$1" kept=()
     for name in "${ORDER[@]}"; do [ -n "$name" ] && kept+=("$name"); done
     ORDER=("${kept[@]}")
     shutdown_graph
-    if [ "$rc" -eq 0 ] && [ -f "$out/metrics.json" ]; then
-        python -m lapd_sim.launch_info summary "$out/metrics.json"
+    if [ "$rc" -eq 0 ] && run_succeeded; then
         echo "lapd: run folder ${out}"
     else
         echo "lapd: run failed (code ${rc}); logs in ${out}/logs" >&2

@@ -3,7 +3,7 @@
 <package format="3">
   <name>lapd_identification</name>
   <version>0.1.0</version>
-  <description>Parameter identification (paper Sec. 2.3) for the lapd laser cladding cell: step experiment, open-loop step driver, Nelder-Mead fit of Theta from a rosbag2 bag.</description>
+  <description>Parameter identification (paper Sec. 2.3) for the lapd laser cladding cell: step experiment, its input sequence as proposals to the supervisor, Nelder-Mead fit of Theta from a rosbag2 bag.</description>
   <maintainer email="maintainers@lapd.dev">lapd maintainers</maintainer>
   <license>Apache-2.0</license>
 

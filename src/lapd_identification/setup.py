@@ -20,7 +20,7 @@ setup(
     entry_points={
         'console_scripts': [
             'lapd-identify = lapd_identification.cli:main',
-            'lapd-step-driver-node = lapd_identification.step_driver_node:main',
+            'lapd-experiment-node = lapd_identification.experiment_node:main',
         ],
     },
 )

@@ -11,7 +11,7 @@ Topics (``lapd_msgs_py.topics``):
   (deg C on the wire, converted to K), at their header stamps (the measurement time);
 * optional: ``/lapd/stage/joint_states`` (velocity of joint ``"track"``: the applied speed).
 
-A lockstep bag (one with ``/lapd/sim/step_done``, from ``identify_experiment.sh --mode
+A lockstep bag (one with messages on ``/lapd/sim/step_done``, from ``identify_experiment.sh --mode
 lockstep``) gives the exact input timing: the commands published before the answer to the
 sample stamped t_k are the ones the plant integrated from t_k on, so each takes that stamp
 (read in publication order, with the ``mcap`` reader of :mod:`lapd_bag.bag_reader`).
@@ -116,7 +116,8 @@ def read_recording(path: str | Path) -> Recording:
     finally:
         reader.close()
 
-    if topics.STEP_DONE_TOPIC in present:
+    # lockstep: answers were recorded (a real-time supervisor offers the topic but never publishes on it)
+    if counts.get(topics.STEP_DONE_TOPIC, 0) > 0:
         series.update(lockstep_command_series(path))
 
     def arr(topic, i):

@@ -145,8 +145,8 @@ def main(argv: list[str] | None = None) -> int:
         "weights": {"alpha_height_per_m2": alpha[0], "alpha_temperature_per_K2": alpha[1],
                     "rule": "1 / variance of the measured output over the fit window"},
         "fit_window_s": [lo, hi],
-        "fit_rule": "laser on (enable true, power command > 0) and applied stage speed >= speed_min_m_per_s of U; "
-                    "longest contiguous interval",
+        "fit_rule": "laser on (enable true, power command > 0), melt pool formed (a pyrometer sample > T_m since "
+                    "laser-on) and applied stage speed >= speed_min_m_per_s of U; longest contiguous interval",
         "grid_dt_s": data.dt_s,
         "initial_state": {"height_m": data.initial_state[0], "temperature_K": data.initial_state[1]},
         "residual_rms": {"height_m": noise[0], "temperature_K": noise[1]},

@@ -187,6 +187,105 @@ def write_experiment(experiment: StepExperiment, path: str | Path) -> None:
                           + yaml.safe_dump(experiment.to_mapping(), sort_keys=False))
 
 
+# --------------------------------------------------------------------------- the program
+
+
+#: Rate limits of the program's proposals: half the supervisor's actuator limits
+#: (``SupervisorConfig``: 20000 W/s, 0.5 m/s^2).  The program ramps on the sample stamps while
+#: the supervisor limits on its own clock at each arrival; at half the limit the arrival jitter
+#: of a loaded machine never makes the supervisor clamp a proposal, so the recorded commands
+#: are the program's own (a 1000 W step ramps in 0.1 s, an 8 mm/s step in 32 ms).
+PROGRAM_MAX_POWER_RATE_W_PER_S = 10000.0
+PROGRAM_MAX_SPEED_RATE_M_PER_S2 = 0.25
+
+
+class ExcitationProgram:
+    """The experiment as a controller's proposals, one per sensor sample (pure, no ROS).
+
+    Phases, decided by the samples alone (the contract's topics, nothing of the cell):
+
+    * ``ignition``: until the first sample at s >= 0 that shows a melt pool
+      (T > T_m: Eq. 2 deposits nothing below it), the first segment's input (the
+      start-up input).  It is proposed in IDLE and RUN_UP too (the supervisor's start
+      interlock needs a control loop that answers the sensors); a cold cell forms its pool
+      under it after laser-on at s = 0.
+    * ``running``: the segments, timed from the stamp of that first melt-pool sample.
+    * ``done``: after the last segment its input is held; the supervisor switches the
+      laser off at the track end (the experiment's scenario sizes the track for it,
+      :func:`experiment_track_length_m`).
+
+    Every proposal moves from the previous one by at most the rate limits times the time
+    between the two sample stamps, so steps become ramps the supervisor passes unclamped.
+
+    Parameters
+    ----------
+    experiment : StepExperiment
+    melting_temperature_K : float
+        T_m [K].
+    max_power_rate_W_per_s, max_speed_rate_m_per_s2 : float
+        Rate limits of the proposals.
+    """
+
+    def __init__(self, experiment: StepExperiment, melting_temperature_K: float,
+                 max_power_rate_W_per_s: float = PROGRAM_MAX_POWER_RATE_W_PER_S,
+                 max_speed_rate_m_per_s2: float = PROGRAM_MAX_SPEED_RATE_M_PER_S2) -> None:
+        for name, value in (("melting_temperature_K", melting_temperature_K),
+                            ("max_power_rate_W_per_s", max_power_rate_W_per_s),
+                            ("max_speed_rate_m_per_s2", max_speed_rate_m_per_s2)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                    math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"{name} = {value!r}: must be a number > 0")
+        self.experiment = experiment
+        self.melting_temperature_K = float(melting_temperature_K)
+        self.max_power_rate_W_per_s = float(max_power_rate_W_per_s)
+        self.max_speed_rate_m_per_s2 = float(max_speed_rate_m_per_s2)
+        self.phase = "ignition"
+        self.ignition_stamp_s: float | None = None
+        self.segment = -1
+        self._last: tuple[float, float, float] | None = None  # (stamp, power, speed)
+
+    def target(self, stamp_s: float) -> tuple[float, float]:
+        """The step input (q [W], v [m/s]) the program aims at for ``stamp_s``."""
+        if self.ignition_stamp_s is None:
+            first = self.experiment.segments[0]
+            return first.power_W, first.speed_m_per_s
+        power, speed = self.experiment.inputs_at(stamp_s - self.ignition_stamp_s)
+        return float(power), float(speed)
+
+    def answer(self, stamp_s: float, temperature_K: float, position_m: float | None) -> tuple[float, float]:
+        """The proposal (q [W], v [m/s]) answering the sample stamped ``stamp_s`` [s]."""
+        if (self.ignition_stamp_s is None and position_m is not None and position_m >= 0.0
+                and math.isfinite(temperature_K) and temperature_K > self.melting_temperature_K):
+            self.ignition_stamp_s = float(stamp_s)
+            self.phase = "running"
+        if self.ignition_stamp_s is not None:
+            elapsed = stamp_s - self.ignition_stamp_s
+            index = int(np.clip(np.searchsorted(self.experiment.boundaries_s, elapsed, side="right") - 1,
+                                0, len(self.experiment.segments) - 1))
+            self.segment = index
+            if elapsed >= self.experiment.duration_s:
+                self.phase = "done"
+        power, speed = self.target(stamp_s)
+        if self._last is not None:
+            last_stamp, last_power, last_speed = self._last
+            dt = max(stamp_s - last_stamp, 0.0)
+            dp, dv = self.max_power_rate_W_per_s * dt, self.max_speed_rate_m_per_s2 * dt
+            power = min(max(power, last_power - dp), last_power + dp)
+            speed = min(max(speed, last_speed - dv), last_speed + dv)
+        if self._last is None or stamp_s >= self._last[0]:
+            self._last = (float(stamp_s), float(power), float(speed))
+        return float(power), float(speed)
+
+
+def experiment_track_length_m(experiment: StepExperiment, ignition_allowance_s: float) -> float:
+    """Track length [m] that holds the whole experiment: the travel at the first segment's
+    speed during ``ignition_allowance_s`` (the longest ignition the supervisor allows), then
+    every segment's travel, and one more first-segment second of margin for the ramps."""
+    first = experiment.segments[0]
+    travel = sum(seg.duration_s * seg.speed_m_per_s for seg in experiment.segments)
+    return float(first.speed_m_per_s * (ignition_allowance_s + 1.0) + travel)
+
+
 # --------------------------------------------------------------------------- true plant
 
 

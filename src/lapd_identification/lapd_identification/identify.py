@@ -8,7 +8,9 @@ Pipeline (paper Sec. 2.3):
    measured stage velocity if it was recorded.
 2. :func:`prepare`: the **fit window** and a uniform time grid over it.  Rule: data are
    used only while the laser is on (latest enable ``true`` and latest power command
-   > 0) **and** the stage moves inside U (applied speed >= ``speed_min_m_per_s`` of the
+   > 0), **after the melt pool has formed** (a pyrometer sample above T_m since laser-on:
+   a cold cell heats as a solid first, which the model does not describe) **and** while
+   the stage moves inside U (applied speed >= ``speed_min_m_per_s`` of the
    parameter file, 2 mm/s): the model needs v > 0 (Remark 3) and describes a melt pool
    only while the laser is on.  The window is the longest contiguous interval where the
    rule holds.  The applied speed is the speed command held and rate-limited like the
@@ -231,8 +233,27 @@ class FitData:
         return float(self.height_m[0]), float(self.temperature_K[0])
 
 
+def _pool_formed(rec: Recording, params: ModelParameters, t: np.ndarray, on: np.ndarray) -> np.ndarray:
+    """At times ``t``: the laser on and a pyrometer sample above T_m since it switched on.
+
+    A cold cell has no melt pool at laser-on; until the first sample shows one (Eq. 2
+    deposits nothing below T_m) the part heats as a solid, which the model does not describe.
+    """
+    rise = np.flatnonzero(on & ~np.concatenate([[False], on[:-1]]))
+    if rise.size == 0:
+        return np.zeros_like(on)
+    on_since = t[rise][np.clip(np.searchsorted(rise, np.arange(t.size), side="right") - 1, 0, None)]
+    hot = rec.temperature_time_s[rec.temperature_K > params.melting_temperature_K]
+    if hot.size == 0:
+        return np.zeros_like(on)
+    k = np.searchsorted(hot, t + 1e-12, side="right") - 1
+    latest_hot = np.where(k >= 0, hot[np.clip(k, 0, None)], -np.inf)
+    return on & (latest_hot >= on_since - 1e-12)
+
+
 def fit_window(rec: Recording, params: ModelParameters, resolution_s: float = 5e-4) -> tuple[float, float]:
-    """Longest interval with the laser on and the stage moving inside U (see the module docstring)."""
+    """Longest interval with the laser on, a melt pool formed and the stage moving inside U
+    (see the module docstring)."""
     starts = [a[0] for a in (rec.height_time_s, rec.temperature_time_s) if a.size]
     ends = [a[-1] for a in (rec.height_time_s, rec.temperature_time_s) if a.size]
     if len(starts) < 2:
@@ -241,11 +262,17 @@ def fit_window(rec: Recording, params: ModelParameters, resolution_s: float = 5e
     if t1 <= t0:
         raise IdentificationError("height and temperature samples do not overlap in time")
     t = np.arange(t0, t1 + 0.5 * resolution_s, resolution_s)
-    ok = _laser_on(rec, t) & (_applied_speed(rec, t) >= params.speed_min_m_per_s * (1.0 - 1e-9))
+    on = _laser_on(rec, t)
+    ok = on & (_applied_speed(rec, t) >= params.speed_min_m_per_s * (1.0 - 1e-9))
     if not ok.any():
         raise IdentificationError(
             "no fit window: the laser is never on while the stage moves at >= "
             f"{params.speed_min_m_per_s * 1e3:g} mm/s (lower speed bound of U)")
+    ok &= _pool_formed(rec, params, t, on)
+    if not ok.any():
+        raise IdentificationError(
+            f"no fit window: the pyrometer never shows a melt pool (T > T_m = {params.melting_temperature_K:g} K) "
+            "while the laser is on and the stage moves inside U")
     # longest run of True
     padded = np.concatenate([[False], ok, [False]])
     edges = np.flatnonzero(np.diff(padded.astype(int)))

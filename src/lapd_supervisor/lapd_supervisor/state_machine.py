@@ -101,6 +101,11 @@ class SupervisorConfig:
     temperature_range_K, height_range_m, position_range_m : (float, float)
         Plausible sensor ranges (the temperature's lower bound only in DEPOSIT;
         the height's lower bound has a -0.1 mm allowance for noise).
+    require_plans : bool
+        Whether DEPOSIT needs the NMPC (its plans, its liveness, its plan topic matched
+        before a start).  False for an open-loop input sequence that proposes without
+        plans, the identification experiment (``scripts/identify_cell.sh``); every other
+        interlock stays.
     """
 
     track_length_m: float
@@ -121,6 +126,7 @@ class SupervisorConfig:
     temperature_range_K: tuple[float, float] = (200.0, 3500.0)
     height_range_m: tuple[float, float] = (-1e-4, 5e-3)
     position_range_m: tuple[float, float] = (-1.0, 2.0)
+    require_plans: bool = True
 
     def __post_init__(self) -> None:
         _check_config(self)
@@ -150,6 +156,15 @@ _PAIRS = {
 }
 
 
+_FLAGS = {"require_plans": "the NMPC's plans are required in DEPOSIT (false: an open-loop input sequence)"}
+
+
+def _check_flag(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name} = {value!r}: must be true or false ({_FLAGS[name]})")
+    return value
+
+
 def _check_pair(name: str, value: Any) -> tuple[float, float]:
     doc = _PAIRS[name]
     if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2:
@@ -165,6 +180,8 @@ def _check_config(c: SupervisorConfig) -> None:
         value = getattr(c, f.name)
         if f.name in _PAIRS:
             object.__setattr__(c, f.name, _check_pair(f.name, value))
+        elif f.name in _FLAGS:
+            object.__setattr__(c, f.name, _check_flag(f.name, value))
         else:
             object.__setattr__(c, f.name, _NUMBERS[f.name].check(value, ""))
     if c.power_min_W >= c.power_max_W:
@@ -210,7 +227,12 @@ def supervisor_config_from_mapping(mapping: Mapping[str, Any], where: str = "") 
         check_keys(mapping, names, "")
         values: dict[str, Any] = {}
         for key, value in mapping.items():
-            values[key] = _check_pair(key, value) if key in _PAIRS else _NUMBERS[key].check(value, "")
+            if key in _PAIRS:
+                values[key] = _check_pair(key, value)
+            elif key in _FLAGS:
+                values[key] = _check_flag(key, value)
+            else:
+                values[key] = _NUMBERS[key].check(value, "")
         for key in names[:7]:
             if key not in values:
                 raise ConfigError(f"missing key {key} ({_NUMBERS[key].doc})")
@@ -410,7 +432,7 @@ class Supervisor:
         # Plans are requested only on the track; a plan topic not matched yet would first be
         # noticed as "NMPC plan silent" shortly after the start point (DDS matching can lag
         # a second or more on a loaded machine), so wait for it here.
-        if not self._nmpc_connected:
+        if self.config.require_plans and not self._nmpc_connected:
             return False, "start refused: the NMPC's plan topic is not connected yet"
         self._proposal = None
         self._proposal_time = None
@@ -468,7 +490,7 @@ class Supervisor:
                     return
         if state is State.DEPOSIT:
             entered = self._state_since if self._state_since is not None else now
-            if not self._nmpc_alive:
+            if self.config.require_plans and not self._nmpc_alive:
                 self._fault(now, "NMPC not alive (no publisher of the reference plan)")
                 return
             pt = self._proposal_time
@@ -486,7 +508,7 @@ class Supervisor:
                 return
             lt = self._plan_time
             since = lt if lt is not None and lt >= entered else entered
-            if now - since > c.nmpc_timeout_s:
+            if c.require_plans and now - since > c.nmpc_timeout_s:
                 self._fault(now, f"NMPC plan silent: {now - since:.4f} s > nmpc_timeout_s {c.nmpc_timeout_s:g} s")
                 return
 

@@ -79,7 +79,7 @@ NMPC_LIVENESS_PERIOD_S = 0.05
 _DEFAULTS = {f: SupervisorConfig.__dataclass_fields__[f].default for f in (
     "max_power_rate_W_per_s", "max_speed_rate_m_per_s2", "stop_lookahead_m", "sensor_timeout_s",
     "startup_timeout_s", "proposal_timeout_s", "nmpc_timeout_s", "temperature_limit_K",
-    "temperature_range_K", "height_range_m", "position_range_m")}
+    "temperature_range_K", "height_range_m", "position_range_m", "require_plans")}
 _DOCS = {
     "max_power_rate_W_per_s": "laser power rate limit in DEPOSIT, W/s",
     "max_speed_rate_m_per_s2": "stage speed command rate limit in DEPOSIT, m/s^2",
@@ -92,6 +92,7 @@ _DOCS = {
     "temperature_range_K": "plausible pyrometer range [low, high], K (low applies in DEPOSIT only)",
     "height_range_m": "plausible layer height range [low, high], m",
     "position_range_m": "plausible stage position range [low, high], m",
+    "require_plans": "DEPOSIT needs the NMPC's plans (false: an open-loop input sequence proposes without plans)",
 }
 
 

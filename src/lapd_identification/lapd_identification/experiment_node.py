@@ -1,0 +1,205 @@
+"""``lapd-experiment-node``: the identification experiment as a controller's proposals.
+
+The experiment's input sequence (:class:`~lapd_identification.experiment.ExcitationProgram`:
+the step experiment of Fig. 4 after the melt pool has formed) takes the ancillary loop's
+place in the graph: it answers every pyrometer sample with a proposal on
+``/lapd/ancillary/proposal`` stamped with the sample's stamp, and the supervisor, the only
+publisher of the actuator topics, checks, clamps, rate-limits and gates it with every
+interlock of a run (start service, ignition, sensor staleness, proposal silence, FAULT).
+The supervisor runs with ``require_plans:=false``: there are proposals but no plans.
+
+It answers in IDLE and RUN_UP too (the supervisor's start interlock needs a control loop
+that hears the sensors).  It reads ``/lapd/supervisor/state`` (latched) and exits 0 once the
+supervisor reaches DONE after a DEPOSIT, 3 when it reports FAULT, so a launch script waits
+for it as it waits for the run monitor.  It writes ``experiment_run.json`` into ``out_dir``
+(if given): the stamp of the first melt-pool sample and of each segment's start.
+
+Parameters: ``experiment_file`` ('' = the default experiment), ``params_file`` ('' = the
+default: T_m and the actuator box U, which the experiment must lie in), the program's rate
+limits ``max_power_rate_W_per_s`` and ``max_speed_rate_m_per_s2``, ``out_dir``,
+``realtime_priority``.  A bad parameter or experiment: exit 2.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+from pathlib import Path
+
+import rclpy
+from geometry_msgs.msg import Vector3Stamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import JointState, Temperature
+from std_msgs.msg import String
+
+from lapd_identification.experiment import (
+    PROGRAM_MAX_POWER_RATE_W_PER_S,
+    PROGRAM_MAX_SPEED_RATE_M_PER_S2,
+    ExcitationProgram,
+    load_experiment,
+)
+from lapd_model.parameters import load_model_parameters
+from lapd_model.validation import ConfigError
+from lapd_msgs_py import packing, qos, topics
+from lapd_msgs_py.executor import LeanExecutor
+from lapd_msgs_py.node_params import NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority
+
+NODE_NAME = "lapd_experiment"
+EXIT_DONE, EXIT_FAULT = 0, 3
+
+
+class ExperimentNode(Node):
+    """Proposals of the identification experiment, one per pyrometer sample."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **{**NODE_OPTIONS, **kwargs})
+
+        def declare(name, default, doc):
+            return self.declare_parameter(name, default, ParameterDescriptor(description=doc,
+                                                                             dynamic_typing=True)).value
+
+        experiment_file = declare("experiment_file", "", "step experiment YAML ('' = the default experiment)")
+        params_file = declare("params_file", "", "model parameter YAML: T_m and U ('' = the default file)")
+        out_dir = declare("out_dir", "", "folder for experiment_run.json ('' = none)")
+        power_rate = declare("max_power_rate_W_per_s", PROGRAM_MAX_POWER_RATE_W_PER_S,
+                             "rate limit of the proposed power, W/s")
+        speed_rate = declare("max_speed_rate_m_per_s2", PROGRAM_MAX_SPEED_RATE_M_PER_S2,
+                             "rate limit of the proposed speed, m/s^2")
+        for name, value in (("experiment_file", experiment_file), ("params_file", params_file),
+                            ("out_dir", out_dir)):
+            if not isinstance(value, str):
+                raise ConfigError(f"parameter {name} = {value!r}: must be a string")
+        self.realtime_priority = declare_realtime_priority(self)
+        try:
+            params = load_model_parameters(params_file or None)
+        except ConfigError as exc:
+            raise ConfigError(f"parameter params_file = {params_file!r}: {exc}") from None
+        try:
+            experiment = load_experiment(experiment_file or None)
+        except ConfigError as exc:
+            raise ConfigError(f"parameter experiment_file = {experiment_file!r}: {exc}") from None
+        problems = experiment.check(params)
+        if problems:
+            raise ConfigError(f"parameter experiment_file = {experiment_file!r}: " + "; ".join(problems))
+        try:
+            self.program = ExcitationProgram(experiment, params.melting_temperature_K, power_rate, speed_rate)
+        except ConfigError as exc:
+            raise ConfigError(f"parameter {exc}") from None
+        self._out = Path(out_dir) if out_dir else None
+        self.exit_code: int | None = None
+        self._deposited = False
+        self._position_m: float | None = None
+        self._velocity_m_per_s = 0.0
+        self._stage_stamp_s = 0.0
+        self._last_stamp_ns = -1
+        self._segment_starts: list[float] = []
+        self._proposal_pub = self.create_publisher(Vector3Stamped, topics.ANCILLARY_PROPOSAL_TOPIC,
+                                                   qos.command_qos())
+        self.create_subscription(Temperature, topics.PYROMETER_TOPIC, self._on_temperature, qos.sensor_qos())
+        self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, qos.sensor_qos())
+        self.create_subscription(String, topics.SUPERVISOR_STATE_TOPIC, self._on_state, qos.latched_qos())
+        self.get_logger().info(
+            f"experiment: {len(experiment.segments)} segments, {experiment.duration_s:.2f} s after the melt pool "
+            f"forms (T > {params.melting_temperature_K:g} K); rate limits {power_rate:g} W/s, "
+            f"{speed_rate:g} m/s^2")
+
+    def _on_stage(self, msg: JointState) -> None:
+        try:
+            self._position_m, self._velocity_m_per_s, self._stage_stamp_s = packing.stage_from_msg(msg)
+        except ValueError:
+            return  # the supervisor faults on a malformed stage sample
+
+    def _on_temperature(self, msg: Temperature) -> None:
+        temperature_K, stamp_s = packing.temperature_from_msg(msg)
+        stamp_ns = int(round(stamp_s * 1e9))
+        if stamp_ns <= self._last_stamp_ns:
+            return  # a re-published (lockstep) or reordered sample: answered already
+        self._last_stamp_ns = stamp_ns
+        position = self._position_m
+        if position is not None:
+            # the stage position at the pyrometer's stamp (the CCD/stage may run at another rate)
+            position += self._velocity_m_per_s * max(stamp_s - self._stage_stamp_s, 0.0)
+        before = self.program.segment
+        power, speed = self.program.answer(stamp_s, temperature_K, position)
+        if self.program.segment != before:
+            self._segment_starts.append(stamp_s)
+            seg = self.program.experiment.segments[self.program.segment]
+            self.get_logger().info(
+                f"segment {self.program.segment + 1}/{len(self.program.experiment.segments)}: "
+                f"q = {seg.power_W:g} W, v = {seg.speed_m_per_s * 1e3:g} mm/s"
+                + (" (melt pool formed)" if before < 0 else ""))
+        self._proposal_pub.publish(packing.proposal_msg(power, speed, position if position is not None else 0.0,
+                                                        stamp_s))
+
+    def _on_state(self, msg: String) -> None:
+        state = packing.state_from_msg(msg)
+        if state == "DEPOSIT":
+            self._deposited = True
+        elif state == "FAULT":
+            self.get_logger().error("the supervisor reported FAULT: experiment ended (laser off)")
+            self.exit_code = EXIT_FAULT
+        elif state == "DONE" and self._deposited:
+            if self.program.phase != "done":
+                self.get_logger().warning(
+                    f"the track ended in phase {self.program.phase} (segment {self.program.segment + 1}): "
+                    f"the experiment is incomplete")
+            self.get_logger().info("experiment done")
+            self.exit_code = EXIT_DONE
+
+    def write_summary(self) -> None:
+        if self._out is None:
+            return
+        summary = {
+            "melt_pool_stamp_s": self.program.ignition_stamp_s,
+            "segment_start_stamps_s": self._segment_starts,
+            "phase": self.program.phase,
+            "experiment": self.program.experiment.to_mapping(),
+        }
+        self._out.mkdir(parents=True, exist_ok=True)
+        (self._out / "experiment_run.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
+class _Signal:
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def __call__(self, signum, _frame) -> None:
+        self.signum = signum
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``lapd-experiment-node``: 0 done, 3 FAULT, 1 interrupted, 2 bad input."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    request = _Signal()
+    signal.signal(signal.SIGINT, request)
+    signal.signal(signal.SIGTERM, request)
+    node = None
+    rc = 1
+    try:
+        node = ExperimentNode()
+        enter_realtime_priority(node, node.realtime_priority)
+        executor = LeanExecutor(node)
+        while request.signum is None and node.exit_code is None:
+            if not node.context.ok():
+                raise ExternalShutdownException()
+            executor.spin_once(timeout_sec=0.05)
+        rc = node.exit_code if node.exit_code is not None else 1
+    except ConfigError as exc:
+        print(f"lapd-experiment-node: invalid configuration: {exc}", file=sys.stderr, flush=True)
+        rc = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        rc = 1
+    finally:
+        if node is not None:
+            node.write_summary()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
