@@ -149,7 +149,12 @@ def test_noisy_fit_matches_the_paper_through_a_bag(nominal, tmp_path, capsys):
     assert set(report["parameters"]) == set(THETA_NAMES)
     assert report["parameters"]["tau_H_s"]["initial"] == nominal.tau_H_s
     assert report["parameters"]["tau_H_s"]["fitted"] == fitted.tau_H_s
-    assert report["iterations"] > 0 and report["identifiability"]["rank"] == 9
+    assert report["iterations"] > 0 and report["identifiability"]["rank"] == len(report["identified"])
+    # what the bag could not determine: E (standard error ~70 % at this noise) is held at Table 1
+    assert "E_s_per_m" in report["held_at_initial"] and "E_s_per_m" not in report["identified"]
+    assert report["held_at_initial"]["E_s_per_m"]["relative_std_error_all_free"] > 0.05
+    assert fitted.E_s_per_m == nominal.E_s_per_m
+    assert (out.parent / "controller.yaml").is_file()
     # what the noise allows: the well-determined directions within 2 %
     for name in WELL_DETERMINED:
         assert report["recovery_error_percent"][name] < 2.0, name
@@ -285,7 +290,10 @@ def test_graph_experiment_and_identification(tmp_path, mode):
     proc = subprocess.run(["bash", str(REPO / "scripts" / "identify_experiment.sh"), "--out", str(out),
                            "--noise", "none", "--seed", "1", "--timeout", "80", "--mode", mode],
                           capture_output=True, text=True, timeout=100, env=env)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    supervisor_log = out / "logs" / "supervisor.log"
+    faults = [line for line in supervisor_log.read_text().splitlines() if "-> FAULT" in line] \
+        if supervisor_log.is_file() else []
+    assert proc.returncode == 0, proc.stdout + proc.stderr + "\n".join(faults)
     assert (out / "true_params.yaml").is_file() and (out / "bag").exists()
     # lockstep at the default 2 ms grid (the noise-free bag deserves it: 5 ms RK4 steps leave
     # E at ~6 %); real time at 5 ms, where the timing jitter dominates anyway

@@ -166,3 +166,83 @@ def test_fit_window_starts_at_the_first_melt_pool_sample(nominal):
     cold = ident.Recording.from_arrays(**{**rec.__dict__, "temperature_K": np.full(t.size, 1500.0)})
     with pytest.raises(ident.IdentificationError, match="never shows a melt pool"):
         ident.fit_window(cold, nominal)
+
+
+# --------------------------------------------------------------------------- what a bag determines, and the tube
+
+
+def _cell_like_data(nominal, true, timing_jitter_s=0.0, seed=0):
+    """The default experiment on ``true``, sampled like a cell (100 Hz CCD, 200 Hz pyrometer)."""
+    experiment = ex.default_experiment()
+    run = ex.simulate_experiment(experiment, true, dt_s=1e-3)
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, experiment.duration_s, 0.01)
+    cmd_t = experiment.boundaries_s[:-1] + rng.uniform(0.0, timing_jitter_s, len(experiment.segments))
+    cmd_t[0] = 0.0
+    rec = ident.Recording.from_arrays(
+        power_time_s=cmd_t, power_W=[s.power_W for s in experiment.segments], speed_time_s=cmd_t,
+        speed_cmd_m_per_s=[s.speed_m_per_s for s in experiment.segments], enable_time_s=[-0.01], enable=[1.0],
+        height_time_s=t, height_m=np.interp(t, run.time_s, run.height_m),
+        temperature_time_s=t[::1], temperature_K=np.interp(t, run.time_s, run.temperature_K))
+    return ident.prepare(rec, nominal, 0.005)
+
+
+def test_hold_order_keeps_the_efficiencies_free():
+    assert set(ident.HOLD_ORDER) == set(ex.THETA_NAMES)
+    assert ident.HOLD_ORDER[-2:] == ("eta_q0", "eta_m0")
+    assert ident.HOLD_ORDER.index("k_q_per_W") < ident.HOLD_ORDER.index("eta_q0")
+
+
+def test_a_residual_that_is_not_white_holds_the_weak_parameters(nominal):
+    data = _cell_like_data(nominal, nominal)
+    # white noise of 1 um / 0.5 K every 10 ms: everything but E is determined
+    free, held = ident.identifiable_subset(data, nominal, (1e-6, 0.5), (0.01, 0.01))
+    assert list(held) == ["E_s_per_m"] and len(free) == 8
+    # the residual of a real-time bag of a contract-only cell (5 um, 2 K, correlated over
+    # 0.25-0.35 s: timing the bag cannot hold): E and k_q are held, and with k_q held eta_q0
+    # is determined
+    free, held = ident.identifiable_subset(data, nominal, (5e-6, 2.0), (0.25, 0.35))
+    assert "E_s_per_m" in held and "k_q_per_W" in held
+    assert "eta_q0" in free and "eta_m0" in free
+    errors = ident.identifiability_of(data, nominal, (5e-6, 2.0), (0.25, 0.35), free).relative_std_error
+    assert all(errors[n] <= ident.DEFAULT_MAX_STD_ERROR for n in free)
+    assert all(errors[n] == 0.0 for n in held)
+
+
+def test_fit_holds_what_it_is_told(nominal):
+    true = ex.perturbed_parameters(nominal, 0.1, seed=4)
+    data = _cell_like_data(nominal, true)
+    free = [n for n in ex.THETA_NAMES if n not in ("E_s_per_m", "k_q_per_W")]
+    result = ident.fit(data, nominal, max_iter=300, free=free)
+    assert result.params.E_s_per_m == nominal.E_s_per_m and result.params.k_q_per_W == nominal.k_q_per_W
+    assert result.objective_final < 0.1 * result.objective_initial
+    with pytest.raises(ident.IdentificationError, match="free parameters"):
+        ident.fit(data, nominal, max_iter=10, free=["eta_m0", "nonsense"])
+
+
+def test_residual_correlation_length():
+    rng = np.random.default_rng(0)
+    white = rng.standard_normal(20000)
+    assert ident._correlation_samples(white) == pytest.approx(1.0, abs=0.2)
+    # an AR(1) process with coefficient a: 1 + 2 a / (1 - a) samples
+    a, x = 0.9, np.zeros(20000)
+    for k in range(1, x.size):
+        x[k] = a * x[k - 1] + white[k]
+    assert ident._correlation_samples(x) == pytest.approx(1.0 + 2.0 * a / (1.0 - a), rel=0.25)
+
+
+def test_tube_disturbance_is_the_largest_one_step_residual(nominal):
+    true = nominal.scaled(1.1, 1.1)
+    data = _cell_like_data(nominal, true)
+    # the model that made the data misses only the chords between its 10 ms samples (the
+    # measured state is interpolated to the grid): a few um and tenths of a K
+    exact = ident.tube_disturbance(data, true, 2.5e-4)
+    assert exact["disturbance_height_m"] < 3e-6 and exact["disturbance_temperature_K"] < 0.5
+    # Table 1 against a cell 10 % more efficient misses by tens of um and K per Delta s
+    table1 = ident.tube_disturbance(data, nominal, 2.5e-4)
+    w_h, w_t = ident.one_step_residuals(data, nominal, 2.5e-4)
+    assert table1["disturbance_height_m"] == pytest.approx(np.max(np.abs(w_h)))
+    assert table1["disturbance_temperature_K"] == pytest.approx(np.max(np.abs(w_t)))
+    assert table1["disturbance_height_m"] > 1e-5 and table1["disturbance_temperature_K"] > 5.0
+    # one Delta s of travel: the residual over twice the step is larger
+    assert ident.tube_disturbance(data, nominal, 5e-4)["rms_height_m"] > table1["rms_height_m"]

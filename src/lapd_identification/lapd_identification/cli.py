@@ -1,15 +1,25 @@
 """``lapd-identify BAG --out params.yaml [--initial FILE] [--max-iter N]``: fit Theta from a recorded experiment.
 
 Reads the bag (:mod:`lapd_identification.bagdata`), builds the fit grid over the fit
-window (laser on and stage moving inside U; :mod:`lapd_identification.identify`), fits
-Theta by Nelder-Mead on objective (9) starting from ``--initial`` (default: the default
-parameter file, Table 1), and writes, beside ``--out``:
+window (laser on, melt pool formed, stage moving inside U; :mod:`lapd_identification.identify`),
+fits Theta by Nelder-Mead on objective (9) starting from ``--initial`` (default: the default
+parameter file, Table 1), then asks what the bag could determine: the relative standard error
+of every parameter at the fit's residual (its RMS and its correlation length,
+:func:`~lapd_identification.identify.residual_noise`).  Parameters above ``--max-std-error``
+(default 5 %) are held at their initial value, one at a time in
+:data:`~lapd_identification.identify.HOLD_ORDER` (shape parameters first, the efficiencies
+last), and the rest is fitted again (``--fit-all``: no second pass).  It writes, beside ``--out``:
 
 * ``--out``: a parameter file the controllers accept (the initial file with the fitted
   Theta; validated by loading it back);
+* ``controller.yaml``: ``--controller-base`` (default ``controller_realtime.yaml``) with the
+  tube's disturbance set W sized for the identified model: the largest one-step (per Delta s)
+  residual over the fit window (:func:`~lapd_identification.identify.tube_disturbance`);
+  ``launch_controllers.sh --params params.yaml --controller-config controller.yaml``;
 * ``report.json``: relative RMS errors (paper: RMS / max in %), every parameter's fitted and
-  initial value, iterations, objective, weights, fit window, identifiability along the
-  recorded inputs (rank, condition number, standard errors at the residual noise), and,
+  initial value, which were identified and which held (with their standard errors),
+  iterations, objective, weights, fit window, identifiability along the recorded inputs
+  (rank, condition number, standard errors at the residual), the tube's W, and,
   with ``--true FILE``, the recovery error of each parameter;
 * ``identification.png``: the inputs (Fig. 4) and model vs plant height and temperature
   (Fig. 5).
@@ -21,6 +31,7 @@ Progress (iteration, objective) goes to stderr.  Exit codes: 0 done, 2 unusable 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -42,7 +53,34 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=float, default=None, help="fit grid step in s (default 0.002)")
     p.add_argument("--true", default=None, help="parameter file of the true plant: report the recovery errors")
     p.add_argument("--no-plot", action="store_true", help="do not write identification.png")
+    p.add_argument("--max-std-error", type=float, default=None,
+                   help="hold parameters whose relative standard error exceeds this (default 0.05)")
+    p.add_argument("--fit-all", action="store_true", help="fit all nine parameters, hold none")
+    p.add_argument("--controller-base", default=None,
+                   help="controller file the tube's W is written into (default controller_realtime.yaml)")
     return p
+
+
+def _write_controller(path: Path, base: str | None, disturbance: dict, bag: str) -> None:
+    """``base`` with the ancillary's W replaced by ``disturbance`` (validated by loading it back)."""
+    import yaml
+
+    from lapd_model.parameters import config_dir
+    from lapd_model.validation import load_yaml
+    from lapd_sim.closed_loop import load_controller_config
+
+    base_path = Path(base) if base else config_dir() / "controller_realtime.yaml"
+    data = dict(load_yaml(base_path) or {})
+    ancillary = dict(data.get("ancillary") or {})
+    ancillary["disturbance_height_m"] = float(disturbance["disturbance_height_m"])
+    ancillary["disturbance_temperature_K"] = float(disturbance["disturbance_temperature_K"])
+    data["ancillary"] = ancillary
+    path.write_text(
+        f"# {base_path.name} with the tube's disturbance set W sized by {PROG} from {bag}:\n"
+        f"# the largest one-step (per Delta s = {disturbance['step_m'] * 1e3:g} mm) residual of the identified model\n"
+        f"# over the fit window (99 % quantile {disturbance['p99_height_m'] * 1e6:.3g} um, "
+        f"{disturbance['p99_temperature_K']:.3g} K).\n" + yaml.safe_dump(data, sort_keys=False))
+    load_controller_config(path)
 
 
 def _plot(path: Path, data, fitted_traj, initial_traj) -> None:
@@ -80,6 +118,14 @@ def _plot(path: Path, data, fitted_traj, initial_traj) -> None:
     plt.close(fig)
 
 
+def _controller_step_m(base: str | None) -> float:
+    """Delta s [m] of the controller file the tube is written into."""
+    from lapd_model.parameters import config_dir
+    from lapd_sim.closed_loop import load_controller_config
+
+    return float(load_controller_config(Path(base) if base else config_dir() / "controller_realtime.yaml").nmpc.step_m)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit code."""
     args = _parser().parse_args(argv)
@@ -92,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--max-iter = {args.max_iter}: must be >= 1")
         initial = load_model_parameters(args.initial)
         true = load_model_parameters(args.true) if args.true else None
+        if args.max_std_error is not None and not args.max_std_error > 0.0:
+            raise ConfigError(f"--max-std-error = {args.max_std_error}: must be > 0")
+        _controller_step_m(args.controller_base)  # a bad base file is refused before the fit
         rec = read_recording(args.bag)
         data = identify.prepare(rec, initial, args.dt or identify.DEFAULT_DT_S)
     except (ConfigError, identify.IdentificationError, OSError) as exc:
@@ -103,15 +152,37 @@ def main(argv: list[str] | None = None) -> int:
           f"{data.dt_s * 1e3:g} ms; {data.height_samples[0].size} height and "
           f"{data.temperature_samples[0].size} temperature samples)", file=sys.stderr, flush=True)
 
-    # Iterations (of the budget) and the best objective so far, on a terminal only.
-    with Progress(PROG, total=args.max_iter, unit="iterations") as shown:
-        result = identify.fit(data, initial, args.max_iter, progress_every=10,
-                              progress=lambda iteration, value: shown.update(iteration, f"objective {value:.6e}"))
+    def fit(start, free=None):
+        # Iterations (of the budget) and the best objective so far, on a terminal only.
+        with Progress(PROG, total=args.max_iter, unit="iterations") as shown:
+            return identify.fit(data, start, args.max_iter, progress_every=10, free=free,
+                                progress=lambda iteration, value: shown.update(iteration, f"objective {value:.6e}"))
+
+    result = fit(initial)
+    max_se = identify.DEFAULT_MAX_STD_ERROR if args.max_std_error is None else args.max_std_error
+    free, held = list(THETA_NAMES), {}
+    if not args.fit_all:
+        noise, periods = identify.residual_noise(data, result.params)
+        free, held = identify.identifiable_subset(
+            data, result.params, (max(noise[0], 1e-9), max(noise[1], 1e-6)), periods, max_se)
+    first_pass = result
+    if held:
+        print(f"{PROG}: not determined by this bag (relative standard error > {100 * max_se:g} %), held at the "
+              "initial value: " + ", ".join(f"{n} ({100 * e:.3g} %)" for n, e in held.items())
+              + "; fitting the other parameters again", file=sys.stderr, flush=True)
+        result = fit(initial.replace(**{n: getattr(result.params, n) for n in free}), free)
+        result = dataclasses.replace(result, initial=initial, objective_initial=first_pass.objective_initial,
+                                     iterations=first_pass.iterations + result.iterations,
+                                     evaluations=first_pass.evaluations + result.evaluations,
+                                     restarts=first_pass.restarts + result.restarts,
+                                     seconds=first_pass.seconds + result.seconds)
     fitted = result.params
     out.parent.mkdir(parents=True, exist_ok=True)
     write_model_parameters(fitted, out, header=(
         f"Identified by {PROG} from {args.bag} (paper Sec. 2.3, Nelder-Mead on objective (9)).\n"
-        f"Initial parameters: {args.initial or 'the default parameter file'}."))
+        f"Initial parameters: {args.initial or 'the default parameter file'}.\n"
+        + (f"Held at the initial value (not determined by the bag): {', '.join(held)}." if held
+           else "All nine parameters of Theta identified.")))
     try:
         load_model_parameters(out)
     except ConfigError as exc:
@@ -122,7 +193,15 @@ def main(argv: list[str] | None = None) -> int:
     errors_initial = identify.relative_rms_errors(data, initial)
     noise, periods = identify.residual_noise(data, fitted)
     ident = identify.identifiability_of(
-        data, fitted, (max(noise[0], 1e-9), max(noise[1], 1e-6)), periods)
+        data, fitted, (max(noise[0], 1e-9), max(noise[1], 1e-6)), periods, free)
+    controller_step_m = _controller_step_m(args.controller_base)
+    disturbance = identify.tube_disturbance(data, fitted, controller_step_m)
+    controller_path = out.parent / "controller.yaml"
+    try:
+        _write_controller(controller_path, args.controller_base, disturbance, args.bag)
+    except (ConfigError, OSError) as exc:
+        print(f"{PROG}: cannot write {controller_path}: {exc}", file=sys.stderr)
+        return 1
     alpha = identify.sample_weights(data)  # the objective's weights
     report = {
         "bag": str(args.bag),
@@ -150,7 +229,15 @@ def main(argv: list[str] | None = None) -> int:
         "grid_dt_s": data.dt_s,
         "initial_state": {"height_m": data.initial_state[0], "temperature_K": data.initial_state[1]},
         "residual_rms": {"height_m": noise[0], "temperature_K": noise[1]},
+        "residual_independent_sample_period_s": {"height": periods[0], "temperature": periods[1]},
+        "identified": free,
+        "held_at_initial": {n: {"value": float(getattr(fitted, n)), "relative_std_error_all_free": e}
+                            for n, e in held.items()},
+        "max_relative_std_error": max_se,
+        "first_pass": {n: float(getattr(first_pass.params, n)) for n in THETA_NAMES} if held else None,
         "identifiability": ident.to_dict(),
+        "controller_file": str(controller_path),
+        "tube_disturbance": disturbance,
     }
     if true is not None:
         rec_err = identify.recovery_errors(fitted.theta(), true.theta())
@@ -166,15 +253,22 @@ def main(argv: list[str] | None = None) -> int:
           f"{result.seconds:.1f} s; objective {result.objective_initial:.4e} -> {result.objective_final:.4e}")
     print(f"relative RMS error: height {errors['relative_rms_height_percent']:.3f} %, temperature "
           f"{errors['relative_rms_temperature_percent']:.3f} % (paper: 3.44 %, 1.32 %)")
-    print(f"identifiability along the data: rank {ident.rank}/9, condition number {ident.condition_number:.3g}")
+    print(f"identifiability along the data: rank {ident.rank}/{len(free)}, condition number "
+          f"{ident.condition_number:.3g}; held at the initial value: {', '.join(held) or 'none'}")
     for name in THETA_NAMES:
         line = f"  {name:>14s} = {getattr(fitted, name): .6g}  (initial {getattr(initial, name): .6g}"
         if true is not None:
             line += f", true {getattr(true, name): .6g}, error {100.0 * rec_err[name]:.3f} %"
         se = ident.relative_std_error[name]
-        line += f", std error {100.0 * se:.2g} %)" if math.isfinite(se) else ")"
+        if name in held:
+            line += f", held: std error {100.0 * held[name]:.2g} % with all free)"
+        else:
+            line += f", std error {100.0 * se:.2g} %)" if math.isfinite(se) else ")"
         print(line)
-    print(f"wrote {out}, {report_path}" + ("" if args.no_plot else f", {out.parent / 'identification.png'}"))
+    print(f"tube: W = {disturbance['disturbance_height_m'] * 1e6:.3g} um, "
+          f"{disturbance['disturbance_temperature_K']:.3g} K per Delta s (largest one-step residual)")
+    print(f"wrote {out}, {controller_path}, {report_path}"
+          + ("" if args.no_plot else f", {out.parent / 'identification.png'}"))
     return 0
 
 

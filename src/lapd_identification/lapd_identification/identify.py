@@ -450,7 +450,7 @@ def _bounds(theta0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def fit(data: FitData, initial: ModelParameters, max_iter: int = 6000, *,
         simplex_step: float = 0.1, xatol: float = 1e-7, fatol: float = 1e-15,
         progress: Callable[[int, float], None] | None = None, progress_every: int = 100,
-        max_restarts: int = 30) -> FitResult:
+        max_restarts: int = 30, free: Sequence[str] | None = None) -> FitResult:
     """Fit Theta by Nelder-Mead on objective (9) (see the module docstring).
 
     Parameters
@@ -464,6 +464,8 @@ def fit(data: FitData, initial: ModelParameters, max_iter: int = 6000, *,
         Edge of the initial simplex in z = ln(theta / theta_initial) (0.1 = 10 %).
     progress : callable(iteration, objective), optional
         Called every ``progress_every`` iterations and at the end.
+    free : sequence of str, optional
+        The parameters to fit (default: all of Theta); the others keep their initial values.
     """
     if max_iter < 1:
         raise ValueError(f"max_iter = {max_iter!r}: must be >= 1")
@@ -471,13 +473,23 @@ def fit(data: FitData, initial: ModelParameters, max_iter: int = 6000, *,
     if np.any(theta0 == 0.0):
         zero = [n for n, v in zip(THETA_NAMES, theta0) if v == 0.0]
         raise IdentificationError(f"initial value 0 for {', '.join(zero)}: cannot scale to it")
+    free = list(THETA_NAMES) if free is None else list(free)
+    unknown = [n for n in free if n not in THETA_NAMES]
+    if unknown or not free:
+        raise IdentificationError(f"free parameters {free!r}: must be a non-empty subset of {', '.join(THETA_NAMES)}")
+    index = np.array([THETA_NAMES.index(n) for n in free])
     obj = Objective(data, initial)
-    lo, hi = _bounds(theta0)
+    lo, hi = (b[index] for b in _bounds(theta0))
+
+    def full(z: np.ndarray) -> np.ndarray:
+        out = np.zeros(theta0.size)
+        out[index] = z
+        return out
 
     def cost(z: np.ndarray) -> float:
         zc = np.clip(z, lo, hi)
         violation = float(np.sum((z - zc) ** 2))
-        value = obj(theta0 * np.exp(zc))
+        value = obj(theta0 * np.exp(full(zc)))
         return value + (1.0 + value) * 1e2 * violation if violation > 0.0 else value
 
     started = time.monotonic()
@@ -490,7 +502,7 @@ def fit(data: FitData, initial: ModelParameters, max_iter: int = 6000, *,
         if progress is not None and state["iterations"] % progress_every == 0:
             progress(state["iterations"], state["best"])
 
-    z = np.zeros(theta0.size)
+    z = np.zeros(index.size)
     best = j_initial
     restarts = 0
     converged = False
@@ -510,7 +522,7 @@ def fit(data: FitData, initial: ModelParameters, max_iter: int = 6000, *,
             break
         # a fresh, smaller simplex around the best point: NM stalls on long narrow valleys
         simplex_step = max(simplex_step * 0.5, 1e-3)
-    theta = theta0 * np.exp(z)
+    theta = theta0 * np.exp(full(z))
     if progress is not None:
         progress(state["iterations"], best)
     fitted = dataclasses.replace(initial, **{n: float(v) for n, v in zip(THETA_NAMES, theta)})
@@ -563,15 +575,20 @@ class Identifiability:
 
 
 def identifiability_of(data: FitData, params: ModelParameters, noise: tuple[float, float],
-                       sample_period_s: tuple[float, float]) -> Identifiability:
+                       sample_period_s: tuple[float, float], free: Sequence[str] | None = None) -> Identifiability:
     """:class:`Identifiability` of Theta at ``params`` for the inputs and initial state of ``data``.
 
     ``noise`` = (height std [m], temperature std [K]) per raw sample; ``sample_period_s`` =
-    (CCD, pyrometer) sample periods [s].
+    (CCD, pyrometer) periods [s] of independent samples (the sample periods for white noise;
+    :func:`residual_noise` gives them for a residual).  ``free``: the parameters fitted (default
+    all); the others are held, and their standard error is 0.
     """
     sim = GridSimulator(params, data.step_s, data.steps)
     h0, t0 = data.initial_state
     d_h, d_t = sim.sensitivity(params.theta(), h0, t0, data.power_W, data.speed_m_per_s)
+    names = list(THETA_NAMES) if free is None else [n for n in THETA_NAMES if n in set(free)]
+    columns = [THETA_NAMES.index(n) for n in names]
+    d_h, d_t = d_h[:, columns], d_t[:, columns]
     alpha_h, alpha_t = sample_weights(data)
     # Each grid point stands for the time around it (half of each neighbouring interval).
     step = data.step_s
@@ -584,22 +601,152 @@ def identifiability_of(data: FitData, params: ModelParameters, noise: tuple[floa
     fisher = (d_h * (weight_s / sample_period_s[0])).T @ d_h / noise[0] ** 2 \
         + (d_t * (weight_s / sample_period_s[1])).T @ d_t / noise[1] ** 2
     cov = np.linalg.pinv(fisher)
+    std = dict.fromkeys(THETA_NAMES, 0.0)
+    std.update({n: float(math.sqrt(max(c, 0.0))) for n, c in zip(names, np.diag(cov))})
     return Identifiability(
         tuple(float(v) for v in s), rank, float(s[0] / s[-1]) if s[-1] > 0 else math.inf,
-        {n: float(w) for n, w in zip(THETA_NAMES, weakest)},
-        {n: float(math.sqrt(max(c, 0.0))) for n, c in zip(THETA_NAMES, np.diag(cov))},
+        {n: float(w) for n, w in zip(names, weakest)}, std,
         (float(noise[0]), float(noise[1])),
     )
 
 
+#: The order in which parameters that a bag cannot determine are held at their prior (the
+#: initial file): the shape parameters first (the aspect ratio's E, the curvature k_q of the
+#: absorptivity, the saturation k_T of the catchment, the speed law k_v, the coupling D), then
+#: the time constants, the efficiencies last.  eta_m0 and eta_q0 (powder catchment,
+#: absorptivity) are what makes one cell differ from another (the paper's Sec. 4 mismatch),
+#: and k_q q is only 0.06-0.18 over U: eta_q0 (1 - exp(-k_q q)) is nearly eta_q0 k_q q, so the
+#: pair is determined as a product and k_q, not eta_q0, is the one to hold.
+HOLD_ORDER = ("E_s_per_m", "k_q_per_W", "k_T_per_K", "k_v_s_per_m", "D_s_per_m_W", "tau_T_s", "tau_H_s",
+              "eta_q0", "eta_m0")
+#: Default largest relative standard error of an identified parameter (1 sigma).
+DEFAULT_MAX_STD_ERROR = 0.05
+
+
+def identifiable_subset(data: FitData, params: ModelParameters, noise: tuple[float, float],
+                        sample_period_s: tuple[float, float], max_std_error: float = DEFAULT_MAX_STD_ERROR,
+                        ) -> tuple[list[str], dict[str, float]]:
+    """The parameters this bag determines to ``max_std_error``, and the relative standard error
+    (with all of them free) of each one held.
+
+    One at a time, while a free parameter's standard error (:func:`identifiability_of` at
+    ``params`` with the free set) exceeds ``max_std_error``, the first of those in
+    :data:`HOLD_ORDER` is held at its prior and the errors are computed again (holding one of
+    a correlated pair makes the other determined).
+    """
+    free = list(THETA_NAMES)
+    held: dict[str, float] = {}
+    while len(free) > 1:
+        errors = identifiability_of(data, params, noise, sample_period_s, free).relative_std_error
+        over = [n for n in free if errors[n] > max_std_error]
+        if not over:
+            break
+        name = min(over, key=HOLD_ORDER.index)
+        held[name] = errors[name]
+        free.remove(name)
+    return free, held
+
+
+def _correlation_samples(e: np.ndarray) -> float:
+    """Integrated autocorrelation length of ``e`` in samples: 1 + 2 sum of its autocorrelation
+    up to the first negative lag (1 for white noise)."""
+    e = np.asarray(e, dtype=float) - float(np.mean(e))
+    n = e.size
+    if n < 4 or not np.any(e):
+        return 1.0
+    spectrum = np.fft.rfft(e, 2 * n)
+    acf = np.fft.irfft(spectrum * np.conj(spectrum))[:n]
+    acf = acf / acf[0]
+    negative = np.flatnonzero(acf[1:] < 0.0)
+    stop = int(negative[0]) + 1 if negative.size else n
+    return float(max(1.0, 1.0 + 2.0 * np.sum(acf[1:stop])))
+
+
 def residual_noise(data: FitData, params: ModelParameters) -> tuple[tuple[float, float], tuple[float, float]]:
-    """(RMS residual of H [m] and T [K] at the raw samples, median sample periods [s] of CCD and pyrometer)."""
+    """(RMS residual of H [m] and T [K] at the raw samples, periods [s] of independent residual samples).
+
+    The residual of a real bag is not white: timing the bag cannot hold and what the model
+    misses are correlated over tens of samples.  Its independent-sample period is the median
+    sample period times the residual's integrated autocorrelation length, so the standard
+    errors of :func:`identifiability_of` are those of the residual actually seen, not of white
+    noise of its RMS (which understates them several times).
+    """
     residuals = Objective(data, params).residuals(params.theta())
     rms = [float(np.sqrt(np.mean(e * e))) for e in residuals]
-    periods = [float(np.median(np.diff(t))) for t, _ in (data.height_samples, data.temperature_samples)]
+    periods = [float(np.median(np.diff(t))) * _correlation_samples(e)
+               for (t, _), e in zip((data.height_samples, data.temperature_samples), residuals)]
     return (rms[0], rms[1]), (periods[0], periods[1])
 
 
 def recovery_errors(fitted: Sequence[float], true: Sequence[float]) -> dict[str, float]:
     """|fitted / true - 1| of every Theta component."""
     return {n: float(abs(f / t - 1.0)) for n, f, t in zip(THETA_NAMES, fitted, true)}
+
+
+# --------------------------------------------------------------------------- tube
+
+
+def one_step_residuals(data: FitData, params: ModelParameters, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """What the model misses over one reference step Delta s: the disturbance w of the tube.
+
+    From every grid point inside the window, the model (Eq. 7, the shared
+    :func:`lapd_model.model.time_derivatives`, RK4 on the fit grid with its inputs) is run from
+    the *measured* state over the time the stage needs to travel ``step_m`` [m], and compared
+    with the measured state there: w = x_measured(t + Delta t) - x_model(t + Delta t), the
+    one-step-ahead error the tube's disturbance set W (Eq. 30, per Delta s) has to cover.
+    Measured states are the samples interpolated to the grid, so w also holds the sensor
+    noise of both ends (a conservative W).
+
+    Returns
+    -------
+    (w_H [m], w_T [K]), one value per start point.
+    """
+    from lapd_model.integrators import rk4_step
+    from lapd_model.model import time_derivatives
+
+    if not (math.isfinite(step_m) and step_m > 0.0):
+        raise IdentificationError(f"step_m = {step_m!r}: must be > 0")
+    dt = data.step_s
+    travel = np.concatenate([[0.0], np.cumsum(data.speed_m_per_s * dt)])
+    end = np.searchsorted(travel, travel + step_m, side="left")
+    starts = np.flatnonzero(end <= data.steps)
+    if starts.size == 0:
+        raise IdentificationError(f"the fit window is shorter than one reference step ({step_m * 1e3:g} mm)")
+    steps = end[starts] - starts
+    state = np.vstack([data.height_m[starts], data.temperature_K[starts]])
+    done = np.zeros((2, starts.size))
+
+    def dynamics(x, u, _ref):
+        dh, dtemp = time_derivatives(np.maximum(x[0], 0.0), x[1], u[0], u[1], params)
+        return np.vstack([dh, dtemp])
+
+    for k in range(int(steps.max())):
+        i = np.minimum(starts + k, data.steps - 1)
+        u = (data.power_W[i], data.speed_m_per_s[i])
+        state = rk4_step(dynamics, state, u, (None, None, None), dt[i])
+        state[0] = np.maximum(state[0], 0.0)
+        finished = steps == k + 1
+        done[:, finished] = state[:, finished]
+    measured = np.vstack([data.height_m[end[starts]], data.temperature_K[end[starts]]])
+    w = measured - done
+    return w[0], w[1]
+
+
+def tube_disturbance(data: FitData, params: ModelParameters, step_m: float) -> dict[str, float]:
+    """W of controller.yaml from the identification's one-step residual (:func:`one_step_residuals`).
+
+    The half-widths are the largest |w_H| and |w_T| over the fit window: the tube of Eq. (30)
+    bounds the error under every disturbance in W, so W has to hold every one the model was seen
+    to miss by (a quantile would leave the worst steps outside it).
+    """
+    w_h, w_t = one_step_residuals(data, params, step_m)
+    return {
+        "disturbance_height_m": float(np.max(np.abs(w_h))),
+        "disturbance_temperature_K": float(np.max(np.abs(w_t))),
+        "p99_height_m": float(np.quantile(np.abs(w_h), 0.99)),
+        "p99_temperature_K": float(np.quantile(np.abs(w_t), 0.99)),
+        "rms_height_m": float(np.sqrt(np.mean(w_h * w_h))),
+        "rms_temperature_K": float(np.sqrt(np.mean(w_t * w_t))),
+        "step_m": float(step_m),
+        "rule": "half-widths of W = max |one-step (per Delta s) residual| of the identified model over the fit window",
+    }
