@@ -246,3 +246,131 @@ def test_tube_disturbance_is_the_largest_one_step_residual(nominal):
     assert table1["disturbance_height_m"] > 1e-5 and table1["disturbance_temperature_K"] > 5.0
     # one Delta s of travel: the residual over twice the step is larger
     assert ident.tube_disturbance(data, nominal, 5e-4)["rms_height_m"] > table1["rms_height_m"]
+
+
+# --------------------------------------------------------------------------- the pipeline on a contract-only cell
+
+IDENTIFY_CELL = REPO / "scripts" / "identify_cell.sh"
+#: The contract-only cell of the tests: its own process at the normal priority, its own stage and
+#: melt pool, its eta_m0 and eta_q0 10 % above Table 1.
+CELL_DRIVER = REPO / "tests" / "fake_cell.py"
+PRESS_START = """
+import sys, time
+import rclpy
+from std_srvs.srv import Trigger
+rclpy.init()
+node = rclpy.create_node("test_press_start")
+client = node.create_client(Trigger, "/lapd/supervisor/start")
+deadline = time.monotonic() + float(sys.argv[1])
+while time.monotonic() < deadline:
+    if client.wait_for_service(timeout_sec=1.0):
+        future = client.call_async(Trigger.Request())
+        rclpy.spin_until_future_complete(node, future, timeout_sec=5.0)
+        if future.result() is not None and future.result().success:
+            print("accepted:", future.result().message, flush=True)
+            sys.exit(0)
+        time.sleep(0.5)
+sys.exit(1)
+"""
+
+
+def _env():
+    return {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")}
+
+
+def _cell(report: Path, *extra: str) -> subprocess.Popen:
+    import sys
+    return subprocess.Popen([sys.executable, str(CELL_DRIVER), "--report", str(report), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_env())
+
+
+def _launch_and_wait_for_line(args, line_wanted: str, timeout_s: float = 120.0):
+    proc = subprocess.Popen(["bash", str(IDENTIFY_CELL), *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, cwd=REPO, start_new_session=True, env=_env())
+    import time
+    lines, deadline = [], time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if line_wanted in line:
+            break
+    return proc, lines
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_identify_a_contract_only_cell_then_run_with_the_model(tmp_path):
+    """identify_cell.sh waits for the start service, runs the experiment through the supervisor,
+    and lapd-identify recovers the cell's efficiencies from the bag alone."""
+    import sys
+    report, out = tmp_path / "cell.json", tmp_path / "identify"
+    cell = _cell(report, "--duration", "150")
+    try:
+        proc, lines = _launch_and_wait_for_line(["--out", str(out), "--mode", "realtime"],
+                                                "waiting for the start service")
+        assert "waiting for the start service" in "".join(lines), "".join(lines)
+        press = subprocess.run([sys.executable, "-c", PRESS_START, "60"], capture_output=True, text=True,
+                               timeout=90, env=_env())
+        assert press.returncode == 0, press.stdout + press.stderr
+        rest, _ = proc.communicate(timeout=150)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(2)
+            proc.communicate(timeout=20)
+        cell.send_signal(2)
+        cell.wait(timeout=10)
+    output = "".join(lines) + rest
+    faults = [line for line in (out / "logs" / "supervisor.log").read_text().splitlines() if "-> FAULT" in line]
+    assert proc.returncode == 0, output[-3000:] + "\n".join(faults)
+    laser = json.loads(report.read_text())["laser_on_positions_mm"]
+    run = json.loads((out / "experiment_run.json").read_text())
+    assert run["phase"] == "done" and len(run["segment_start_stamps_s"]) == 12
+    assert laser and min(laser) >= 0.0  # the laser only on the track, through the supervisor
+
+    fit = subprocess.run(["lapd-identify", str(out / "bag"), "--out", str(out / "params.yaml"), "--dt", "0.005",
+                          "--no-plot"], capture_output=True, text=True, timeout=400, env=_env())
+    assert fit.returncode == 0, fit.stdout + fit.stderr[-3000:]
+    fitted = load_model_parameters(out / "params.yaml")
+    cell_truth = load_model_parameters().scaled(1.1, 1.1)  # what the driver integrates
+    result = json.loads((out / "report.json").read_text())
+    print(f"contract-only cell, real time: eta_m0 {fitted.eta_m0 / cell_truth.eta_m0 - 1:+.3%}, "
+          f"eta_q0 {fitted.eta_q0 / cell_truth.eta_q0 - 1:+.3%}; held {sorted(result['held_at_initial'])}; "
+          f"W {result['tube_disturbance']['disturbance_height_m'] * 1e6:.3g} um, "
+          f"{result['tube_disturbance']['disturbance_temperature_K']:.3g} K")
+    assert abs(fitted.eta_m0 / cell_truth.eta_m0 - 1.0) <= 0.02
+    assert abs(fitted.eta_q0 / cell_truth.eta_q0 - 1.0) <= 0.05
+    assert result["identified"] and "eta_m0" in result["identified"] and "eta_q0" in result["identified"]
+    # the controller file beside it loads, with the tube sized for the residual
+    from lapd_sim.closed_loop import load_controller_config
+    controller = load_controller_config(out / "controller.yaml")
+    assert controller.ancillary.disturbance_height_m == pytest.approx(
+        result["tube_disturbance"]["disturbance_height_m"])
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_fault_during_the_experiment_turns_the_laser_off(tmp_path):
+    """The interlocks of a run hold in the experiment: the pyrometer dies at s = 10 mm, the
+    supervisor goes to FAULT and switches the laser off, and the launch ends with exit 3."""
+    report, out = tmp_path / "cell.json", tmp_path / "identify"
+    cell = _cell(report, "--duration", "90", "--stop-pyrometer-at-mm", "10.0")
+    try:
+        result = subprocess.run(["bash", str(IDENTIFY_CELL), "--out", str(out), "--mode", "realtime",
+                                 "--auto-start", "--timeout", "120"], capture_output=True, text=True, cwd=REPO,
+                                timeout=150, start_new_session=True, env=_env())
+    finally:
+        cell.send_signal(2)
+        cell.wait(timeout=10)
+    assert result.returncode == 3, result.stdout[-3000:] + result.stderr[-3000:]
+    log = (out / "logs" / "supervisor.log").read_text()
+    fault = [line for line in log.splitlines() if "-> FAULT" in line]
+    assert fault and "pyrometer" in fault[0], log[-2000:]
+    data = json.loads(report.read_text())
+    assert data["laser_off_wall_s"] is not None, "the laser was never switched off"
+    delay_s = data["laser_off_wall_s"] - data["last_pyrometer_wall_s"]
+    # the supervisor's longest sensor trip limit (0.25 s) plus a watchdog period and delivery
+    assert 0.0 < delay_s <= 0.3, f"laser off {delay_s * 1e3:.1f} ms after the last pyrometer sample"
+    assert max(data["laser_on_positions_mm"]) < 12.0
+    assert (out / "bag").exists()
