@@ -27,7 +27,8 @@ source "$REPO/scripts/lib/graph.sh"
 usage() {
     cat <<USAGE
 usage: ${NAME} --out DIR [--params FILE] [--experiment FILE] [--mode realtime|lockstep] [--auto-start]
-                        [--timeout S] [--supervisor-param K:=V] [--simulated-plant FILE [--cell FILE]]
+                        [--timeout S] [--supervisor-param K:=V] [--live] [--live-port N]
+                        [--simulated-plant FILE [--cell FILE]]
   --out DIR                 run folder: logs/, bag/, experiment.yaml, scenario.yaml, experiment_run.json;
                             must not hold a bag yet
   --params FILE             model parameter file of the controllers' side (U, T_m; default: Table 1)
@@ -36,6 +37,7 @@ usage: ${NAME} --out DIR [--params FILE] [--experiment FILE] [--mode realtime|lo
   --auto-start              start without /lapd/supervisor/start
   --timeout S               give up after S seconds of wall time (default 600)
   --supervisor-param K:=V   a supervisor parameter (timeouts and limits, docs/graph.md); repeatable
+  --live, --live-port N     serve the run live to Foxglove/Lichtblick (as launch_controllers.sh)
   --simulated-plant FILE    start the simulated cell with true parameters FILE (implies --auto-start)
   --cell FILE               with --simulated-plant: the cell file (default lapd_ws/config/cell.yaml)
 USAGE
@@ -53,6 +55,8 @@ while [ "$#" -gt 0 ]; do
         --supervisor-param) supervisor_params+=(-p "${2:?--supervisor-param needs NAME:=VALUE}"); shift 2 ;;
         --simulated-plant) plant_params="${2:?--simulated-plant needs a parameter file}"; auto_start=1; shift 2 ;;
         --cell) cell_file="${2:?--cell needs a file}"; shift 2 ;;
+        --live) live=1; shift ;;
+        --live-port) live=1; live_port="${2:?--live-port needs a port}"; shift 2 ;;
         -h|--help) usage; exit 0 ;;
         *) echo "${NAME}: unknown argument: $1" >&2; usage >&2; exit 2 ;;
     esac
@@ -65,7 +69,10 @@ if [ "$mode" = lockstep ] && [ -z "$plant_params" ]; then
     echo "${NAME}: --mode lockstep needs --simulated-plant (a real cell runs on wall time)" >&2; exit 2
 fi
 # the common checks of the launch scripts (mode, files, timeout)
-parse_args --mode "$mode" --timeout "$timeout_s" ${params:+--params "$params"} ${cell_file:+--cell "$cell_file"}
+live_wanted="$live"
+parse_args --mode "$mode" --timeout "$timeout_s" --live-port "$live_port" ${params:+--params "$params"} \
+    ${cell_file:+--cell "$cell_file"}
+live="$live_wanted"  # parse_args reads --live-port as --live too
 for f in "$experiment_file" "$plant_params"; do
     if [ -n "$f" ] && [ ! -f "$f" ]; then echo "${NAME}: file not found: $f" >&2; exit 2; fi
 done
@@ -98,7 +105,7 @@ topics_to_record=(/lapd/ancillary/proposal /lapd/supervisor/state /lapd/laser/en
 [ "$mode" = lockstep ] && topics_to_record+=(/lapd/sim/step_done)
 wait_for_nodes "${topics_to_record[@]}"
 if [ -n "$plant_params" ]; then
-    expected_nodes=$(IFS=,; echo "lapd_recorder,${ORDER[*]/#/lapd_}")
+    expected_nodes=$(IFS=,; echo "lapd_recorder,${ORDER[*]/#/lapd_}${LIVE_PID:+,lapd_live}")
     start_node plant lapd-plant-node -p "scenario_file:=${scenario}" -p "params_file:=${plant_params}" \
         -p "mode:=${mode}" -p "cell_file:=${cell_file:-''}" -p "sample_step_m:=${sample_step_m}" \
         -p "expected_nodes:=${expected_nodes}"

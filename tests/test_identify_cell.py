@@ -343,7 +343,7 @@ def test_identify_a_contract_only_cell_then_run_with_the_model(tmp_path):
     assert abs(fitted.eta_q0 / cell_truth.eta_q0 - 1.0) <= 0.05
     assert result["identified"] and "eta_m0" in result["identified"] and "eta_q0" in result["identified"]
     # the controller file beside it loads, with the tube sized for the residual
-    from lapd_sim.closed_loop import load_controller_config
+    from lapd_ancillary.tube_loop import load_controller_config
     controller = load_controller_config(out / "controller.yaml")
     assert controller.ancillary.disturbance_height_m == pytest.approx(
         result["tube_disturbance"]["disturbance_height_m"])

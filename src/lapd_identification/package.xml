@@ -11,6 +11,7 @@
   <exec_depend>lapd_msgs_py</exec_depend>
   <exec_depend>lapd_bag</exec_depend>
   <exec_depend>lapd_plant</exec_depend>
+  <exec_depend>lapd_ancillary</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>

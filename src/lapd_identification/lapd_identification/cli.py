@@ -67,7 +67,7 @@ def _write_controller(path: Path, base: str | None, disturbance: dict, bag: str)
 
     from lapd_model.parameters import config_dir
     from lapd_model.validation import load_yaml
-    from lapd_sim.closed_loop import load_controller_config
+    from lapd_ancillary.tube_loop import load_controller_config
 
     base_path = Path(base) if base else config_dir() / "controller_realtime.yaml"
     data = dict(load_yaml(base_path) or {})
@@ -121,7 +121,7 @@ def _plot(path: Path, data, fitted_traj, initial_traj) -> None:
 def _controller_step_m(base: str | None) -> float:
     """Delta s [m] of the controller file the tube is written into."""
     from lapd_model.parameters import config_dir
-    from lapd_sim.closed_loop import load_controller_config
+    from lapd_ancillary.tube_loop import load_controller_config
 
     return float(load_controller_config(Path(base) if base else config_dir() / "controller_realtime.yaml").nmpc.step_m)
 
