@@ -23,7 +23,6 @@ limits ``max_power_rate_W_per_s`` and ``max_speed_rate_m_per_s2``, ``out_dir``,
 from __future__ import annotations
 
 import json
-import signal
 import sys
 from pathlib import Path
 
@@ -32,7 +31,6 @@ from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import String
 
@@ -163,31 +161,24 @@ class ExperimentNode(Node):
         (self._out / "experiment_run.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
-class _Signal:
-    def __init__(self) -> None:
-        self.signum: int | None = None
-
-    def __call__(self, signum, _frame) -> None:
-        self.signum = signum
-
-
 def main(args: list[str] | None = None) -> int:
-    """Entry point of ``lapd-experiment-node``: 0 done, 3 FAULT, 1 interrupted, 2 bad input."""
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    request = _Signal()
-    signal.signal(signal.SIGINT, request)
-    signal.signal(signal.SIGTERM, request)
+    """Entry point of ``lapd-experiment-node``: 0 done, 3 FAULT, 1 interrupted, 2 bad input.
+
+    It publishes no actuator topic, so rclpy's own SIGINT/SIGTERM handling is enough: the
+    supervisor sees the proposals stop and faults on their silence (laser off).
+    """
+    rclpy.init(args=args)
     node = None
     rc = 1
     try:
         node = ExperimentNode()
         enter_realtime_priority(node, node.realtime_priority)
         executor = LeanExecutor(node)
-        while request.signum is None and node.exit_code is None:
+        while node.exit_code is None:
             if not node.context.ok():
                 raise ExternalShutdownException()
             executor.spin_once(timeout_sec=0.05)
-        rc = node.exit_code if node.exit_code is not None else 1
+        rc = node.exit_code
     except ConfigError as exc:
         print(f"lapd-experiment-node: invalid configuration: {exc}", file=sys.stderr, flush=True)
         rc = 2
