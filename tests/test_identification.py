@@ -311,11 +311,16 @@ def test_graph_experiment_and_identification(tmp_path, mode):
     if mode == "lockstep":
         # Lockstep: the commands carry the stamp of the sample they answered, which is when the
         # plant applied them; with the stage's ramps rebuilt and knots at every command and
-        # sample, the fit model at the true parameters matches the bag to ~0.002 % of H, and
-        # all nine parameters, E (the weakest direction) included, come out within 2 %
-        # (observed: all within 0.2 %).
+        # sample, the fit model at the true parameters matches the bag to ~0.005 % of H.  What
+        # the bag determines to 5 % (the standard error at the residual's RMS and correlation
+        # length) comes out within 2 % (observed: within 0.2 %); E, whose effect on H is 1-6 um
+        # per ln E, has a standard error of ~6 % at this bag's 0.08 um residual and may be held
+        # at Table 1, which the report says.
         assert report["relative_rms_height_percent"] < 0.02 and report["relative_rms_temperature_percent"] < 0.01
-        for name in THETA_NAMES:
+        assert set(report["held_at_initial"]) <= {"E_s_per_m"}, report["held_at_initial"]
+        for name, held in report["held_at_initial"].items():
+            assert held["relative_std_error_all_free"] > report["max_relative_std_error"], name
+        for name in report["identified"]:
             assert errors[name] < 2.0, name
         return
     # Real time: a command lands at the plant's next physics tick (0-5 ms after the recorder

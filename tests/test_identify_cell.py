@@ -352,10 +352,11 @@ def test_identify_a_contract_only_cell_then_run_with_the_model(tmp_path):
 @pytest.mark.ros
 @pytest.mark.slow
 def test_a_fault_during_the_experiment_turns_the_laser_off(tmp_path):
-    """The interlocks of a run hold in the experiment: the pyrometer dies at s = 10 mm, the
-    supervisor goes to FAULT and switches the laser off, and the launch ends with exit 3."""
+    """The interlocks of a run hold in the experiment: the pyrometer dies at s = 3 mm (the melt
+    pool formed, the experiment's steps under way), the supervisor goes to FAULT and switches
+    the laser off, and the launch ends with exit 3."""
     report, out = tmp_path / "cell.json", tmp_path / "identify"
-    cell = _cell(report, "--duration", "90", "--stop-pyrometer-at-mm", "10.0")
+    cell = _cell(report, "--duration", "90", "--stop-pyrometer-at-mm", "3.0")
     try:
         result = subprocess.run(["bash", str(IDENTIFY_CELL), "--out", str(out), "--mode", "realtime",
                                  "--auto-start", "--timeout", "120"], capture_output=True, text=True, cwd=REPO,
@@ -372,5 +373,6 @@ def test_a_fault_during_the_experiment_turns_the_laser_off(tmp_path):
     delay_s = data["laser_off_wall_s"] - data["last_pyrometer_wall_s"]
     # the supervisor's longest sensor trip limit (0.25 s) plus a watchdog period and delivery
     assert 0.0 < delay_s <= 0.3, f"laser off {delay_s * 1e3:.1f} ms after the last pyrometer sample"
-    assert max(data["laser_on_positions_mm"]) < 12.0
+    # the fault is the injected one: the laser was on up to the point where the pyrometer died
+    assert 2.9 <= max(data["laser_on_positions_mm"]) < 4.0
     assert (out / "bag").exists()
