@@ -44,6 +44,7 @@ from lapd_model.parameters import load_model_parameters
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.executor import LeanExecutor
+from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority
 
 NODE_NAME = "lapd_experiment"
@@ -167,6 +168,7 @@ def main(args: list[str] | None = None) -> int:
     It publishes no actuator topic, so rclpy's own SIGINT/SIGTERM handling is enough: the
     supervisor sees the proposals stop and faults on their silence (laser off).
     """
+    die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
     rclpy.init(args=args)
     node = None
     rc = 1
