@@ -250,3 +250,16 @@ def test_build_table_needs_a_build(tmp_path):
     done = subprocess.run([_lapd_sim(), "--build-table", "--out", str(tmp_path)], capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 2 and "--build-table needs --build" in done.stderr
+
+
+def test_offset_free_layers_start_from_the_drift_the_last_layer_learned(wall_data):
+    """The estimator's scales at the end of layer k are where layer k + 1 starts (not 1, 1)."""
+    build = build_from_mapping(_short(wall_data, layers=2))
+    result = run_build(build, build.scenario.nominal_parameters(), load_controller_config(), "offset-free")
+    first, second = result.layers
+    # the trace holds the estimate at each answered sample
+    learned = first.trace.eta_q_scale_est[-1]
+    assert learned > 1.05  # the +10 % of the plant found on layer 0
+    assert second.trace.eta_q_scale_est[0] == pytest.approx(learned, rel=2e-3)
+    for entry in result.metrics["layers"]:
+        assert entry["inputs_within_bounds"] and not entry["any_nan"]

@@ -129,6 +129,27 @@ def test_estimator_finds_constant_scales_open_loop(params):
     assert all(std < 0.05 for std in estimator.estimate.scale_std)
 
 
+def test_carry_over_starts_the_next_track_from_the_learned_scales(params):
+    """A build's layer k + 1 starts with the drift seen on layer k; a reset alone keeps it, a new
+    estimator starts from the nominal scales."""
+    estimator = DriftEstimator(params, EstimatorConfig(), 0.25e-3 / 8)
+    plant = SimulatedPlant(params.scaled(0.85, 1.2), 0.7e-3, 2000.0)
+    power, speed = 800.0, 5e-3
+    duration = 0.25e-3 / 8 / speed
+    for _ in range(400):
+        estimator.update(*plant.measure())
+        plant.advance(power, speed, duration)
+        estimator.predict(power, speed, duration)
+    learned, covariance = estimator.estimate.scales, estimator.estimate.covariance[2:, 2:]
+    estimator.carry_over()
+    assert not estimator.started and estimator.scales == pytest.approx(learned)
+    estimator.reset()  # the laser off before the next layer's ignition
+    first = estimator.update(0.7e-3, 2000.0)
+    assert_allclose(first.scales, learned)
+    assert_allclose(first.covariance[2:, 2:], covariance)
+    assert DriftEstimator(params, EstimatorConfig(), 0.25e-3 / 8).scales == (1.0, 1.0)
+
+
 def test_estimator_keeps_the_scales_in_the_admissible_box(params):
     config = EstimatorConfig(scale_min=0.9, scale_max=1.1)
     estimator = DriftEstimator(params, config, 0.25e-3 / 8)

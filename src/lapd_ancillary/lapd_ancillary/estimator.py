@@ -146,6 +146,8 @@ class DriftEstimator:
         self._P: np.ndarray | None = None
         self._innovation = np.zeros(2)
         self._predicted = False
+        # The scales (and their 2 x 2 covariance) a previous track learned (carry_over); None: nominal
+        self._carried: tuple[np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ state
     @property
@@ -162,12 +164,18 @@ class DriftEstimator:
 
     @property
     def scales(self) -> tuple[float, float]:
-        """The scales to plan with: the estimate, or the nominal (1, 1) before a track starts."""
-        return NOMINAL_SCALES if self._x is None else (float(self._x[2]), float(self._x[3]))
+        """The scales to plan with: the estimate; before a track starts, the carried ones
+        (:meth:`carry_over`) or the nominal (1, 1)."""
+        if self._x is None:
+            return NOMINAL_SCALES if self._carried is None else (float(self._carried[0][0]),
+                                                                  float(self._carried[0][1]))
+        return float(self._x[2]), float(self._x[3])
 
     @property
     def scale_uncertainty(self) -> np.ndarray:
         """``tube_sigmas`` standard deviations of the scale estimates (what the tube must hold)."""
+        if self._P is None and self._carried is not None:
+            return self.config.tube_sigmas * np.sqrt(np.maximum(np.diag(self._carried[1]), 0.0))
         if self._P is None:
             return np.full(2, self.config.tube_sigmas * self.config.initial_scale_std)
         return self.config.tube_sigmas * np.sqrt(np.maximum(np.diag(self._P)[2:], 0.0))
@@ -187,10 +195,19 @@ class DriftEstimator:
         }
 
     def reset(self) -> None:
-        """Forget the track (laser off): the next measurement starts a new one."""
+        """Forget the track (laser off): the next measurement starts a new one (from the carried
+        scales, if :meth:`carry_over` kept any)."""
         self._x = self._P = None
         self._innovation = np.zeros(2)
         self._predicted = False
+
+    def carry_over(self) -> None:
+        """End the track but keep what it learned: the next track's filter starts from this
+        track's scale estimate and its covariance instead of the nominal (1, 1) (a build: layer
+        k + 1 starts with the drift seen on layer k).  Before any track: a plain :meth:`reset`."""
+        if self._x is not None:
+            self._carried = (self._x[2:].copy(), self._P[2:, 2:].copy())
+        self.reset()
 
     # ------------------------------------------------------------------ the filter
     def predict(self, power_W: float, speed_m_per_s: float, duration_s: float) -> None:
@@ -225,6 +242,8 @@ class DriftEstimator:
             self._x = np.array([y[0], y[1], *NOMINAL_SCALES])
             self._P = np.diag([c.measurement_noise_height_m ** 2, c.measurement_noise_temperature_K ** 2,
                                c.initial_scale_std ** 2, c.initial_scale_std ** 2])
+            if self._carried is not None:  # a track after carry_over: start from what the last one learned
+                self._x[2:], self._P[2:, 2:] = self._carried
             self._innovation = np.zeros(2)
             return self.estimate
         if np.all(np.isfinite(y)):
@@ -280,6 +299,11 @@ class DriftStateEstimator:
 
     def reset(self) -> None:
         self.filter.reset()
+        self._last_stamp_s = self._last_position_m = math.nan
+
+    def carry_over(self) -> None:
+        """End the track keeping the scales it learned (:meth:`DriftEstimator.carry_over`)."""
+        self.filter.carry_over()
         self._last_stamp_s = self._last_position_m = math.nan
 
     def update(self, measurement: Measurement, applied_power_W: float, applied_speed_m_per_s: float) -> DriftEstimate:

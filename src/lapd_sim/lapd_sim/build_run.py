@@ -106,6 +106,8 @@ def run_build(build: Build, params: ModelParameters, controller: ControllerConfi
     for layer in build.layers:
         layer_scenario = layer.scenario
         warnings += [f"layer {layer.index}: {w}" for w in layer_scenario.feasibility_warnings(params, mpc.tightened_box)]
+        # the plant's track coordinate (its scale schedules, plant.eta_*_scale along s) starts again
+        plant.position_offset_m = -plant.distance_m
         if layer.index > 0:  # ignition: the pool forms at the initial state on top of the previous layer
             plant.reset_state(layer_scenario.initial_height_m, layer_scenario.initial_temperature_K)
         loop = TubeLoop(params, controller, layer_scenario.reference, layer_scenario.initial_power_W,
