@@ -19,19 +19,17 @@ plan that came in is adopted right after the next answer has gone out, in the
 gap before the following sample.  Laser off ends the track: the next plan is
 the first of a new one.
 
-Parameters: ``scenario_file``, ``params_file``, ``controller_file``,
-``lockstep``, ``controller`` ('tube', 'nominal': the NMPC alone, or 'offset-free': the tube MPC on
-the drift estimate, docs/controller.md), ``max_sample_skew_s``
-(real time, 0.03 s: a pyrometer sample is answered only when the latest CCD and stage
-samples are this close to it; raise it for a camera slower than about 50 Hz),
-``realtime_priority``
-(0 = the normal scheduler; 1-99: every thread under SCHED_FIFO at it once the node
-is up, see :mod:`lapd_msgs_py.scheduling`).
+Parameters (each described by its setting, also the parameter's description):
+``scenario_file``, ``params_file``, ``controller_file``
+(:class:`~lapd_msgs_py.node_params.RunFiles`), ``lockstep``, ``realtime_priority``
+(:class:`~lapd_msgs_py.node_params.ProcessSettings`), ``controller``,
+``max_sample_skew_s`` (:class:`AncillaryNodeSettings`).
 """
 
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -45,18 +43,36 @@ from std_msgs.msg import Bool, Float64MultiArray
 from lapd_ancillary.tube_loop import MODES, LoopStep, TubeLoop, load_controller_config
 from lapd_model.config_files import load_scenario_and_parameters
 from lapd_model.sampling import Measurement, MeasurementAssembler
+from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.node_params import (
     NODE_OPTIONS,
+    declare_lockstep,
     declare_realtime_priority,
     declare_run_parameters,
+    declare_settings,
     enter_realtime_priority,
 )
 
 NODE_NAME = "lapd_ancillary"
+
+
+@dataclass(frozen=True)
+class AncillaryNodeSettings:
+    """The ancillary node's own parameters."""
+
+    controller: str = setting("tube", doc="the law applied: the tube MPC, the NMPC alone (nominal), or the tube "
+                                          "MPC on the drift estimate (offset-free, docs/controller.md)",
+                              choices=MODES)
+    # Samples of the three sensors more than this apart never make one measurement (after a
+    # stall they arrive topic by topic; see MeasurementAssembler).
+    max_sample_skew_s: float = setting(
+        0.03, doc="real time: a pyrometer sample is answered only when the latest CCD and stage samples are "
+                  "this close to it (raise it for a camera slower than about 50 Hz)", unit="s", low=0.0,
+        low_open=True)
 
 
 class AncillaryNode(Node):
@@ -65,22 +81,15 @@ class AncillaryNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME, **NODE_OPTIONS)
         files = declare_run_parameters(self)
-        self.lockstep = bool(self.declare_parameter("lockstep", False).value)
+        self.lockstep = declare_lockstep(self)
         self.realtime_priority = declare_realtime_priority(self)
-        mode = self.declare_parameter("controller", "tube").value
+        own = declare_settings(self, AncillaryNodeSettings)
         self.scenario, self.params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
-        if mode not in MODES:
-            raise ConfigError(f"parameter controller = {mode!r}: must be one of {', '.join(MODES)}")
         config = load_controller_config(files["controller_file"])
         self.loop = TubeLoop(self.params, config, self.scenario.reference, self.scenario.initial_power_W,
-                             self.scenario.initial_speed_m_per_s, mode=mode, wait_for_plans=self.lockstep,
-                             track_length_m=self.scenario.track_length_m)
-        # Real time: samples of the three sensors more than this apart never make one
-        # measurement (after a stall they arrive topic by topic; see MeasurementAssembler).
-        max_skew_s = self.declare_parameter("max_sample_skew_s", 0.03).value
-        if isinstance(max_skew_s, bool) or not isinstance(max_skew_s, (int, float)) or not max_skew_s > 0.0:
-            raise ConfigError(f"parameter max_sample_skew_s = {max_skew_s!r}: must be a number > 0 s")
-        self.assembler = MeasurementAssembler(by_stamp=self.lockstep, max_skew_s=float(max_skew_s))
+                             self.scenario.initial_speed_m_per_s, mode=own["controller"],
+                             wait_for_plans=self.lockstep, track_length_m=self.scenario.track_length_m)
+        self.assembler = MeasurementAssembler(by_stamp=self.lockstep, max_skew_s=own["max_sample_skew_s"])
 
         # Warm up before any endpoint exists: the graph (and the launch scripts, which wait for
         # these publishers) sees this node only once it can answer at once; a sensor sample
@@ -102,7 +111,7 @@ class AncillaryNode(Node):
         self.create_timer(1.0, self._publish_diagnostics)
         ancillary = config.ancillary
         self.get_logger().info(
-            f"ancillary ready: {mode}, M = {ancillary.substeps}, Q_K = {ancillary.Q_K}, R_K = {ancillary.R_K}"
+            f"ancillary ready: {self.loop.mode}, M = {ancillary.substeps}, Q_K = {ancillary.Q_K}, R_K = {ancillary.R_K}"
         )
 
     # ---------------------------------------------------------------- inputs

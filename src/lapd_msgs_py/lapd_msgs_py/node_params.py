@@ -1,10 +1,23 @@
-"""ROS parameters every lapd node shares: the files a run is made of."""
+"""ROS parameters of the lapd nodes, declared from the settings that describe them.
+
+Every parameter is a field of a dataclass declared with
+:func:`lapd_model.settings.setting`; :func:`declare_settings` declares it on a
+node with that description (meaning, unit, allowed values) and validates the
+value it gets, so that a bad parameter stops the node at start with a message
+naming it.  The settings every node shares are here: the files a run is made
+of (:class:`RunFiles`) and how the process runs (:class:`ProcessSettings`).
+"""
 
 from __future__ import annotations
 
+from dataclasses import MISSING, dataclass
+from typing import Any, Iterable
+
 from rcl_interfaces.msg import ParameterDescriptor
 
+from lapd_model.settings import setting, settings_of
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.scheduling import PRIORITY_RANGE, promote_process_to_fifo
 
 #: Keyword arguments of every lapd node.  Parameters come from files and the command
 #: line at start and are not changed at run time, so the six parameter services per
@@ -12,51 +25,67 @@ from lapd_model.validation import ConfigError
 #: what keeps a lockstep graph from running faster than real time.
 NODE_OPTIONS = {"start_parameter_services": False}
 
-#: (name, description) of the file parameters; '' means the default file.
-RUN_FILE_PARAMETERS = (
-    ("scenario_file", "scenario YAML ('' = scenarios/paper_case_study.yaml of the config folder)"),
-    ("params_file", "model parameter YAML ('' = the scenario's or the default file)"),
-    ("controller_file", "controller settings YAML ('' = controller.yaml of the config folder)"),
-)
+
+@dataclass(frozen=True)
+class RunFiles:
+    """The files a run is made of ('' = the default file)."""
+
+    scenario_file: str = setting("", doc="scenario YAML ('' = scenarios/paper_case_study.yaml of the config folder)")
+    params_file: str = setting("", doc="model parameter YAML ('' = the scenario's or the default file)")
+    controller_file: str = setting("", doc="controller settings YAML ('' = controller.yaml of the config folder)")
 
 
-def declare_run_parameters(node, names=("scenario_file", "params_file", "controller_file")) -> dict[str, str]:
-    """Declare the file parameters on ``node`` and return their values.
+@dataclass(frozen=True)
+class ProcessSettings:
+    """How a node's process runs."""
+
+    lockstep: bool = setting(False, doc="simulation lockstep: sim time from the plant's /clock, every sample "
+                                        "answered in turn (a real cell runs with false)")
+    realtime_priority: int = setting(0, doc="SCHED_FIFO priority of every thread of this process once it is up "
+                                            "(0 = the normal scheduler)", low=PRIORITY_RANGE[0],
+                                     high=PRIORITY_RANGE[1])
+
+
+def declare_settings(node, cls: type, names: Iterable[str] | None = None, **defaults: Any) -> dict[str, Any]:
+    """Declare the settings of ``cls`` (or those in ``names``) as parameters of ``node``; their values.
+
+    ``defaults`` override a field's default for this node.
 
     Raises
     ------
     ConfigError
-        When a value is not a string.
+        ``parameter NAME = VALUE: must be ...`` for a value out of its setting's range.
     """
+    wanted = None if names is None else set(names)
     values = {}
-    for name, doc in RUN_FILE_PARAMETERS:
-        if name not in names:
+    for name, (described, default) in settings_of(cls).items():
+        if wanted is not None and name not in wanted:
             continue
-        value = node.declare_parameter(name, "", ParameterDescriptor(description=doc)).value
-        if not isinstance(value, str):
-            raise ConfigError(f"parameter {name} = {value!r}: must be a file path string")
-        values[name] = value
+        default = defaults.get(name, default)
+        if default is MISSING:
+            raise ValueError(f"{cls.__name__}.{name} has no default to declare a parameter with")
+        descriptor = ParameterDescriptor(description=described.describe(), dynamic_typing=True)
+        value = node.declare_parameter(name, list(default) if isinstance(default, tuple) else default,
+                                       descriptor).value
+        if isinstance(value, (list, tuple)) or type(value).__name__ == "array":
+            value = list(value)
+        values[name] = described.check(value, f"parameter {name}")
     return values
 
 
+def declare_run_parameters(node, names=("scenario_file", "params_file", "controller_file")) -> dict[str, str]:
+    """Declare the file parameters (:class:`RunFiles`) on ``node`` and return their values."""
+    return declare_settings(node, RunFiles, names)
+
+
 def declare_realtime_priority(node) -> int:
-    """Declare ``realtime_priority`` on ``node`` and return it (0 = the normal scheduler).
+    """Declare ``realtime_priority`` (:class:`ProcessSettings`) on ``node`` and return it."""
+    return declare_settings(node, ProcessSettings, ("realtime_priority",))["realtime_priority"]
 
-    Raises
-    ------
-    ConfigError
-        When the value is not an integer in [0, 99].
-    """
-    from lapd_msgs_py.scheduling import check_priority
 
-    value = node.declare_parameter(
-        "realtime_priority", 0,
-        ParameterDescriptor(description="SCHED_FIFO priority of this process once it is up (1-99; 0 = normal)"),
-    ).value
-    try:
-        return check_priority(value)
-    except ValueError as exc:
-        raise ConfigError(f"parameter {exc}") from None
+def declare_lockstep(node) -> bool:
+    """Declare ``lockstep`` (:class:`ProcessSettings`) on ``node`` and return it."""
+    return declare_settings(node, ProcessSettings, ("lockstep",))["lockstep"]
 
 
 def enter_realtime_priority(node, priority: int) -> int:
@@ -66,8 +95,6 @@ def enter_realtime_priority(node, priority: int) -> int:
     Call it once the node is up, just before spinning.  Returns the priority in effect
     (0 when the machine refuses it: logged as a warning, the node goes on at normal priority).
     """
-    from lapd_msgs_py.scheduling import promote_process_to_fifo
-
     if priority == 0:
         return 0
     try:

@@ -20,12 +20,12 @@ Solve times (rti: the feedback phase), preparation times and failures go to
 one ancillary sample, are counted by the ancillary loop, which knows that
 sample).
 
-Parameters: ``scenario_file``, ``params_file``, ``controller_file`` ('' =
-defaults in the configuration folder), ``realtime_priority`` (0 = the normal
-scheduler; 1-99: SCHED_FIFO once up, below the control loop's in the launch
-scripts, so that a solve is preempted by the loop only, not by the recorder,
-the monitor or anything else on the machine).  A bad file or value stops the node
-at start with a message naming the field.
+Parameters: ``scenario_file``, ``params_file``, ``controller_file``
+(:class:`~lapd_msgs_py.node_params.RunFiles`), ``lockstep`` and ``realtime_priority``
+(:class:`~lapd_msgs_py.node_params.ProcessSettings`; the launch scripts put the NMPC under
+SCHED_FIFO below the control loop, so that a solve is preempted by the loop only, not by
+the recorder, the monitor or anything else on the machine).  A bad file or value stops the
+node at start with a message naming the field.
 """
 
 from __future__ import annotations
@@ -49,6 +49,7 @@ from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.node_params import (
     NODE_OPTIONS,
+    declare_lockstep,
     declare_realtime_priority,
     declare_run_parameters,
     enter_realtime_priority,
@@ -65,7 +66,7 @@ class NmpcNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME, **NODE_OPTIONS)
         files = declare_run_parameters(self)
-        self.declare_parameter("lockstep", False)  # accepted like every node's; plans are event-driven
+        declare_lockstep(self)  # accepted like every node's; plans are event-driven
         self.realtime_priority = declare_realtime_priority(self)
         self.scenario, self.params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
         sections = load_controller_sections(files["controller_file"])

@@ -24,17 +24,11 @@ QoS), publishes the three sensor topics (sensor-data QoS) and ``/diagnostics``
     t_k is the cell time (t_0 = 0, like ``lapd-sim``).  The loop runs in a
     worker thread while the main thread spins the executor.
 
-Parameters: ``scenario_file`` ('' = ``scenarios/paper_case_study.yaml`` of the
-config folder), ``params_file`` ('' = the scenario's parameter file or the
-default), ``cell_file`` ('' = defaults), ``mode``, ``physics_rate_hz``,
-``sample_step_m``, ``lockstep_max_dt_s``, ``lockstep_timeout_s``, ``command_timeout_s``
-(real time: the dead-man timeout, (0, 1] s), ``expected_nodes``
-(comma-separated names: the first sample waits, at most 5 s, until these nodes are in the
-graph and every sensor subscription is matched; the launch scripts pass the nodes they
-started), ``realtime_priority``
-(0 = the normal scheduler; 1-99: every thread under SCHED_FIFO at it once the node
-is up, see :mod:`lapd_msgs_py.scheduling`).  A bad value
-or file stops the node at start with a message naming the field (exit 2).
+Parameters (each described by its setting, also the parameter's description):
+``scenario_file``, ``params_file`` (:class:`~lapd_msgs_py.node_params.RunFiles`),
+``realtime_priority`` (:class:`~lapd_msgs_py.node_params.ProcessSettings`) and those of
+:class:`PlantNodeSettings`.  A bad value or file stops the node at start with a message
+naming the field (exit 2).
 """
 
 from __future__ import annotations
@@ -43,29 +37,34 @@ import math
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import rclpy
 import rclpy.logging
 from rclpy.duration import Duration
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import Bool, Float64, Header
 
-from lapd_model.parameters import config_dir, load_model_parameters
-from lapd_model.scenario import load_scenario
+from lapd_model.config_files import load_scenario_and_parameters
+from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.deadman import COMMAND_TIMEOUT_S, CommandWatch
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
-from lapd_msgs_py.node_params import (NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority,
-                                      refuse_sim_time_in_real_time)
+from lapd_msgs_py.node_params import (
+    NODE_OPTIONS,
+    declare_realtime_priority,
+    declare_run_parameters,
+    declare_settings,
+    enter_realtime_priority,
+    refuse_sim_time_in_real_time,
+)
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.time import seconds_to_stamp
 from lapd_plant.cell import Cell, load_cell_config, lockstep_step_duration
@@ -73,21 +72,32 @@ from lapd_plant.cell import Cell, load_cell_config, lockstep_step_duration
 MODES = ("realtime", "lockstep")
 DEFAULT_SAMPLE_STEP_M = 0.25e-3 / 8
 
-_PARAMETERS = (
-    ("scenario_file", "", "scenario YAML ('' = scenarios/paper_case_study.yaml of the config folder)"),
-    ("params_file", "", "model parameter YAML ('' = the scenario's or the default file)"),
-    ("cell_file", "", "cell YAML ('' = defaults; keys of lapd_ws/config/cell.yaml)"),
-    ("mode", "realtime", "realtime | lockstep"),
+
+
+@dataclass(frozen=True)
+class PlantNodeSettings:
+    """The plant node's own parameters (with ``scenario_file``, ``params_file`` and ``realtime_priority``)."""
+
+    cell_file: str = setting("", doc="cell YAML ('' = defaults; keys of lapd_ws/config/cell.yaml)")
+    mode: str = setting("realtime", doc="clock mode", choices=MODES)
     # 200 Hz: on a 2-core machine a 500 Hz timer took CPU the control loop needed (the cell's
     # RK4 sub-steps keep the integration accurate at any tick rate).
-    ("physics_rate_hz", 200.0, "realtime: physics timer rate, Hz"),
-    ("sample_step_m", DEFAULT_SAMPLE_STEP_M, "lockstep: spatial sample step delta s, m"),
-    ("lockstep_max_dt_s", 0.02, "lockstep: longest time step (slow stage), s"),
-    ("lockstep_timeout_s", 1.0, "lockstep: wall time before a sample is re-published, s"),
-    ("expected_nodes", "", "comma-separated node names to see in the graph before the first sample"),
-    ("command_timeout_s", COMMAND_TIMEOUT_S, "realtime: laser off and stage stopped when enable / speed commands "
-                                             "have not arrived for this long (the contract's dead-man), s"),
-)
+    physics_rate_hz: float = setting(200.0, doc="realtime: physics timer rate", unit="Hz", low=0.0,
+                                     low_open=True)
+    sample_step_m: float = setting(DEFAULT_SAMPLE_STEP_M, doc="lockstep: spatial sample step delta s", unit="m",
+                                   low=0.0, low_open=True)
+    lockstep_max_dt_s: float = setting(0.02, doc="lockstep: longest time step (slow stage)", unit="s", low=0.0,
+                                       low_open=True)
+    lockstep_timeout_s: float = setting(1.0, doc="lockstep: wall time before a sample is re-published", unit="s",
+                                        low=0.0, low_open=True)
+    expected_nodes: str = setting(
+        "", doc="comma-separated node names: the first sample waits, at most 5 s, until these nodes are in "
+                "the graph and every sensor subscription is matched (the launch scripts pass the nodes they "
+                "started)")
+    command_timeout_s: float = setting(
+        COMMAND_TIMEOUT_S, doc="realtime: laser off and stage stopped when enable / speed commands have not arrived "
+                               "for this long (the contract's dead-man; the laser lases on for this long after the "
+                               "supervisor is gone)", unit="s", low=0.0, high=1.0, low_open=True)
 
 
 def _ns(stamp_s: float) -> int:
@@ -100,8 +110,6 @@ class PlantNode(Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__("lapd_plant", **{**NODE_OPTIONS, **kwargs})
-        for name, default, doc in _PARAMETERS:
-            self.declare_parameter(name, default, ParameterDescriptor(description=doc, dynamic_typing=True))
         self._read_parameters()
 
         self._lock = threading.Lock()
@@ -153,40 +161,24 @@ class PlantNode(Node):
 
     # ------------------------------------------------------------------ parameters
     def _read_parameters(self) -> None:
-        p = {name: self.get_parameter(name).value for name, _, _ in _PARAMETERS}
-        for name in ("scenario_file", "params_file", "cell_file", "mode"):
-            if not isinstance(p[name], str):
-                raise ConfigError(f"parameter {name} = {p[name]!r}: must be a string")
-        if p["mode"] not in MODES:
-            raise ConfigError(f"parameter mode = {p['mode']!r}: must be one of {', '.join(MODES)}")
-        for name in ("physics_rate_hz", "sample_step_m", "lockstep_max_dt_s", "lockstep_timeout_s", "command_timeout_s"):
-            value = p[name]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-                math.isfinite(value) and value > 0.0
-            ):
-                raise ConfigError(f"parameter {name} = {value!r}: must be a number > 0")
-            p[name] = float(value)
+        files = declare_run_parameters(self, ("scenario_file", "params_file"))
+        p = declare_settings(self, PlantNodeSettings)
+        self.realtime_priority = declare_realtime_priority(self)
         self.mode = p["mode"]
         refuse_sim_time_in_real_time(self, self.mode == "lockstep")
-        self.realtime_priority = declare_realtime_priority(self)
         self.physics_rate_hz = p["physics_rate_hz"]
         self.sample_step_m = p["sample_step_m"]
         self.lockstep_max_dt_s = p["lockstep_max_dt_s"]
         self.lockstep_timeout_s = p["lockstep_timeout_s"]
-        if p["command_timeout_s"] > 1.0:
-            raise ConfigError(f"parameter command_timeout_s = {p['command_timeout_s']!r}: must be in (0, 1] s "
-                              "(the laser lases on for this long after the supervisor is gone)")
         self.command_timeout_s = p["command_timeout_s"]
-        if not isinstance(p["expected_nodes"], str):
-            raise ConfigError(f"parameter expected_nodes = {p['expected_nodes']!r}: must be a string of "
-                              "comma-separated node names")
         self.expected_nodes = [n.strip().lstrip("/") for n in p["expected_nodes"].split(",") if n.strip()]
-        for name in ("scenario_file", "params_file", "cell_file"):
-            if p[name] and not Path(p[name]).is_file():
-                raise ConfigError(f"parameter {name} = {p[name]!r}: file not found")
-        scenario_file = p["scenario_file"] or str(config_dir() / "scenarios" / "paper_case_study.yaml")
-        self.scenario = load_scenario(scenario_file)
-        params = load_model_parameters(p["params_file"]) if p["params_file"] else self.scenario.nominal_parameters()
+        for name, path in (*files.items(), ("cell_file", p["cell_file"])):
+            if path and not Path(path).is_file():
+                raise ConfigError(f"parameter {name} = {path!r}: file not found")
+        try:
+            self.scenario, params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
+        except ConfigError as exc:
+            raise ConfigError(f"parameter {exc}") from None
         self.cell = Cell(self.scenario, params, load_cell_config(p["cell_file"] or None))
 
     # ------------------------------------------------------------------ commands

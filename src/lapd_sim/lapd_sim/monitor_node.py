@@ -17,6 +17,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 import rclpy
@@ -29,16 +30,25 @@ from std_msgs.msg import Bool, Float64MultiArray, String
 
 from lapd_model.config_files import load_scenario_and_parameters
 from lapd_model.model import InputBox
+from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py import packing, qos, topics
-from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters
+from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters, declare_settings
 from lapd_sim.figures import write_figures
 from lapd_sim.metrics import (CSV_COLUMNS, Trace, compute_metrics, ignition_metrics, laser_on_event,
                               write_metrics_json, write_trace_csv)
 
 NODE_NAME = "lapd_monitor"
+
+
+@dataclass(frozen=True)
+class MonitorSettings:
+    """The run monitor's own parameter (with ``scenario_file`` and ``params_file``)."""
+
+    out_dir: str = setting("", doc="the run folder: metrics.json, trace.csv, figures (required)")
+
 EXIT_FAULT = 3
 
 
@@ -56,8 +66,8 @@ class MonitorNode(Node):
     def __init__(self) -> None:
         super().__init__(NODE_NAME, **NODE_OPTIONS)
         files = declare_run_parameters(self, names=("scenario_file", "params_file"))
-        out_dir = self.declare_parameter("out_dir", "").value
-        if not isinstance(out_dir, str) or not out_dir:
+        out_dir = declare_settings(self, MonitorSettings)["out_dir"]
+        if not out_dir:
             raise ConfigError(f"parameter out_dir = {out_dir!r}: must name the run folder")
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)

@@ -48,10 +48,11 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, fields
-from typing import Any, Mapping, Sequence
+from dataclasses import MISSING, dataclass
+from typing import Any, Mapping
 
-from lapd_model.validation import ConfigError, Number, check_keys, positive, require_mapping
+from lapd_model.settings import check_fields, from_mapping, setting, settings_of
+from lapd_model.validation import ConfigError, require_mapping
 
 #: |velocity| below which the stage counts as stopped (RUN_OUT -> DONE) [m/s].
 STOPPED_SPEED_M_PER_S = 1e-6
@@ -92,143 +93,75 @@ class Command:
 SAFE_COMMAND = Command(False, 0.0, 0.0)
 
 
+def _positive(default: float, doc: str, unit: str) -> Any:
+    return setting(default, doc=doc, unit=unit, low=0.0, low_open=True)
+
+
 @dataclass(frozen=True)
 class SupervisorConfig:
-    """Supervisor settings, SI units.
+    """Supervisor settings, SI units (each field's setting says what it is).
 
-    Attributes
-    ----------
-    track_length_m : float
-        Length L of the track; the laser is on for 0 <= s <= L.
-    run_up_speed_m_per_s : float
-        Speed commanded in RUN_UP; also the DEPOSIT speed before the first proposal.
-    initial_power_W : float
-        DEPOSIT power before the first proposal (the controllers' start-up power);
-        also the base of the power rate limit when the laser switches on.
-    power_min_W, power_max_W, speed_min_m_per_s, speed_max_m_per_s : float
-        The actuator box U; DEPOSIT commands are clamped to it.
-    max_power_rate_W_per_s, max_speed_rate_m_per_s2 : float
-        Rate limits of the DEPOSIT commands.
-    run_out_m : float
-        Travel past the stop point s = L at the last speed, laser off, before the
-        stage decelerates to rest.
-    melting_temperature_K : float
-        T_m: a pyrometer sample above it shows a melt pool (Eq. 2).
-    ignition_timeout_s : float
-        Longest time from laser-on to the first melt-pool sample.
-    sensor_timeout_s : float
-        Age of a sensor sample beyond which the supervisor holds (level 1).
-    sensor_trip_distance_m : float
-        Stage travel at the current speed after which a silent sensor is lost (level 2).
-    sensor_trip_min_s, sensor_trip_max_s : float
-        Bounds of the trip limit (the stage at rest or very fast).
-    startup_timeout_s : float
-        How long IDLE tolerates a sensor that was never seen.
-    proposal_timeout_s : float
-        Largest gap between ancillary proposals in DEPOSIT.
-    nmpc_timeout_s : float
-        Largest gap between NMPC plans in DEPOSIT, counted from the first melt-pool sample.
-    temperature_limit_K : float
-        Over-temperature interlock.
-    temperature_range_K, height_range_m, position_range_m : (float, float)
-        Plausible sensor ranges (the temperature's lower bound only in DEPOSIT;
-        the height's lower bound has a -0.1 mm allowance for noise).
-    require_plans : bool
-        Whether DEPOSIT needs the NMPC (its plans, its liveness, its plan topic matched
-        before a start).  False for an open-loop input sequence that proposes without
-        plans, the identification experiment (``scripts/identify_cell.sh``); every other
-        interlock stays.
+    The first seven come from the scenario and the model parameters (and the
+    controllers' start-up power); the others are the node's parameters (their
+    defaults are the node's).
     """
 
-    track_length_m: float
-    run_up_speed_m_per_s: float
-    initial_power_W: float
-    power_min_W: float
-    power_max_W: float
-    speed_min_m_per_s: float
-    speed_max_m_per_s: float
-    max_power_rate_W_per_s: float = 20000.0
-    max_speed_rate_m_per_s2: float = 0.5
-    run_out_m: float = 2.0e-3
-    melting_temperature_K: float = 1809.0
-    ignition_timeout_s: float = 1.0
-    sensor_timeout_s: float = 0.04
-    sensor_trip_distance_m: float = 2.0e-3
-    sensor_trip_min_s: float = 0.3
-    sensor_trip_max_s: float = 0.45
-    startup_timeout_s: float = 10.0
-    proposal_timeout_s: float = 0.5
-    nmpc_timeout_s: float = 0.6
-    temperature_limit_K: float = 3000.0
-    temperature_range_K: tuple[float, float] = (200.0, 3500.0)
-    height_range_m: tuple[float, float] = (-1e-4, 5e-3)
-    position_range_m: tuple[float, float] = (-1.0, 2.0)
-    require_plans: bool = True
+    track_length_m: float = setting(kind="float", doc="length L of the track; the laser is on for 0 <= s <= L",
+                                    unit="m", low=0.0, low_open=True)
+    run_up_speed_m_per_s: float = setting(kind="float", doc="stage speed in RUN_UP, also the DEPOSIT speed before "
+                                          "the first proposal", unit="m/s", low=0.0, low_open=True)
+    initial_power_W: float = setting(kind="float", doc="DEPOSIT power before the first proposal (the controllers' "
+                                     "start-up power), the base of the power rate limit at laser on",
+                                     unit="W", low=0.0)
+    power_min_W: float = setting(kind="float", doc="lower laser power bound of U", unit="W", low=0.0)
+    power_max_W: float = setting(kind="float", doc="upper laser power bound of U", unit="W", low=0.0,
+                                 low_open=True)
+    speed_min_m_per_s: float = setting(kind="float", doc="lower stage speed bound of U", unit="m/s", low=0.0,
+                                       low_open=True)
+    speed_max_m_per_s: float = setting(kind="float", doc="upper stage speed bound of U", unit="m/s", low=0.0,
+                                       low_open=True)
+    max_power_rate_W_per_s: float = _positive(20000.0, "laser power rate limit in DEPOSIT", "W/s")
+    max_speed_rate_m_per_s2: float = _positive(0.5, "stage speed command rate limit in DEPOSIT", "m/s^2")
+    run_out_m: float = setting(2.0e-3, doc="travel past the stop point s = L at the last speed, laser off, before "
+                                           "the stage decelerates to rest", unit="m", low=0.0)
+    melting_temperature_K: float = _positive(1809.0, "T_m: a pyrometer sample above it shows a melt pool (Eq. 2)",
+                                             "K")
+    ignition_timeout_s: float = _positive(1.0, "longest time from laser-on to the first melt-pool sample", "s")
+    sensor_timeout_s: float = _positive(0.04, "age of a sensor sample beyond which the supervisor holds "
+                                              "(level 1)", "s")
+    sensor_trip_distance_m: float = _positive(2.0e-3, "stage travel at the current speed after which a silent "
+                                                      "sensor is lost (level 2)", "m")
+    sensor_trip_min_s: float = _positive(0.3, "lower bound of the sensor trip limit (the stage at rest)", "s")
+    sensor_trip_max_s: float = _positive(0.45, "upper bound of the sensor trip limit (the stage very fast)", "s")
+    startup_timeout_s: float = _positive(10.0, "how long IDLE tolerates a sensor never seen", "s")
+    proposal_timeout_s: float = _positive(0.5, "largest gap between ancillary proposals in DEPOSIT", "s")
+    nmpc_timeout_s: float = _positive(0.6, "largest gap between NMPC plans in DEPOSIT, counted from the first "
+                                           "melt-pool sample", "s")
+    temperature_limit_K: float = _positive(3000.0, "over-temperature interlock", "K")
+    temperature_range_K: tuple[float, float] = setting(
+        (200.0, 3500.0), doc="plausible pyrometer range (the low end applies in DEPOSIT only)", unit="K",
+        ordered=True)
+    height_range_m: tuple[float, float] = setting(
+        (-1e-4, 5e-3), doc="plausible layer height range (the low end allows -0.1 mm of noise)", unit="m",
+        ordered=True)
+    position_range_m: tuple[float, float] = setting(
+        (-1.0, 2.0), doc="plausible stage position range", unit="m", ordered=True)
+    require_plans: bool = setting(
+        True, doc="whether DEPOSIT needs the NMPC (its plans, its liveness, its plan topic matched before a "
+                  "start); false for an open-loop input sequence that proposes without plans, the identification "
+                  "experiment (scripts/identify_cell.sh); every other interlock stays")
 
     def __post_init__(self) -> None:
+        check_fields(self)
         _check_config(self)
 
 
-_NUMBERS = {
-    "track_length_m": positive("track_length_m", "track length L, m"),
-    "run_up_speed_m_per_s": positive("run_up_speed_m_per_s", "stage speed in RUN_UP, m/s"),
-    "initial_power_W": Number("initial_power_W", low=0.0, doc="power before the first proposal, W"),
-    "power_min_W": Number("power_min_W", low=0.0, doc="lower laser power bound of U, W"),
-    "power_max_W": positive("power_max_W", "upper laser power bound of U, W"),
-    "speed_min_m_per_s": positive("speed_min_m_per_s", "lower speed bound of U, m/s"),
-    "speed_max_m_per_s": positive("speed_max_m_per_s", "upper speed bound of U, m/s"),
-    "max_power_rate_W_per_s": positive("max_power_rate_W_per_s", "laser power rate limit, W/s"),
-    "max_speed_rate_m_per_s2": positive("max_speed_rate_m_per_s2", "speed command rate limit, m/s^2"),
-    "run_out_m": Number("run_out_m", low=0.0, doc="travel past the stop point before decelerating, m"),
-    "melting_temperature_K": positive("melting_temperature_K", "T_m, melt pool above it, K"),
-    "ignition_timeout_s": positive("ignition_timeout_s", "longest laser-on time without a melt pool, s"),
-    "sensor_timeout_s": positive("sensor_timeout_s", "sample age that holds the commands, s"),
-    "sensor_trip_distance_m": positive("sensor_trip_distance_m", "stage travel after which a silent sensor faults, m"),
-    "sensor_trip_min_s": positive("sensor_trip_min_s", "lower bound of the sensor trip limit, s"),
-    "sensor_trip_max_s": positive("sensor_trip_max_s", "upper bound of the sensor trip limit, s"),
-    "startup_timeout_s": positive("startup_timeout_s", "time IDLE waits for the first sensor samples, s"),
-    "proposal_timeout_s": positive("proposal_timeout_s", "largest gap between ancillary proposals, s"),
-    "nmpc_timeout_s": positive("nmpc_timeout_s", "largest gap between NMPC plans, s"),
-    "temperature_limit_K": positive("temperature_limit_K", "over-temperature interlock, K"),
-}
-_PAIRS = {
-    "temperature_range_K": "plausible pyrometer range [low, high], K",
-    "height_range_m": "plausible layer height range [low, high], m",
-    "position_range_m": "plausible stage position range [low, high], m",
-}
 #: Fields without a default (the track and the actuator box).
-REQUIRED_FIELDS = ("track_length_m", "run_up_speed_m_per_s", "initial_power_W", "power_min_W", "power_max_W",
-                   "speed_min_m_per_s", "speed_max_m_per_s")
-
-
-_FLAGS = {"require_plans": "the NMPC's plans are required in DEPOSIT (false: an open-loop input sequence)"}
-
-
-def _check_flag(name: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise ConfigError(f"{name} = {value!r}: must be true or false ({_FLAGS[name]})")
-    return value
-
-
-def _check_pair(name: str, value: Any) -> tuple[float, float]:
-    doc = _PAIRS[name]
-    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2:
-        raise ConfigError(f"{name} = {value!r}: must be a pair [low, high] ({doc})")
-    low, high = (Number(f"{name}[{i}]").check(v, "") for i, v in enumerate(value))
-    if not low < high:
-        raise ConfigError(f"{name} = {list(value)!r}: low must be below high ({doc})")
-    return (low, high)
+REQUIRED_FIELDS = tuple(name for name, (_, default) in settings_of(SupervisorConfig).items() if default is MISSING)
 
 
 def _check_config(c: SupervisorConfig) -> None:
-    for f in fields(c):
-        value = getattr(c, f.name)
-        if f.name in _PAIRS:
-            object.__setattr__(c, f.name, _check_pair(f.name, value))
-        elif f.name in _FLAGS:
-            object.__setattr__(c, f.name, _check_flag(f.name, value))
-        else:
-            object.__setattr__(c, f.name, _NUMBERS[f.name].check(value, ""))
+    """The rules between fields (each field is valid by itself by now)."""
     if c.power_min_W >= c.power_max_W:
         raise ConfigError(f"power_min_W = {c.power_min_W!r}: must be below power_max_W = {c.power_max_W!r}")
     if c.speed_min_m_per_s >= c.speed_max_m_per_s:
@@ -273,21 +206,7 @@ def supervisor_config_from_mapping(mapping: Mapping[str, Any], where: str = "") 
         Naming the field, its value and the allowed range (prefixed by ``where``).
     """
     try:
-        mapping = require_mapping(mapping, "supervisor configuration")
-        names = [f.name for f in fields(SupervisorConfig)]
-        check_keys(mapping, names, "")
-        values: dict[str, Any] = {}
-        for key, value in mapping.items():
-            if key in _PAIRS:
-                values[key] = _check_pair(key, value)
-            elif key in _FLAGS:
-                values[key] = _check_flag(key, value)
-            else:
-                values[key] = _NUMBERS[key].check(value, "")
-        for key in REQUIRED_FIELDS:
-            if key not in values:
-                raise ConfigError(f"missing key {key} ({_NUMBERS[key].doc})")
-        return SupervisorConfig(**values)
+        return from_mapping(SupervisorConfig, require_mapping(mapping, "supervisor configuration"))
     except ConfigError as exc:
         raise ConfigError(f"{where}{exc}") from None
 

@@ -7,17 +7,14 @@ timer at ``watchdog_rate_hz`` (and, in lockstep, once per pyrometer sample
 after its proposal, then answers ``/lapd/sim/step_done``), and publishes the
 commands, the state (latched) and ``/diagnostics`` at 1 Hz.
 
-Parameters (validated at start; a bad one stops the node with a message naming it):
-``scenario_file`` (''= the paper case study in the config folder),
-``params_file`` ('' = the scenario's ``parameters`` or the default file),
-``auto_start``, ``lockstep``, ``watchdog_rate_hz``,
-``realtime_priority``
-(0 = the normal scheduler; 1-99: every thread under SCHED_FIFO at it once the node
-is up, see :mod:`lapd_msgs_py.scheduling`), ``ignition_timeout_s`` (0 = ``ignition_margin``
-times the model's melt-pool formation time at the scenario's start-up input,
-:func:`lapd_model.startup.ignition_timeout_s`), and the
-:class:`~lapd_supervisor.state_machine.SupervisorConfig` timeouts and limits (the
-two-level sensor policy ``sensor_timeout_s`` / ``sensor_trip_*``, ``run_out_m``, ...).
+Parameters (validated at start; a bad one stops the node with a message naming it;
+each is described by its setting, which is also the parameter's description):
+``scenario_file``, ``params_file`` (:class:`~lapd_msgs_py.node_params.RunFiles`),
+``lockstep``, ``realtime_priority`` (:class:`~lapd_msgs_py.node_params.ProcessSettings`),
+``auto_start``, ``watchdog_rate_hz``, ``ignition_timeout_s``, ``ignition_margin``
+(:class:`SupervisorNodeSettings`) and the timeouts and limits of
+:class:`~lapd_supervisor.state_machine.SupervisorConfig` (the two-level sensor policy
+``sensor_timeout_s`` / ``sensor_trip_*``, ``run_out_m``, ...).
 In real time ``/diagnostics`` also carries the loop latency
 (:mod:`lapd_supervisor.loop_latency`).
 
@@ -32,13 +29,12 @@ import math
 import signal
 import sys
 import time
-from pathlib import Path
-from typing import Any
+from dataclasses import MISSING, dataclass
+from typing import Any, Mapping
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, Vector3Stamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
@@ -48,15 +44,24 @@ from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import Bool, Float64, Float64MultiArray, Header, String
 from std_srvs.srv import Trigger
 
-from lapd_model.parameters import config_dir, load_model_parameters
-from lapd_model.scenario import load_scenario
+from lapd_model.config_files import load_scenario_and_parameters
+from lapd_model.parameters import ModelParameters
+from lapd_model.scenario import Scenario
+from lapd_model.settings import setting, settings_of
 from lapd_model.startup import IGNITION_MARGIN, ignition_timeout_s
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.deadman import COMMAND_REFRESH_PERIOD_S
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
-from lapd_msgs_py.node_params import (NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority,
-                                      refuse_sim_time_in_real_time)
+from lapd_msgs_py.node_params import (
+    NODE_OPTIONS,
+    declare_lockstep,
+    declare_realtime_priority,
+    declare_run_parameters,
+    declare_settings,
+    enter_realtime_priority,
+    refuse_sim_time_in_real_time,
+)
 from lapd_msgs_py import packing, qos, topics
 from lapd_supervisor.loop_latency import LoopLatency
 from lapd_supervisor.state_machine import (
@@ -69,7 +74,6 @@ from lapd_supervisor.state_machine import (
 )
 
 NODE_NAME = "lapd_supervisor"
-DEFAULT_SCENARIO = Path("scenarios") / "paper_case_study.yaml"
 #: Real time: all three actuator commands (enable too) are re-sent at least this often, in
 #: every state: the refresh a driver's dead-man watches (lapd_msgs_py.deadman) [s].
 COMMAND_REFRESH_S = COMMAND_REFRESH_PERIOD_S
@@ -80,28 +84,58 @@ STAMP_TOLERANCE_S = 1e-7
 #: How often the NMPC publisher count is queried [s of node clock].
 NMPC_LIVENESS_PERIOD_S = 0.05
 
-_DEFAULTS = {f: SupervisorConfig.__dataclass_fields__[f].default for f in (
-    "max_power_rate_W_per_s", "max_speed_rate_m_per_s2", "run_out_m", "sensor_timeout_s",
-    "sensor_trip_distance_m", "sensor_trip_min_s", "sensor_trip_max_s",
-    "startup_timeout_s", "proposal_timeout_s", "nmpc_timeout_s", "temperature_limit_K",
-    "temperature_range_K", "height_range_m", "position_range_m", "require_plans")}
-_DOCS = {
-    "max_power_rate_W_per_s": "laser power rate limit in DEPOSIT, W/s",
-    "max_speed_rate_m_per_s2": "stage speed command rate limit in DEPOSIT, m/s^2",
-    "run_out_m": "travel past the stop point at speed, laser off, before the stage decelerates, m",
-    "sensor_timeout_s": "sample age beyond which the commands are held (frozen) while running, s",
-    "sensor_trip_distance_m": "stage travel at the current speed after which a silent sensor faults, m",
-    "sensor_trip_min_s": "lower bound of the sensor trip limit, s",
-    "sensor_trip_max_s": "upper bound of the sensor trip limit (stage at rest or slow), s",
-    "startup_timeout_s": "how long IDLE tolerates a sensor never seen, s",
-    "proposal_timeout_s": "largest gap between ancillary proposals in DEPOSIT, s",
-    "nmpc_timeout_s": "largest gap between NMPC plans in DEPOSIT, from the first melt-pool sample, s",
-    "temperature_limit_K": "over-temperature interlock, K",
-    "temperature_range_K": "plausible pyrometer range [low, high], K (low applies in DEPOSIT only)",
-    "height_range_m": "plausible layer height range [low, high], m",
-    "position_range_m": "plausible stage position range [low, high], m",
-    "require_plans": "DEPOSIT needs the NMPC's plans (false: an open-loop input sequence proposes without plans)",
-}
+
+
+@dataclass(frozen=True)
+class SupervisorNodeSettings:
+    """The supervisor node's own parameters."""
+
+    auto_start: bool = setting(False, doc="start the track once all three sensors have been seen")
+    # 125 Hz: a lost sensor is seen within sensor_timeout_s + 8 ms (40 + 8 < 50 ms) without the
+    # CPU a faster timer takes from the control loop on a 2-core machine.
+    watchdog_rate_hz: float = setting(125.0, doc="rate of the watchdog/command timer", unit="Hz", low=0.0,
+                                      high=10000.0, low_open=True)
+    ignition_timeout_s: float = setting(
+        0.0, doc="longest laser-on time without a melt pool (0 = ignition_margin times the model's melt-pool "
+                 "formation time at the scenario's start-up input, lapd_model.startup.ignition_timeout_s)",
+        unit="s", low=0.0)
+    ignition_margin: float = setting(IGNITION_MARGIN, doc="ignition timeout / the model's melt-pool formation "
+                                                          "time, when ignition_timeout_s is 0 (>= 1)", low=0.0)
+
+
+#: The :class:`SupervisorConfig` fields that come from the run (scenario, model, start-up input).
+FROM_THE_RUN = ("melting_temperature_K", "ignition_timeout_s")
+#: The :class:`SupervisorConfig` fields that are node parameters.
+LIMIT_PARAMETERS = tuple(name for name, (_, default) in settings_of(SupervisorConfig).items()
+                         if default is not MISSING and name not in FROM_THE_RUN)
+
+
+def supervisor_config_for_run(scenario: Scenario, params: ModelParameters, ignition_timeout: float,
+                              limits: Mapping[str, Any]) -> SupervisorConfig:
+    """The supervisor's settings: track, run-up and U from the run's files, the limits from the parameters.
+
+    Raises
+    ------
+    ConfigError
+        ``parameter NAME ...`` when a rule between fields fails on a limit, else naming the files.
+    """
+    try:
+        return supervisor_config_from_mapping(dict(
+            track_length_m=scenario.track_length_m,
+            run_up_speed_m_per_s=scenario.initial_speed_m_per_s,
+            initial_power_W=scenario.initial_power_W,
+            power_min_W=params.power_min_W,
+            power_max_W=params.power_max_W,
+            speed_min_m_per_s=params.speed_min_m_per_s,
+            speed_max_m_per_s=params.speed_max_m_per_s,
+            melting_temperature_K=params.melting_temperature_K,
+            ignition_timeout_s=ignition_timeout,
+            **limits,
+        ))
+    except ConfigError as exc:
+        name = str(exc).split(" ", 1)[0].split("[", 1)[0]
+        where = "parameter " if name in limits else f"scenario {scenario.name!r} / model parameters: "
+        raise ConfigError(f"{where}{exc}") from None
 
 
 def _same(a: float, b: float) -> bool:
@@ -120,88 +154,44 @@ class SupervisorNode(Node):
             raise
 
     # ------------------------------------------------------------ configuration
-    def _declare(self, name: str, default: Any, doc: str) -> Any:
-        descriptor = ParameterDescriptor(description=doc, dynamic_typing=True)
-        value = self.declare_parameter(name, default, descriptor).value
-        if isinstance(value, (list, tuple)) or type(value).__name__ == "array":
-            value = list(value)
-        return value
-
-    @staticmethod
-    def _check_type(name: str, value: Any, kind: type) -> Any:
-        if kind is bool and not isinstance(value, bool):
-            raise ConfigError(f"parameter {name} = {value!r}: must be true or false")
-        if kind is str and not isinstance(value, str):
-            raise ConfigError(f"parameter {name} = {value!r}: must be a string")
-        return value
-
     def _configure(self) -> None:
-        scenario_file = self._check_type("scenario_file", self._declare(
-            "scenario_file", "", "scenario YAML (track length, initial power and speed); '' = paper case study"), str)
-        params_file = self._check_type("params_file", self._declare(
-            "params_file", "", "model parameter YAML (actuator box U); '' = scenario's or default"), str)
-        self._auto_start = self._check_type("auto_start", self._declare(
-            "auto_start", False, "start once all three sensors have been seen"), bool)
-        self._lockstep = self._check_type("lockstep", self._declare(
-            "lockstep", False, "answer every pyrometer sample on /lapd/sim/step_done"), bool)
+        files = declare_run_parameters(self, ("scenario_file", "params_file"))
+        own = declare_settings(self, SupervisorNodeSettings)
+        self._auto_start, self._rate_hz = own["auto_start"], own["watchdog_rate_hz"]
+        self._lockstep = declare_lockstep(self)
         self.realtime_priority = declare_realtime_priority(self)
         refuse_sim_time_in_real_time(self, self._lockstep)
-        # 125 Hz: a lost sensor is seen within sensor_timeout_s + 8 ms (40 + 8 < 50 ms), and
-        # the 250 Hz of before took CPU the control loop needed on a 2-core machine.
-        rate = self._declare("watchdog_rate_hz", 125.0, "rate of the watchdog/command timer, Hz")
-        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.0 < rate <= 10000.0:
-            raise ConfigError(f"parameter watchdog_rate_hz = {rate!r}: must be a number in (0, 10000] Hz")
-        self._rate_hz = float(rate)
-        limits = {name: self._declare(name, list(default) if isinstance(default, tuple) else default, _DOCS[name])
-                  for name, default in _DEFAULTS.items()}
-        ignition_timeout = self._declare(
-            "ignition_timeout_s", 0.0, "longest laser-on time without a melt pool, s; 0 = ignition_margin times "
-            "the model's melt-pool formation time at the start-up input")
-        ignition_margin = self._declare(
-            "ignition_margin", IGNITION_MARGIN, "ignition timeout / model's melt-pool formation time (>= 1)")
-        for name, value in (("ignition_timeout_s", ignition_timeout), ("ignition_margin", ignition_margin)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-                    or value < 0.0:
-                raise ConfigError(f"parameter {name} = {value!r}: must be a number >= 0")
-
-        path = Path(scenario_file) if scenario_file else config_dir() / DEFAULT_SCENARIO
+        limits = declare_settings(self, SupervisorConfig, LIMIT_PARAMETERS)
         try:
-            scenario = load_scenario(path)
+            scenario, params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
         except ConfigError as exc:
-            raise ConfigError(f"parameter scenario_file = {str(path)!r}: {exc}") from None
-        try:
-            params = load_model_parameters(params_file) if params_file else scenario.nominal_parameters()
-        except ConfigError as exc:
-            raise ConfigError(f"parameter params_file = {params_file!r}: {exc}") from None
+            raise ConfigError(f"parameter {exc}") from None
         # The start-up input (the scenario's, lapd_model.startup) sets the run-up speed, the
         # power at laser-on and, through the model, how long a cold part takes to form a pool.
+        ignition_timeout = own["ignition_timeout_s"]
         if ignition_timeout == 0.0:
             try:
                 ignition_timeout = ignition_timeout_s(scenario.initial_power_W, scenario.initial_speed_m_per_s,
-                                                      params, float(ignition_margin))
+                                                      params, own["ignition_margin"])
             except ConfigError as exc:
-                raise ConfigError(f"parameter ignition_margin / scenario {path}: {exc}") from None
+                raise ConfigError(f"parameter ignition_margin / scenario {scenario.name!r}: {exc}") from None
         self.ignition_timeout_s = float(ignition_timeout)
-        mapping = dict(
-            track_length_m=scenario.track_length_m,
-            run_up_speed_m_per_s=scenario.initial_speed_m_per_s,
-            initial_power_W=scenario.initial_power_W,
-            power_min_W=params.power_min_W,
-            power_max_W=params.power_max_W,
-            speed_min_m_per_s=params.speed_min_m_per_s,
-            speed_max_m_per_s=params.speed_max_m_per_s,
-            melting_temperature_K=params.melting_temperature_K,
-            ignition_timeout_s=self.ignition_timeout_s,
-        )
-        try:
-            config = supervisor_config_from_mapping({**mapping, **limits})
-        except ConfigError as exc:
-            name = str(exc).split(" ", 1)[0].split("[", 1)[0]
-            where = "parameter " if name in limits else f"scenario {path} / model parameters: "
-            raise ConfigError(f"{where}{exc}") from None
-        self.config = config
+        self.config = config = supervisor_config_for_run(scenario, params, self.ignition_timeout_s, limits)
         self.supervisor = Supervisor(config, extrapolate_position=not self._lockstep)
+        self._create_endpoints()
+        self._init_bookkeeping()
+        self._create_timers()
+        self._tick()
+        self.get_logger().info(
+            f"supervisor ready: track {config.track_length_m * 1e3:g} mm, U = [{config.power_min_W:g}, "
+            f"{config.power_max_W:g}] W x [{config.speed_min_m_per_s * 1e3:g}, {config.speed_max_m_per_s * 1e3:g}] "
+            f"mm/s, run-up {config.run_up_speed_m_per_s * 1e3:g} mm/s, start-up {config.initial_power_W:.1f} W, "
+            f"ignition timeout {config.ignition_timeout_s:.3f} s, run-out {config.run_out_m * 1e3:g} mm, "
+            f"sensor hold {config.sensor_timeout_s:g} s / trip {config.sensor_trip_distance_m * 1e3:g} mm of travel "
+            f"in [{config.sensor_trip_min_s:g}, {config.sensor_trip_max_s:g}] s, lockstep={self._lockstep}, "
+            f"auto_start={self._auto_start}")
 
+    def _create_endpoints(self) -> None:
         # Publishers (laser enable latched: a late joiner learns the laser state).
         self._enable_pub = self.create_publisher(Bool, topics.LASER_ENABLE_TOPIC, qos.latched_qos())
         self._power_pub = self.create_publisher(Float64, topics.POWER_CMD_TOPIC, qos.command_qos())
@@ -223,6 +213,7 @@ class SupervisorNode(Node):
                               (topics.RESET_SERVICE, self.supervisor.reset)):
             self.create_service(Trigger, name, self._service(handler))
 
+    def _init_bookkeeping(self) -> None:
         self._last_enable: bool | None = None
         self._last_power: float | None = None
         self._last_speed: float | None = None
@@ -247,6 +238,8 @@ class SupervisorNode(Node):
 
         self._last_command_wall = -math.inf
         self._last_timer_wall = time.monotonic()
+
+    def _create_timers(self) -> None:
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         if not self._lockstep:
             # In lockstep every sample's answer steps the state machine (on the simulated
@@ -255,15 +248,6 @@ class SupervisorNode(Node):
         self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
         if self._lockstep:
             self.create_timer(0.05, self._lockstep_watchdog, clock=self._steady)
-        self._tick()
-        self.get_logger().info(
-            f"supervisor ready: track {config.track_length_m * 1e3:g} mm, U = [{config.power_min_W:g}, "
-            f"{config.power_max_W:g}] W x [{config.speed_min_m_per_s * 1e3:g}, {config.speed_max_m_per_s * 1e3:g}] "
-            f"mm/s, run-up {config.run_up_speed_m_per_s * 1e3:g} mm/s, start-up {config.initial_power_W:.1f} W, "
-            f"ignition timeout {config.ignition_timeout_s:.3f} s, run-out {config.run_out_m * 1e3:g} mm, "
-            f"sensor hold {config.sensor_timeout_s:g} s / trip {config.sensor_trip_distance_m * 1e3:g} mm of travel "
-            f"in [{config.sensor_trip_min_s:g}, {config.sensor_trip_max_s:g}] s, lockstep={self._lockstep}, "
-            f"auto_start={self._auto_start}")
 
     # ------------------------------------------------------------ helpers
     def _now(self) -> float:

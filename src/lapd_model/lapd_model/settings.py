@@ -1,0 +1,226 @@
+"""Settings described once: a dataclass field carries its unit, range and meaning.
+
+Every setting of the project (controller files, supervisor limits, node
+parameters) is a field of a frozen dataclass declared with :func:`setting`.
+The same description
+
+* validates a YAML section (:func:`from_mapping`) and a constructed object
+  (:func:`check_fields`, from ``__post_init__``), with one error message
+  naming the field, its value and the allowed range;
+* documents and declares the ROS parameters of the nodes
+  (:func:`lapd_msgs_py.node_params.declare_settings`: the parameter
+  description is :meth:`Setting.describe`, so ``ros2 param describe`` shows it).
+
+The kind of a setting comes from its default (or ``kind`` for a required
+one): ``float``, ``int``, ``bool``, ``str`` (optionally one of ``choices``),
+or ``pair``, a 2-tuple of numbers (``ordered``: low < high).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import MISSING, dataclass
+from typing import Any, Mapping, TypeVar
+
+from lapd_model.validation import ConfigError, check_keys, require_mapping
+
+__all__ = ["Setting", "check_fields", "from_mapping", "setting", "settings_of"]
+
+KINDS = ("float", "int", "bool", "str", "pair")
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Setting:
+    """What one setting means and which values it takes.
+
+    Attributes
+    ----------
+    doc : str
+        What it is, in a few words (no unit: see ``unit``).
+    unit : str
+        SI unit ('' for a pure number, a name or a switch).
+    kind : {"float", "int", "bool", "str", "pair"}
+    low, high : float or None
+        Bounds of a number (each entry of a pair); None = unbounded.
+    low_open, high_open : bool
+        Whether a bound is excluded.
+    choices : tuple of str
+        The allowed values of a ``str`` setting (empty: any string).
+    ordered : bool
+        A ``pair`` must be [low, high] with low < high.
+    """
+
+    doc: str
+    unit: str = ""
+    kind: str = "float"
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+    ordered: bool = False
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"kind = {self.kind!r}: must be one of {', '.join(KINDS)}")
+
+    # ------------------------------------------------------------------ text
+    def allowed(self) -> str:
+        """The allowed values in words, e.g. ``a number in (0, 1]``."""
+        if self.kind == "bool":
+            return "true or false"
+        if self.kind == "str":
+            return f"one of {', '.join(self.choices)}" if self.choices else "a string"
+        left = "(" if self.low_open or self.low is None else "["
+        right = ")" if self.high_open or self.high is None else "]"
+        if self.kind == "int":
+            lo = "-inf" if self.low is None else f"{int(self.low)}"
+            hi = "inf" if self.high is None else f"{int(self.high)}"
+            return f"an integer in {left}{lo}, {hi}{right}"
+        lo = "-inf" if self.low is None else f"{self.low:g}"
+        hi = "inf" if self.high is None else f"{self.high:g}"
+        if self.kind == "pair":
+            order = ", low < high" if self.ordered else ""
+            return f"a pair [a, b] of numbers in {left}{lo}, {hi}{right}{order}"
+        return f"a number in {left}{lo}, {hi}{right}"
+
+    def meaning(self) -> str:
+        """``doc, unit``."""
+        return f"{self.doc}, {self.unit}" if self.unit else self.doc
+
+    def describe(self) -> str:
+        """One line for a parameter description: meaning and allowed values."""
+        return f"{self.meaning()}; {self.allowed()}"
+
+    # ------------------------------------------------------------------ check
+    def check(self, value: Any, label: str) -> Any:
+        """``value`` converted to the setting's kind, or :class:`ConfigError` naming ``label``."""
+        if self.kind == "bool":
+            if not isinstance(value, bool):
+                raise self._error(label, value)
+            return value
+        if self.kind == "str":
+            if not isinstance(value, str) or (self.choices and value not in self.choices):
+                raise self._error(label, value)
+            return value
+        if self.kind == "pair":
+            return self._check_pair(value, label)
+        if self.kind == "int":
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+            if isinstance(value, bool) or not isinstance(value, int) or not self._in_range(value):
+                raise self._error(label, value)
+            return value
+        return self._number(value, label)
+
+    def _check_pair(self, value: Any, label: str) -> tuple[float, float]:
+        if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2:
+            raise self._error(label, value)
+        low, high = (self._number(entry, f"{label}[{i}]") for i, entry in enumerate(value))
+        if self.ordered and not low < high:
+            raise ConfigError(f"{label} = {list(value)!r}: low must be below high ({self.meaning()})")
+        return low, high
+
+    def _number(self, value: Any, label: str) -> float:
+        entry = dataclasses.replace(self, kind="float") if self.kind == "pair" else self
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise entry._error(label, value)
+        value = float(value)
+        if not (math.isfinite(value) and self._in_range(value)):
+            raise entry._error(label, value)
+        return value
+
+    def _in_range(self, value: float) -> bool:
+        if self.low is not None and (value <= self.low if self.low_open else value < self.low):
+            return False
+        return not (self.high is not None and (value >= self.high if self.high_open else value > self.high))
+
+    def _error(self, label: str, value: Any) -> ConfigError:
+        return ConfigError(f"{label} = {value!r}: must be {self.allowed()} ({self.meaning()})")
+
+
+def setting(default: Any = MISSING, *, doc: str, unit: str = "", kind: str | None = None,
+            low: float | None = None, high: float | None = None, low_open: bool = False,
+            high_open: bool = False, choices: Sequence[str] = (), ordered: bool = False) -> Any:
+    """A dataclass field described by a :class:`Setting` (kind taken from ``default``)."""
+    if kind is None:
+        if default is MISSING:
+            raise ValueError("a required setting needs its kind")
+        kind = _kind_of(default)
+    described = Setting(doc=doc, unit=unit, kind=kind, low=low, high=high, low_open=low_open,
+                        high_open=high_open, choices=tuple(choices), ordered=ordered)
+    return dataclasses.field(default=default, metadata={"setting": described})
+
+
+def _kind_of(default: Any) -> str:
+    if isinstance(default, bool):
+        return "bool"
+    if isinstance(default, int):
+        return "int"
+    if isinstance(default, float):
+        return "float"
+    if isinstance(default, str):
+        return "str"
+    if isinstance(default, tuple) and len(default) == 2:
+        return "pair"
+    raise ValueError(f"default {default!r}: no setting kind for it")
+
+
+def settings_of(cls: type) -> dict[str, tuple[Setting, Any]]:
+    """``name -> (Setting, default or dataclasses.MISSING)`` of every described field of ``cls``."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        described = f.metadata.get("setting")
+        if described is not None:
+            out[f.name] = (described, f.default)
+    return out
+
+
+def check_fields(instance: Any, where: str = "") -> None:
+    """Validate and convert every described field of a frozen dataclass instance in place.
+
+    Call it first in ``__post_init__``; cross-field rules follow it there.
+    """
+    for name, (described, _) in settings_of(type(instance)).items():
+        object.__setattr__(instance, name, described.check(getattr(instance, name), f"{where}{name}"))
+
+
+def from_mapping(cls: type[T], mapping: Mapping[str, Any] | None, where: str = "",
+                 **given: Any) -> T:
+    """Build ``cls`` from a YAML section: unknown keys refused, absent ones take their defaults.
+
+    Parameters
+    ----------
+    cls : dataclass type
+        Its fields described by :func:`setting`.
+    mapping : mapping or None
+        The section (None = empty).
+    where : str
+        Prefix naming the section in messages, e.g. ``"nmpc."``.
+    **given
+        Values of fields that do not come from the section (they are not
+        accepted as keys in it).
+
+    Raises
+    ------
+    ConfigError
+        Naming the field, its value and the allowed range.
+    """
+    section = require_mapping(mapping if mapping is not None else {}, where.rstrip(".") or "section")
+    described = settings_of(cls)
+    keys = [name for name in described if name not in given]
+    check_keys(section, keys, where)
+    values = dict(given)
+    for name in keys:
+        setting_, default = described[name]
+        if name in section:
+            values[name] = setting_.check(section[name], f"{where}{name}")
+        elif default is MISSING:
+            raise ConfigError(f"missing key {where}{name} ({setting_.meaning()})")
+    try:
+        return cls(**values)
+    except ConfigError as exc:  # a rule between fields (each one is valid by now)
+        raise ConfigError(f"{where}{exc}") from None
