@@ -4,7 +4,6 @@ and the shifted-plan fallback (paper Table 2), with the shipped controller setti
 import dataclasses
 import math
 
-import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 

@@ -182,13 +182,9 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
     """``lapd-bag play --lockstep``: be the lockstep plant of a recorded run (module docstring)."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
-    from rclpy.node import Node
-    from std_msgs.msg import Header
 
     from lapd_bag.bag_reader import Decoder
     from lapd_bag.compare import stamp_ns
-    from lapd_bag.recorder_node import message_class, qos_to_rclpy
-    from lapd_msgs_py import qos as lapd_qos
     from lapd_msgs_py import topics as lapd_topics
 
     play_topics = set(topics or (*lapd_topics.SENSOR_TOPICS, lapd_topics.CLOCK_TOPIC))
@@ -200,90 +196,128 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
 
     records = read_records(bag, sorted(play_topics | {handshake}))
     steps = lockstep_steps(records, play_topics, handshake, answered_stamp_ns)
+    if not any(step.answer_stamp_ns is not None for step in steps):
+        print(f"lapd-bag play --lockstep: {bag} has no {handshake}: not a lockstep run", file=sys.stderr)
+        return 2
     # The samples the recorded ancillary loop answered: the live one must answer them too before
     # the player moves on (else a live loop that hears late would start the track later).
     proposal_topic = lapd_topics.ANCILLARY_PROPOSAL_TOPIC
     recorded_proposals = {stamp_ns(m.header.stamp) for m in map(decode, read_records(bag, [proposal_topic]))}
-    if not any(step.answer_stamp_ns is not None for step in steps):
-        print(f"lapd-bag play --lockstep: {bag} has no {handshake}: not a lockstep run", file=sys.stderr)
-        return 2
 
     rclpy.init()
-    node = Node("lapd_bag_player", start_parameter_services=False)
-    answered: set[int] = set()
-    proposed: set[int] = set()
-
-    def on_step_done(msg: Header) -> None:
-        answered.add(stamp_ns(msg.stamp))
-
-    def on_proposal(msg) -> None:
-        proposed.add(stamp_ns(msg.header.stamp))
-
-    def done(stamp: int) -> bool:
-        return stamp in answered and (stamp not in recorded_proposals or stamp in proposed)
-
-    code = 0
+    player = _LockstepPlayer(bag, play_topics, recorded_proposals)
     try:
-        with open_any_reader(bag) as reader:
-            publishers = {}
-            for c in reader.connections:
-                if c.topic in play_topics and c.topic not in publishers:
-                    publishers[c.topic] = node.create_publisher(
-                        message_class(c.msgtype), c.topic, qos_to_rclpy(adapt_offer_qos(_qos_list(c))))
-        node.create_subscription(Header, handshake, on_step_done, lapd_qos.TOPIC_QOS[handshake]())
-        node.create_subscription(message_class(lapd_topics.TOPIC_TYPES[proposal_topic]), proposal_topic,
-                                 on_proposal, lapd_qos.TOPIC_QOS[proposal_topic]())
-        # Like the lockstep plant, start once the controllers listen and the supervisor answers.
-        deadline = time.monotonic() + ready_timeout_s
-        def everyone_listens() -> bool:  # every subscription the graph shows is matched to us
-            return node.count_publishers(handshake) > 0 and all(
-                (t == lapd_topics.CLOCK_TOPIC or node.count_subscribers(t) > 0)
-                and node.count_subscribers(t) <= p.get_subscription_count() for t, p in publishers.items())
-
-        while not everyone_listens():
-            if time.monotonic() > deadline:
-                print(f"lapd-bag play --lockstep: no controllers (subscribers of {sorted(publishers)} and a "
-                      f"{handshake} publisher) within {ready_timeout_s:g} s", file=sys.stderr)
-                return 3
-            rclpy.spin_once(node, timeout_sec=0.05)
-        time.sleep(0.2)  # the endpoints just matched; let the other sides see it too
-        print(f"lapd-bag play --lockstep: {len(steps)} steps from {bag}", flush=True)
-        shown = Progress("lapd-bag play --lockstep", total=len(steps), unit="steps")
-        for index, step in enumerate(steps):
-            shown.update(index, f"{len(answered)} answered")
-            for record in step.records:
-                publishers[record.topic].publish(record.data)
-            if step.answer_stamp_ns is None:
-                continue
-            started = last_sent = time.monotonic()
-            while not done(step.answer_stamp_ns):
-                if node.count_publishers(handshake) == 0:
-                    # The controllers finished their track (or died) and left the graph.
-                    shown.close()
-                    print(f"lapd-bag play --lockstep: the controllers left the graph at step {index} of "
-                          f"{len(steps)} ({len(answered)} steps answered)", flush=True)
-                    return 0
-                now = time.monotonic()
-                if now - started > answer_timeout_s:
-                    what = handshake if step.answer_stamp_ns not in answered else "ancillary proposal"
-                    shown.close()
-                    print(f"lapd-bag play --lockstep: step {index}: no {what} for stamp "
-                          f"{step.answer_stamp_ns * 1e-9:.9f} s within {answer_timeout_s:g} s", file=sys.stderr)
-                    return 4
-                if now - last_sent > 0.2:  # a best-effort sample may be lost: send the step again
-                    for record in step.records:
-                        publishers[record.topic].publish(record.data)
-                    last_sent = now
-                rclpy.spin_once(node, timeout_sec=0.01)
-        shown.update(len(steps), f"{len(answered)} answered")
-        shown.close()
-        print(f"lapd-bag play --lockstep: done, {len(answered)} steps answered", flush=True)
+        if not player.wait_for_controllers(ready_timeout_s):
+            return 3
+        return player.play(steps, answer_timeout_s)
     except (KeyboardInterrupt, ExternalShutdownException):
-        code = 130
+        return 130
     finally:
-        node.destroy_node()
+        player.node.destroy_node()
         rclpy.try_shutdown()
-    return code
+
+
+class _LockstepPlayer:
+    """The player's node: publishes the recorded steps, hears the answers (step_done, proposals)."""
+
+    def __init__(self, bag, play_topics: set[str], recorded_proposals: set[int]) -> None:
+        from rclpy.node import Node
+        from std_msgs.msg import Header
+
+        from lapd_bag.compare import stamp_ns
+        from lapd_bag.recorder_node import message_class, qos_to_rclpy
+        from lapd_msgs_py import qos as lapd_qos
+        from lapd_msgs_py import topics as lapd_topics
+
+        self.bag = bag
+        self.handshake = lapd_topics.STEP_DONE_TOPIC
+        self.recorded_proposals = recorded_proposals
+        self.answered: set[int] = set()
+        self.proposed: set[int] = set()
+        self.node = Node("lapd_bag_player", start_parameter_services=False)
+        self.publishers = {}
+        with open_any_reader(bag) as reader:
+            for c in reader.connections:
+                if c.topic in play_topics and c.topic not in self.publishers:
+                    self.publishers[c.topic] = self.node.create_publisher(
+                        message_class(c.msgtype), c.topic, qos_to_rclpy(adapt_offer_qos(_qos_list(c))))
+        proposal_topic = lapd_topics.ANCILLARY_PROPOSAL_TOPIC
+        self.node.create_subscription(Header, self.handshake, lambda m: self.answered.add(stamp_ns(m.stamp)),
+                                      lapd_qos.TOPIC_QOS[self.handshake]())
+        self.node.create_subscription(message_class(lapd_topics.TOPIC_TYPES[proposal_topic]), proposal_topic,
+                                      lambda m: self.proposed.add(stamp_ns(m.header.stamp)),
+                                      lapd_qos.TOPIC_QOS[proposal_topic]())
+
+    def done(self, stamp: int) -> bool:
+        """The step of ``stamp`` is answered (and proposed, where the recorded loop proposed)."""
+        return stamp in self.answered and (stamp not in self.recorded_proposals or stamp in self.proposed)
+
+    def _everyone_listens(self) -> bool:
+        """Every subscription the graph shows is matched to us, and someone answers."""
+        from lapd_msgs_py import topics as lapd_topics
+
+        node = self.node
+        return node.count_publishers(self.handshake) > 0 and all(
+            (t == lapd_topics.CLOCK_TOPIC or node.count_subscribers(t) > 0)
+            and node.count_subscribers(t) <= p.get_subscription_count() for t, p in self.publishers.items())
+
+    def wait_for_controllers(self, ready_timeout_s: float) -> bool:
+        """Like the lockstep plant: start once the controllers listen and the supervisor answers."""
+        import rclpy
+
+        deadline = time.monotonic() + ready_timeout_s
+        while not self._everyone_listens():
+            if time.monotonic() > deadline:
+                print(f"lapd-bag play --lockstep: no controllers (subscribers of {sorted(self.publishers)} and a "
+                      f"{self.handshake} publisher) within {ready_timeout_s:g} s", file=sys.stderr)
+                return False
+            rclpy.spin_once(self.node, timeout_sec=0.05)
+        time.sleep(0.2)  # the endpoints just matched; let the other sides see it too
+        return True
+
+    def play(self, steps: list[LockstepStep], answer_timeout_s: float) -> int:
+        """Publish every step and wait for its answer; the exit code of ``lapd-bag play``."""
+        print(f"lapd-bag play --lockstep: {len(steps)} steps from {self.bag}", flush=True)
+        shown = Progress("lapd-bag play --lockstep", total=len(steps), unit="steps")
+        try:
+            for index, step in enumerate(steps):
+                shown.update(index, f"{len(self.answered)} answered")
+                code = self._play_step(index, len(steps), step, answer_timeout_s)
+                if code is not None:
+                    return code
+            shown.update(len(steps), f"{len(self.answered)} answered")
+        finally:
+            shown.close()
+        print(f"lapd-bag play --lockstep: done, {len(self.answered)} steps answered", flush=True)
+        return 0
+
+    def _play_step(self, index: int, count: int, step: LockstepStep, answer_timeout_s: float) -> int | None:
+        """Publish one step and wait for its answer: None to go on, else the exit code."""
+        import rclpy
+
+        for record in step.records:
+            self.publishers[record.topic].publish(record.data)
+        if step.answer_stamp_ns is None:
+            return None
+        started = last_sent = time.monotonic()
+        while not self.done(step.answer_stamp_ns):
+            if self.node.count_publishers(self.handshake) == 0:
+                # The controllers finished their track (or died) and left the graph.
+                print(f"lapd-bag play --lockstep: the controllers left the graph at step {index} of "
+                      f"{count} ({len(self.answered)} steps answered)", flush=True)
+                return 0
+            now = time.monotonic()
+            if now - started > answer_timeout_s:
+                what = self.handshake if step.answer_stamp_ns not in self.answered else "ancillary proposal"
+                print(f"lapd-bag play --lockstep: step {index}: no {what} for stamp "
+                      f"{step.answer_stamp_ns * 1e-9:.9f} s within {answer_timeout_s:g} s", file=sys.stderr)
+                return 4
+            if now - last_sent > 0.2:  # a best-effort sample may be lost: send the step again
+                for record in step.records:
+                    self.publishers[record.topic].publish(record.data)
+                last_sent = now
+            rclpy.spin_once(self.node, timeout_sec=0.01)
+        return None
 
 
 # --------------------------------------------------------------------------- export

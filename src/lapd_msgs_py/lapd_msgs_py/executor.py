@@ -4,9 +4,8 @@ Why: on the 2-core machine the graph runs on, rclpy's ``SingleThreadedExecutor``
 CPU than the control code.  Per wake-up it gathers every entity through callback-group
 filters, enters a context manager for each handle, builds a new wait set, wraps each ready
 callback in a generator, a handler closure and a ``Task`` (a coroutine), and
-``spin_once(timeout_sec=...)`` creates a new rclpy ``Timer`` for its timeout on every call.
-Measured in the graph (py-spy, real time at 100 Hz): over half of the supervisor's and the
-plant's CPU, a third of the ancillary's.
+``spin_once(timeout_sec=...)`` creates a new rclpy ``Timer`` for its timeout on every call
+(what that costs: docs/graph.md, "CPU budget").
 
 :class:`LeanExecutor` serves one node the same way, minus that machinery: one wait set
 kept and refilled (rebuilt only when the node's entity counts change), the timeout passed to

@@ -80,8 +80,8 @@ class PlantNodeSettings:
 
     cell_file: str = setting("", doc="cell YAML ('' = defaults; keys of lapd_ws/config/cell.yaml)")
     mode: str = setting("realtime", doc="clock mode", choices=MODES)
-    # 200 Hz: on a 2-core machine a 500 Hz timer took CPU the control loop needed (the cell's
-    # RK4 sub-steps keep the integration accurate at any tick rate).
+    # 200 Hz: the cell's RK4 sub-steps keep the integration accurate at any tick rate, and a
+    # faster timer takes CPU the control loop needs on a 2-core machine.
     physics_rate_hz: float = setting(200.0, doc="realtime: physics timer rate", unit="Hz", low=0.0,
                                      low_open=True)
     sample_step_m: float = setting(DEFAULT_SAMPLE_STEP_M, doc="lockstep: spatial sample step delta s", unit="m",

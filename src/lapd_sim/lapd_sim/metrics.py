@@ -232,43 +232,8 @@ def compute_metrics(
     Missing statistics are None.
     """
     mask = trace.s_m >= skip_m - 1e-12
-    count = int(np.count_nonzero(mask))
     height_stats = _stats((trace.height_m - trace.height_ref_m)[mask], 1e3)
     temperature_stats = _stats((trace.temperature_K - trace.temperature_ref_K)[mask], 1.0)
-
-    containment = None
-    if trace.has_tube and count:
-        bounds = (
-            trace.tube_height_low_m[mask], trace.tube_height_high_m[mask],
-            trace.tube_temperature_low_K[mask], trace.tube_temperature_high_K[mask],
-        )
-        height, temperature = trace.height_m[mask], trace.temperature_K[mask]
-        with np.errstate(invalid="ignore"):
-            inside = (
-                (height >= bounds[0]) & (height <= bounds[1])
-                & (temperature >= bounds[2]) & (temperature <= bounds[3])
-            )
-        containment = float(np.count_nonzero(inside)) / count
-
-    within = None
-    if input_box is not None:
-        within = bool(np.all(input_box.contains(
-            trace.applied_power_W[mask], trace.applied_speed_m_per_s[mask], tolerance=1e-9
-        )))
-
-    solve_ms = time_summary_ms(solve_times_s)
-
-    checked = (
-        trace.s_m, trace.height_m, trace.temperature_K, trace.height_ref_m, trace.temperature_ref_K,
-        trace.applied_power_W, trace.applied_speed_m_per_s, trace.time_s,
-    )
-    any_nan = bool(any(np.isnan(column).any() for column in checked))
-
-    realtime = None
-    if wall_s is not None and sim_time_s is not None and math.isfinite(wall_s) and wall_s > 0.0 \
-            and math.isfinite(sim_time_s):
-        realtime = float(sim_time_s) / float(wall_s)
-
     return {
         "max_abs_height_error_mm": height_stats[0],
         "mean_abs_height_error_mm": height_stats[1],
@@ -276,15 +241,47 @@ def compute_metrics(
         "max_abs_temperature_error_K": temperature_stats[0],
         "mean_abs_temperature_error_K": temperature_stats[1],
         "rms_temperature_error_K": temperature_stats[2],
-        "tube_containment_fraction": containment,
-        "inputs_within_bounds": within,
-        "nmpc_solve_ms": solve_ms,
+        "tube_containment_fraction": _tube_containment(trace, mask),
+        "inputs_within_bounds": None if input_box is None else bool(np.all(input_box.contains(
+            trace.applied_power_W[mask], trace.applied_speed_m_per_s[mask], tolerance=1e-9))),
+        "nmpc_solve_ms": time_summary_ms(solve_times_s),
         "nmpc_failures": int(failures),
-        "samples": count,
+        "samples": int(np.count_nonzero(mask)),
         "wall_s": float(wall_s) if wall_s is not None and math.isfinite(wall_s) else None,
-        "realtime_factor": realtime,
-        "any_nan": any_nan,
+        "realtime_factor": _realtime_factor(wall_s, sim_time_s),
+        "any_nan": _any_nan(trace),
     }
+
+
+def _tube_containment(trace: Trace, mask: np.ndarray) -> float | None:
+    """Fraction of the masked samples whose H and T both lie within finite tube bounds."""
+    count = int(np.count_nonzero(mask))
+    if not (trace.has_tube and count):
+        return None
+    height, temperature = trace.height_m[mask], trace.temperature_K[mask]
+    with np.errstate(invalid="ignore"):  # a NaN bound counts as outside
+        inside = (
+            (height >= trace.tube_height_low_m[mask]) & (height <= trace.tube_height_high_m[mask])
+            & (temperature >= trace.tube_temperature_low_K[mask])
+            & (temperature <= trace.tube_temperature_high_K[mask])
+        )
+    return float(np.count_nonzero(inside)) / count
+
+
+def _realtime_factor(wall_s: float | None, sim_time_s: float | None) -> float | None:
+    if wall_s is None or sim_time_s is None or not (math.isfinite(wall_s) and wall_s > 0.0
+                                                   and math.isfinite(sim_time_s)):
+        return None
+    return float(sim_time_s) / float(wall_s)
+
+
+def _any_nan(trace: Trace) -> bool:
+    """Whether a NaN occurs in s, t, the measured outputs, the desired profile or the applied inputs."""
+    checked = (
+        trace.s_m, trace.height_m, trace.temperature_K, trace.height_ref_m, trace.temperature_ref_K,
+        trace.applied_power_W, trace.applied_speed_m_per_s, trace.time_s,
+    )
+    return bool(any(np.isnan(column).any() for column in checked))
 
 
 def _json_safe(value: Any) -> Any:
