@@ -56,6 +56,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
+from lapd_ancillary.config import AncillaryConfig
 from lapd_model.integrators import build_error_integrator, reference_matrix, reference_nodes
 from lapd_model.model import (
     NOMINAL_SCALES,
@@ -68,8 +69,6 @@ from lapd_model.model import (
 )
 from lapd_model.parameters import ModelParameters
 from lapd_model.plan import NominalPlan
-
-from lapd_ancillary.config import AncillaryConfig
 
 __all__ = [
     "AncillaryController",
@@ -467,8 +466,7 @@ class AncillaryController:
     @property
     def samples(self) -> int:
         """Number P = N M of ancillary samples of the current plan."""
-        self._require_plan()
-        return self._plan.steps * self.substeps
+        return self._require_plan().steps * self.substeps
 
     def set_plan(
         self,
@@ -654,9 +652,10 @@ class AncillaryController:
             raise ValueError("non-finite reference along the plan")
         return refs
 
-    def _require_plan(self) -> None:
+    def _require_plan(self) -> NominalPlan:
         if self._plan is None:
             raise RuntimeError("no nominal plan: call set_plan first")
+        return self._plan
 
     # --------------------------------------------------------------- queries
     def step_gain(self, k: int) -> np.ndarray:

@@ -335,8 +335,7 @@ class TubeLoop:
         self.active: NominalPlan | None = None  # the whole prediction the controller's plan came from
         self.active_end_m = -math.inf
         self._fell_back = False
-        self._pending: Measurement | None = None
-        self._pending_estimate: Estimate | None = None
+        self._pending: tuple[Measurement, Estimate] | None = None  # the sample waiting for its plan
         self._requested_for = math.nan  # next_due_m of the re-planning point whose plan was requested
         self._request_stamp = math.nan
         self._request_deadline_s = math.inf
@@ -360,7 +359,7 @@ class TubeLoop:
             plan = self._arrived_plan()
             if self.wait_for_plans:
                 if plan is None:  # answered by offer_plan when the plan from this sample is in
-                    self._pending, self._pending_estimate = measurement, estimate
+                    self._pending = (measurement, estimate)
                     return LoopStep(request=request)
                 adopted = self._adopt(plan)
             # real time: adopted after this answer (adopt_arrived), unless the current plan ran out
@@ -382,8 +381,7 @@ class TubeLoop:
             self.counters["nmpc_deadline_misses"] += 1
         if not requested or self._pending is None:
             return None
-        pending, estimate = self._pending, self._pending_estimate
-        self._pending = self._pending_estimate = None
+        (pending, estimate), self._pending = self._pending, None
         adopted = self._adopt(plan)
         return LoopStep(answer=self._answer(pending, estimate), adopted=adopted)
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -90,7 +91,7 @@ def _draw_panel(ax, fig, grid, values, *, title, colorbar_label, cmap, fmt, para
     cbar = fig.colorbar(filled, ax=ax)
     cbar.set_label(colorbar_label)
 
-    handles = []
+    handles: list[Any] = []  # legend entries: lines and patches
     if extra_contour is not None:
         level, label = extra_contour
         if values.min() < level < values.max():

@@ -182,7 +182,7 @@ def parameters_from_mapping(data: Any, source: str = "") -> ModelParameters:
         values: dict[str, float] = {}
         for section, fields in _SECTIONS.items():
             if section not in data and all(f.default is not None for f in fields):
-                values.update({f.name: f.default for f in fields})
+                values.update({f.name: float(f.default) for f in fields if f.default is not None})
                 continue
             if section not in data:
                 raise ConfigError(f"missing section {section!r}")

@@ -91,7 +91,7 @@ class PiecewiseLinearProfile:
         Profile values there (SI).
     """
 
-    def __init__(self, points_s_m: Sequence[float], values: Sequence[float]) -> None:
+    def __init__(self, points_s_m: Sequence[float] | np.ndarray, values: Sequence[float] | np.ndarray) -> None:
         s = np.asarray(points_s_m, dtype=float).ravel()
         v = np.asarray(values, dtype=float).ravel()
         if s.size == 0 or s.size != v.size:

@@ -131,7 +131,8 @@ class Trace:
         if unknown:
             raise ValueError(f"unknown trace columns: {sorted(unknown)}")
         n = len(np.asarray(columns["s_m"]).ravel())
-        return cls(**{name: columns.get(name, np.full(n, np.nan)) for name in CSV_COLUMNS})
+        return cls(**{name: np.asarray(columns[name], dtype=float) if name in columns else np.full(n, np.nan)
+                      for name in CSV_COLUMNS})
 
     @property
     def has_tube(self) -> bool:
@@ -359,7 +360,8 @@ def format_summary(m: Mapping[str, Any]) -> str:
     solve = m.get("nmpc_solve_ms") or {}
 
     def number(value, pattern):
-        return "-" if value is None or (isinstance(value, float) and not math.isfinite(value)) else pattern.format(value)
+        missing = value is None or (isinstance(value, float) and not math.isfinite(value))
+        return "-" if missing else pattern.format(value)
 
     return "\n".join([
         f"  height error     max {number(m['max_abs_height_error_mm'], '{:.4f}')} mm"
