@@ -231,7 +231,7 @@ def test_lockstep_one_step_per_step_done(tester, tmp_path):
         ("sample_step_m:=abc", "sample_step_m"),
         ("scenario_file:=/nonexistent/scenario.yaml", "scenario_file"),
         ("realtime_priority:=150", "realtime_priority = 150: must be an integer in [0, 99]"),
-        ("command_timeout_s:=5.0", "command_timeout_s = 5.0: must be in (0, 1] s"),
+        ("command_timeout_s:=5.0", "command_timeout_s = 5.0: must be a number in (0, 1]"),
         ("use_sim_time:=true", "use_sim_time = True: refused in real time"),
     ],
 )

@@ -100,7 +100,7 @@ class AncillaryNode(Node):
         self.sample_pub = self.create_publisher(Float64MultiArray, topics.ANCILLARY_SAMPLE_TOPIC, qos.sample_qos())
         self.tube_pub = self.create_publisher(Float64MultiArray, topics.TUBE_TOPIC, qos.latched_qos())
         self.estimate_pub = (self.create_publisher(Float64MultiArray, topics.ESTIMATOR_TOPIC, qos.sample_qos())
-                             if mode == "offset-free" else None)
+                             if self.loop.mode == "offset-free" else None)
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, qos.diagnostics_qos())
         sensor = qos.sensor_qos()
         self.create_subscription(Temperature, topics.PYROMETER_TOPIC, self._on_temperature, sensor)
