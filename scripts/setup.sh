@@ -29,7 +29,7 @@ cd "$REPO"
 # Everything that defines the environment feeds the stamp.
 stamp_inputs() {
     local f
-    for f in requirements.txt constraints.txt src/*/setup.py src/*/setup.cfg src/*/package.xml; do
+    for f in requirements.txt requirements-dev.txt constraints.txt src/*/setup.py src/*/setup.cfg src/*/package.xml; do
         if [ -f "$f" ]; then
             printf '%s  %s\n' "$(sha256sum "$f" | cut -d' ' -f1)" "$f"
         fi
@@ -103,11 +103,11 @@ pip_install() {
     fi
 }
 
-log "installing requirements.txt (constraints.txt)"
+log "installing requirements.txt and requirements-dev.txt (constraints.txt)"
 if [ -f constraints.txt ]; then
-    pip_install -r requirements.txt -c constraints.txt
+    pip_install -r requirements.txt -r requirements-dev.txt -c constraints.txt
 else
-    pip_install -r requirements.txt
+    pip_install -r requirements.txt -r requirements-dev.txt
 fi
 
 pkgs=()

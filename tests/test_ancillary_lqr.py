@@ -5,7 +5,10 @@ import math
 import numpy as np
 import pytest
 import scipy.linalg
+from plans import FLAT, STEP_M, make_plan
 
+from lapd_ancillary.config import AncillaryConfig, ancillary_config_from_mapping
+from lapd_ancillary.lqr_tube import AncillaryController, discretise, lqr_gain
 from lapd_model.model import (
     InputBox,
     ReferencePoint,
@@ -15,11 +18,6 @@ from lapd_model.model import (
 from lapd_model.parameters import load_model_parameters
 from lapd_model.plan import NominalPlan
 from lapd_model.validation import ConfigError
-
-from lapd_ancillary.config import AncillaryConfig, ancillary_config_from_mapping
-from lapd_ancillary.lqr_tube import AncillaryController, discretise, lqr_gain
-from plans import FLAT, STEP_M, make_plan
-
 
 
 @pytest.fixture(scope="module")
@@ -143,10 +141,11 @@ def test_linearisation_matches_finite_differences(params):
     for _ in range(5):
         z = rng.uniform(-0.1, 0.1, 2)
         u = np.array([rng.uniform(0.45, 0.85), rng.uniform(0.35, 0.8)])
-        ref = ReferencePoint(rng.uniform(0.6e-3, 1.0e-3), rng.uniform(-0.2, 0.2), rng.uniform(1950, 2200), rng.uniform(-1e4, 1e4))
+        ref = ReferencePoint(rng.uniform(0.6e-3, 1.0e-3), rng.uniform(-0.2, 0.2), rng.uniform(1950, 2200),
+                             rng.uniform(-1e4, 1e4))
         F, A, B = controller.linearise(z, u, ref)
 
-        def f(zz, uu):
+        def f(zz, uu, ref=ref):
             return np.array(tracking_error_dynamics(zz[0], zz[1], uu[0], uu[1], ref, params))
 
         np.testing.assert_allclose(F, f(z, u), rtol=1e-12)
@@ -207,7 +206,8 @@ def test_control_at_nominal_state_is_exactly_nominal_input(params):
     delta = controller.sample_step_m
     for i in range(controller.samples):
         for frac in (0.0, 0.5, 0.999):
-            out = controller.control(samples.s_m[i] + frac * delta, samples.nominal_height_m[i], samples.nominal_temperature_K[i])
+            out = controller.control(samples.s_m[i] + frac * delta, samples.nominal_height_m[i],
+                                     samples.nominal_temperature_K[i])
             assert out.sample_index == i
             assert out.step_index == i // controller.substeps
             assert out.power_W == out.nominal_power_W == plan.inputs[i // controller.substeps, 0] * params.power_max_W
@@ -252,11 +252,14 @@ def test_control_is_finite_and_inside_U(params):
         assert box.contains(out.power_W, out.speed_m_per_s, tolerance=0.0)
         assert np.all(np.isfinite(out.eps))
     assert controller.control(0.0, 1.0, 1e6).saturated
-    for s, h, t in [(0.0, float("nan"), 2100.0), (0.0, 0.8e-3, float("inf")), (float("nan"), 0.8e-3, 2100.0), (0.0, None, 2100.0)]:
+    bad_samples = [(0.0, float("nan"), 2100.0), (0.0, 0.8e-3, float("inf")), (float("nan"), 0.8e-3, 2100.0),
+                   (0.0, None, 2100.0)]
+    for s, h, t in bad_samples:
         out = controller.control(s, h, t)
         assert out.fallback
         assert out.power_W == out.nominal_power_W and out.speed_m_per_s == out.nominal_speed_m_per_s
-        assert all(math.isfinite(x) for x in (out.power_W, out.speed_m_per_s, out.nominal_height_m, out.nominal_temperature_K))
+        assert all(math.isfinite(x)
+                   for x in (out.power_W, out.speed_m_per_s, out.nominal_height_m, out.nominal_temperature_K))
         assert np.all(out.eps == 0.0)
 
 
@@ -278,7 +281,8 @@ def test_set_plan_refuses_bad_plans(params):
         AncillaryController(params, AncillaryConfig(), 2 * STEP_M).set_plan(plan, reference_at=lambda s: FLAT)
     with pytest.raises(ValueError):
         controller.set_plan(plan, reference_points=[FLAT] * 3)
-    bad = NominalPlan(plan.s_m, plan.errors * np.nan, plan.inputs, plan.height_m, plan.temperature_K, plan.power_W, plan.speed_m_per_s)
+    bad = NominalPlan(plan.s_m, plan.errors * np.nan, plan.inputs, plan.height_m, plan.temperature_K, plan.power_W,
+                      plan.speed_m_per_s)
     with pytest.raises(ValueError):
         controller.set_plan(bad, reference_at=lambda s: FLAT)
 

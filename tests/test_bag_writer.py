@@ -97,7 +97,7 @@ def test_mcap_opens_with_mcap_library_and_every_message_decodes(tmp_path, store)
         # Decode with a typestore built only from the embedded definitions.
         embedded = typestore_from_definitions(definitions)
         count = 0
-        for schema, channel, message in reader.iter_messages():
+        for schema, _channel, message in reader.iter_messages():
             decoded = embedded.deserialize_cdr(message.data, schema.name)
             assert decoded is not None
             assert message.publish_time == message.log_time + 1

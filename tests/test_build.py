@@ -90,7 +90,8 @@ def test_bad_build_files_are_refused_naming_the_field(wall_data, edit, field):
 
 def test_bad_layer_reference_names_the_layer(wall_data):
     references = [dict(wall_data["reference"]) for _ in range(3)]
-    references[1] = dict(references[1], height_mm={"type": "piecewise_linear", "points_mm": [[0.0, -0.5], [12.0, -0.5]]})
+    references[1] = dict(references[1],
+                         height_mm={"type": "piecewise_linear", "points_mm": [[0.0, -0.5], [12.0, -0.5]]})
     data = {k: v for k, v in _short(wall_data).items() if k != "reference"}
     with pytest.raises(ConfigError, match=r"layer_references\[1\]: reference\.height_mm"):
         build_from_mapping({**data, "layer_references": references})

@@ -206,7 +206,7 @@ def test_cell_poll_sensors(scenario, params):
     cell = Cell(scenario, params, CellConfig(pyrometer=ChannelConfig(rate_hz=500.0), ccd=ChannelConfig(rate_hz=250.0),
                                              stage=ChannelConfig(rate_hz=500.0)))
     counts = {"pyrometer": 0, "ccd": 0, "stage": 0}
-    for k in range(100):
+    for _ in range(100):
         cell.advance(1e-3, 0.0, 5e-3, False)
         for name, samples in cell.poll_sensors(cell.time_s).items():
             counts[name] += len(samples)

@@ -7,9 +7,9 @@ import subprocess
 import numpy as np
 import pytest
 
+from lapd_ancillary.tube_loop import load_controller_config
 from lapd_model.scenario import load_scenario
 from lapd_sim.case_study import run_case_study
-from lapd_ancillary.tube_loop import load_controller_config
 from lapd_sim.closed_loop import run_closed_loop
 from lapd_sim.metrics import METRIC_KEYS, read_trace_csv
 
@@ -170,7 +170,8 @@ def test_cold_start_offline(config_dir):
     (the inverse steady state of the reference at s = 0) after about half a second, and from
     5 mm on the tube MPC (M = 1) holds the paper's errors."""
     cold = load_scenario(config_dir / "scenarios" / "cold_start.yaml")
-    result = run_closed_loop(cold, cold.nominal_parameters(), load_controller_config(config_dir / "controller_realtime.yaml"))
+    controller = load_controller_config(config_dir / "controller_realtime.yaml")
+    result = run_closed_loop(cold, cold.nominal_parameters(), controller)
     m = result.metrics
     assert 0.4 < m["ignition_time_s"] < 0.6 and 2.0 < m["ignition_position_mm"] < 3.0
     assert m["max_abs_height_error_mm"] <= 0.05 and m["mean_abs_temperature_error_K"] <= 5.5

@@ -3,11 +3,11 @@ from pathlib import Path
 
 import pytest
 
+from lapd_ancillary.tube_loop import load_controller_config
 from lapd_model.parameters import load_model_parameters
 from lapd_model.scenario import load_scenario
 from lapd_model.validation import ConfigError, load_yaml
 from lapd_plant.cell import load_cell_config
-from lapd_ancillary.tube_loop import load_controller_config
 
 CONFIG = Path(__file__).resolve().parents[1] / "lapd_ws" / "config"
 

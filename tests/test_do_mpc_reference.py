@@ -8,11 +8,11 @@ import warnings
 
 import pytest
 from numpy.testing import assert_allclose
+from test_nmpc import CASES, sine_reference
 
 from lapd_model.parameters import load_model_parameters
 from lapd_nmpc.config import NmpcConfig
 from lapd_nmpc.nominal_mpc import NominalMPC
-from test_nmpc import CASES, sine_reference
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")  # do-mpc warns about its optional features at import

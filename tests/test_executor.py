@@ -14,9 +14,9 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
+from rclpy.event_handler import SubscriptionEventCallbacks  # noqa: E402
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from rclpy.event_handler import SubscriptionEventCallbacks  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
@@ -52,7 +52,7 @@ def test_subscriptions_timers_and_entities_created_in_callbacks(context):
     peer = rclpy.create_node("lean_peer", context=context)
     executor = LeanExecutor(node)
     try:
-        received, with_info, late = [], [], []
+        received, with_info = [], []
         node.create_subscription(Float64, "/lean/a", lambda m: received.append(m.data), RELIABLE)
         node.create_subscription(Float64, "/lean/b", lambda m, info: with_info.append((m.data, info)), RELIABLE)
         ticks = []

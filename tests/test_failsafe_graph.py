@@ -14,8 +14,6 @@ import subprocess
 import time
 from pathlib import Path
 
-import pytest
-
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH_CELL = REPO / "scripts" / "launch_cell.sh"
 LAUNCH_CONTROLLERS = REPO / "scripts" / "launch_controllers.sh"

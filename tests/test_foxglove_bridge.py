@@ -10,8 +10,8 @@ from rclpy.serialization import serialize_message
 
 from lapd_bag import msgdefs
 from lapd_foxglove.channels import (
-    channel_spec,
     cdr_stamp_ns,
+    channel_spec,
     first_field_type,
     is_loopback,
     log_time_ns,

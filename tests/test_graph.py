@@ -13,14 +13,13 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from lapd_model.config_files import load_scenario_and_parameters
 from lapd_ancillary.tube_loop import load_controller_config
+from lapd_model.config_files import load_scenario_and_parameters
 from lapd_sim.closed_loop import run_closed_loop
 
 REPO = Path(__file__).resolve().parents[1]
@@ -162,7 +161,8 @@ def test_realtime_graph_close_to_lapd_sim(tmp_path, config_dir):
           f"{sim['max_abs_height_error_mm']:.4f}), mean |e_T| {graph['mean_abs_temperature_error_K']:.2f} K "
           f"(lapd-sim {sim['mean_abs_temperature_error_K']:.2f}), ancillary {graph['ancillary_rate_hz']:.0f} Hz")
     for key in ("max_abs_height_error_mm", "mean_abs_temperature_error_K"):
-        assert abs(graph[key] - sim[key]) <= 0.30 * sim[key], f"{key}: graph {graph[key]:.5g} vs lapd-sim {sim[key]:.5g}"
+        assert abs(graph[key] - sim[key]) <= 0.30 * sim[key], \
+            f"{key}: graph {graph[key]:.5g} vs lapd-sim {sim[key]:.5g}"
     assert graph["nmpc_deadline_misses"] is not None  # counted and reported
     # the loop answers the 200 Hz pyrometer (Build 3: at least 200 Hz; 199.9 Hz measured, a CPU
     # stall on this VM may cost a few samples); bench.sh reports the rate too

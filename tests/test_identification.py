@@ -3,22 +3,21 @@
 Pure tests use data from the model itself (lapd_model.model.time_derivatives) with
 perturbed true parameters; bags are written with rosbags and read through AnyReader only.
 """
-import json
 import importlib.util
+import json
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from lapd_model.parameters import THETA_NAMES, load_model_parameters
 from lapd_identification import experiment as ex
 from lapd_identification import identify as ident
 from lapd_identification.bagdata import read_recording, write_recording_bag
 from lapd_identification.cli import main as cli_main
+from lapd_model.parameters import THETA_NAMES, load_model_parameters
 
 REPO = Path(__file__).resolve().parent.parent
 PAPER_RMS_HEIGHT, PAPER_RMS_TEMPERATURE = 3.44, 1.32
@@ -305,7 +304,8 @@ def test_graph_experiment_and_identification(tmp_path, mode):
     report = json.loads((out / "report.json").read_text())
     errors = report["recovery_error_percent"]
     print(f"graph run ({mode}, no noise): relative RMS height "
-          f"{report['relative_rms_height_percent']:.3f} %, temperature {report['relative_rms_temperature_percent']:.3f} %;"
+          f"{report['relative_rms_height_percent']:.3f} %, "
+          f"temperature {report['relative_rms_temperature_percent']:.3f} %;"
           " recovery error %: " + ", ".join(f"{k} {v:.2f}" for k, v in errors.items()))
     load_model_parameters(out / "params.yaml")
     if mode == "lockstep":

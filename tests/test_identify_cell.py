@@ -11,7 +11,6 @@ import pytest
 
 from lapd_identification import experiment as ex
 from lapd_identification import identify as ident
-from lapd_identification.bagdata import read_recording
 from lapd_model.parameters import load_model_parameters
 from lapd_model.validation import ConfigError
 from lapd_supervisor.state_machine import State, Supervisor, supervisor_config_from_mapping

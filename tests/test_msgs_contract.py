@@ -2,24 +2,24 @@
 import dataclasses
 import importlib
 import math
-from fractions import Fraction
 import time
 import uuid
+from fractions import Fraction
 
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-rclpy = pytest.importorskip('rclpy')
+pytest.importorskip('rclpy')
 
-import rclpy.executors  # noqa: E402
-from rclpy.qos import DurabilityPolicy, ReliabilityPolicy  # noqa: E402
+import rclpy.executors
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
-from lapd_msgs_py import packing as pk  # noqa: E402
-from lapd_msgs_py import qos, topics  # noqa: E402
-from lapd_msgs_py.time import seconds_to_stamp, stamp_to_seconds  # noqa: E402
-from lapd_msgs_py.units import celsius_to_kelvin, kelvin_to_celsius  # noqa: E402
-from lapd_model.plan import PlanRequest  # noqa: E402
+from lapd_model.plan import PlanRequest
+from lapd_msgs_py import packing as pk
+from lapd_msgs_py import qos, topics
+from lapd_msgs_py.time import seconds_to_stamp, stamp_to_seconds
+from lapd_msgs_py.units import celsius_to_kelvin, kelvin_to_celsius
 
 
 def _type(name):

@@ -9,9 +9,14 @@ import pytest
 import yaml
 from numpy.testing import assert_allclose
 
-from lapd_ancillary.estimator import (DriftEstimator, EstimatorConfig, build_augmented_transition,
-                                      estimator_config_from_mapping)
+from lapd_ancillary.estimator import (
+    DriftEstimator,
+    EstimatorConfig,
+    build_augmented_transition,
+    estimator_config_from_mapping,
+)
 from lapd_ancillary.lqr_tube import AncillaryController
+from lapd_ancillary.tube_loop import load_controller_config
 from lapd_model.model import NOMINAL_SCALES, time_derivatives
 from lapd_model.parameters import load_model_parameters
 from lapd_model.scale_schedule import ScaleSchedule, scale_schedule_from_value
@@ -20,7 +25,6 @@ from lapd_model.steady_state import coupled_steady_state
 from lapd_model.validation import ConfigError
 from lapd_nmpc.nominal_mpc import NominalMPC
 from lapd_plant.simulated_plant import SimulatedPlant, plant_from_scenario
-from lapd_ancillary.tube_loop import load_controller_config
 from lapd_sim.closed_loop import run_closed_loop
 
 
@@ -282,7 +286,8 @@ def test_plant_follows_a_moving_scale(params, config_dir):
     plant = plant_from_scenario(scenario, params, position_offset_m=25e-3)  # starts at mid-track
     for _ in range(200):  # 2 s at the lowest speed: 4 mm, eta_q from 1.075 to 1.081
         plant.advance(900.0, 2e-3, 0.01)
-    steady = coupled_steady_state(900.0, 2e-3, params.scaled(1.0, float(scenario.plant_scales_at(plant.track_position_m)[1])))
+    eta_q_scale = float(scenario.plant_scales_at(plant.track_position_m)[1])
+    steady = coupled_steady_state(900.0, 2e-3, params.scaled(1.0, eta_q_scale))
     assert abs(plant.state[1] - steady.temperature_K) < 2.0
     constant = plant_from_scenario(dataclasses.replace(scenario, eta_q_schedule=None, eta_q_scale=1.0), params)
     for _ in range(200):
@@ -334,7 +339,7 @@ def test_loop_estimator_runs_only_with_a_melt_pool_and_uses_the_stage_travel(par
     plant = SimulatedPlant(params.scaled(1.1, 0.9), 0.7e-3, 2000.0)
     power, command = 850.0, 5e-3
     position, estimate = 0.0, None
-    for i in range(300):
+    for _ in range(300):
         height, temperature = plant.measure()
         estimate = estimator.update(Measurement(plant.time_s, position, command, height, temperature),
                                     power, command)

@@ -1,4 +1,5 @@
-"""MeasurementAssembler and ReplanSchedule: how the ancillary loop joins the sensor streams and when it plans (no ROS)."""
+"""MeasurementAssembler and ReplanSchedule: how the ancillary loop joins the sensor streams and when it plans
+(no ROS)."""
 
 import pytest
 from numpy.testing import assert_allclose

@@ -2,13 +2,11 @@
 
 import numpy as np
 import pytest
-
-from lapd_model.parameters import load_model_parameters
+from plans import FLAT, STEP_M, make_plan
 
 from lapd_ancillary.config import AncillaryConfig
 from lapd_ancillary.lqr_tube import AncillaryController, reduce_generators
-from plans import FLAT, STEP_M, make_plan
-
+from lapd_model.parameters import load_model_parameters
 
 
 @pytest.fixture(scope="module")

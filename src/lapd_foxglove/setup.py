@@ -14,7 +14,8 @@ setup(
     zip_safe=True,
     maintainer='lapd maintainers',
     maintainer_email='maintainers@lapd.dev',
-    description='Live view of a lapd run: the graph topics over the Foxglove WebSocket protocol (ros2msg schemas, CDR).',
+    description='Live view of a lapd run: the graph topics over the Foxglove WebSocket protocol '
+                '(ros2msg schemas, CDR).',
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={

@@ -32,11 +32,10 @@ import sys
 from dataclasses import dataclass
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
-from rclpy.node import Node
-
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, Vector3Stamped
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
 from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import Bool, Float64MultiArray
 
@@ -45,9 +44,9 @@ from lapd_model.config_files import load_scenario_and_parameters
 from lapd_model.sampling import Measurement, MeasurementAssembler
 from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
-from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.executor import LeanExecutor
+from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_params import (
     NODE_OPTIONS,
     declare_lockstep,

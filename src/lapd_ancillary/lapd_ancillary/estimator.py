@@ -40,12 +40,11 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from lapd_ancillary.estimator_config import EstimatorConfig, estimator_config_from_mapping
+from lapd_ancillary.tube_loop import Estimate
 from lapd_model.model import AUGMENTED_STATE_LABELS, NOMINAL_SCALES, time_derivatives
 from lapd_model.parameters import ModelParameters
 from lapd_model.sampling import Measurement
-
-from lapd_ancillary.estimator_config import EstimatorConfig, estimator_config_from_mapping
-from lapd_ancillary.tube_loop import Estimate
 
 __all__ = ["DriftEstimate", "DriftEstimator", "DriftStateEstimator", "EstimatorConfig", "FilterEstimate",
            "STATE_LABELS", "build_augmented_transition", "estimator_config_from_mapping"]

@@ -26,7 +26,8 @@ from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
 import yaml
-from mcap.writer import CompressionType, Writer as McapWriter
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
 
 from lapd_bag import msgdefs
 

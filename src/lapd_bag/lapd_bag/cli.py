@@ -347,7 +347,8 @@ def flatten(value, prefix: str = "") -> dict:
 
 def converted(topic: str, msgtype: str, msg) -> dict:
     """Derived columns in SI beside the wire fields."""
-    from lapd_msgs_py import packing, topics as t
+    from lapd_msgs_py import packing
+    from lapd_msgs_py import topics as t
 
     extra = {}
     header = getattr(msg, "header", None)

@@ -48,10 +48,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from lapd_bag.bag_writer import BagWriter, BagWriterError, Qos, adapt_request_qos
-from lapd_msgs_py.executor import LeanExecutor
-from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py import qos as lapd_qos
 from lapd_msgs_py import topics as lapd_topics
+from lapd_msgs_py.executor import LeanExecutor
+from lapd_msgs_py.lifeline import die_with_launcher
 
 NODE_NAME = "lapd_recorder"
 POLL_PERIOD_S = 0.1

@@ -25,7 +25,8 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer as McapWriter
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
 
 from lapd_bag.bag_writer import _Topic, bag_metadata, file_entry, parse_qos_profiles, write_metadata_file
 

@@ -88,7 +88,8 @@ def collect(bag) -> dict:
     if math.isfinite(end_wall):
         # Samples published before the DONE/FAULT state (publisher wall clock): the
         # receive order of the two topics can differ by a message or two near the end.
-        rows += [(w, packing.sample_from_msg(m)) for r, m in late_samples if (w := r.publish_time or r.log_time) < end_wall]
+        rows += [(w, packing.sample_from_msg(m)) for r, m in late_samples
+                 if (w := r.publish_time or r.log_time) < end_wall]
         rows = [row for w, row in rows if w < end_wall]
     else:
         rows = [row for _, row in rows]
@@ -102,8 +103,15 @@ def build_report(bag, out_dir, scenario_file: str = "", params_file: str = "") -
     from lapd_model.config_files import load_scenario_and_parameters
     from lapd_model.model import InputBox
     from lapd_sim.figures import write_figures
-    from lapd_sim.metrics import (CSV_COLUMNS, Trace, compute_metrics, ignition_metrics, laser_on_event,
-                                  write_metrics_json, write_trace_csv)
+    from lapd_sim.metrics import (
+        CSV_COLUMNS,
+        Trace,
+        compute_metrics,
+        ignition_metrics,
+        laser_on_event,
+        write_metrics_json,
+        write_trace_csv,
+    )
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -43,6 +43,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
+from lapd_bag.recorder_node import message_class
 from lapd_foxglove.channels import (
     MESSAGE_ENCODING,
     SCHEMA_ENCODING,
@@ -55,7 +56,6 @@ from lapd_foxglove.channels import (
     validate_port,
     websocket_url,
 )
-from lapd_bag.recorder_node import message_class
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import qos as lapd_qos
 from lapd_msgs_py import topics as lapd_topics
@@ -106,8 +106,9 @@ class LiveBridgeNode(Node):
                                                          message_encoding=MESSAGE_ENCODING,
                                                          context=self.foxglove_context)
         try:
-            self.server = foxglove.start_server(name="lapd", host=self.host, port=self.requested_port,
-                                                context=self.foxglove_context, server_listener=self.client_subscriptions)
+            self.server = foxglove.start_server(
+                name="lapd", host=self.host, port=self.requested_port, context=self.foxglove_context,
+                server_listener=self.client_subscriptions)
         except Exception as exc:  # noqa: BLE001 - the SDK raises its own error types
             raise ConfigError(f"parameters host/port = {self.host}:{self.requested_port}: "
                               f"cannot listen there ({exc})") from None

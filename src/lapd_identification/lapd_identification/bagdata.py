@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
+from lapd_identification.identify import IdentificationError, Recording
 from lapd_msgs_py import packing, topics
 from lapd_msgs_py.units import kelvin_to_celsius
-from lapd_identification.identify import IdentificationError, Recording
 
 #: Topics the identification needs, with their types.
 REQUIRED_TOPICS = {
@@ -193,7 +193,8 @@ def write_recording_bag(path: str | Path, rec: Recording, storage: str = "mcap")
                         PointStamped(header=header(t, "track"), point=Point(x=0.0, y=0.0, z=float(v)))))
     for t, v in zip(rec.temperature_time_s, rec.temperature_K):
         entries.append((int(round(t * 1e9)), topics.PYROMETER_TOPIC,
-                        Temperature(header=header(t, "melt_pool"), temperature=float(kelvin_to_celsius(float(v))), variance=0.0)))
+                        Temperature(header=header(t, "melt_pool"), temperature=float(kelvin_to_celsius(float(v))),
+                                    variance=0.0)))
     for t, v in zip(rec.stage_time_s, rec.stage_velocity_m_per_s):
         entries.append((int(round(t * 1e9)), topics.STAGE_TOPIC,
                         JointState(header=header(t), name=[topics.STAGE_JOINT_NAME], position=np.array([0.0]),

@@ -47,7 +47,8 @@ PROG = "lapd-identify"
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Identify Theta (paper Sec. 2.3) from a rosbag2 bag.")
     p.add_argument("bag", help="bag folder (or file) with actuator commands, CCD height and pyrometer temperature")
-    p.add_argument("--out", required=True, help="parameter file to write (report.json and identification.png beside it)")
+    p.add_argument("--out", required=True,
+                   help="parameter file to write (report.json and identification.png beside it)")
     p.add_argument("--initial", default=None, help="initial parameter file (default: the default file, Table 1)")
     p.add_argument("--max-iter", type=int, default=6000, help="Nelder-Mead iterations over all restarts (default 6000)")
     p.add_argument("--dt", type=float, default=None, help="fit grid step in s (default 0.002)")
@@ -65,9 +66,9 @@ def _write_controller(path: Path, base: str | None, disturbance: dict, bag: str)
     """``base`` with the ancillary's W replaced by ``disturbance`` (validated by loading it back)."""
     import yaml
 
+    from lapd_ancillary.tube_loop import load_controller_config
     from lapd_model.parameters import config_dir
     from lapd_model.validation import load_yaml
-    from lapd_ancillary.tube_loop import load_controller_config
 
     base_path = Path(base) if base else config_dir() / "controller_realtime.yaml"
     data = dict(load_yaml(base_path) or {})
@@ -120,8 +121,8 @@ def _plot(path: Path, data, fitted_traj, initial_traj) -> None:
 
 def _controller_step_m(base: str | None) -> float:
     """Delta s [m] of the controller file the tube is written into."""
-    from lapd_model.parameters import config_dir
     from lapd_ancillary.tube_loop import load_controller_config
+    from lapd_model.parameters import config_dir
 
     return float(load_controller_config(Path(base) if base else config_dir() / "controller_realtime.yaml").nmpc.step_m)
 

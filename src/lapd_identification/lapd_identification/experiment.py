@@ -109,7 +109,7 @@ class StepExperiment:
     def interval_means(self, start_s: float, dt_s: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
         """Exact means of (q, v) over the grid intervals [start + k dt, start + (k+1) dt)."""
         edges = start_s + dt_s * np.arange(steps + 1)
-        return tuple(_interval_means_of_steps(self.boundaries_s, values, edges)  # type: ignore[return-value]
+        return tuple(_interval_means_of_steps(self.boundaries_s, values, edges)
                      for values in (np.array([s.power_W for s in self.segments]),
                                     np.array([s.speed_m_per_s for s in self.segments])))
 

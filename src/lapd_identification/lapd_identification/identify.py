@@ -55,8 +55,8 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy.optimize import minimize
 
-from lapd_model.parameters import THETA_NAMES, ModelParameters
 from lapd_identification.simulation import GridSimulator
+from lapd_model.parameters import THETA_NAMES, ModelParameters
 
 #: Default grid step of the fit [s]: half the pyrometer period, below tau/50.
 DEFAULT_DT_S = 2e-3

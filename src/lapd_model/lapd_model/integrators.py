@@ -37,7 +37,8 @@ def build_error_integrator(params: ModelParameters, length_m: float, rk4_steps: 
     """CasADi function ``(z[2], u[2], refs[4, 2 n + 1], theta[2]) -> z_end`` over ``length_m`` in
     ``n`` RK4 steps.
 
-    ``theta`` scales eta_m0 and eta_q0 of ``params`` (module notes); ``refs`` holds (H_d, dH_d/ds, T_d, dT_d/ds) at the nodes
+    ``theta`` scales eta_m0 and eta_q0 of ``params`` (module notes); ``refs`` holds
+    (H_d, dH_d/ds, T_d, dT_d/ds) at the nodes
     ``s_start + j length / (2 n)``, j = 0..2n (see :func:`reference_nodes`).
     """
     z = ca.SX.sym("z", 2)

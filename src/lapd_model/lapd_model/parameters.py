@@ -143,7 +143,7 @@ class ModelParameters:
         """Return a copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
-    def scaled(self, eta_m_scale: float = 1.0, eta_q_scale: float = 1.0) -> "ModelParameters":
+    def scaled(self, eta_m_scale: Any = 1.0, eta_q_scale: Any = 1.0) -> "ModelParameters":
         """Parameters of a plant whose eta_m and eta_q are scaled (Sec. 4 disturbance).
 
         Eqs. (2) and (5) are proportional to eta_m0 and eta_q0, so scaling

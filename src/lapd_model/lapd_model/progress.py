@@ -65,7 +65,8 @@ class Progress:
     def text(self) -> str:
         """The line as it would be drawn now."""
         if self.total:
-            count = f"{self.done}/{self.total}{' ' + self.unit if self.unit else ''} ({100.0 * self.done / self.total:.0f} %)"
+            unit = f" {self.unit}" if self.unit else ""
+            count = f"{self.done}/{self.total}{unit} ({100.0 * self.done / self.total:.0f} %)"
         else:
             count = f"{self.done}{' ' + self.unit if self.unit else ''}"
         detail = f", {self.detail}" if self.detail else ""

@@ -73,7 +73,7 @@ class ScaleSchedule:
         return float(out) if out.ndim == 0 else out
 
 
-def _positive_values(values: Sequence[float], label: str) -> None:
+def _positive_values(values: Sequence[float] | np.ndarray, label: str) -> None:
     for i, v in enumerate(values):
         if not v > 0.0:
             raise ConfigError(f"{label}: value {float(v)!r} at point {i}: must be > 0 (a scale of eta)")

@@ -32,8 +32,8 @@ from lapd_model.model import InputBox
 from lapd_model.parameters import ModelParameters, load_model_parameters
 from lapd_model.reference import ReferencePair, profile_from_mapping
 from lapd_model.scale_schedule import ScaleSchedule, scale_schedule_from_value
-from lapd_model.steady_state import inverse_steady_state
 from lapd_model.startup import reference_startup_input
+from lapd_model.steady_state import inverse_steady_state
 from lapd_model.validation import (
     ConfigError,
     Number,

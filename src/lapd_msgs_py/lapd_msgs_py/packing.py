@@ -280,7 +280,8 @@ def plan_to_msg(plan) -> Float64MultiArray:
     for j, column in enumerate(columns):
         column = np.asarray(column, dtype=np.float64).ravel()
         if column.size != p + 1:
-            raise ValueError(f"{topics.NMPC_REFERENCE_TOPIC}: {PLAN_FIELDS[j]} has {column.size} points, expected {p + 1}")
+            raise ValueError(f"{topics.NMPC_REFERENCE_TOPIC}: {PLAN_FIELDS[j]} has {column.size} points, "
+                             f"expected {p + 1}")
         points[:, j] = column
     meta = np.zeros(len(PLAN_FIELDS))
     meta[:6] = [PLAN_FORMAT_VERSION, bool(plan.solved), float(plan.solve_time_s),

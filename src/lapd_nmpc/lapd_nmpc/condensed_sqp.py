@@ -35,8 +35,8 @@ same NLP.  One step per plan is the real-time iteration (``solver: rti``).
 from __future__ import annotations
 
 import hashlib
-import math
 import logging
+import math
 import os
 import shutil
 import subprocess

@@ -35,18 +35,17 @@ import sys
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-
-from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray
 
 from lapd_model.config_files import load_controller_sections, load_scenario_and_parameters
 from lapd_model.stability import StabilityConditionError
 from lapd_model.validation import ConfigError
+from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
-from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.node_params import (
     NODE_OPTIONS,
     declare_lockstep,
@@ -81,7 +80,8 @@ class NmpcNode(Node):
         self.create_timer(1.0, self._publish_diagnostics)
         self._warm_up()
         self.get_logger().info(
-            f"NMPC ready: solver {config.solver} ({config.hessian} Hessian, rescue {config.rescue_solver}), N_p = {config.prediction_steps}, N = {config.reference_steps}, "
+            f"NMPC ready: solver {config.solver} ({config.hessian} Hessian, rescue {config.rescue_solver}), "
+            f"N_p = {config.prediction_steps}, N = {config.reference_steps}, "
             f"Delta s = {config.step_m * 1e3:g} mm, terminal constraint {'on' if config.terminal_constraint else 'off'}"
         )
 

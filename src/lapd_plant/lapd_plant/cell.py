@@ -48,8 +48,8 @@ import numpy as np
 
 from lapd_model.parameters import ModelParameters
 from lapd_model.validation import ConfigError, Number, check_keys, load_yaml, positive, read_numbers, require_mapping
-from lapd_plant.simulated_plant import plant_from_scenario
 from lapd_plant.part_heat import PartHeatConfig, part_heat_config_from_mapping
+from lapd_plant.simulated_plant import plant_from_scenario
 
 #: Sensor channel names, in publishing order.
 SENSORS = ("pyrometer", "ccd", "stage")
@@ -106,7 +106,8 @@ class Stage:
         lockstep plant lands its samples on the controllers' spatial grid even
         while the stage speeds up or slows down.
         """
-        v, a, cmd, d = self.velocity_m_per_s, self.max_acceleration_m_per_s2, float(speed_cmd_m_per_s), float(distance_m)
+        v, a = self.velocity_m_per_s, self.max_acceleration_m_per_s2
+        cmd, d = float(speed_cmd_m_per_s), float(distance_m)
         t_reach = abs(cmd - v) / a
         d_reach = 0.5 * (v + cmd) * t_reach
         if t_reach > 0.0 and d_reach >= d:

@@ -35,7 +35,8 @@ space-separated), ``sensor_gap_at_m`` and ``sensor_gap_s`` (those topics fall
 silent once, for that long, when the stage passes that position).
 
 At exit (SIGINT, SIGTERM) it writes the report: where the laser was on (the stage
-position at each enable change, ``laser_intervals_mm``, and at every stage sample), when the pool formed (the driver's own
+position at each enable change, ``laser_intervals_mm``, and at every stage sample), when the pool
+formed (the driver's own
 pyrometer), the last pyrometer sample and the laser-off that followed, and how
 regularly each topic was published (the intervals' p50, p99 and max: what the
 controllers' real-time priority left to this normal-priority process).
@@ -195,7 +196,8 @@ class ExampleCellDriver(Node):
         self._last_physics = time.monotonic()
         self._gap: tuple[float, float] | None = None  # wall time the gap began, its length
         self.report: dict[str, Any] = {
-            "laser_intervals_mm": [], "laser_speeds_mm_s": [], "laser_on_positions_mm": [], "ignition_time_s": None, "ignition_position_mm": None,
+            "laser_intervals_mm": [], "laser_speeds_mm_s": [], "laser_on_positions_mm": [],
+            "ignition_time_s": None, "ignition_position_mm": None,
             "laser_on_wall_s": None, "last_pyrometer_wall_s": None, "laser_off_wall_s": None,
             "gap": None, "samples": {name: 0 for name in SENSORS}, "commands": 0,
             "start_position_mm": stage_start * 1e3,
@@ -261,7 +263,8 @@ class ExampleCellDriver(Node):
             msg.header.stamp, msg.header.frame_id = stamp, "melt_pool"
             msg.temperature = hw.temperature_K() - KELVIN_OFFSET
             self.report["last_pyrometer_wall_s"] = now
-            if hw.emitting and self.report["ignition_time_s"] is None and hw.temperature_K() > self.melting_temperature_K:
+            if (hw.emitting and self.report["ignition_time_s"] is None
+                    and hw.temperature_K() > self.melting_temperature_K):
                 self.report["ignition_time_s"] = now - self.report["laser_on_wall_s"]
                 self.report["ignition_position_mm"] = hw.position_m() * 1e3
         elif name == "ccd":

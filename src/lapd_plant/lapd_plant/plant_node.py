@@ -42,18 +42,19 @@ from pathlib import Path
 
 import rclpy
 import rclpy.logging
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import Bool, Float64, Header
 
 from lapd_model.config_files import load_scenario_and_parameters
 from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
+from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.deadman import COMMAND_TIMEOUT_S, CommandWatch
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
@@ -65,7 +66,6 @@ from lapd_msgs_py.node_params import (
     enter_realtime_priority,
     refuse_sim_time_in_real_time,
 )
-from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.time import seconds_to_stamp
 from lapd_plant.cell import Cell, load_cell_config, lockstep_step_duration
 

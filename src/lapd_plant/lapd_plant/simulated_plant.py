@@ -226,7 +226,8 @@ class SimulatedPlant:
             raise FloatingPointError(f"plant state became non-finite (H = {H!r}, T = {T!r})")
         self._height, self._temperature = H, T
 
-    def advance(self, power_W: float, speed_m_per_s: float, duration_s: float, laser_on: bool = True) -> tuple[float, float]:
+    def advance(self, power_W: float, speed_m_per_s: float, duration_s: float,
+                laser_on: bool = True) -> tuple[float, float]:
         """Hold (power, speed) for ``duration_s`` and integrate; return the new true state.
 
         With ``laser_on=False`` the power is ignored (see the module docstring);

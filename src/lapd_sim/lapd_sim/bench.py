@@ -26,10 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from lapd_ancillary.tube_loop import load_controller_config
 from lapd_model.parameters import config_dir
 from lapd_model.scenario import load_scenario
 from lapd_nmpc.config import CONDENSED_SOLVERS, SOLVERS
-from lapd_ancillary.tube_loop import load_controller_config
 from lapd_sim.closed_loop import run_closed_loop
 
 

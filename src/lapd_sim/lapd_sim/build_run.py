@@ -105,7 +105,8 @@ def run_build(build: Build, params: ModelParameters, controller: ControllerConfi
     estimator = None
     for layer in build.layers:
         layer_scenario = layer.scenario
-        warnings += [f"layer {layer.index}: {w}" for w in layer_scenario.feasibility_warnings(params, mpc.tightened_box)]
+        warnings += [f"layer {layer.index}: {w}"
+                     for w in layer_scenario.feasibility_warnings(params, mpc.tightened_box)]
         # the plant's track coordinate (its scale schedules, plant.eta_*_scale along s) starts again
         plant.position_offset_m = -plant.distance_m
         if layer.index > 0:  # ignition: the pool forms at the initial state on top of the previous layer
@@ -270,14 +271,16 @@ def format_build_table(summary: Mapping[str, Any]) -> str:
     single = "  single track        "
     for mode in modes:
         values = summary["modes"][mode]["single"]
-        single += f"  | {values['max_abs_height_error_mm']:19.4f}        {values['mean_abs_temperature_error_K']:7.2f}       "
+        single += (f"  | {values['max_abs_height_error_mm']:19.4f}        "
+                   f"{values['mean_abs_temperature_error_K']:7.2f}       ")
     lines.append(single)
     for i, first in enumerate(summary["modes"][modes[0]]["layers"]):
         line = f"  {first['layer']:5d}  {first['part_temperature_start_K']:12.1f}"
         for mode in modes:
             row = summary["modes"][mode]["layers"][i]
             line += (f"  | {row['max_abs_height_error_mm']:19.4f} ({row['max_abs_height_error_mm_vs_single']:4.2f}x)"
-                     f" {row['mean_abs_temperature_error_K']:7.2f} ({row['mean_abs_temperature_error_K_vs_single']:4.2f}x)")
+                     f" {row['mean_abs_temperature_error_K']:7.2f}"
+                     f" ({row['mean_abs_temperature_error_K_vs_single']:4.2f}x)")
         lines.append(line)
     lines += [f"  check {name}: {'pass' if ok else 'FAIL'}" for name, ok in summary["checks"].items()]
     return "\n".join(lines)

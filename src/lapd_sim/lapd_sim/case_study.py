@@ -20,9 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from lapd_ancillary.tube_loop import ControllerConfig
 from lapd_model.parameters import ModelParameters
 from lapd_model.scenario import Scenario
-from lapd_ancillary.tube_loop import ControllerConfig
 from lapd_sim.closed_loop import RunResult, run_closed_loop
 from lapd_sim.figures import write_comparison_figures, write_figures
 from lapd_sim.metrics import write_metrics_json, write_trace_csv

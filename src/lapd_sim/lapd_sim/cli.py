@@ -16,18 +16,18 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from lapd_ancillary.tube_loop import MODES, ControllerConfig, load_controller_config
+from lapd_model.build import load_build
 from lapd_model.parameters import config_dir, load_model_parameters
 from lapd_model.progress import Progress
 from lapd_model.scenario import load_scenario
 from lapd_model.stability import StabilityConditionError
 from lapd_model.validation import ConfigError
 from lapd_nmpc.config import SOLVERS
-from lapd_sim.case_study import format_table, run_case_study, write_run
-from lapd_ancillary.tube_loop import MODES, ControllerConfig, load_controller_config
-from lapd_sim.build_run import format_build_table, format_layer_table, run_build, run_build_table, write_build
-from lapd_sim.closed_loop import run_closed_loop
-from lapd_model.build import load_build
 from lapd_plant.cell import load_cell_config
+from lapd_sim.build_run import format_build_table, format_layer_table, run_build, run_build_table, write_build
+from lapd_sim.case_study import format_table, run_case_study, write_run
+from lapd_sim.closed_loop import run_closed_loop
 from lapd_sim.metrics import format_summary
 
 DEFAULT_SCENARIO = "scenarios/paper_case_study.yaml"
@@ -38,7 +38,8 @@ def _parser() -> argparse.ArgumentParser:
         prog="lapd-sim",
         description="Run the tube-based NMPC against the simulated plant offline (no ROS).",
     )
-    parser.add_argument("--scenario", type=Path, help=f"scenario YAML (default: {DEFAULT_SCENARIO} in the config folder)")
+    parser.add_argument("--scenario", type=Path,
+                        help=f"scenario YAML (default: {DEFAULT_SCENARIO} in the config folder)")
     parser.add_argument("--out", type=Path, help="output folder of a single run")
     parser.add_argument("--build", type=Path, metavar="FILE",
                         help="a multi-layer build file (docs/builds.md) instead of a scenario; needs --out")

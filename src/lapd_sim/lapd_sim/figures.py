@@ -19,10 +19,10 @@ from typing import Mapping, Sequence
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from lapd_sim.metrics import Trace  # noqa: E402
+from lapd_sim.metrics import Trace
 
 _DPI = 130
 _SIZE_TWO = (8.0, 6.0)

@@ -18,11 +18,10 @@ import json
 import sys
 from pathlib import Path
 
+from lapd_ancillary.tube_loop import load_controller_config
 from lapd_model.progress import Progress
 from lapd_model.validation import ConfigError
-from lapd_ancillary.tube_loop import load_controller_config
 from lapd_sim.metrics import format_summary
-
 
 RECORDER_NODE = "lapd_recorder"
 

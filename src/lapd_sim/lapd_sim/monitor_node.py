@@ -16,15 +16,14 @@ from __future__ import annotations
 import math
 import sys
 import time
-from pathlib import Path
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-
-from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
 
@@ -32,13 +31,20 @@ from lapd_model.config_files import load_scenario_and_parameters
 from lapd_model.model import InputBox
 from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
+from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
-from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters, declare_settings
 from lapd_sim.figures import write_figures
-from lapd_sim.metrics import (CSV_COLUMNS, Trace, compute_metrics, ignition_metrics, laser_on_event,
-                              write_metrics_json, write_trace_csv)
+from lapd_sim.metrics import (
+    CSV_COLUMNS,
+    Trace,
+    compute_metrics,
+    ignition_metrics,
+    laser_on_event,
+    write_metrics_json,
+    write_trace_csv,
+)
 
 NODE_NAME = "lapd_monitor"
 

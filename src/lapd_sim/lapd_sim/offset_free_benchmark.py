@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from lapd_ancillary.tube_loop import ControllerConfig
 from lapd_model.parameters import config_dir
 from lapd_model.scenario import load_scenario
-from lapd_ancillary.tube_loop import ControllerConfig
 from lapd_sim.closed_loop import run_closed_loop
 from lapd_sim.metrics import Trace, read_trace_csv
 

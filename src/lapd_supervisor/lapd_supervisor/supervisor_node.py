@@ -50,6 +50,7 @@ from lapd_model.scenario import Scenario
 from lapd_model.settings import setting, settings_of
 from lapd_model.startup import IGNITION_MARGIN, ignition_timeout_s
 from lapd_model.validation import ConfigError
+from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.deadman import COMMAND_REFRESH_PERIOD_S
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
@@ -62,7 +63,6 @@ from lapd_msgs_py.node_params import (
     enter_realtime_priority,
     refuse_sim_time_in_real_time,
 )
-from lapd_msgs_py import packing, qos, topics
 from lapd_supervisor.loop_latency import LoopLatency
 from lapd_supervisor.state_machine import (
     SAFE_COMMAND,
@@ -208,7 +208,8 @@ class SupervisorNode(Node):
         self._plan_sub = self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan,
                                                   qos.latched_qos())
 
-        for name, handler in ((topics.START_SERVICE, self.supervisor.start), (topics.STOP_SERVICE, self.supervisor.stop),
+        for name, handler in ((topics.START_SERVICE, self.supervisor.start),
+                              (topics.STOP_SERVICE, self.supervisor.stop),
                               (topics.ABORT_SERVICE, self.supervisor.abort),
                               (topics.RESET_SERVICE, self.supervisor.reset)):
             self.create_service(Trigger, name, self._service(handler))
