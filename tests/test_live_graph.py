@@ -113,6 +113,7 @@ def test_client_sees_what_the_bag_holds(live_run):
         msg = decode(record)
         bag[record.topic].setdefault(bag_key(record.topic, record, msg), []).append(values(record.topic, msg))
     matched = {t: 0 for t in WATCHED}
+    first_seen: dict[str, int] = {}
     not_in_bag = {t: [] for t in WATCHED}
     outside = {t: 0 for t in WATCHED}
     for line in (live_run["base"] / "client.jsonl").read_text().splitlines():
@@ -131,18 +132,23 @@ def test_client_sees_what_the_bag_holds(live_run):
             continue
         assert values(topic, row["message"]) in bag[topic][log_time], (topic, row["message"], bag[topic][log_time])
         matched[topic] += 1
+        first_seen[topic] = min(first_seen.get(topic, log_time), log_time)
+    laser_on = min(t for t, v in bag[topics.LASER_ENABLE_TOPIC].items() if (True,) in v)
     for topic in WATCHED:
-        recorded = sum(len(v) for v in bag[topic].values())
-        print(f"{topic}: {matched[topic]} of {recorded} bag messages seen by the client with the same values; "
-              f"{len(not_in_bag[topic])} client messages within the bag's span not in it, "
+        # The bridge, like the recorder, gets a volatile topic from when it has discovered
+        # its publisher (a latched one from the value then in force): what a viewer must
+        # see is the run from there on, and the whole deposit.
+        recorded = sum(len(v) for t, v in bag[topic].items() if t >= first_seen.get(topic, laser_on))
+        print(f"{topic}: {matched[topic]} of {recorded} bag messages since the client's first seen with the same "
+              f"values; {len(not_in_bag[topic])} client messages within the bag's span not in it, "
               f"{outside[topic]} outside it")
+        assert topic in first_seen and first_seen[topic] <= laser_on, f"{topic}: the client missed the deposit's start"
         assert recorded > 0, topic
         # Best effort on loopback: a message may be lost on either side, a run's worth may not.
         assert matched[topic] >= 0.95 * recorded, f"{topic}: client {matched[topic]} of {recorded} in the bag"
         assert len(not_in_bag[topic]) <= 0.01 * recorded, (topic, not_in_bag[topic][:5])
-    # The track ran: thousands of sensor samples, the laser was on.
+    # The track ran: thousands of sensor samples.
     assert matched[topics.PYROMETER_TOPIC] > 1000
-    assert any(v == (True,) for stamps in bag[topics.LASER_ENABLE_TOPIC].values() for v in stamps)
 
 
 def stamp_ns_json(stamp: dict) -> int:
