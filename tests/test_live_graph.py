@@ -9,10 +9,8 @@ time.  What it saw must be what the run's bag holds: the same values for the sam
 (sensor header stamps; for the unstamped commands, the publisher's DDS source time, which is
 the bag's publish time).
 
-Runs under the real-time lock (PROTOCOL: ``flock /tmp/lapd-rt.lock``).  The interlock
-timeouts are the lenient ones of tests/test_graph.py (the bridge and the client share the
-2 cores with the graph; this test is about what the viewer sees, the default timeouts are
-tested there).
+A real-time graph test: the shipped interlock timeouts, with the bridge and the client on the
+same cores as the graph.
 """
 import json
 import shutil
