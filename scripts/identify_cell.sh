@@ -98,7 +98,7 @@ start_node experiment lapd-experiment-node -p "experiment_file:=${out}/experimen
     -p "params_file:=${params:-''}" -p "out_dir:=${out}" "${exp_sim[@]}"
 wait_for_nodes
 start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p "auto_start:=${start_flag}" \
-    -p require_plans:=false -p "stop_lookahead_m:=${sample_step_m}" "${supervisor_params[@]}"
+    -p require_plans:=false "${supervisor_params[@]}"
 # what the controllers' side publishes: the cell should start only when the recorder listens
 topics_to_record=(/lapd/ancillary/proposal /lapd/supervisor/state /lapd/laser/enable /lapd/laser/power_cmd
     /lapd/stage/speed_cmd)

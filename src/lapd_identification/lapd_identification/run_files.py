@@ -6,8 +6,8 @@
 * ``DIR/experiment.yaml``: the step experiment the input sequence runs (``--experiment`` or
   the default, Fig. 4), checked against U of the parameter file;
 * ``DIR/scenario.yaml``: the experiment's track for the supervisor: its length holds the
-  ignition (``--ignition-allowance`` s at the first segment's speed: the longest ignition the
-  supervisor allows) and every segment (:func:`~lapd_identification.experiment.experiment_track_length_m`);
+  ignition (``--ignition-allowance`` s at the first segment's speed; default the supervisor's
+  ignition timeout at that input, the longest ignition it allows) and every segment (:func:`~lapd_identification.experiment.experiment_track_length_m`);
   the start-up input is the first segment; a cold start (nothing deposited, the ambient
   temperature, as a real cell starts); constant desired profiles (no controller reads them).
 
@@ -45,17 +45,16 @@ from lapd_model.parameters import config_dir, load_model_parameters, write_model
 from lapd_model.validation import ConfigError, load_yaml
 
 NOISE_LEVELS = {"none": (0.0, 0.0), "default": (DEFAULT_NOISE_HEIGHT_M, DEFAULT_NOISE_TEMPERATURE_K)}
-#: Default ignition allowance [s] of the experiment's track: the pool of a cold cell forms in
-#: about 0.5 s at the first segment's input (800 W, 5 mm/s); twice the supervisor's default
-#: ignition timeout.
-DEFAULT_IGNITION_ALLOWANCE_S = 2.0
-
-
 def write_experiment_files(out: str | Path, params_file: str | None = None, experiment_file: str | None = None,
-                           ignition_allowance_s: float = DEFAULT_IGNITION_ALLOWANCE_S) -> dict:
-    """Write ``experiment.yaml`` and ``scenario.yaml`` into ``out``; return their paths and the track length."""
-    if not ignition_allowance_s > 0.0:
-        raise ConfigError(f"ignition allowance = {ignition_allowance_s!r}: must be > 0 s")
+                           ignition_allowance_s: float | None = None) -> dict:
+    """Write ``experiment.yaml`` and ``scenario.yaml`` into ``out``; return their paths and the track length.
+
+    ``ignition_allowance_s`` (default: the supervisor's ignition timeout at the first segment's
+    input, :func:`lapd_model.startup.ignition_timeout_s`, 1.1 s for Table 1): the longest
+    ignition the track must hold.
+    """
+    from lapd_model.startup import IGNITION_MARGIN, ignition_timeout_s
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     params = load_model_parameters(params_file or None)
@@ -63,8 +62,12 @@ def write_experiment_files(out: str | Path, params_file: str | None = None, expe
     problems = experiment.check(params)
     if problems:
         raise ConfigError(f"experiment {experiment_file or '(default)'}: " + "; ".join(problems))
-    track_m = experiment_track_length_m(experiment, ignition_allowance_s)
     first = experiment.segments[0]
+    if ignition_allowance_s is None:
+        ignition_allowance_s = ignition_timeout_s(first.power_W, first.speed_m_per_s, params, IGNITION_MARGIN)
+    if not ignition_allowance_s > 0.0:
+        raise ConfigError(f"ignition allowance = {ignition_allowance_s!r}: must be > 0 s")
+    track_m = experiment_track_length_m(experiment, ignition_allowance_s)
     scenario = {
         "name": "identification_experiment",
         "track_length_mm": round(track_m * 1e3, 3),
@@ -122,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--out", required=True)
     e.add_argument("--params", default="")
     e.add_argument("--experiment", default="")
-    e.add_argument("--ignition-allowance", type=float, default=DEFAULT_IGNITION_ALLOWANCE_S)
+    e.add_argument("--ignition-allowance", type=float, default=None)
     c = sub.add_parser("plant")
     c.add_argument("--out", required=True)
     c.add_argument("--seed", type=int, default=0)
