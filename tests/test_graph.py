@@ -378,7 +378,7 @@ def test_sigint_stops_everything_laser_first(tmp_path):
 
 @pytest.mark.parametrize("args, env, message", [
     (["--mode", "fast"], {}, "--mode must be realtime or lockstep, got 'fast'"),
-    (["--controller", "pid"], {}, "--controller must be tube or nominal, got 'pid'"),
+    (["--controller", "pid"], {}, "--controller must be tube, nominal or offset-free, got 'pid'"),
     (["--scenario", "/nonexistent.yaml"], {}, "file not found: /nonexistent.yaml"),
     (["--timeout", "1.5"], {}, "--timeout must be whole seconds"),
     ([], {"LAPD_SCHED": "rt"}, "LAPD_SCHED must be fifo or nice, got 'rt'"),
