@@ -3,7 +3,7 @@
 # example cell driver (lapd-example-driver: its own process, normal priority, the contract only,
 # a cold start), N in a row, and their table: scripts/cell_trials.sh [--runs N] --out DIR
 # [--driver-param K:=V ...] [--launch-arg ARG ...].  See lapd_sim/cell_trials.py.
-# On a shared machine run it under the real-time lock (flock /tmp/lapd-rt.lock ...).
+# Real-time runs: run nothing else CPU-heavy on the machine meanwhile (docs/graph.md).
 set -euo pipefail
 : "${ROS_AUTOMATIC_DISCOVERY_RANGE:=LOCALHOST}"
 export ROS_AUTOMATIC_DISCOVERY_RANGE

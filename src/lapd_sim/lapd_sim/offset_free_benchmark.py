@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
@@ -148,8 +147,6 @@ def run_lockstep(scenario, settings: ControllerConfig, out_dir: Path) -> dict[st
     command = ["bash", str(script), "--mode", "lockstep", "--scenario", str(Path(scenario.source).resolve()),
                "--controller", "offset-free", "--controller-config", str(controller_file),
                "--out", str(out_dir / "run")]
-    if shutil.which("flock"):  # real-time and graph runs never overlap on a shared machine
-        command = ["flock", "/tmp/lapd-rt.lock"] + command
     done = subprocess.run(command, capture_output=True, text=True, timeout=1800)
     if done.returncode != 0:
         raise RuntimeError(f"lockstep graph run of {scenario.name} failed (exit {done.returncode}):\n"
