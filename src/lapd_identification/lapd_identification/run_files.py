@@ -7,7 +7,8 @@
   the default, Fig. 4), checked against U of the parameter file;
 * ``DIR/scenario.yaml``: the experiment's track for the supervisor: its length holds the
   ignition (``--ignition-allowance`` s at the first segment's speed; default the supervisor's
-  ignition timeout at that input, the longest ignition it allows) and every segment (:func:`~lapd_identification.experiment.experiment_track_length_m`);
+  ignition timeout at that input, the longest ignition it allows) and every segment
+  (:func:`~lapd_identification.experiment.experiment_track_length_m`);
   the start-up input is the first segment; a cold start (nothing deposited, the ambient
   temperature, as a real cell starts); constant desired profiles (no controller reads them).
 
