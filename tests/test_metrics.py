@@ -86,6 +86,14 @@ def test_skip_applied():
     assert everything["tube_containment_fraction"] == pytest.approx(7 / 11)
 
 
+def test_samples_past_the_stop_point_are_not_the_deposit():
+    """A graph run answers the first samples past L (laser off, run-out): not in the metrics."""
+    trace = make_trace()  # s = 0..10 mm, T error 5 K per sample
+    m = compute_metrics(trace, 5e-3, BOX, [], 0, 1.0, 1.0, end_m=8e-3)
+    assert m["samples"] == 4  # s = 5, 6, 7, 8 mm
+    assert m["max_abs_temperature_error_K"] == pytest.approx(40.0)
+
+
 def test_no_tube_gives_none_and_inputs_outside_box():
     trace = make_trace(tube=False)
     m = compute_metrics(trace, 0.0, InputBox(450.0, 905.0, 2.4e-3, 9.6e-3), [], 0, 1.0, 1.0)

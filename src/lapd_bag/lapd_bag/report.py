@@ -123,7 +123,7 @@ def build_report(bag, out_dir, scenario_file: str = "", params_file: str = "") -
     trace = Trace(**{name: np.array([row.get(name, math.nan) for row in rows]) for name in CSV_COLUMNS})
     sim_time = float(trace.time_s[-1] - trace.time_s[0]) if len(trace) > 1 else math.nan
     metrics = compute_metrics(trace, scenario.metrics_skip_m, InputBox.actuator(params), got["solve_times"],
-                              got["failures"], got["wall_s"], sim_time)
+                              got["failures"], got["wall_s"], sim_time, end_m=scenario.track_length_m)
     on = [position for _, position, laser in got["laser_samples"] if laser]
     metrics.update(
         scenario=scenario.name,

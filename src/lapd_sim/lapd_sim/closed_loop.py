@@ -100,7 +100,7 @@ def run_closed_loop(
     wall = time.perf_counter() - started
     metrics = compute_metrics(
         trace, scenario.metrics_skip_m, actuator, mpc.statistics.solve_times_s,
-        mpc.statistics.failures, wall, plant.time_s,
+        mpc.statistics.failures, wall, plant.time_s, end_m=scenario.track_length_m,
     )
     metrics.update(
         controller=mode,

@@ -201,8 +201,9 @@ def compute_metrics(
     failures: int = 0,
     wall_s: float = float("nan"),
     sim_time_s: float = float("nan"),
+    end_m: float = math.inf,
 ) -> dict[str, Any]:
-    """Run metrics over the samples with s >= ``skip_m``.
+    """Run metrics over the samples with ``skip_m`` <= s <= ``end_m``.
 
     Parameters
     ----------
@@ -217,6 +218,9 @@ def compute_metrics(
         Number of failed NMPC solves.
     wall_s, sim_time_s : float
         Wall-clock duration of the run and simulated plant time [s].
+    end_m : float
+        End of the deposit: the track's stop point L [m].  A graph run answers samples past it
+        (the laser goes off at the first one, the stage runs out), which are not the layer.
 
     Returns
     -------
@@ -227,12 +231,12 @@ def compute_metrics(
     NaN bound counts as outside), or None when the trace has no tube bounds at
     all; ``inputs_within_bounds`` (None without a box); ``nmpc_solve_ms``
     ({median, p99, max}, None values without solves); ``samples`` (count with
-    s >= skip); ``realtime_factor`` = sim_time_s / wall_s; ``any_nan``, whether
+    skip <= s <= end); ``realtime_factor`` = sim_time_s / wall_s; ``any_nan``, whether
     a NaN occurs in the measured outputs, the desired profile, the applied
     inputs, s or t -- checked over the whole trace, skip region included.
     Missing statistics are None.
     """
-    mask = trace.s_m >= skip_m - 1e-12
+    mask = (trace.s_m >= skip_m - 1e-12) & (trace.s_m <= end_m + 1e-12)
     height_stats = _stats((trace.height_m - trace.height_ref_m)[mask], 1e3)
     temperature_stats = _stats((trace.temperature_K - trace.temperature_ref_K)[mask], 1.0)
     return {

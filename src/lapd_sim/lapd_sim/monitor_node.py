@@ -153,7 +153,7 @@ class MonitorNode(Node):
         wall = time.perf_counter() - self.deposit_wall_s if math.isfinite(self.deposit_wall_s) else math.nan
         sim_time = float(trace.time_s[-1] - trace.time_s[0]) if len(trace) > 1 else math.nan
         metrics = compute_metrics(trace, self.scenario.metrics_skip_m, self.actuator, self.solve_times_s,
-                                  self.plan_failures, wall, sim_time)
+                                  self.plan_failures, wall, sim_time, end_m=self.scenario.track_length_m)
         laser_samples = self.laser_samples()
         on = [position for _, position, laser in laser_samples if laser]
         metrics.update(
