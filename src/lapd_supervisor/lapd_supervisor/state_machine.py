@@ -60,7 +60,7 @@ STOPPED_SPEED_M_PER_S = 1e-6
 POSITION_TOLERANCE_M = 1e-9
 
 SENSORS = ("temperature", "height", "stage")
-_SENSOR_WORDS = {"temperature": "pyrometer temperature", "height": "CCD layer height", "stage": "stage joint state"}
+SENSOR_WORDS = {"temperature": "pyrometer temperature", "height": "CCD layer height", "stage": "stage joint state"}
 
 
 class State(enum.Enum):
@@ -462,9 +462,9 @@ class Supervisor:
         for name in SENSORS:
             seen = self._seen[name]
             if seen is None:
-                return False, f"start refused: no {_SENSOR_WORDS[name]} sample yet"
+                return False, f"start refused: no {SENSOR_WORDS[name]} sample yet"
             if now_s - seen > self.config.sensor_timeout_s:
-                return False, f"start refused: {_SENSOR_WORDS[name]} stale ({now_s - seen:.3f} s old)"
+                return False, f"start refused: {SENSOR_WORDS[name]} stale ({now_s - seen:.3f} s old)"
         # The ancillary loop answers every sample, in IDLE too: no fresh proposal means the
         # control loop does not hear the sensors (not up, or not matched yet), so no run-up.
         seen = self._proposal_seen
@@ -532,7 +532,7 @@ class Supervisor:
             if age > trip:
                 speed = abs(self._velocity_m_per_s or 0.0)
                 self._fault(
-                    now, f"{_SENSOR_WORDS[name]} silent: {age:.4f} s > trip limit {trip:.3f} s (stage travel "
+                    now, f"{SENSOR_WORDS[name]} silent: {age:.4f} s > trip limit {trip:.3f} s (stage travel "
                          f"sensor_trip_distance_m {c.sensor_trip_distance_m * 1e3:g} mm at {speed * 1e3:.3g} mm/s, "
                          f"within [{c.sensor_trip_min_s:g}, {c.sensor_trip_max_s:g}] s)")
                 return
@@ -556,7 +556,7 @@ class Supervisor:
                 for name in SENSORS:
                     if self._seen[name] is None:
                         self._fault(
-                            now, f"no {_SENSOR_WORDS[name]} sample within startup_timeout_s {c.startup_timeout_s:g} s"
+                            now, f"no {SENSOR_WORDS[name]} sample within startup_timeout_s {c.startup_timeout_s:g} s"
                         )
                         return
         if state in ACTIVE_STATES:

@@ -66,6 +66,7 @@ from lapd_msgs_py.node_params import (
 from lapd_supervisor.loop_latency import LoopLatency
 from lapd_supervisor.state_machine import (
     SAFE_COMMAND,
+    SENSOR_WORDS,
     Command,
     State,
     Supervisor,
@@ -350,7 +351,8 @@ class SupervisorNode(Node):
         if sup.holding != self._was_holding:
             self._was_holding = sup.holding
             if sup.holding:
-                self.get_logger().warn(f"hold {sup.counters['holds']}: {', '.join(sup.hold_sensors)} late "
+                late = ", ".join(SENSOR_WORDS[name] for name in sup.hold_sensors)
+                self.get_logger().warn(f"hold {sup.counters['holds']}: {late} late "
                                        f"(> sensor_timeout_s {self.config.sensor_timeout_s:g} s): commands frozen")
             elif sup.state is not State.FAULT:
                 self.get_logger().info(f"hold over: every sensor fresh again ({sup.hold_time_s:.3f} s held in all)")
