@@ -254,6 +254,9 @@ def test_bad_parameter_exits_naming_it(tmp_path, param, message):
 @pytest.mark.parametrize("graph", [False], indirect=True)
 def test_lockstep_answers_each_sample_after_its_proposal(graph, tmp_path):
     cell = graph
+    # The test publishes each sample by hand and waits for its answer, at its own pace: the
+    # watchdogs are not under test here (they are, with the defaults, in the lockstep runs of
+    # test_graph.py and in the real-time tests above), so they are widened out of the way.
     proc, log = _supervisor(tmp_path, "auto_start:=true", "lockstep:=true", "sensor_timeout_s:=10.0",
                             "sensor_trip_min_s:=10.0", "sensor_trip_max_s:=10.0",
                             "proposal_timeout_s:=10.0", "nmpc_timeout_s:=10.0")
