@@ -135,8 +135,11 @@ def test_lockstep_offset_free_graph_reproduces_lapd_sim(tmp_path, config_dir):
     assert graph["mean_abs_temperature_error_K"] <= 1.0 and graph["tube_containment_fraction"] >= 0.99
     trace = read_trace_csv(run / "trace.csv")
     assert scale_error_at(trace, 5e-3, scenario) <= 0.02
-    s_end = trace.s_m[-1]
-    assert abs(trace.eta_q_scale_est[-1] - scenario.plant_scales_at(s_end)[1]) <= 0.01
+    # At the stop point, the end of the deposit: the loop answers a sample or two past it with the
+    # laser already off, which the filter does not know: docs/controller.md, Offset-free.
+    deposit = trace.s_m <= scenario.track_length_m + 1e-12
+    s_end = trace.s_m[deposit][-1]
+    assert abs(trace.eta_q_scale_est[deposit][-1] - scenario.plant_scales_at(s_end)[1]) <= 0.01
     info = subprocess.run(["lapd-bag", "info", str(run / "bag")], capture_output=True, text=True, timeout=60)
     assert info.returncode == 0, info.stderr
     line = next(line for line in info.stdout.splitlines() if "/lapd/estimator/state" in line)
