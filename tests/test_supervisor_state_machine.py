@@ -434,6 +434,9 @@ def test_pool_that_never_forms_faults_with_the_ignition_reason():
 
 def test_plan_silence_is_judged_from_the_first_melt_pool_sample():
     """A cold part: 0.5 s to form a pool, no plan before it, the first plan 0.5 s after it."""
+    # Stated, not derived: nmpc_timeout_s is its default (0.6 s); the ignition timeout is given
+    # (the default derives it from the model) so that the 0.5 s pool formation lies inside it.
+    # The defaults end to end: test_graph.py's cold-start runs.
     rig = started(ignition_timeout_s=1.0, nmpc_timeout_s=0.6)
     rig.temperature, rig.plan = 300.0, False
     rig.run_to(State.DEPOSIT)
