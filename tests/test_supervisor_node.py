@@ -184,7 +184,7 @@ def test_auto_start_deposit_clamp_and_pyrometer_loss(graph, tmp_path):
         p50, p99, worst = (float(latency[f"loop_latency_{k}_ms"]) for k in ("p50", "p99", "max"))
         assert 0.0 < p50 <= p99 <= worst < 1000.0
         # Pyrometer stops: after sensor_timeout_s (40 ms) the commands are held; beyond the trip
-        # limit (the time to travel 2 mm at the stage's speed, within [0.3, 0.45] s) it is lost:
+        # limit (the time to travel 0.5 mm at the stage's speed, within [0.1, 0.13] s) it is lost:
         # FAULT, laser off.
         with cell.lock:
             cell.pyrometer_on = False
@@ -198,7 +198,7 @@ def test_auto_start_deposit_clamp_and_pyrometer_loss(graph, tmp_path):
         # The supervisor published laser off at the trip limit after the last sample, within a
         # watchdog tick (source timestamp; this process's own executor may deliver it a little
         # later under load).
-        trip = min(max(2e-3 / SPEED, 0.3), 0.45)
+        trip = min(max(0.5e-3 / SPEED, 0.1), 0.13)
         assert trip - 0.01 <= sent_off - last_system <= trip + 0.05, \
             f"laser off {1e3 * (sent_off - last_system):.1f} ms after the last sample (trip {trip * 1e3:.0f} ms)"
         assert off[0] - last <= 0.5

@@ -365,9 +365,9 @@ def test_no_proposal_ever_in_deposit_faults():
 # ----------------------------------------------------------------- two-level sensor loss
 
 
-@pytest.mark.parametrize("speed, trip", [(5e-3, 0.4), (4.8e-3, 2e-3 / 4.8e-3), (2e-3, 0.45), (10e-3, 0.3),
-                                         (0.0, 0.45)])
-def test_trip_limit_is_the_time_to_travel_two_millimetres(speed, trip):
+@pytest.mark.parametrize("speed, trip", [(5e-3, 0.1), (4.5e-3, 0.5e-3 / 4.5e-3), (2e-3, 0.13), (10e-3, 0.1),
+                                         (0.0, 0.13)])
+def test_trip_limit_is_the_time_to_travel_half_a_millimetre(speed, trip):
     sup = make()
     sup.on_stage(-1e-3, speed, 0.0)
     assert sup.sensor_trip_s() == pytest.approx(trip)
@@ -403,7 +403,7 @@ def test_half_a_second_of_silence_faults(sensor):
     rig.sensors.discard(sensor)
     rig.run_to(State.FAULT, limit=int(0.5 / DT))
     assert "silent" in rig.sup.fault_reason and "trip limit" in rig.sup.fault_reason
-    assert 0.4 < rig.t - last <= 0.4 + DT + 1e-9  # 2 mm at 5 mm/s
+    assert 0.1 < rig.t - last <= 0.1 + DT + 1e-9  # 0.5 mm at 5 mm/s
     assert_safe(rig.sup.command)
 
 
@@ -548,7 +548,7 @@ def test_command_refuses_nan():
     ("bogus", 1.0, "unknown key 'bogus'"),
     ("run_out_m", "far", "run_out_m"),
     ("sensor_trip_min_s", 0.01, "sensor_trip_min_s = 0.01: must be at least sensor_timeout_s"),
-    ("sensor_trip_max_s", 0.2, "sensor_trip_max_s = 0.2: must be at least sensor_trip_min_s"),
+    ("sensor_trip_max_s", 0.05, "sensor_trip_max_s = 0.05: must be at least sensor_trip_min_s"),
     ("ignition_timeout_s", 0.0, "ignition_timeout_s"),
     ("position_range_m", [-1.0, 0.011], "track_length_m + run_out_m"),
 ])
@@ -563,6 +563,6 @@ def test_config_defaults_and_missing_key():
     assert isinstance(config, SupervisorConfig)
     assert config.sensor_timeout_s == 0.04 and config.temperature_range_K == (200.0, 3500.0)
     assert config.max_power_rate_W_per_s == 20000.0 and config.run_out_m == 2e-3
-    assert (config.sensor_trip_distance_m, config.sensor_trip_min_s, config.sensor_trip_max_s) == (2e-3, 0.3, 0.45)
+    assert (config.sensor_trip_distance_m, config.sensor_trip_min_s, config.sensor_trip_max_s) == (0.5e-3, 0.1, 0.13)
     with pytest.raises(ConfigError, match="missing key track_length_m"):
         supervisor_config_from_mapping({k: v for k, v in BASE.items() if k != "track_length_m"})

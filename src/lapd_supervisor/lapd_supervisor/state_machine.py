@@ -129,10 +129,10 @@ class SupervisorConfig:
     ignition_timeout_s: float = _positive(1.0, "longest time from laser-on to the first melt-pool sample", "s")
     sensor_timeout_s: float = _positive(0.04, "age of a sensor sample beyond which the supervisor holds "
                                               "(level 1)", "s")
-    sensor_trip_distance_m: float = _positive(2.0e-3, "stage travel at the current speed after which a silent "
+    sensor_trip_distance_m: float = _positive(0.5e-3, "stage travel at the current speed after which a silent "
                                                       "sensor is lost (level 2)", "m")
-    sensor_trip_min_s: float = _positive(0.3, "lower bound of the sensor trip limit (the stage at rest)", "s")
-    sensor_trip_max_s: float = _positive(0.45, "upper bound of the sensor trip limit (the stage very fast)", "s")
+    sensor_trip_min_s: float = _positive(0.1, "lower bound of the sensor trip limit (the stage fast)", "s")
+    sensor_trip_max_s: float = _positive(0.13, "upper bound of the sensor trip limit (the stage slow or at rest)", "s")
     startup_timeout_s: float = _positive(10.0, "how long IDLE tolerates a sensor never seen", "s")
     proposal_timeout_s: float = _positive(0.5, "largest gap between ancillary proposals in DEPOSIT", "s")
     nmpc_timeout_s: float = _positive(0.6, "largest gap between NMPC plans in DEPOSIT, counted from the first "
