@@ -191,3 +191,52 @@ def test_drain_takes_every_queued_message_without_waiting(context):
         executor.shutdown()
         node.destroy_node()
         peer.destroy_node()
+
+
+def test_several_nodes_in_one_executor_as_a_component_container(context):
+    """The composed controllers (lapd-controllers-node): each node keeps its own entities and
+    callbacks; a message from one served node to another arrives (DDS's intra-process path),
+    and one wake-up serves every node that has a message."""
+    first = rclpy.create_node("lean_first", context=context)
+    second = rclpy.create_node("lean_second", context=context)
+    peer = rclpy.create_node("lean_outside", context=context)
+    executor = LeanExecutor(first, second)
+    try:
+        at_first, at_second, relayed = [], [], []
+        relay = first.create_publisher(Float64, "/lean/relay", RELIABLE)
+
+        def on_first(msg):
+            at_first.append(msg.data)
+            relay.publish(Float64(data=msg.data + 0.5))
+        first.create_subscription(Float64, "/lean/in", on_first, RELIABLE)
+        second.create_subscription(Float64, "/lean/in", lambda m: at_second.append(m.data), RELIABLE)
+        second.create_subscription(Float64, "/lean/relay", lambda m: relayed.append(m.data), RELIABLE)
+        ticks = []
+        second.create_timer(0.02, lambda: ticks.append(1))
+        pub = peer.create_publisher(Float64, "/lean/in", RELIABLE)
+        wait_matched(pub, executor, count=2)
+        wait_matched(relay, executor)
+        for k in range(30):
+            pub.publish(Float64(data=float(k)))
+        assert spin_until(executor, lambda: len(relayed) == 30 and len(at_second) == 30)
+        assert at_first == at_second == [float(k) for k in range(30)]
+        assert relayed == [k + 0.5 for k in range(30)]
+        assert spin_until(executor, lambda: len(ticks) >= 3)  # the second node's timer is served too
+    finally:
+        executor.shutdown()
+        for node in (first, second, peer):
+            node.destroy_node()
+
+
+def test_nodes_of_another_context_are_refused(context):
+    other = rclpy.context.Context()
+    rclpy.init(context=other)
+    node = rclpy.create_node("lean_here", context=context)
+    stranger = rclpy.create_node("lean_there", context=other)
+    try:
+        with pytest.raises(ValueError, match="another context"):
+            LeanExecutor(node, stranger)
+    finally:
+        node.destroy_node()
+        stranger.destroy_node()
+        rclpy.try_shutdown(context=other)

@@ -2,6 +2,7 @@
 import dataclasses
 import importlib
 import math
+import random
 import time
 import uuid
 from fractions import Fraction
@@ -110,6 +111,19 @@ def test_stamp_round_trip(t):
     assert 0 <= stamp.nanosec < 1_000_000_000
     assert stamp.sec * 10**9 + stamp.nanosec == round(Fraction(t) * 10**9)
     assert stamp_to_seconds(stamp) == pytest.approx(t, abs=5e-10)
+
+
+def test_stamp_conversions_equal_the_exact_rational_arithmetic():
+    """The integer arithmetic of seconds_to_stamp / stamp_to_seconds gives what exact rational
+    arithmetic gives, ties to even included: times on a lockstep schedule, random ones, halves."""
+    rng = random.Random(14)
+    times = [k * 3.125e-5 / 5e-3 for k in range(2000)]  # a lockstep schedule: delta s / v
+    times += [rng.uniform(0.0, 2e9) for _ in range(2000)] + [rng.uniform(0.0, 10.0) for _ in range(2000)]
+    times += [a / 1024 for a in range(1, 4096, 2)]  # a / 2**10 s with a odd is n + 1/2 ns: ties
+    for t in times:
+        stamp = seconds_to_stamp(t)
+        assert stamp.sec * 10**9 + stamp.nanosec == round(Fraction(t) * 10**9), t
+        assert stamp_to_seconds(stamp) == float(Fraction(stamp.sec * 10**9 + stamp.nanosec, 10**9)), t
 
 
 def test_stamp_exact_split_and_refusals():

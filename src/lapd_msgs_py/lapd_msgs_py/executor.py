@@ -1,4 +1,4 @@
-"""A lean single-node executor for the lapd nodes (rclpy plumbing, no algorithm).
+"""A lean executor for the lapd nodes (rclpy plumbing, no algorithm).
 
 Why: on the 2-core machine the graph runs on, rclpy's ``SingleThreadedExecutor`` costs more
 CPU than the control code.  Per wake-up it gathers every entity through callback-group
@@ -7,14 +7,22 @@ callback in a generator, a handler closure and a ``Task`` (a coroutine), and
 ``spin_once(timeout_sec=...)`` creates a new rclpy ``Timer`` for its timeout on every call
 (what that costs: docs/graph.md, "CPU budget").
 
-:class:`LeanExecutor` serves one node the same way, minus that machinery: one wait set
-kept and refilled (rebuilt only when the node's entity counts change), the timeout passed to
-``rcl_wait`` itself, and each ready entity's callback called directly: subscriptions (message,
-or message and info), timers, services, guard conditions and waitables (the QoS event
-handlers).  What it does not do: callback groups (every lapd node runs its callbacks one at a
-time anyway), coroutine callbacks, futures of service clients (no lapd node is a client), and
-several nodes per executor.  Entities may be created or destroyed from callbacks; they take
-effect at the next wait.
+:class:`LeanExecutor` serves one node, or the few nodes of one process (the composed
+controllers, ``lapd-controllers-node``: a component container's single-threaded executor),
+the same way, minus that machinery: one wait set
+kept and refilled (rebuilt only when the node's entity counts change), the entities' handles
+kept until an entity is created or destroyed, the timeout passed to ``rcl_wait`` itself, and
+each ready entity's callback called directly: subscriptions (message, or message and info),
+timers, services, guard conditions and waitables.  The QoS event handlers (rclpy gives every
+publisher and subscription two: incompatible QoS, incompatible type; their callbacks log a
+warning) join the wait every ``EVENT_POLL_S`` (0.1 s) rather than at every wake-up: adding and
+checking the twenty-odd handlers of a node at every wake-up cost more than the rest of the
+executor (docs/graph.md, "Where a lockstep step goes").  What it does not do: callback groups
+(every lapd node runs its callbacks one at a time anyway), coroutine callbacks and futures of
+service clients (no lapd node is a client).
+Several nodes share the wait set and are served in the order given, one at a time in the
+calling thread.  Entities may be created or destroyed from callbacks; they take effect at the
+next wait.
 
 SIGINT/SIGTERM: the executor waits on rclpy's signal guard condition too, so a signal wakes it
 at once; with rclpy's signal handlers the context is then shut down and :meth:`spin_once`
@@ -24,7 +32,9 @@ raises ``ExternalShutdownException``, as rclpy's executors do.
 from __future__ import annotations
 
 import inspect
+import time
 
+from rclpy.event_handler import EventHandler
 from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException
 from rclpy.guard_condition import GuardCondition
@@ -33,23 +43,34 @@ from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.subscription import Subscription
 from rclpy.waitable import NumberOfEntities
 
+#: How often the QoS event handlers (incompatible QoS or type: a warning to log) join the wait [s].
+EVENT_POLL_S = 0.1
+
 
 class LeanExecutor:
-    """Wait on one node's entities and run their callbacks in the calling thread.
+    """Wait on the entities of one or more nodes and run their callbacks in the calling thread.
 
     Parameters
     ----------
     node : rclpy.node.Node
         The node to serve (its context is used).
+    *more : rclpy.node.Node
+        Further nodes of the same context, served after ``node`` in every wake-up.
     """
 
-    def __init__(self, node) -> None:
+    def __init__(self, node, *more) -> None:
         self.node = node
+        self.nodes = (node, *more)
         self.context = node.context
+        for other in more:
+            if other.context is not self.context:
+                raise ValueError(f"node {other.get_name()!r} is on another context than {node.get_name()!r}")
         self._wake = GuardCondition(None, None, context=self.context)
         self._sigint = SignalHandlerGuardCondition(self.context)
         self._wait_set = None
         self._sizes: tuple[int, ...] = ()
+        self._entities: _Entities | None = None
+        self._next_event_poll = 0.0
         self._shutdown = False
 
     # ------------------------------------------------------------------ API
@@ -68,6 +89,7 @@ class LeanExecutor:
             return
         self._shutdown = True
         self._wait_set = None
+        self._entities = None
         for gc in (self._sigint, self._wake):
             try:
                 gc.destroy()
@@ -78,66 +100,103 @@ class LeanExecutor:
         """Wait up to ``timeout_sec`` (None: forever) and run every callback that is ready."""
         if self._shutdown:
             return
-        if not self.context.ok():
-            raise ExternalShutdownException()
-        node = self.node
-        subscriptions = list(node.subscriptions)
-        timers = list(node.timers)
-        services = list(node.services)
-        guards = list(node.guards)
-        waitables = list(node.waitables)
-        if next(iter(node.clients), None) is not None:
-            raise NotImplementedError(f"node {node.get_name()!r} has a service client: LeanExecutor "
-                                      "does not serve clients (use rclpy's SingleThreadedExecutor)")
-        extra = NumberOfEntities()
-        for waitable in waitables:  # QoS event handlers: one event each
-            extra += waitable.get_num_entities()
-        sizes = (len(subscriptions) + extra.num_subscriptions, len(guards) + 2 + extra.num_guard_conditions,
-                 len(timers) + extra.num_timers, extra.num_clients, len(services) + extra.num_services,
-                 extra.num_events)
-        if sizes != self._sizes or self._wait_set is None:
-            self._wait_set = _rclpy.WaitSet(*sizes, self.context.handle)
-            self._sizes = sizes
+        deadline = None if timeout_sec is None or timeout_sec < 0 else time.monotonic() + timeout_sec
+        while True:
+            if not self.context.ok():
+                raise ExternalShutdownException()
+            if self._wait_and_run(deadline) or (deadline is not None and time.monotonic() >= deadline):
+                return
+            # woken only to look at the QoS events, with nothing ready: wait on
+
+    def _wait_and_run(self, deadline: float | None) -> bool:
+        """One wait (until ``deadline``, or the next look at the QoS events if sooner), then the
+        callbacks of everything ready; whether anything was."""
+        entities = self._refresh()
         wait_set = self._wait_set
         wait_set.clear_entities()
-        for sub in subscriptions:
-            wait_set.add_subscription(sub.handle)
-        for tmr in timers:
-            wait_set.add_timer(tmr.handle)
-        for srv in services:
-            wait_set.add_service(srv.handle)
-        for gc in guards:
-            wait_set.add_guard_condition(gc.handle)
-        wait_set.add_guard_condition(self._wake.handle)
-        wait_set.add_guard_condition(self._sigint.handle)
-        for waitable in waitables:
+        for handle in entities.subscription_handles:
+            wait_set.add_subscription(handle)
+        for handle in entities.timer_handles:
+            wait_set.add_timer(handle)
+        for handle in entities.service_handles:
+            wait_set.add_service(handle)
+        for handle in entities.guard_handles:
+            wait_set.add_guard_condition(handle)
+        for waitable in entities.waitables:
             waitable.add_to_wait_set(wait_set)
-
-        wait_set.wait(-1 if timeout_sec is None or timeout_sec < 0 else int(timeout_sec * 1e9))
+        # The QoS event handlers (two per publisher and per subscription) join the wait only every
+        # EVENT_POLL_S: adding and checking each of them at every wake-up cost more than the
+        # rest of the executor (docs/graph.md, "Where a lockstep step goes").
+        now = time.monotonic()
+        poll_events = bool(entities.event_handlers) and now >= self._next_event_poll
+        if poll_events:
+            for handler in entities.event_handlers:
+                handler.add_to_wait_set(wait_set)
+            self._next_event_poll = now + EVENT_POLL_S
+        until = deadline
+        if entities.event_handlers and not poll_events:
+            until = self._next_event_poll if until is None else min(until, self._next_event_poll)
+        wait_set.wait(-1 if until is None else max(0, int((until - now) * 1e9)))
         if not self.context.ok():
             raise ExternalShutdownException()
 
-        ready_timers = wait_set.get_ready_entities("timer")
-        ready_subs = wait_set.get_ready_entities("subscription")
-        ready_services = wait_set.get_ready_entities("service")
-        ready_guards = wait_set.get_ready_entities("guard_condition")
-        ready_waitables = [w for w in waitables if w.is_ready(wait_set)]
+        ran = False
+        if entities.timers:
+            ready = wait_set.get_ready_entities("timer")
+            if ready:
+                ran = True
+                for pointer, tmr in entities.timers:
+                    if pointer in ready:
+                        self._run_timer(tmr)
+        ready = wait_set.get_ready_entities("subscription")
+        if ready:
+            ran = True
+            for pointer, sub in entities.subscriptions:
+                if pointer in ready:
+                    self._run_subscription(sub)
+        if entities.services:
+            ready = wait_set.get_ready_entities("service")
+            if ready:
+                ran = True
+                for pointer, srv in entities.services:
+                    if pointer in ready:
+                        self._run_service(srv)
+        ready = wait_set.get_ready_entities("guard_condition")
+        if ready:
+            ran = True
+            for pointer, gc in entities.guards:
+                if pointer in ready and gc.callback is not None:
+                    _call(gc.callback)
+        handlers = entities.event_handlers if poll_events else ()
+        for waitable in (*entities.waitables, *handlers):
+            if waitable.is_ready(wait_set):
+                ran = True
+                data = waitable.take_data()
+                _call(waitable.execute, data)
+        return ran
 
-        for tmr in timers:
-            if tmr.handle.pointer in ready_timers:
-                self._run_timer(tmr)
-        for sub in subscriptions:
-            if sub.handle.pointer in ready_subs:
-                self._run_subscription(sub)
-        for srv in services:
-            if srv.handle.pointer in ready_services:
-                self._run_service(srv)
-        for gc in guards:
-            if gc.handle.pointer in ready_guards and gc.callback is not None:
-                _call(gc.callback)
-        for waitable in ready_waitables:
-            data = waitable.take_data()
-            _call(waitable.execute, data)
+    def _refresh(self) -> _Entities:
+        """The nodes' entities, their handles and the wait set, rebuilt only when an entity was
+        created or destroyed since the last wait."""
+        found: list = []
+        for node in self.nodes:
+            if next(iter(node.clients), None) is not None:
+                raise NotImplementedError(f"node {node.get_name()!r} has a service client: LeanExecutor "
+                                          "does not serve clients (use rclpy's SingleThreadedExecutor)")
+            found.extend(node.subscriptions)
+            found.extend(node.timers)
+            found.extend(node.services)
+            found.extend(node.guards)
+            found.extend(node.waitables)
+        key = tuple(found)
+        if self._entities is not None and key == self._entities.key and self._wait_set is not None:
+            return self._entities
+        entities = _Entities(key, self.nodes, (self._wake, self._sigint))
+        if entities.sizes != self._sizes or self._wait_set is None:
+            self._wait_set = _rclpy.WaitSet(*entities.sizes, self.context.handle)
+            self._sizes = entities.sizes
+        self._entities = entities
+        return entities
 
     def drain_subscriptions(self) -> int:
         """Run the callback of every message queued in the node's subscriptions, without waiting.
@@ -147,7 +206,7 @@ class LeanExecutor:
         Returns the number of messages taken.
         """
         taken = 0
-        for sub in list(self.node.subscriptions):
+        for sub in [sub for node in self.nodes for sub in node.subscriptions]:
             while self._run_subscription(sub):
                 taken += 1
         return taken
@@ -189,6 +248,35 @@ class LeanExecutor:
             return
         response = _call(srv.callback, request, srv.srv_type.Response())
         srv.send_response(response, header)
+
+
+class _Entities:
+    """The entities of the served nodes at one moment, with the handles the wait set takes."""
+
+    def __init__(self, key: tuple, nodes, own_guards) -> None:
+        self.key = key
+        subscriptions = [sub for node in nodes for sub in node.subscriptions]
+        timers = [tmr for node in nodes for tmr in node.timers]
+        services = [srv for node in nodes for srv in node.services]
+        guards = [gc for node in nodes for gc in node.guards]
+        waitables = [w for node in nodes for w in node.waitables]
+        self.subscriptions = [(sub.handle.pointer, sub) for sub in subscriptions]
+        self.timers = [(tmr.handle.pointer, tmr) for tmr in timers]
+        self.services = [(srv.handle.pointer, srv) for srv in services]
+        self.guards = [(gc.handle.pointer, gc) for gc in guards]
+        self.subscription_handles = [sub.handle for sub in subscriptions]
+        self.timer_handles = [tmr.handle for tmr in timers]
+        self.service_handles = [srv.handle for srv in services]
+        self.guard_handles = [gc.handle for gc in (*guards, *own_guards)]
+        self.event_handlers = [w for w in waitables if isinstance(w, EventHandler)]
+        self.waitables = [w for w in waitables if not isinstance(w, EventHandler)]
+        extra = NumberOfEntities()
+        for waitable in waitables:
+            extra += waitable.get_num_entities()
+        self.sizes = (len(subscriptions) + extra.num_subscriptions,
+                      len(guards) + len(own_guards) + extra.num_guard_conditions,
+                      len(timers) + extra.num_timers, extra.num_clients, len(services) + extra.num_services,
+                      extra.num_events)
 
 
 def _call(function, *args):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from fractions import Fraction
 
 from builtin_interfaces.msg import Time
 
@@ -23,7 +22,20 @@ def stamp_to_seconds(stamp: Time) -> float:
     float
         ``sec + nanosec * 1e-9`` [s].
     """
-    return float(Fraction(int(stamp.sec) * _NS + int(stamp.nanosec), _NS))
+    # int / int is correctly rounded in Python: the float nearest to the exact quotient, the
+    # same value as float(Fraction(...)) at a fraction of its cost (it runs for every message).
+    return (int(stamp.sec) * _NS + int(stamp.nanosec)) / _NS
+
+
+def nearest_nanosecond(seconds: float) -> int:
+    """``round(Fraction(seconds) * 10**9)`` (ties to even) in integer arithmetic: the float's
+    exact value p / q (q a power of two) times 10**9, rounded to the nearest integer."""
+    p, q = float(seconds).as_integer_ratio()
+    quotient, remainder = divmod(p * _NS, q)
+    twice = 2 * remainder
+    if twice > q or (twice == q and quotient % 2 == 1):
+        quotient += 1
+    return quotient
 
 
 def seconds_to_stamp(seconds: float) -> Time:
@@ -46,7 +58,7 @@ def seconds_to_stamp(seconds: float) -> Time:
     seconds = float(seconds)
     if not math.isfinite(seconds) or seconds < 0.0:
         raise ValueError(f"stamp must be finite and >= 0 s, got {seconds!r}")
-    sec, nanosec = divmod(round(Fraction(seconds) * _NS), _NS)
+    sec, nanosec = divmod(nearest_nanosecond(seconds), _NS)
     if sec > _SEC_MAX:
         raise ValueError(f"stamp {seconds!r} s exceeds int32 seconds")
     return Time(sec=int(sec), nanosec=int(nanosec))

@@ -21,8 +21,10 @@ QoS), publishes the three sensor topics (sensor-data QoS) and ``/diagnostics``
     (re-publishing clock and sample every ``lockstep_timeout_s`` of wall time
     meanwhile), then advance by
     :func:`~lapd_plant.cell.lockstep_step_duration` with the latest commands.
-    t_k is the cell time (t_0 = 0, like ``lapd-sim``).  The loop runs in a
-    worker thread while the main thread spins the executor.
+    t_k is the cell time (t_0 = 0, like ``lapd-sim``).  The loop runs in the
+    main thread and serves the node between publications (:meth:`PlantNode.run_lockstep`:
+    a tight ``spin_once`` loop until the answer is in), so a step's answer reaches the loop
+    without a hand-over between threads.
 
 Parameters (each described by its setting, also the parameter's description):
 ``scenario_file``, ``params_file`` (:class:`~lapd_msgs_py.node_params.RunFiles`),
@@ -113,7 +115,6 @@ class PlantNode(Node):
         self._read_parameters()
 
         self._lock = threading.Lock()
-        self._cond = threading.Condition()
         self._stop = threading.Event()
         self._power_W = 0.0
         self._speed_m_per_s = 0.0
@@ -138,7 +139,6 @@ class PlantNode(Node):
         self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
         self.create_timer(1.0, self._publish_diagnostics)
 
-        self._thread = None
         if self.mode == "realtime":
             self._cap_s = max(0.05, 10.0 / self.physics_rate_hz)
             self._last_s = None
@@ -152,12 +152,9 @@ class PlantNode(Node):
             # effort, which a reliable publisher serves.
             self._pub_clock = self.create_publisher(Clock, topics.CLOCK_TOPIC, qos.command_qos())
             self.create_subscription(Header, topics.STEP_DONE_TOPIC, self._on_step_done, qos.command_qos())
-            self._thread = threading.Thread(target=self._lockstep_loop, name="lapd_lockstep", daemon=True)
         self.get_logger().info(
             f"{self.mode} plant: scenario {self.scenario.name!r}, stage at {self.cell.stage.position_m * 1e3:g} mm"
         )
-        if self._thread is not None:
-            self._thread.start()
 
     # ------------------------------------------------------------------ parameters
     def _read_parameters(self) -> None:
@@ -279,10 +276,7 @@ class PlantNode(Node):
 
     # ------------------------------------------------------------------ lockstep
     def _on_step_done(self, msg: Header) -> None:
-        stamp_ns = int(round(packing.step_done_from_msg(msg) * 1e9))
-        with self._cond:
-            self._answered.add(stamp_ns)
-            self._cond.notify_all()
+        self._answered.add(int(round(packing.step_done_from_msg(msg) * 1e9)))
 
     def _publish_step(self, stamp_s: float, samples: dict) -> None:
         self._pub_clock.publish(Clock(clock=seconds_to_stamp(stamp_s)))
@@ -313,7 +307,7 @@ class PlantNode(Node):
         started = time.monotonic()
         deadline = started + timeout_s
         since = None
-        while not self._stop.is_set() and time.monotonic() < deadline:
+        while not self._stop.is_set() and self.context.ok() and time.monotonic() < deadline:
             now = time.monotonic()
             if not everyone_listens():
                 since = None
@@ -323,7 +317,7 @@ class PlantNode(Node):
                 break
             time.sleep(0.01)
         else:
-            if not self._stop.is_set():
+            if not self._stop.is_set() and self.context.ok():
                 self.get_logger().warning(f"{self.mode}: not every sensor subscriber matched within {timeout_s:g} s; "
                                           "starting")
             return
@@ -341,36 +335,43 @@ class PlantNode(Node):
         self.get_logger().info(f"{self.mode}: every listener matched after {time.monotonic() - started:.2f} s; "
                                "first sample")
 
-    def _lockstep_loop(self) -> None:
+    def run_lockstep(self, executor: LeanExecutor) -> None:
+        """The lockstep schedule, in the calling (main) thread: publish step k, serve the node
+        until its ``step_done`` is in (re-publishing every ``lockstep_timeout_s``), advance.
+
+        Returns when :meth:`stop` was called or the loop failed (then ``failed`` is set and the
+        context shut down); a shut-down context ends it with ``ExternalShutdownException``.
+        """
         try:
             self._wait_for_listeners()
+            if not self.context.ok():  # SIGINT/SIGTERM while the graph came up
+                raise ExternalShutdownException()
             while not self._stop.is_set():
-                with self._lock:
-                    stamp_s = self.cell.time_s
-                    samples = self.cell.sample_all()
+                stamp_s = self.cell.time_s
+                samples = self.cell.sample_all()
                 stamp_ns = _ns(stamp_s)
                 self._publish_step(stamp_s, samples)
                 deadline = time.monotonic() + self.lockstep_timeout_s
-                while not self._stop.is_set():
-                    with self._cond:
-                        if stamp_ns in self._answered:
-                            self._answered = {s for s in self._answered if s > stamp_ns}
-                            break
-                        remaining = deadline - time.monotonic()
-                        if remaining > 0.0:
-                            self._cond.wait(remaining)
-                            continue
-                    self.resends += 1
-                    self._publish_step(stamp_s, samples)
-                    deadline = time.monotonic() + self.lockstep_timeout_s
+                while not self._stop.is_set() and stamp_ns not in self._answered:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0.0:
+                        self.resends += 1
+                        self._publish_step(stamp_s, samples)
+                        deadline = time.monotonic() + self.lockstep_timeout_s
+                        continue
+                    executor.spin_once(remaining)
                 if self._stop.is_set():
                     break
-                with self._lock:
-                    dt = lockstep_step_duration(self.cell.stage, self._speed_m_per_s, self.sample_step_m,
-                                                self.lockstep_max_dt_s)
-                    self.cell.advance(dt, self._power_W, self._speed_m_per_s, self._enable)
-                    self.steps += 1
-        except Exception as exc:  # noqa: BLE001 - a dead loop must not go unnoticed: end the process
+                self._answered = {s for s in self._answered if s > stamp_ns}
+                dt = lockstep_step_duration(self.cell.stage, self._speed_m_per_s, self.sample_step_m,
+                                            self.lockstep_max_dt_s)
+                self.cell.advance(dt, self._power_W, self._speed_m_per_s, self._enable)
+                self.steps += 1
+        except (KeyboardInterrupt, ExternalShutdownException):
+            raise
+        except Exception as exc:  # a dead loop must not go unnoticed: end the process
+            if not self.context.ok():  # a publish raced SIGINT/SIGTERM: a shutdown, not a failure
+                raise ExternalShutdownException() from exc
             if not self._stop.is_set():
                 self.failed = True
                 self.get_logger().fatal(f"lockstep loop failed: {type(exc).__name__}: {exc}")
@@ -380,10 +381,6 @@ class PlantNode(Node):
     def stop(self) -> None:
         """Stop the lockstep loop (if any) and log the final state."""
         self._stop.set()
-        with self._cond:
-            self._cond.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
         st = self.cell.state
         # Not the node logger: after SIGINT the context (and /rosout) is gone.
         rclpy.logging.get_logger("lapd_plant").info(
@@ -408,7 +405,10 @@ def main(args=None) -> int:
             return 2
         executor = LeanExecutor(node)
         enter_realtime_priority(node, node.realtime_priority)
-        executor.spin()
+        if node.mode == "lockstep":
+            node.run_lockstep(executor)
+        else:
+            executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
