@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Start everything but the plant, for a real cell whose drivers publish the three sensor
 # topics and obey the three actuator topics (docs/interfaces.md): supervisor, NMPC,
-# ancillary loop and run monitor.  The supervisor waits for /lapd/supervisor/start unless
-# --auto-start is given, since a real laser is behind it.
+# ancillary loop and run monitor (--compose: the controller nodes in one process).  The
+# supervisor waits for /lapd/supervisor/start unless --auto-start is given, since a real laser
+# is behind it.
 # Ctrl-C / TERM: laser off first, then every process stopped within 5 s.
 set -euo pipefail
 : "${ROS_AUTOMATIC_DISCOVERY_RANGE:=LOCALHOST}"
@@ -24,13 +25,7 @@ start_flag=false
 echo "lapd: controllers in ${mode} mode, controller ${controller}, auto start ${start_flag}, run folder ${out}"
 start_recorder
 start_node monitor lapd-monitor-node "${common[@]}" -p "out_dir:=${out}"
-start_node nmpc lapd-nmpc-node "${common[@]}" "${sim[@]}" -p "controller_file:=${controller_config:-''}"
-start_node ancillary lapd-ancillary-node "${common[@]}" "${sim[@]}" -p "controller_file:=${controller_config:-''}" \
-    -p "controller:=${controller}"
-# The supervisor comes last but for the plant: with --auto-start (or under launch_cell.sh)
-# it starts the track as soon as it sees the sensors, so the controllers must be up.
-wait_for_nodes
-start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p "auto_start:=${start_flag}" \
+start_controllers -p "auto_start:=${start_flag}" \
     "${supervisor_params[@]}"
 # Tell the cell (or lapd-bag play --lockstep) when the controllers listen and the recorder
 # records everything they publish.

@@ -6,7 +6,7 @@
 usage() {
     cat <<USAGE
 usage: $(basename "$0") [--scenario FILE] [--params FILE] [--mode realtime|lockstep] [--out DIR]
-                        [--controller tube|nominal|offset-free] [--controller-config FILE] [--timeout S]${LAUNCH_EXTRA_USAGE:-}
+                        [--controller tube|nominal|offset-free] [--controller-config FILE] [--timeout S] [--compose]${LAUNCH_EXTRA_USAGE:-}
   --scenario FILE           scenario YAML (default: lapd_ws/config/scenarios/paper_case_study.yaml)
   --params FILE             model parameter YAML of the controllers (default: the scenario's or the default)
   --mode MODE               realtime (wall clock) or lockstep (the plant owns /clock; simulation only)
@@ -23,13 +23,17 @@ usage: $(basename "$0") [--scenario FILE] [--params FILE] [--mode realtime|locks
   --live-port N             the same on port N (1-65535)
   --expect-node NAME        launch_cell.sh: a node started outside this script (a second recorder,
                             say) that must be in the graph before the plant's first sample; repeatable
+  --compose                 the controller nodes in one process (lapd-controllers-node, as a component
+                            container holds them): in lockstep the NMPC, ancillary and supervisor, in
+                            real time the ancillary and supervisor (the NMPC's solve stays out of the
+                            loop's thread); docs/graph.md, "Composed controllers"
 environment: LAPD_SCHED=fifo (default: in real time the supervisor, plant and ancillary run
              under SCHED_FIFO where allowed) or nice (nice levels only; docs/graph.md)
 USAGE
 }
 
 scenario="" params="" mode="realtime" out="" controller="tube" controller_config="" timeout_s=600
-cell_file="" auto_start=0 live=0 live_port=8765
+cell_file="" auto_start=0 live=0 live_port=8765 compose=0
 supervisor_params=()
 expect_nodes=()
 
@@ -49,6 +53,7 @@ parse_args() {
             --live) live=1; shift ;;
             --live-port) live=1; live_port="${2:?--live-port needs a port}"; shift 2 ;;
             --expect-node) expect_nodes+=("${2:?--expect-node needs a node name}"); shift 2 ;;
+            --compose) compose=1; shift ;;
             -h|--help) usage; exit 0 ;;
             *) echo "$(basename "$0"): unknown argument: $1" >&2; usage >&2; exit 2 ;;
         esac
@@ -174,6 +179,8 @@ stop_recorder() {  # stop_recorder EXIT_STATUS (EXIT trap): stop the recorder af
 
 declare -A PIDS=()
 ORDER=()
+declare -A NODES=()  # process name -> the ROS node names it holds (space-separated)
+SUPERVISOR_PROC=supervisor  # the process that holds the supervisor: stopped first (laser off)
 
 # Scheduling priority (nice) per node: the interlock and the simulated sensors first, then the
 # fast control loop; on a busy 2-core machine this keeps CPU stalls from reading as dead sensors.
@@ -181,7 +188,9 @@ ORDER=()
 # The recorder too: a reliable reader whose process is starved delays its acknowledgements,
 # and a reliable writer with a full history then blocks (the ancillary's proposals, say).
 # The identification experiment's input sequence (identify_cell.sh) takes the ancillary's place.
-declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5 [experiment]=-5 [nmpc]=-5 [recorder]=-5)
+# The composed controllers (--compose) hold the supervisor: its level and priority.
+declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5 [experiment]=-5 [nmpc]=-5 [recorder]=-5
+                     [controllers]=-10)
 # Real time: the control loop (the interlock, the simulated sensors, the fast loop) runs under
 # SCHED_FIFO where the machine allows it, as on a real-time cell controller: a waking loop
 # process preempts the NMPC's solve, the recorder and the monitor at once, instead of waiting
@@ -191,7 +200,7 @@ declare -A NICENESS=([supervisor]=-10 [plant]=-10 [ancillary]=-5 [experiment]=-5
 # throttling keeps 5 % of every core for the rest.  LAPD_SCHED=nice: nice levels only.
 # The NMPC below them: its solve yields to the loop but not to the recorder, the monitor or
 # other work on the machine (the solve's p99 inside the graph, docs/graph.md).
-declare -A RT_PRIORITY=([supervisor]=30 [plant]=25 [ancillary]=20 [experiment]=20 [nmpc]=10)
+declare -A RT_PRIORITY=([supervisor]=30 [plant]=25 [ancillary]=20 [experiment]=20 [nmpc]=10 [controllers]=30)
 sched_prefix() {
     local n="${NICENESS[$1]:-0}"
     # nice runs the command (exit 0) even when it may not raise the priority: test for its warning
@@ -206,8 +215,13 @@ realtime_priority() {  # the SCHED_FIFO priority of node $1 in this run, 0 for n
     fi
 }
 
-start_node() {  # start_node NAME EXECUTABLE ROS_ARGS...
+start_node() {  # start_node NAME EXECUTABLE ROS_ARGS...: the node lapd_NAME in a process of its own
     local name="$1" exe="$2"; shift 2
+    start_process "$name" "lapd_${name}" "$exe" --ros-args -r "__node:=lapd_${name}" "$@"
+}
+
+start_process() {  # start_process NAME "NODE..." EXECUTABLE ARGS... (ending in a --ros-args section)
+    local name="$1" nodes="$2" exe="$3"; shift 3
     local prefix=() rt_args=() sched="" priority
     mapfile -t prefix < <(sched_prefix "$name")
     priority="$(realtime_priority "$name")"
@@ -215,18 +229,69 @@ start_node() {  # start_node NAME EXECUTABLE ROS_ARGS...
         rt_args=(-p "realtime_priority:=${priority}")
         sched=", SCHED_FIFO priority ${priority} once up"
     fi
-    "${prefix[@]}" "$exe" --ros-args -r "__node:=lapd_${name}" "$@" "${rt_args[@]}" >"$out/logs/${name}.log" 2>&1 &
+    "${prefix[@]}" "$exe" "$@" "${rt_args[@]}" >"$out/logs/${name}.log" 2>&1 &
     PIDS[$name]=$!
+    NODES[$name]="$nodes"
     ORDER+=("$name")
     echo "lapd: started ${name} (pid ${PIDS[$name]}), log ${out}/logs/${name}.log${sched}"
+    [ "$nodes" != "lapd_${name}" ] && echo "lapd: ${name} holds the nodes ${nodes// /, }"
+    return 0
+}
+
+# The NMPC, the ancillary loop and the supervisor (given its own ROS arguments: SUPERVISOR_ARGS...),
+# one process each, or with --compose in one (lapd-controllers-node): in lockstep all three (the
+# ancillary waits for each plan anyway, and the NMPC then wakes for no /clock tick of its own);
+# in real time the ancillary and the supervisor, the sensor-to-actuator path, while the NMPC
+# keeps its own process, where its solve is preempted by the loop (SCHED_FIFO below it) instead
+# of holding the loop's thread.  The supervisor comes last but for the plant: with --auto-start
+# (or under launch_cell.sh) it starts the track as soon as it sees the sensors, so the
+# controllers must be up.
+start_controllers() {  # start_controllers SUPERVISOR_ARGS...
+    local files=(-p "controller_file:=${controller_config:-''}")
+    if [ "$compose" -eq 0 ]; then
+        start_node nmpc lapd-nmpc-node "${common[@]}" "${sim[@]}" "${files[@]}"
+        start_node ancillary lapd-ancillary-node "${common[@]}" "${sim[@]}" "${files[@]}" -p "controller:=${controller}"
+        wait_for_nodes
+        start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" "$@"
+        return 0
+    fi
+    local names="ancillary,supervisor" nodes="lapd_ancillary lapd_supervisor" own=() arg prefix=""
+    if [ "$mode" = lockstep ]; then
+        names="nmpc,${names}" nodes="lapd_nmpc ${nodes}"
+    else
+        start_node nmpc lapd-nmpc-node "${common[@]}" "${sim[@]}" "${files[@]}"
+        wait_for_nodes
+    fi
+    # A node's own parameters carry its name (-p lapd_supervisor:auto_start:=true), as in ROS 2.
+    for arg in "$@"; do
+        if [ -n "$prefix" ]; then own+=("${prefix}${arg}"); prefix=""; continue; fi
+        own+=("$arg")
+        [ "$arg" = -p ] && prefix="lapd_supervisor:"
+    done
+    SUPERVISOR_PROC=controllers
+    start_process controllers "$nodes" lapd-controllers-node --nodes "$names" \
+        --ros-args "${common[@]}" "${sim[@]}" "${files[@]}" -p "lapd_ancillary:controller:=${controller}" "${own[@]}"
+}
+
+# Every ROS node started so far, comma-separated (the plant's expected_nodes).
+graph_node_names() {
+    local names=() name node
+    for name in "${ORDER[@]}"; do
+        [ -n "$name" ] || continue
+        for node in ${NODES[$name]:-lapd_${name}}; do names+=("$node"); done
+    done
+    (IFS=,; echo "${names[*]}")
 }
 
 alive() { kill -0 "$1" 2>/dev/null; }
 
 wait_for_nodes() {  # wait_for_nodes [TOPIC...]: every node started so far is in the ROS graph
     # (they load slowly) and the recorder subscribes to each TOPIC's publisher
-    local names=() name
-    for name in "${ORDER[@]}"; do names+=("lapd_${name}"); done
+    local names=() name node
+    for name in "${ORDER[@]}"; do
+        [ -n "$name" ] || continue
+        for node in ${NODES[$name]:-lapd_${name}}; do names+=("$node"); done
+    done
     [ -n "$LIVE_PID" ] && names+=(lapd_live)
     # In the background and waited for: bash runs a trap only between commands, and `wait`
     # returns at once on a trapped signal, so INT/TERM are not held up by the 60 s wait.
@@ -275,9 +340,10 @@ WAIT_PID=""
 shutdown_graph() {  # laser first: the supervisor publishes laser off before it exits
     stopping=1
     local deadline=$((SECONDS + 5)) name pid
-    if [ -n "${PIDS[supervisor]:-}" ] && alive "${PIDS[supervisor]}"; then
-        kill -INT "${PIDS[supervisor]}" 2>/dev/null || true
-        while alive "${PIDS[supervisor]}" && [ "$SECONDS" -lt $((deadline - 3)) ]; do sleep 0.05; done
+    local first="$SUPERVISOR_PROC"
+    if [ -n "${PIDS[$first]:-}" ] && alive "${PIDS[$first]}"; then
+        kill -INT "${PIDS[$first]}" 2>/dev/null || true
+        while alive "${PIDS[$first]}" && [ "$SECONDS" -lt $((deadline - 3)) ]; do sleep 0.05; done
     fi
     for name in "${ORDER[@]}"; do
         pid="${PIDS[$name]}"

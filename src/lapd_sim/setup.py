@@ -20,6 +20,7 @@ setup(
     entry_points={
         'console_scripts': [
             'lapd-monitor-node = lapd_sim.monitor_node:main',
+            'lapd-controllers-node = lapd_sim.controllers_node:main',
             'lapd-sim = lapd_sim.cli:main',
         ],
     },

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
+from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
@@ -77,8 +78,8 @@ class AncillaryNodeSettings:
 class AncillaryNode(Node):
     """The ancillary LQR loop as a node: measurement in, one control call, proposal out."""
 
-    def __init__(self) -> None:
-        super().__init__(NODE_NAME, **NODE_OPTIONS)
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **{**NODE_OPTIONS, **kwargs})
         files = declare_run_parameters(self)
         self.lockstep = declare_lockstep(self)
         self.realtime_priority = declare_realtime_priority(self)
@@ -108,6 +109,12 @@ class AncillaryNode(Node):
         self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.latched_qos())
         self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
         self.create_timer(1.0, self._publish_diagnostics)
+        # Real time: a plan that came in is adopted once the answer to the next sample is out and
+        # served, from this guard condition (run after the ready messages of that wake-up), so
+        # that with the supervisor in the same process (--compose) its command goes out before
+        # the gains' computation, not after it.
+        self._plan_waiting = False
+        self._adopt_guard = self.create_guard_condition(self._adopt_waiting_plan)
         ancillary = config.ancillary
         self.get_logger().info(
             f"ancillary ready: {self.loop.mode}, M = {ancillary.substeps}, Q_K = {ancillary.Q_K}, R_K = {ancillary.R_K}"
@@ -139,7 +146,8 @@ class AncillaryNode(Node):
         step = self.loop.offer_plan(plan)
         if step is not None:  # lockstep: the answer to the sample that asked for it
             self._publish(step)
-        # real time: adopted right after the next answer (_handle)
+        elif not self.lockstep:
+            self._plan_waiting = True  # real time: adopted right after the next answer (_handle)
 
     def _on_enable(self, msg: Bool) -> None:
         if not msg.data:
@@ -150,9 +158,15 @@ class AncillaryNode(Node):
         if m is None:
             return
         self._publish(self.loop.step(m))
-        # Real time: a plan that came in since the last sample is adopted now, in the gap
-        # before the next sample, not the moment it arrives (docs/graph.md).
-        if not self.lockstep and self.loop.adopt_arrived():
+        # Real time: a plan that came in since the last sample is adopted in the gap before the
+        # next sample, not the moment it arrives (docs/graph.md): right after this answer has
+        # been forwarded (the guard condition runs after the messages ready with it).
+        if not self.lockstep and self._plan_waiting:
+            self._adopt_guard.trigger()
+
+    def _adopt_waiting_plan(self) -> None:
+        self._plan_waiting = False
+        if self.loop.adopt_arrived():
             self._publish_tube()
 
     def _publish(self, step: LoopStep) -> None:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 import sys
+from typing import Any
 
 import numpy as np
 import rclpy
@@ -62,8 +63,8 @@ NODE_NAME = "lapd_nmpc"
 class NmpcNode(Node):
     """Nominal NMPC as a node: a measurement in, one call into :class:`NominalMPC`, a plan out."""
 
-    def __init__(self) -> None:
-        super().__init__(NODE_NAME, **NODE_OPTIONS)
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **{**NODE_OPTIONS, **kwargs})
         files = declare_run_parameters(self)
         declare_lockstep(self)  # accepted like every node's; plans are event-driven
         self.realtime_priority = declare_realtime_priority(self)
