@@ -1,13 +1,18 @@
 #!/usr/bin/env bash
-# lapd benchmarks: scripts/bench.sh [--out DIR] [--offline-only | --live-overhead]
+# lapd benchmarks: scripts/bench.sh [--out DIR] [--offline-only | --graph-only | --live-overhead]
+#                                    [--runs N] [--layout separate|composed|both]
 # Writes, with the machine described in each file (default DIR: lapd_ws/runs/bench):
 #   DIR/bench_offline.json  NMPC solve time per solver (median, p99, max; rti: feedback and
 #                           preparation), the tracking each gives, offline real-time factor; lapd's
 #                           solvers and do-mpc (requirements-bench.txt, installed on demand)
-#   DIR/bench_graph.json    the graph: lockstep wall time and real-time factor of the paper track,
-#                           real-time sensor-to-actuator latency (p50, p99: measurement -> the
-#                           supervisor's answering command; and the command's DDS delivery) and
-#                           ancillary rate
+#   DIR/bench_graph.json    the graph, N runs (default 3) of the paper track per layout (separate:
+#                           one process per node; composed: launch --compose), each a lockstep run
+#                           and a real-time run in turn: lockstep real-time factor and wall time per
+#                           step, real-time sensor-to-actuator latency (p50, p99: measurement -> the
+#                           supervisor's answering command; and the command's DDS delivery), ancillary
+#                           rate, CPU time and wake-ups per lockstep step of each process
+#                           (lapd_sim.proc_usage); medians over the runs and each run's figure
+#                           (lapd_sim.graph_bench); the runs in DIR/graph/<layout>/run<k>/
 #   --live-overhead: instead of the above, DIR/bench_live.json: the real-time loop latency
 #                           without the live bridge and with it (--live) and a Foxglove client
 #                           (tests/js, npm) subscribed to every channel, one run each, in turn
@@ -21,16 +26,28 @@ cd "$REPO"
 
 out=""
 offline_only=0
+graph_only=0
 live_overhead=0
+runs=3
+layout=both
 while [ "$#" -gt 0 ]; do
     case "$1" in
         --out) out="${2:?--out needs a directory}"; shift 2 ;;
         --offline-only) offline_only=1; shift ;;
+        --graph-only) graph_only=1; shift ;;
         --live-overhead) live_overhead=1; shift ;;
-        -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
+        --runs) runs="${2:?--runs needs a count}"; shift 2 ;;
+        --layout) layout="${2:?--layout needs separate, composed or both}"; shift 2 ;;
+        -h|--help) sed -n '2,19p' "$0"; exit 0 ;;
         *) echo "bench.sh: unknown argument: $1" >&2; exit 2 ;;
     esac
 done
+case "$runs" in ''|*[!0-9]*|0) echo "bench.sh: --runs must be a whole number >= 1, got '$runs'" >&2; exit 2 ;; esac
+case "$layout" in
+    separate|composed) layouts=("$layout") ;;
+    both) layouts=(separate composed) ;;
+    *) echo "bench.sh: --layout must be separate, composed or both, got '$layout'" >&2; exit 2 ;;
+esac
 
 bash scripts/setup.sh --quiet
 # shellcheck source=../lapd_ws/env.sh
@@ -40,11 +57,15 @@ python -c 'import do_mpc' 2>/dev/null || python -m pip install -q -r requirement
 out="${out:-${LAPD_WS}/runs/bench}"
 mkdir -p "$out"
 
-probe_pid="" client_pid=""
+probe_pid="" client_pid="" launch_pid="" usage_pid=""
 cleanup() {
     if [ -n "$probe_pid" ] && kill -0 "$probe_pid" 2>/dev/null; then kill -INT "$probe_pid"; wait "$probe_pid" || true; fi
     if [ -n "$client_pid" ] && kill -0 "$client_pid" 2>/dev/null; then kill -TERM "$client_pid"; wait "$client_pid" || true; fi
-    probe_pid="" client_pid=""
+    # A launch in the background ignores SIGINT (a non-interactive shell's background job):
+    # TERM runs its trap, laser first.
+    if [ -n "$launch_pid" ] && kill -0 "$launch_pid" 2>/dev/null; then kill -TERM "$launch_pid"; wait "$launch_pid" || true; fi
+    if [ -n "$usage_pid" ] && kill -0 "$usage_pid" 2>/dev/null; then kill -TERM "$usage_pid"; wait "$usage_pid" || true; fi
+    probe_pid="" client_pid="" launch_pid="" usage_pid=""
 }
 trap 'cleanup; exit 130' INT TERM
 # The real-time runs use the shipped timeouts: a CPU stall holds the commands and does not end
@@ -103,42 +124,39 @@ PY
     exit 0
 fi
 
-python -m lapd_sim.bench --out "$out/bench_offline.json"
+[ "$graph_only" -eq 0 ] && python -m lapd_sim.bench --out "$out/bench_offline.json"
 [ "$offline_only" -eq 1 ] && exit 0
 
-start=$(date +%s.%N)
-rm -rf "$out/lockstep" "$out/realtime"
-bash scripts/launch_cell.sh --mode lockstep --out "$out/lockstep" > "$out/lockstep.log" 2>&1 || echo "bench: lockstep run failed (see $out/lockstep.log)" >&2
-lockstep_wall=$(python -c "import time; print(round(time.time() - $start, 2))")
-
-python -m lapd_sim.latency_probe --out "$out/latency.json" &
-probe_pid=$!
-bash scripts/launch_cell.sh --mode realtime --out "$out/realtime" \
-    > "$out/realtime.log" 2>&1 || echo "bench: real-time run failed (see $out/realtime.log)" >&2
-cleanup
-
-python - "$out" "$lockstep_wall" <<'PY'
-import json, sys
-from pathlib import Path
-out, wall = Path(sys.argv[1]), float(sys.argv[2])
-def metrics(name):
-    path = out / name / "metrics.json"
-    return json.loads(path.read_text()) if path.exists() else {}
-lockstep, realtime = metrics("lockstep"), metrics("realtime")
-latency = json.loads((out / "latency.json").read_text())
-report = {
-    "machine": latency["machine"],
-    "lockstep": {"script_wall_s": wall, "track_wall_s": lockstep.get("wall_s"),
-                 "realtime_factor": lockstep.get("realtime_factor"), "samples": lockstep.get("samples")},
-    "realtime": {"sensor_to_actuator_latency_ms": latency["sensor_to_actuator_latency_ms"],
-                 "command_delivery_ms": latency["command_delivery_ms"],
-                 "ancillary_rate_hz": latency["ancillary_rate_hz"],
-                 "nmpc_deadline_misses": realtime.get("nmpc_deadline_misses"),
-                 "nmpc_solve_ms": realtime.get("nmpc_solve_ms"),
-                 "max_abs_height_error_mm": realtime.get("max_abs_height_error_mm"),
-                 "mean_abs_temperature_error_K": realtime.get("mean_abs_temperature_error_K")},
-}
-(out / "bench_graph.json").write_text(json.dumps(report, indent=2) + "\n")
-print(json.dumps({k: v for k, v in report.items() if k != "machine"}, indent=2))
-print(f"wrote {out / 'bench_graph.json'}")
-PY
+# The layouts take turns within each run, so that a change of the machine's load over the
+# benchmark falls on both alike.
+rm -rf "$out/graph"
+for k in $(seq 1 "$runs"); do
+    for lay in "${layouts[@]}"; do
+        run="$out/graph/$lay/run$k"
+        mkdir -p "$run"
+        compose=()
+        [ "$lay" = composed ] && compose=(--compose)
+        python -c 'import json, os; print(json.dumps({"load_average": [round(v, 2) for v in os.getloadavg()]}))' \
+            > "$run/load.json"
+        echo "bench: run $k/$runs, $lay: lockstep"
+        start=$(date +%s.%N)
+        : > "$run/lockstep.log"
+        bash scripts/launch_cell.sh --mode lockstep "${compose[@]}" --out "$run/lockstep" > "$run/lockstep.log" 2>&1 &
+        launch_pid=$!
+        # CPU time and wake-ups of each process it starts (what a step costs each one)
+        python -m lapd_sim.proc_usage --log "$run/lockstep.log" --launch-pid "$launch_pid" \
+            --out "$run/lockstep_usage.json" &
+        usage_pid=$!
+        wait "$launch_pid" || echo "bench: lockstep run failed (see $run/lockstep.log)" >&2
+        python -c "import time; print(round(time.time() - $start, 2))" > "$run/lockstep_wall_s"
+        wait "$usage_pid" || echo "bench: no process usage for $run" >&2
+        launch_pid="" usage_pid=""
+        echo "bench: run $k/$runs, $lay: real time"
+        python -m lapd_sim.latency_probe --out "$run/latency.json" &
+        probe_pid=$!
+        bash scripts/launch_cell.sh --mode realtime "${compose[@]}" --out "$run/realtime" > "$run/realtime.log" 2>&1 \
+            || echo "bench: real-time run failed (see $run/realtime.log)" >&2
+        cleanup
+    done
+done
+python -m lapd_sim.graph_bench --runs-dir "$out/graph" --out "$out/bench_graph.json"
