@@ -566,3 +566,31 @@ def test_config_defaults_and_missing_key():
     assert (config.sensor_trip_distance_m, config.sensor_trip_min_s, config.sensor_trip_max_s) == (0.5e-3, 0.1, 0.13)
     with pytest.raises(ConfigError, match="missing key track_length_m"):
         supervisor_config_from_mapping({k: v for k, v in BASE.items() if k != "track_length_m"})
+
+
+# ----------------------------------------------------------------- exact switch points
+
+
+def test_next_switch_time_predicts_the_track_start_and_the_stop_point():
+    """In real time the node steps the state machine at the predicted crossing (a one-shot
+    timer), so the laser switches at s = 0 and s = L, not up to a watchdog period late."""
+    rig = Rig(make())
+    rig.sample()
+    assert rig.sup.next_switch_time() is None  # IDLE: nothing ahead
+    rig = started()
+    sup = rig.sup
+    sup.on_stage(-0.05e-3, 5e-3, rig.t)
+    when = sup.next_switch_time()
+    assert when == pytest.approx(rig.t + 0.05e-3 / 5e-3)
+    assert sup.position_at(when) == pytest.approx(0.0, abs=1e-12)
+    assert sup.step(when + 1e-4).laser_enable and sup.state is State.DEPOSIT
+    assert sup.track_events()["laser_on_position_m"] == pytest.approx(5e-3 * 1e-4, abs=1e-9)
+    t = when + 1e-4
+    sup.on_temperature(2000.0, t), sup.on_height(7e-4, t), sup.on_plan(t), sup.on_proposal(900.0, 5e-3, t)
+    sup.on_stage(L - 0.05e-3, 5e-3, t)
+    stop = sup.next_switch_time()
+    assert stop == pytest.approx(t + 0.05e-3 / 5e-3, abs=1e-6)  # L + POSITION_TOLERANCE_M
+    assert not sup.step(stop + 1e-4).laser_enable and sup.state is State.RUN_OUT
+    assert sup.next_switch_time() is None  # nothing ahead in RUN_OUT
+    sup.on_stage(L + 1e-3, 0.0, stop + 1e-3)
+    assert sup.next_switch_time() is None

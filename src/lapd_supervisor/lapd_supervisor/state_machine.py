@@ -339,6 +339,27 @@ class Supervisor:
             return p
         return p + v * max(now_s - seen, 0.0)
 
+    def next_switch_time(self) -> float | None:
+        """The time [s] at which the extrapolated stage position reaches the next laser switch
+        point (s = 0 in RUN_UP, the stop point L in DEPOSIT), or None when none is ahead.
+
+        A node steps the state machine at that instant (a one-shot timer), so that the laser
+        switches within the sample delivery's travel of the point rather than within a watchdog
+        period's (8 ms, 0.04 mm at 5 mm/s).
+        """
+        p, v, seen = self._position_m, self._velocity_m_per_s, self._seen["stage"]
+        if p is None or v is None or seen is None or not self._extrapolate or v <= 0.0:
+            return None
+        if self._state is State.RUN_UP and self._hold_command is None:
+            target = 0.0
+        elif self._state is State.DEPOSIT:
+            target = self.config.track_length_m + POSITION_TOLERANCE_M
+        else:
+            return None
+        if p >= target:
+            return None
+        return seen + (target - p) / v
+
     def sensor_trip_s(self) -> float:
         """Trip limit [s]: the time to travel ``sensor_trip_distance_m`` at the current
         stage speed, clamped to [``sensor_trip_min_s``, ``sensor_trip_max_s``]."""

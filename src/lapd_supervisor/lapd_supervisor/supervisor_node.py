@@ -40,6 +40,7 @@ from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+from rclpy.timer import Timer
 from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import Bool, Float64, Float64MultiArray, Header, String
 from std_srvs.srv import Trigger
@@ -84,6 +85,9 @@ LOCKSTEP_ANSWER_TIMEOUT_S = 5.0
 STAMP_TOLERANCE_S = 1e-7
 #: How often the NMPC publisher count is queried [s of node clock].
 NMPC_LIVENESS_PERIOD_S = 0.05
+#: How far past the predicted instant a laser switch step runs [s]: 0.5 um of travel at
+#: 5 mm/s, so that the extrapolated position is at or past the point.
+SWITCH_MARGIN_S = 1e-4
 
 
 
@@ -240,6 +244,7 @@ class SupervisorNode(Node):
 
         self._last_command_wall = -math.inf
         self._last_timer_wall = time.monotonic()
+        self._switch_timer: Timer | None = None
 
     def _create_timers(self) -> None:
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -399,6 +404,32 @@ class SupervisorNode(Node):
         self._stage_stamp = stamp
         if self._lockstep:
             self._try_answer()
+        else:
+            self._schedule_switch()
+
+    def _schedule_switch(self) -> None:
+        """Step the state machine at the instant the stage reaches the next laser switch point
+        (track start or stop point), when that comes before the next-but-one watchdog tick:
+        the laser then switches within a delivery's travel of the point, not a tick's."""
+        if self._switch_timer is not None:
+            self.destroy_timer(self._switch_timer)
+            self._switch_timer = None
+        when = self.supervisor.next_switch_time()
+        if when is None:
+            return
+        # A little past the point, so that the extrapolated position has reached it.
+        delay = when - self._now() + SWITCH_MARGIN_S
+        if delay > 2.0 / self._rate_hz:
+            return
+        if delay <= 0.0:
+            self._tick()
+            return
+        self._switch_timer = self.create_timer(delay, self._on_switch_timer)
+
+    def _on_switch_timer(self) -> None:
+        if self._switch_timer is not None:
+            self._switch_timer.cancel()  # one shot: destroyed when the next one is scheduled
+        self._tick()
 
     def _on_proposal(self, msg: Vector3Stamped) -> None:
         try:
