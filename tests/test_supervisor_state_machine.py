@@ -594,3 +594,49 @@ def test_next_switch_time_predicts_the_track_start_and_the_stop_point():
     assert sup.next_switch_time() is None  # nothing ahead in RUN_OUT
     sup.on_stage(L + 1e-3, 0.0, stop + 1e-3)
     assert sup.next_switch_time() is None
+
+
+# ----------------------------------------------------------------- stalls of the supervisor itself
+
+
+def test_a_stall_of_the_whole_machine_is_not_sensor_silence():
+    """Under load this machine pauses for ~0.1 s, every process at once (FIFO ones too): no
+    sample, no step, then the queued samples. The supervisor saw nothing of that time, so it is
+    no silence of the sensors (it would trip the 0.1 s limit) nor of the controllers."""
+    rig = in_deposit()
+    for _ in range(5):
+        rig.advance()
+    rig.t = round(rig.t + 0.105, 9)  # nothing runs for 105 ms, the stage moves on
+    rig.position += rig.velocity * 0.105
+    # after the stall the node's first call is a proposal (queued), before the samples
+    rig.sup.on_proposal(900.0, V, rig.t)
+    command = rig.sup.step(rig.t)
+    assert rig.sup.state is State.DEPOSIT and command.laser_enable
+    assert not rig.sup.holding
+    assert rig.sup.counters["stalls"] == 1
+    assert rig.sup.stall_time_s == pytest.approx(0.105 - 0.03, abs=1e-6)  # beyond stall_gap_s
+    for _ in range(10):
+        rig.advance()
+    assert rig.sup.state is State.DEPOSIT and rig.sup.counters["holds"] == 0
+
+
+def test_a_sensor_that_stays_silent_after_a_stall_still_faults():
+    rig = in_deposit()
+    rig.sensors.discard("height")
+    rig.t = round(rig.t + 0.105, 9)
+    rig.sup.step(rig.t)
+    assert rig.sup.state is State.DEPOSIT  # the stall is not counted
+    fault_at = rig.t
+    rig.run_to(State.FAULT, limit=int(0.5 / DT))
+    assert "CCD layer height silent" in rig.sup.fault_reason
+    # counted from the end of the stall: the trip limit less what was seen before it
+    assert rig.t - fault_at <= 0.1 + DT
+
+
+def test_lockstep_does_not_discount_gaps():
+    """In lockstep the clock is the simulation's: a gap between samples is no stall."""
+    sup = Supervisor(supervisor_config_from_mapping(BASE), extrapolate_position=False)
+    sup.on_temperature(2000.0, 0.0)
+    sup.step(0.0)
+    sup.step(0.5)
+    assert sup.counters["stalls"] == 0 and sup.stall_time_s == 0.0

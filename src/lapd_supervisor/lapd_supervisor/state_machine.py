@@ -133,6 +133,9 @@ class SupervisorConfig:
                                                       "sensor is lost (level 2)", "m")
     sensor_trip_min_s: float = _positive(0.1, "lower bound of the sensor trip limit (the stage fast)", "s")
     sensor_trip_max_s: float = _positive(0.13, "upper bound of the sensor trip limit (the stage slow or at rest)", "s")
+    stall_gap_s: float = _positive(0.03, "a gap longer than this between two of the supervisor's own inputs or "
+                                         "steps means that it was not scheduled (the machine stalled): the excess "
+                                         "does not count towards a watchdog's age (real time only)", "s")
     startup_timeout_s: float = _positive(10.0, "how long IDLE tolerates a sensor never seen", "s")
     proposal_timeout_s: float = _positive(0.5, "largest gap between ancillary proposals in DEPOSIT", "s")
     nmpc_timeout_s: float = _positive(0.6, "largest gap between NMPC plans in DEPOSIT, counted from the first "
@@ -237,9 +240,17 @@ class Supervisor:
         between samples.
     """
 
-    def __init__(self, config: SupervisorConfig, extrapolate_position: bool = True) -> None:
+    def __init__(self, config: SupervisorConfig, extrapolate_position: bool = True,
+                 discount_stalls: bool | None = None) -> None:
         self.config = config
         self._extrapolate = bool(extrapolate_position)
+        self._discount_stalls = self._extrapolate if discount_stalls is None else bool(discount_stalls)
+        # Watchdog ages count only the time the supervisor was running (see _touch): the
+        # total unobserved time so far, and its value when each watched reference was set.
+        self._last_event: float | None = None
+        self._unobserved_s = 0.0
+        self._unobserved_at: dict[str, float] = {}
+        self.stall_time_s = 0.0
         self._state = State.IDLE
         self._fault_reason = ""
         self._transitions: list[tuple[float, State, State, str]] = []
@@ -275,7 +286,8 @@ class Supervisor:
         self._hold_since: float | None = None
         self._hold_sensors: tuple[str, ...] = ()
         self.hold_time_s = 0.0
-        self.counters = {"temperature": 0, "height": 0, "stage": 0, "proposal": 0, "plan": 0, "step": 0, "holds": 0}
+        self.counters = {"temperature": 0, "height": 0, "stage": 0, "proposal": 0, "plan": 0, "step": 0, "holds": 0,
+                         "stalls": 0}
 
     # ---------------------------------------------------------------- properties
     @property
@@ -376,6 +388,7 @@ class Supervisor:
         self._transitions.append((now, self._state, to, reason))
         self._state = to
         self._state_since = now
+        self._mark("state")
         if to is State.IDLE:
             self._idle_since = now
 
@@ -392,6 +405,29 @@ class Supervisor:
     def _touch(self, now: float) -> None:
         if self._idle_since is None:
             self._idle_since = now
+        last = self._last_event
+        if last is None or now > last:
+            self._last_event = now
+        if last is None or not self._discount_stalls:
+            return
+        # The node steps the machine at its watchdog rate and feeds it every sample: a longer
+        # gap between two of its calls means this process was not scheduled at all (on this
+        # machine the whole VM pauses for ~0.1 s under load, FIFO processes included), so it
+        # saw nothing of that time; the samples that came meanwhile are still queued. Such a
+        # gap beyond stall_gap_s is not counted as silence of the sensors or controllers.
+        unseen = now - last - self.config.stall_gap_s
+        if unseen > 0.0:
+            self._unobserved_s += unseen
+            self.stall_time_s += unseen
+            self.counters["stalls"] += 1
+
+    def _mark(self, key: str) -> None:
+        """A watched reference ``key`` (a sensor, "proposal", "plan", "state", "ignition") was set now."""
+        self._unobserved_at[key] = self._unobserved_s
+
+    def _age(self, key: str, since: float, now: float) -> float:
+        """The age [s] of the reference ``key`` set at ``since``, the supervisor's stalls since then excluded."""
+        return now - since - (self._unobserved_s - self._unobserved_at.get(key, self._unobserved_s))
 
     # ---------------------------------------------------------------- inputs
     def on_temperature(self, temperature_K: float, now_s: float) -> None:
@@ -399,6 +435,7 @@ class Supervisor:
         self._touch(now_s)
         self.counters["temperature"] += 1
         self._seen["temperature"] = now_s
+        self._mark("temperature")
         if not _finite(temperature_K):
             self._fault(now_s, f"pyrometer temperature is not finite ({temperature_K!r})")
             return
@@ -414,6 +451,7 @@ class Supervisor:
         elif self._state is State.DEPOSIT and self._ignition_time is None and t > self.config.melting_temperature_K:
             # The first melt-pool sample: the ignition phase ends, the controllers' plans begin.
             self._ignition_time = now_s
+            self._mark("ignition")
             self._ignition_position_m = self.position_at(now_s)
 
     def on_height(self, height_m: float, now_s: float) -> None:
@@ -421,6 +459,7 @@ class Supervisor:
         self._touch(now_s)
         self.counters["height"] += 1
         self._seen["height"] = now_s
+        self._mark("height")
         if not _finite(height_m):
             self._fault(now_s, f"CCD layer height is not finite ({height_m!r})")
             return
@@ -435,6 +474,7 @@ class Supervisor:
         self._touch(now_s)
         self.counters["stage"] += 1
         self._seen["stage"] = now_s
+        self._mark("stage")
         if not _finite(position_m):
             self._fault(now_s, f"stage position is not finite ({position_m!r})")
             return
@@ -456,6 +496,7 @@ class Supervisor:
             return
         self._proposal = (float(power_W), float(speed_m_per_s))
         self._proposal_time = now_s
+        self._mark("proposal")
         self._proposal_seen = now_s
 
     def on_plan(self, now_s: float) -> None:
@@ -463,6 +504,7 @@ class Supervisor:
         self._touch(now_s)
         self.counters["plan"] += 1
         self._plan_time = now_s
+        self._mark("plan")
 
     def set_nmpc_alive(self, alive: bool) -> None:
         """Whether the NMPC node is (still) on the graph; False faults in DEPOSIT."""
@@ -549,7 +591,7 @@ class Supervisor:
         late = []
         for name in SENSORS:
             seen = self._seen[name]
-            age = math.inf if seen is None else now - seen
+            age = math.inf if seen is None else self._age(name, seen, now)
             if age > trip:
                 speed = abs(self._velocity_m_per_s or 0.0)
                 self._fault(
@@ -594,24 +636,27 @@ class Supervisor:
             # The ancillary answers every sample, during the ignition too.
             pt = self._proposal_time
             since = pt if pt is not None and pt >= entered else entered
-            if now - since > c.proposal_timeout_s:
+            age = self._age("proposal" if since is pt else "state", since, now)
+            if age > c.proposal_timeout_s:
                 what = "ancillary proposal silent" if since is pt else "no ancillary proposal since laser-on"
-                self._fault(now, f"{what}: {now - since:.4f} s > proposal_timeout_s {c.proposal_timeout_s:g} s")
+                self._fault(now, f"{what}: {age:.4f} s > proposal_timeout_s {c.proposal_timeout_s:g} s")
                 return
             ignited = self._ignition_time
             if ignited is None:
-                if now - entered > c.ignition_timeout_s:
+                age = self._age("state", entered, now)
+                if age > c.ignition_timeout_s:
                     self._fault(
                         now, f"no melt pool: the pyrometer stayed below T_m = {c.melting_temperature_K:g} K for "
-                             f"{now - entered:.3f} s after laser-on > ignition_timeout_s {c.ignition_timeout_s:g} s "
+                             f"{age:.3f} s after laser-on > ignition_timeout_s {c.ignition_timeout_s:g} s "
                              f"(the pool never formed: laser, powder or pyrometer failure)")
                 return
             # No plan is asked for before the first melt-pool sample (ReplanSchedule): judge from it.
             lt = self._plan_time
             since = lt if lt is not None and lt >= ignited else ignited
-            if c.require_plans and now - since > c.nmpc_timeout_s:
+            age = self._age("plan" if since is lt else "ignition", since, now)
+            if c.require_plans and age > c.nmpc_timeout_s:
                 what = "NMPC plan silent" if since is lt else "NMPC plan silent since the melt pool formed"
-                self._fault(now, f"{what}: {now - since:.4f} s > nmpc_timeout_s {c.nmpc_timeout_s:g} s")
+                self._fault(now, f"{what}: {age:.4f} s > nmpc_timeout_s {c.nmpc_timeout_s:g} s")
                 return
 
     def _transitions_step(self, now: float) -> None:

@@ -245,6 +245,7 @@ class SupervisorNode(Node):
         self._last_command_wall = -math.inf
         self._last_timer_wall = time.monotonic()
         self._switch_timer: Timer | None = None
+        self._stalls_logged = 0
 
     def _create_timers(self) -> None:
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -353,6 +354,11 @@ class SupervisorNode(Node):
         self._try_auto_start(now)
         sent = self._publish_command(sup.step(now), force, assert_all)
         self._publish_state()
+        if sup.counters["stalls"] != self._stalls_logged:
+            self._stalls_logged = sup.counters["stalls"]
+            self.get_logger().warn(f"stall {self._stalls_logged}: the supervisor was not scheduled for more than "
+                                   f"stall_gap_s {self.config.stall_gap_s:g} s ({sup.stall_time_s:.3f} s in all), "
+                                   "not counted as sensor or controller silence")
         if sup.holding != self._was_holding:
             self._was_holding = sup.holding
             if sup.holding:
@@ -557,6 +563,7 @@ class SupervisorNode(Node):
             "holding": sup.holding,
             "hold_sensors": " ".join(sup.hold_sensors),
             "hold_time_s": sup.hold_time_s,
+            "stall_time_s": sup.stall_time_s,
             "sensor_trip_s": sup.sensor_trip_s(),
             "ignition_timeout_s": self.config.ignition_timeout_s,
             "ignited": sup.ignited,
