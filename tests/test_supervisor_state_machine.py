@@ -640,3 +640,13 @@ def test_lockstep_does_not_discount_gaps():
     sup.step(0.0)
     sup.step(0.5)
     assert sup.counters["stalls"] == 0 and sup.stall_time_s == 0.0
+
+
+@pytest.mark.parametrize("measured, moved_from", [(0.998, 0.998), (None, 1.0), (0.5, 1.0), (1.001, 1.0),
+                                                  (math.nan, 1.0)])
+def test_the_position_moves_on_from_a_plausible_stamp(measured, moved_from):
+    """A stamp on the same clock, a normal delivery before the arrival, is when the position was
+    measured; one from another clock (too old, in the future, not finite) is ignored."""
+    sup = make()
+    sup.on_stage(-1e-3, 5e-3, 1.0, measured_s=measured)
+    assert sup.position_at(1.004) == pytest.approx(-1e-3 + 5e-3 * (1.004 - moved_from), abs=1e-12)

@@ -58,6 +58,9 @@ from lapd_model.validation import ConfigError, require_mapping
 STOPPED_SPEED_M_PER_S = 1e-6
 #: Slack on the track-end test against floating-point noise in the positions [m].
 POSITION_TOLERANCE_M = 1e-9
+#: A stage sample's stamp is used for the position's extrapolation when it is at most this much
+#: older than the sample's arrival [s] (the same clock, a normal delivery).
+STAMP_TRUST_S = 0.02
 
 SENSORS = ("temperature", "height", "stage")
 SENSOR_WORDS = {"temperature": "pyrometer temperature", "height": "CCD layer height", "stage": "stage joint state"}
@@ -259,6 +262,7 @@ class Supervisor:
         self._height_m: float | None = None
         self._position_m: float | None = None
         self._velocity_m_per_s: float | None = None
+        self._position_time: float | None = None  # when the latest stage sample was measured
         self._proposal: tuple[float, float] | None = None
         self._proposal_time: float | None = None
         self._proposal_seen: float | None = None  # any proposal, in any state (the start interlock)
@@ -346,7 +350,7 @@ class Supervisor:
 
     def position_at(self, now_s: float) -> float | None:
         """The stage position [m] at ``now_s``: the latest sample moved on by its velocity."""
-        p, v, seen = self._position_m, self._velocity_m_per_s, self._seen["stage"]
+        p, v, seen = self._position_m, self._velocity_m_per_s, self._position_time
         if p is None or v is None or seen is None or not self._extrapolate:
             return p
         return p + v * max(now_s - seen, 0.0)
@@ -359,7 +363,7 @@ class Supervisor:
         switches within the sample delivery's travel of the point rather than within a watchdog
         period's (8 ms, 0.04 mm at 5 mm/s).
         """
-        p, v, seen = self._position_m, self._velocity_m_per_s, self._seen["stage"]
+        p, v, seen = self._position_m, self._velocity_m_per_s, self._position_time
         if p is None or v is None or seen is None or not self._extrapolate or v <= 0.0:
             return None
         if self._state is State.RUN_UP and self._hold_command is None:
@@ -469,11 +473,20 @@ class Supervisor:
         if not low <= h <= high:
             self._fault(now_s, f"CCD layer height {h * 1e3:g} mm out of range [{low * 1e3:g}, {high * 1e3:g}] mm")
 
-    def on_stage(self, position_m: float, velocity_m_per_s: float, now_s: float) -> None:
-        """A stage sample (position [m], velocity [m/s]) arrived at ``now_s``."""
+    def on_stage(self, position_m: float, velocity_m_per_s: float, now_s: float,
+                 measured_s: float | None = None) -> None:
+        """A stage sample (position [m], velocity [m/s]) arrived at ``now_s``.
+
+        ``measured_s`` is the sample's stamp [s, same clock]: the position is moved on from it
+        rather than from the arrival (the delivery's travel, 1-3 ms here, is not lost), when it
+        is plausible (no later than the arrival, at most ``STAMP_TRUST_S`` before it); a stamp
+        on another clock is ignored.
+        """
         self._touch(now_s)
         self.counters["stage"] += 1
         self._seen["stage"] = now_s
+        trusted = measured_s is not None and _finite(measured_s) and 0.0 <= now_s - measured_s <= STAMP_TRUST_S
+        self._position_time = float(measured_s) if trusted and measured_s is not None else now_s
         self._mark("stage")
         if not _finite(position_m):
             self._fault(now_s, f"stage position is not finite ({position_m!r})")

@@ -406,7 +406,7 @@ class SupervisorNode(Node):
         except (ValueError, TypeError) as exc:
             self._bad(topics.STAGE_TOPIC, exc)
             return
-        self.supervisor.on_stage(position, velocity, self._now())
+        self.supervisor.on_stage(position, velocity, self._now(), measured_s=None if self._lockstep else stamp)
         self._stage_stamp = stamp
         if self._lockstep:
             self._try_answer()
