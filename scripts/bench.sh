@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# lapd benchmarks: scripts/bench.sh [--out DIR] [--offline-only | --live-overhead]
+# lapd benchmarks: scripts/bench.sh [--out DIR] [--offline-only | --live-overhead [--pairs N]]
 # Writes, with the machine described in each file (default DIR: lapd_ws/runs/bench):
 #   DIR/bench_offline.json  NMPC solve time per solver (median, p99, max; rti: feedback and
 #                           preparation), the tracking each gives, offline real-time factor; lapd's
@@ -10,7 +10,8 @@
 #                           ancillary rate
 #   --live-overhead: instead of the above, DIR/bench_live.json: the real-time loop latency
 #                           without the live bridge and with it (--live) and a Foxglove client
-#                           (tests/js, npm) subscribed to every channel, one run each, in turn
+#                           (tests/js, npm) subscribed to every channel: N pairs of runs (default
+#                           3), each pair without then with, and the medians over the pairs
 set -euo pipefail
 
 : "${ROS_AUTOMATIC_DISCOVERY_RANGE:=LOCALHOST}"
@@ -22,12 +23,14 @@ cd "$REPO"
 out=""
 offline_only=0
 live_overhead=0
+pairs=3
 while [ "$#" -gt 0 ]; do
     case "$1" in
         --out) out="${2:?--out needs a directory}"; shift 2 ;;
         --offline-only) offline_only=1; shift ;;
         --live-overhead) live_overhead=1; shift ;;
-        -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
+        --pairs) pairs="${2:?--pairs needs a number}"; shift 2 ;;
+        -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
         *) echo "bench.sh: unknown argument: $1" >&2; exit 2 ;;
     esac
 done
@@ -56,48 +59,77 @@ if [ "$live_overhead" -eq 1 ]; then
         echo "bench.sh --live-overhead: needs Node and the test client (npm ci in tests/js: scripts/setup.sh with npm)" >&2
         exit 2
     fi
+    case "$pairs" in ''|*[!0-9]*|0) echo "bench.sh: --pairs must be a whole number >= 1, not '$pairs'" >&2; exit 2 ;; esac
     port=$(python -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-    rm -rf "$out/realtime_plain" "$out/realtime_live"
-    # The same real-time run twice, in turn: without the bridge, then with it and a client
-    # subscribed to everything (decoding every message, as a viewer does).
-    python -m lapd_sim.latency_probe --out "$out/latency_plain.json" &
-    probe_pid=$!
-    bash scripts/launch_cell.sh --mode realtime --out "$out/realtime_plain" \
-        > "$out/realtime_plain.log" 2>&1 || echo "bench: real-time run failed (see $out/realtime_plain.log)" >&2
-    cleanup
-    node "$client" --url "ws://127.0.0.1:${port}" --topics all --timeout 900 --connect-timeout 120 \
-        > "$out/live_client.json" 2> "$out/live_client.err" &
-    client_pid=$!
-    python -m lapd_sim.latency_probe --out "$out/latency_live.json" &
-    probe_pid=$!
-    bash scripts/launch_cell.sh --mode realtime --out "$out/realtime_live" --live-port "$port" \
-        > "$out/realtime_live.log" 2>&1 || echo "bench: real-time run with the bridge failed (see $out/realtime_live.log)" >&2
-    kill -INT "$probe_pid" 2>/dev/null; wait "$probe_pid" || true; probe_pid=""
-    wait "$client_pid" || true; client_pid=""  # the bridge stopped with the graph: the client ends
-    python - "$out" <<'PY'
-import json, sys
+    # The same real-time run, in pairs: without the bridge, then with it and a client subscribed
+    # to everything (decoding every message, as a viewer does). One pair is at the mercy of what
+    # else the machine did meanwhile; the medians over several pairs are the figures.
+    for pair in $(seq 1 "$pairs"); do
+        dir="$out/pair$pair"
+        rm -rf "$dir"
+        mkdir -p "$dir"
+        python -m lapd_sim.latency_probe --out "$dir/latency_plain.json" &
+        probe_pid=$!
+        bash scripts/launch_cell.sh --mode realtime --out "$dir/realtime_plain" \
+            > "$dir/realtime_plain.log" 2>&1 || echo "bench: real-time run failed (see $dir/realtime_plain.log)" >&2
+        cleanup
+        node "$client" --url "ws://127.0.0.1:${port}" --topics all --timeout 900 --connect-timeout 120 \
+            > "$dir/live_client.json" 2> "$dir/live_client.err" &
+        client_pid=$!
+        python -m lapd_sim.latency_probe --out "$dir/latency_live.json" &
+        probe_pid=$!
+        bash scripts/launch_cell.sh --mode realtime --out "$dir/realtime_live" --live-port "$port" \
+            > "$dir/realtime_live.log" 2>&1 || echo "bench: real-time run with the bridge failed (see $dir/realtime_live.log)" >&2
+        kill -INT "$probe_pid" 2>/dev/null; wait "$probe_pid" || true; probe_pid=""
+        wait "$client_pid" || true; client_pid=""  # the bridge stopped with the graph: the client ends
+        echo "bench: pair $pair of $pairs done"
+    done
+    python - "$out" "$pairs" <<'PY'
+import json, statistics, sys
 from pathlib import Path
-out = Path(sys.argv[1])
-plain, live = (json.loads((out / f"latency_{k}.json").read_text()) for k in ("plain", "live"))
-lines = (out / "live_client.json").read_text().strip().splitlines()
-channels = json.loads(lines[-1])["channels"] if lines else {}
-a, b = plain["sensor_to_actuator_latency_ms"], live["sensor_to_actuator_latency_ms"]
+out, n = Path(sys.argv[1]), int(sys.argv[2])
+rows = []
+for k in range(1, n + 1):
+    d = out / f"pair{k}"
+    plain, live = (json.loads((d / f"latency_{c}.json").read_text()) for c in ("plain", "live"))
+    lines = (d / "live_client.json").read_text().strip().splitlines()
+    channels = json.loads(lines[-1])["channels"] if lines else {}
+    a, b = plain["sensor_to_actuator_latency_ms"], live["sensor_to_actuator_latency_ms"]
+    rows.append({
+        "pair": k, "machine": plain["machine"],
+        "without_bridge": {"loop_latency_ms": a, "ancillary_rate_hz": plain["ancillary_rate_hz"]},
+        "with_bridge_and_client": {
+            "loop_latency_ms": b, "ancillary_rate_hz": live["ancillary_rate_hz"],
+            "client_channels": len(channels),
+            "client_messages": sum(c["count"] for c in channels.values()),
+            "client_decode_errors": sum(c["errors"] for c in channels.values()),
+        },
+        "p99_ratio": (b["p99"] / a["p99"]) if a.get("p99") and b.get("p99") else None,
+    })
+
+
+def median_of(condition, key):
+    values = [r[condition]["loop_latency_ms"][key] for r in rows if r[condition]["loop_latency_ms"].get(key)]
+    return statistics.median(values) if values else None
+
+
+medians = {c: {k: median_of(c, k) for k in ("p50", "p99", "max")} for c in ("without_bridge", "with_bridge_and_client")}
+a, b = medians["without_bridge"], medians["with_bridge_and_client"]
 report = {
-    "machine": plain["machine"],
+    "machine": rows[0]["machine"],
     "what": "real-time loop latency (measurement stamp -> the supervisor's answering command, "
-            "the supervisor's loop_latency_* on /diagnostics), the same track run twice in turn",
-    "without_bridge": {"loop_latency_ms": a, "ancillary_rate_hz": plain["ancillary_rate_hz"]},
-    "with_bridge_and_client": {
-        "loop_latency_ms": b, "ancillary_rate_hz": live["ancillary_rate_hz"],
-        "client_channels": len(channels),
-        "client_messages": sum(c["count"] for c in channels.values()),
-        "client_decode_errors": sum(c["errors"] for c in channels.values()),
-    },
-    "p99_ratio": (b["p99"] / a["p99"]) if a.get("p99") and b.get("p99") else None,
-    "p50_ratio": (b["p50"] / a["p50"]) if a.get("p50") and b.get("p50") else None,
+            "the supervisor's loop_latency_* on /diagnostics), the same track run in pairs, without the "
+            "bridge then with it and a client subscribed to every channel; medians over the pairs",
+    "pairs": len(rows),
+    "median_loop_latency_ms": medians,
+    "p99_ratio": (b["p99"] / a["p99"]) if a["p99"] and b["p99"] else None,
+    "p50_ratio": (b["p50"] / a["p50"]) if a["p50"] and b["p50"] else None,
+    "p99_ratio_per_pair": [r["p99_ratio"] for r in rows],
+    "client_decode_errors": sum(r["with_bridge_and_client"]["client_decode_errors"] for r in rows),
+    "runs": rows,
 }
 (out / "bench_live.json").write_text(json.dumps(report, indent=2) + "\n")
-print(json.dumps({k: v for k, v in report.items() if k != "machine"}, indent=2))
+print(json.dumps({k: v for k, v in report.items() if k not in ("machine", "runs")}, indent=2))
 print(f"wrote {out / 'bench_live.json'}")
 PY
     exit 0

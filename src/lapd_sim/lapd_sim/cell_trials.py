@@ -11,9 +11,11 @@ track, and prints one row per run:
 * the launch's exit code and the supervisor's final state (and fault reason);
 * the maximum |H - H_d| [mm] and the mean |T - T_d| [K] over ``--from-mm`` <= s <= L while
   the laser is on (the run monitor's ``trace.csv``);
-* the laser-on interval [mm] the driver saw (the stage position at each enable change) and
-  whether it lies in [0, L] widened by one sample's travel (one pyrometer period at the
-  stage's speed at that moment);
+* the laser-on interval [mm] the driver saw (the stage position at each enable change), how
+  late each switch was [ms] (the travel past the point over the speed), and whether it lies
+  in [0, L] widened by one sample's travel: one period of the stage sensor (the position the
+  supervisor switches on) at the stage's speed at that moment, the verdict; one pyrometer
+  period (half of it at the default rates) is reported beside it (``laser_within_pyrometer_sample``);
 * where and when the pool formed (the driver's own pyrometer);
 * the driver's largest gap between two pyrometer publications, and how often the supervisor
   held the commands for a late sample.
@@ -108,9 +110,15 @@ def one_run(index: int, out: Path, driver_params: list[str], launch_args: list[s
     data = json.loads(report.read_text()) if report.exists() else {}
     intervals = data.get("laser_intervals_mm", [])
     row["laser_intervals_mm"] = intervals
-    # One pyrometer sample's travel at the stage's speed when the laser switched.
-    rate = data.get("rates_hz", {}).get("pyrometer", math.inf)
-    row["sample_travel_mm"] = [[(v or 0.0) / rate for v in pair] for pair in data.get("laser_speeds_mm_s", [])]
+    # One stage (position) sample's travel, and one pyrometer sample's, at the stage's speed
+    # when the laser switched.
+    rates = data.get("rates_hz", {})
+    speeds = data.get("laser_speeds_mm_s", [])
+    row["sample_travel_mm"] = [[(v or 0.0) / rates.get("stage", math.inf) for v in pair] for pair in speeds]
+    row["pyrometer_travel_mm"] = [[(v or 0.0) / rates.get("pyrometer", math.inf) for v in pair] for pair in speeds]
+    row["switch_late_ms"] = [[1e3 * on / v_on if on is not None and v_on else None,
+                              1e3 * (off - track_mm) / v_off if off is not None and v_off else None]
+                             for (on, off), (v_on, v_off) in zip(intervals, speeds)]
     row["ignition_time_s"] = data.get("ignition_time_s")
     row["ignition_position_mm"] = data.get("ignition_position_mm")
     gaps = data.get("publish_intervals_ms", {})
@@ -129,17 +137,22 @@ def _fault_reason(log: Path) -> str:
 def judge(row: dict, track_mm: float, max_height_mm: float, mean_temperature_K: float) -> bool:
     """Whether a run met the issue's bounds; records the laser verdict in the row."""
     intervals = row["laser_intervals_mm"]
-    laser_ok = bool(intervals) and all(
-        on is not None and off is not None and -travel_on <= on and off <= track_mm + travel_off
-        for (on, off), (travel_on, travel_off) in zip(intervals, row["sample_travel_mm"]))
+
+    def within(travels: list) -> bool:
+        return bool(intervals) and all(
+            on is not None and off is not None and -travel_on <= on and off <= track_mm + travel_off
+            for (on, off), (travel_on, travel_off) in zip(intervals, travels))
+
+    laser_ok = within(row["sample_travel_mm"])
     row["laser_within_track"] = laser_ok
+    row["laser_within_pyrometer_sample"] = within(row["pyrometer_travel_mm"])
     return (row["launch_rc"] == 0 and row["final_state"] == "DONE" and laser_ok
             and row["max_height_error_mm"] <= max_height_mm and row["mean_temperature_error_K"] <= mean_temperature_K)
 
 
 def table(rows: list[dict]) -> str:
     head = (f"{'run':>3} {'rc':>3} {'state':<6} {'max|e_H| mm':>11} {'mean|e_T| K':>11} {'laser on [mm]':>19} "
-            f"{'ignition':>17} {'pyro gap':>9} {'holds':>5} ok")
+            f"{'late ms on/off':>14} {'ignition':>17} {'pyro gap':>9} {'holds':>5} ok")
     lines = [head, "-" * len(head)]
     for r in rows:
         laser = " ".join(f"[{on:.3f},{off:.3f}]" if on is not None and off is not None else str([on, off])
@@ -147,8 +160,10 @@ def table(rows: list[dict]) -> str:
         ignition = (f"{r['ignition_position_mm']:.2f} mm {r['ignition_time_s']:.3f} s"
                     if r["ignition_time_s"] is not None else "none")
         gap = f"{r['pyrometer_gap_max_ms']:.1f} ms" if r["pyrometer_gap_max_ms"] is not None else "-"
+        late = " ".join("/".join("-" if x is None else f"{x:+.1f}" for x in pair)
+                        for pair in r.get("switch_late_ms", [])) or "-"
         lines.append(f"{r['run']:>3} {r['launch_rc']:>3} {str(r['final_state']):<6} {r['max_height_error_mm']:>11.4f} "
-                     f"{r['mean_temperature_error_K']:>11.2f} {laser:>19} {ignition:>17} {gap:>9} "
+                     f"{r['mean_temperature_error_K']:>11.2f} {laser:>19} {late:>14} {ignition:>17} {gap:>9} "
                      f"{str(r['holds']):>5} {'yes' if r['ok'] else 'NO'}")
         if r["fault_reason"]:
             lines.append(f"    FAULT: {r['fault_reason']}")
@@ -185,7 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     passed = sum(r["ok"] for r in rows)
     print(f"{passed} of {len(rows)} runs met max |e_H| <= {args.max_height_error_mm:g} mm and mean |e_T| <= "
           f"{args.mean_temperature_error_K:g} K over {args.from_mm:g}-{args.track_mm:g} mm, laser on within "
-          f"[0, L] +- one stage sample's travel, track DONE")
+          f"[0, L] +- one stage sample's travel, track DONE; laser within one pyrometer sample's travel in "
+          f"{sum(bool(r.get('laser_within_pyrometer_sample')) for r in rows)} of {len(rows)}")
     return 0 if passed == len(rows) else 1
 
 
