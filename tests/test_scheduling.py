@@ -23,9 +23,13 @@ try:
 except PermissionError:
     print("refused")
     raise SystemExit(0)
-policies = {int(t): (os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority)
+reset = getattr(os, "SCHED_RESET_ON_FORK", 0)
+policies = {int(t): (os.sched_getscheduler(int(t)) & ~reset, os.sched_getparam(int(t)).sched_priority)
             for t in os.listdir("/proc/self/task")}
-print(moved, sorted(set(policies.values())))
+import subprocess, sys
+child = subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"],
+                       capture_output=True, text=True).stdout.strip()
+print(moved, child, sorted(set(policies.values())))
 """
 
 
@@ -41,6 +45,8 @@ def test_every_thread_of_the_process_moves_to_fifo():
     assert out.returncode == 0, out.stderr
     if out.stdout.strip() == "refused":
         pytest.skip("this machine refuses SCHED_FIFO (no root or CAP_SYS_NICE)")
-    moved, policies = out.stdout.strip().split(" ", 1)
+    moved, child, policies = out.stdout.strip().split(" ", 2)
     assert int(moved) >= 2  # the main thread and the worker
     assert policies == f"[({os.SCHED_FIFO}, 7)]"
+    # a child process (the NMPC's C compiler, say) starts under the normal scheduler
+    assert int(child) == os.SCHED_OTHER

@@ -29,7 +29,10 @@ def promote_process_to_fifo(priority: int) -> int:
     ``SCHED_FIFO`` at ``priority``; returns the number of threads moved.
 
     Linux schedules threads, not processes: each thread id is set on its own (a thread
-    created later inherits the policy of its creator).
+    created later inherits the policy of its creator). With ``SCHED_RESET_ON_FORK``: a child
+    process (the C compiler the NMPC runs for its solver, a helper command) starts under the
+    normal scheduler, so it cannot starve a cell driver at the normal priority for as long as
+    it runs.
 
     Raises
     ------
@@ -44,7 +47,7 @@ def promote_process_to_fifo(priority: int) -> int:
     threads = [int(tid) for tid in os.listdir("/proc/self/task")]
     for tid in threads:
         try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            os.sched_setscheduler(tid, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0), param)
         except ProcessLookupError:  # a thread that ended meanwhile
             continue
     return len(threads)
