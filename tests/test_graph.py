@@ -28,7 +28,7 @@ LAUNCH_CONTROLLERS = REPO / "scripts" / "launch_controllers.sh"
 TRACK_MM = 50.0
 
 # Every test runs the graph with the shipped supervisor defaults: a late sample holds the
-# commands (sensor_timeout_s), only a sensor silent for 2 mm of stage travel faults
+# commands (sensor_timeout_s), only a sensor silent for 0.5 mm of stage travel faults
 # (docs/graph.md, "A late sample is not a lost sensor").
 
 
@@ -268,7 +268,8 @@ def _driver_run(base: Path, *params: str, timeout: float = 120.0):
 def test_pyrometer_loss_turns_the_laser_off_at_the_trip_limit(tmp_path):
     """The default two-level sensor policy, end to end through the launch script and a
     contract-only cell: a pyrometer that stops is held for, then lost after, the time the
-    stage needs to travel 2 mm (0.4 s at the paper's 5 mm/s)."""
+    stage needs to travel 0.5 mm (0.1 s at the paper's 5 mm/s, within [0.1, 0.13] s), and the
+    laser is off within 150 ms of its last sample (issue 16)."""
     result, data, log = _driver_run(tmp_path, "sensor_gap_topics:=pyrometer", "sensor_gap_at_m:=0.01",
                                     "sensor_gap_s:=1000.0")
     fault = faults(log)
@@ -278,14 +279,14 @@ def test_pyrometer_loss_turns_the_laser_off_at_the_trip_limit(tmp_path):
     assert data["laser_off_wall_s"] is not None, "the laser was never switched off"
     delay_ms = (data["laser_off_wall_s"] - data["last_pyrometer_wall_s"]) * 1e3
     trip_ms = float(re.search(r"trip limit ([0-9.]+) s", fault[0]).group(1)) * 1e3
-    assert 300.0 <= trip_ms <= 450.0
-    assert trip_ms <= delay_ms <= trip_ms + 50.0, f"laser off {delay_ms:.1f} ms after the last pyrometer sample"
+    assert 100.0 <= trip_ms <= 130.0
+    assert trip_ms <= delay_ms <= 150.0, f"laser off {delay_ms:.1f} ms after the last pyrometer sample"
     assert_all_gone(started_pids(result.stdout))
 
 
 def test_a_60_ms_gap_of_every_sensor_holds_and_the_track_completes(tmp_path):
     """A late sample is not a lost sensor: all three topics silent for 60 ms mid-track (more than
-    sensor_timeout_s, less than the 0.4 s trip at 5 mm/s): the commands are held, no FAULT."""
+    sensor_timeout_s, less than the 0.1 s trip at 5 mm/s): the commands are held, no FAULT."""
     result, data, log = _driver_run(tmp_path, "sensor_gap_topics:=pyrometer ccd stage", "sensor_gap_at_m:=0.02",
                                     "sensor_gap_s:=0.06")
     assert result.returncode == 0, result.stdout[-2000:] + log[-3000:]
@@ -301,8 +302,8 @@ def test_half_a_second_of_sensor_silence_faults_with_the_laser_off(tmp_path):
     assert result.returncode != 0
     assert fault and "CCD layer height silent" in fault[0], log[-2000:]
     [(on, off)] = data["laser_intervals_mm"]
-    # Off within the trip limit of the gap's start: 2 mm of travel, or 0.3 s at up to 9.6 mm/s.
-    assert 20.0 < off < 20.0 + 3.0
+    # Off within the trip limit of the gap's start: 0.5 mm of travel, or 0.1 s at up to 10 mm/s.
+    assert 20.0 < off < 20.0 + 1.2
     assert_all_gone(started_pids(result.stdout))
 
 

@@ -234,7 +234,7 @@ def test_repeated_step_at_same_time_uses_same_rate_base():
 
 def _silent_pyrometer(rig):
     rig.sensors.discard("temperature")
-    for _ in range(int(0.4 / DT) + 2):  # 2 mm of travel at 5 mm/s
+    for _ in range(int(0.1 / DT) + 2):  # 0.5 mm of travel at 5 mm/s
         rig.advance()
 
 
