@@ -650,3 +650,54 @@ def test_the_position_moves_on_from_a_plausible_stamp(measured, moved_from):
     sup = make()
     sup.on_stage(-1e-3, 5e-3, 1.0, measured_s=measured)
     assert sup.position_at(1.004) == pytest.approx(-1e-3 + 5e-3 * (1.004 - moved_from), abs=1e-12)
+
+
+# ----------------------------------------------------------------- every sensor late at once
+
+
+def test_every_sensor_late_together_is_held_for_the_common_trip_limit():
+    """A stalled driver (all three topics silent for 0.34 s, as measured here right after a
+    start): held, no FAULT, and the track goes on when the samples return."""
+    rig = in_deposit()
+    rig.sensors.clear()
+    for _ in range(int(0.34 / DT)):
+        rig.advance()
+    assert rig.sup.state is State.DEPOSIT and rig.sup.holding and rig.sup.common_stall
+    rig.sensors.update({"temperature", "height", "stage"})
+    rig.advance()
+    assert rig.sup.state is State.DEPOSIT and not rig.sup.holding and not rig.sup.common_stall
+
+
+def test_every_sensor_silent_faults_at_the_common_trip_limit():
+    rig = in_deposit()
+    last = rig.t
+    rig.sensors.clear()
+    rig.run_to(State.FAULT, limit=int(0.5 / DT))
+    assert "common trip limit" in rig.sup.fault_reason and "every sensor late together" in rig.sup.fault_reason
+    assert 0.4 < rig.t - last <= 0.4 + DT + 1e-9  # 2 mm at 5 mm/s
+    assert_safe(rig.sup.command)
+
+
+def test_after_a_common_stall_one_silent_sensor_trips_at_the_short_limit():
+    rig = in_deposit()
+    rig.sensors.clear()
+    for _ in range(int(0.2 / DT)):
+        rig.advance()
+    rig.sensors.update({"temperature", "height", "stage"})
+    rig.advance()
+    assert not rig.sup.common_stall
+    last = rig.t
+    rig.sensors.discard("temperature")
+    rig.run_to(State.FAULT, limit=int(0.5 / DT))
+    assert "pyrometer temperature silent" in rig.sup.fault_reason and "common" not in rig.sup.fault_reason
+    assert 0.1 < rig.t - last <= 0.1 + DT + 1e-9
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("sensor_common_trip_min_s", 0.05, "sensor_common_trip_min_s = 0.05: must be at least sensor_trip_min_s"),
+    ("sensor_common_trip_max_s", 0.2, "sensor_common_trip_max_s = 0.2: must be at least sensor_common_trip_min_s"),
+])
+def test_common_trip_config_errors_name_the_field(key, value, words):
+    with pytest.raises(ConfigError) as info:
+        supervisor_config_from_mapping({**BASE, key: value})
+    assert words in str(info.value)

@@ -34,7 +34,11 @@ Two levels of sensor loss while running (RUN_UP, DEPOSIT, RUN_OUT):
   proposals ignored), counts the hold, and resumes once every sensor is fresh;
 * a sensor silent beyond the *trip limit* (the time the stage needs to travel
   ``sensor_trip_distance_m`` at its current speed, clamped to
-  [``sensor_trip_min_s``, ``sensor_trip_max_s``]) is lost: FAULT.
+  [``sensor_trip_min_s``, ``sensor_trip_max_s``]) is lost: FAULT;
+* while every sensor is late at once (a common cause: the driver, or the path
+  from it, stalled; one hold episode), the longer *common trip limit*
+  (``sensor_common_trip_distance_m`` in [``sensor_common_trip_min_s``,
+  ``sensor_common_trip_max_s``]) applies to all of them until the hold ends.
 
 Every fault (lost or never-seen sensor, non-finite or out-of-range value,
 over-temperature, no melt pool, silent ancillary or NMPC, abort) goes to
@@ -139,6 +143,12 @@ class SupervisorConfig:
     stall_gap_s: float = _positive(0.03, "a gap longer than this between two of the supervisor's own inputs or "
                                          "steps means that it was not scheduled (the machine stalled): the excess "
                                          "does not count towards a watchdog's age (real time only)", "s")
+    sensor_common_trip_distance_m: float = _positive(
+        2.0e-3, "stage travel at the current speed after which sensors that all went late together (a stalled "
+                "driver or transport) are lost", "m")
+    sensor_common_trip_min_s: float = _positive(0.3, "lower bound of the common trip limit (the stage fast)", "s")
+    sensor_common_trip_max_s: float = _positive(0.45, "upper bound of the common trip limit (the stage slow or at "
+                                                      "rest)", "s")
     startup_timeout_s: float = _positive(10.0, "how long IDLE tolerates a sensor never seen", "s")
     proposal_timeout_s: float = _positive(0.5, "largest gap between ancillary proposals in DEPOSIT", "s")
     nmpc_timeout_s: float = _positive(0.6, "largest gap between NMPC plans in DEPOSIT, counted from the first "
@@ -189,6 +199,16 @@ def _check_config(c: SupervisorConfig) -> None:
         raise ConfigError(
             f"sensor_trip_max_s = {c.sensor_trip_max_s!r}: must be at least sensor_trip_min_s = "
             f"{c.sensor_trip_min_s!r}"
+        )
+    if c.sensor_common_trip_min_s < c.sensor_trip_min_s:
+        raise ConfigError(
+            f"sensor_common_trip_min_s = {c.sensor_common_trip_min_s!r}: must be at least sensor_trip_min_s = "
+            f"{c.sensor_trip_min_s!r}"
+        )
+    if c.sensor_common_trip_max_s < c.sensor_common_trip_min_s:
+        raise ConfigError(
+            f"sensor_common_trip_max_s = {c.sensor_common_trip_max_s!r}: must be at least sensor_common_trip_min_s = "
+            f"{c.sensor_common_trip_min_s!r}"
         )
     low, high = c.position_range_m
     if not (low < 0.0 and high > c.track_length_m + c.run_out_m):
@@ -289,6 +309,7 @@ class Supervisor:
         self._hold_command: Command | None = None
         self._hold_since: float | None = None
         self._hold_sensors: tuple[str, ...] = ()
+        self._common_stall = False
         self.hold_time_s = 0.0
         self.counters = {"temperature": 0, "height": 0, "stage": 0, "proposal": 0, "plan": 0, "step": 0, "holds": 0,
                          "stalls": 0}
@@ -376,14 +397,26 @@ class Supervisor:
             return None
         return seen + (target - p) / v
 
-    def sensor_trip_s(self) -> float:
+    def sensor_trip_s(self, common: bool = False) -> float:
         """Trip limit [s]: the time to travel ``sensor_trip_distance_m`` at the current
-        stage speed, clamped to [``sensor_trip_min_s``, ``sensor_trip_max_s``]."""
+        stage speed, clamped to [``sensor_trip_min_s``, ``sensor_trip_max_s``]; with
+        ``common``, the common trip limit (``sensor_common_trip_*``) of sensors that all went
+        late together."""
         c = self.config
+        if common:
+            distance, low, high = (c.sensor_common_trip_distance_m, c.sensor_common_trip_min_s,
+                                   c.sensor_common_trip_max_s)
+        else:
+            distance, low, high = c.sensor_trip_distance_m, c.sensor_trip_min_s, c.sensor_trip_max_s
         speed = abs(self._velocity_m_per_s or 0.0)
-        if speed * c.sensor_trip_max_s <= c.sensor_trip_distance_m:
-            return c.sensor_trip_max_s
-        return _clamp(c.sensor_trip_distance_m / speed, c.sensor_trip_min_s, c.sensor_trip_max_s)
+        if speed * high <= distance:
+            return high
+        return _clamp(distance / speed, low, high)
+
+    @property
+    def common_stall(self) -> bool:
+        """Whether every sensor went late at once in the hold in force (the common trip limit applies)."""
+        return self._common_stall
 
     # ---------------------------------------------------------------- internals
     def _go(self, now: float, to: State, reason: str) -> None:
@@ -596,24 +629,42 @@ class Supervisor:
         if self._hold_since is not None:
             self.hold_time_s += max(now - self._hold_since, 0.0)
         self._hold_command, self._hold_since = None, None
+        self._common_stall = False
 
     def _sensor_watch(self, now: float) -> None:
-        """Two levels: late (older than sensor_timeout_s) holds; silent beyond the trip limit faults."""
+        """Two levels: late (older than sensor_timeout_s) holds; silent beyond the trip limit faults.
+
+        Sensors that all went late together share a cause (the driver, or the path from it,
+        stalled: on this machine a normal-priority driver stalls for 0.1-0.35 s now and then),
+        and their driver cannot act on a laser-off until it runs again: the common trip limit
+        applies to them until the hold ends. One sensor silent while the others flow has failed:
+        the trip limit (laser off within 150 ms of its last sample).
+        """
         c = self.config
-        trip = self.sensor_trip_s()
-        late = []
+        ages = {}
         for name in SENSORS:
             seen = self._seen[name]
-            age = math.inf if seen is None else self._age(name, seen, now)
+            ages[name] = math.inf if seen is None else self._age(name, seen, now)
+        late = [name for name in SENSORS if ages[name] > c.sensor_timeout_s]
+        if len(late) == len(SENSORS):
+            self._common_stall = True
+        common = self._common_stall
+        trip = self.sensor_trip_s(common=common)
+        for name in SENSORS:
+            age = ages[name]
             if age > trip:
                 speed = abs(self._velocity_m_per_s or 0.0)
-                self._fault(
-                    now, f"{SENSOR_WORDS[name]} silent: {age:.4f} s > trip limit {trip:.3f} s (stage travel "
-                         f"sensor_trip_distance_m {c.sensor_trip_distance_m * 1e3:g} mm at {speed * 1e3:.3g} mm/s, "
-                         f"within [{c.sensor_trip_min_s:g}, {c.sensor_trip_max_s:g}] s)")
+                if common:
+                    what = (f"common trip limit {trip:.3f} s, every sensor late together (stage travel "
+                            f"sensor_common_trip_distance_m {c.sensor_common_trip_distance_m * 1e3:g} mm at "
+                            f"{speed * 1e3:.3g} mm/s, within [{c.sensor_common_trip_min_s:g}, "
+                            f"{c.sensor_common_trip_max_s:g}] s)")
+                else:
+                    what = (f"trip limit {trip:.3f} s (stage travel sensor_trip_distance_m "
+                            f"{c.sensor_trip_distance_m * 1e3:g} mm at {speed * 1e3:.3g} mm/s, within "
+                            f"[{c.sensor_trip_min_s:g}, {c.sensor_trip_max_s:g}] s)")
+                self._fault(now, f"{SENSOR_WORDS[name]} silent: {age:.4f} s > {what}")
                 return
-            if age > c.sensor_timeout_s:
-                late.append(name)
         if late and self._hold_command is None:
             self._hold_command, self._hold_since = self._command, now
             self._hold_sensors = tuple(late)

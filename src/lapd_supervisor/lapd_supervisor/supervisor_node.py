@@ -565,6 +565,8 @@ class SupervisorNode(Node):
             "hold_time_s": sup.hold_time_s,
             "stall_time_s": sup.stall_time_s,
             "sensor_trip_s": sup.sensor_trip_s(),
+            "sensor_common_trip_s": sup.sensor_trip_s(common=True),
+            "common_stall": sup.common_stall,
             "ignition_timeout_s": self.config.ignition_timeout_s,
             "ignited": sup.ignited,
         }
