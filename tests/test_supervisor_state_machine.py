@@ -396,14 +396,19 @@ def test_a_60_ms_gap_holds_the_commands_and_does_not_fault(sensor):
     assert rig.sup.hold_time_s == pytest.approx(0.06 - 0.04, abs=2 * DT)
 
 
-@pytest.mark.parametrize("sensor", ["temperature", "height", "stage"])
-def test_half_a_second_of_silence_faults(sensor):
+@pytest.mark.parametrize("silent, trip, words", [
+    ({"temperature"}, 0.1, "trip limit 0.100 s"),  # one sensor alone: 0.5 mm at 5 mm/s
+    ({"height"}, 0.1, "trip limit 0.100 s"),
+    ({"stage"}, 0.1, "trip limit 0.100 s"),
+    ({"temperature", "height", "stage"}, 0.4, "common trip limit 0.400 s"),  # all together: 2 mm at 5 mm/s
+])
+def test_half_a_second_of_silence_faults(silent, trip, words):
     rig = in_deposit()
     last = rig.t
-    rig.sensors.discard(sensor)
+    rig.sensors -= silent
     rig.run_to(State.FAULT, limit=int(0.5 / DT))
-    assert "silent" in rig.sup.fault_reason and "trip limit" in rig.sup.fault_reason
-    assert 0.1 < rig.t - last <= 0.1 + DT + 1e-9  # 0.5 mm at 5 mm/s
+    assert "silent" in rig.sup.fault_reason and words in rig.sup.fault_reason
+    assert trip < rig.t - last <= trip + DT + 1e-9
     assert_safe(rig.sup.command)
 
 
@@ -666,16 +671,6 @@ def test_every_sensor_late_together_is_held_for_the_common_trip_limit():
     rig.sensors.update({"temperature", "height", "stage"})
     rig.advance()
     assert rig.sup.state is State.DEPOSIT and not rig.sup.holding and not rig.sup.common_stall
-
-
-def test_every_sensor_silent_faults_at_the_common_trip_limit():
-    rig = in_deposit()
-    last = rig.t
-    rig.sensors.clear()
-    rig.run_to(State.FAULT, limit=int(0.5 / DT))
-    assert "common trip limit" in rig.sup.fault_reason and "every sensor late together" in rig.sup.fault_reason
-    assert 0.4 < rig.t - last <= 0.4 + DT + 1e-9  # 2 mm at 5 mm/s
-    assert_safe(rig.sup.command)
 
 
 def test_after_a_common_stall_one_silent_sensor_trips_at_the_short_limit():

@@ -190,26 +190,15 @@ def _check_config(c: SupervisorConfig) -> None:
             f"run_up_speed_m_per_s = {c.run_up_speed_m_per_s!r}: must be in the speed box "
             f"[{c.speed_min_m_per_s:g}, {c.speed_max_m_per_s:g}]"
         )
-    if c.sensor_trip_min_s < c.sensor_timeout_s:
-        raise ConfigError(
-            f"sensor_trip_min_s = {c.sensor_trip_min_s!r}: must be at least sensor_timeout_s = "
-            f"{c.sensor_timeout_s!r} (a sensor is held before it is lost)"
-        )
-    if c.sensor_trip_max_s < c.sensor_trip_min_s:
-        raise ConfigError(
-            f"sensor_trip_max_s = {c.sensor_trip_max_s!r}: must be at least sensor_trip_min_s = "
-            f"{c.sensor_trip_min_s!r}"
-        )
-    if c.sensor_common_trip_min_s < c.sensor_trip_min_s:
-        raise ConfigError(
-            f"sensor_common_trip_min_s = {c.sensor_common_trip_min_s!r}: must be at least sensor_trip_min_s = "
-            f"{c.sensor_trip_min_s!r}"
-        )
-    if c.sensor_common_trip_max_s < c.sensor_common_trip_min_s:
-        raise ConfigError(
-            f"sensor_common_trip_max_s = {c.sensor_common_trip_max_s!r}: must be at least sensor_common_trip_min_s = "
-            f"{c.sensor_common_trip_min_s!r}"
-        )
+    # (field, the field it must be at least, why); a sensor is held before it is lost, and sensors
+    # late together are lost no sooner than one alone.
+    for name, floor, why in (("sensor_trip_min_s", "sensor_timeout_s", " (a sensor is held before it is lost)"),
+                             ("sensor_trip_max_s", "sensor_trip_min_s", ""),
+                             ("sensor_common_trip_min_s", "sensor_trip_min_s", ""),
+                             ("sensor_common_trip_max_s", "sensor_common_trip_min_s", "")):
+        value, least = getattr(c, name), getattr(c, floor)
+        if value < least:
+            raise ConfigError(f"{name} = {value!r}: must be at least {floor} = {least!r}{why}")
     low, high = c.position_range_m
     if not (low < 0.0 and high > c.track_length_m + c.run_out_m):
         raise ConfigError(
