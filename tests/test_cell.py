@@ -14,6 +14,7 @@ from lapd_plant.cell import (
     SensorChannel,
     Stage,
     cell_config_from_mapping,
+    default_lockstep_max_dt_s,
     load_cell_config,
     lockstep_step_duration,
 )
@@ -87,10 +88,17 @@ def test_cell_stage_moves_with_actual_velocity(scenario, params):
 
 
 def test_laser_on_at_start_ignites_at_initial_state(scenario, params):
+    """The paper's pre-heated start: the pool is at the initial state at s = 0, where the first
+    sample shows it (as lapd-sim's first sample), before the laser switches on in its answer."""
     cell = Cell(scenario, params)
-    while cell.stage.position_m < 0.0:
+    while cell.stage.position_m < -1e-4:
         cell.advance(1e-3, scenario.initial_power_W, scenario.initial_speed_m_per_s, False)
     assert not cell.laser_on and cell.state.temperature_K == params.ambient_temperature_K
+    cell.advance((0.0 - cell.stage.position_m) / cell.stage.velocity_m_per_s, scenario.initial_power_W,
+                 scenario.initial_speed_m_per_s, False)  # lands on s = 0, laser still off
+    assert cell.stage.position_m == pytest.approx(0.0, abs=1e-12) and not cell.laser_on
+    assert cell.state.height_m == scenario.initial_height_m
+    assert cell.state.temperature_K == scenario.initial_temperature_K
     st = cell.advance(0.0, scenario.initial_power_W, scenario.initial_speed_m_per_s, True)
     assert st.laser_on and cell.ignitions == 1
     assert st.height_m == scenario.initial_height_m
@@ -99,6 +107,14 @@ def test_laser_on_at_start_ignites_at_initial_state(scenario, params):
         st = cell.advance(1e-3, 1000.0, 5e-3, True)
     assert st.temperature_K > params.melting_temperature_K
     assert st.height_m > 0.0
+
+
+def test_a_cold_start_reaches_the_start_point_cold(config_dir, params):
+    """Without ``initial:`` nothing is put at s = 0: the pool forms under the laser."""
+    cell = Cell(load_scenario(config_dir / "scenarios" / "cold_start.yaml"), params)
+    while cell.stage.position_m < 1e-4:
+        cell.advance(1e-3, 0.0, 5e-3, False)
+    assert cell.state.height_m == 0.0 and cell.state.temperature_K == params.ambient_temperature_K
 
 
 def test_laser_follows_eq7_after_ignition(scenario, params):
@@ -298,3 +314,19 @@ def test_lockstep_step_of_a_stopping_stage_is_capped():
     stage = Stage(0.0, max_acceleration_m_per_s2=0.5)
     stage.velocity_m_per_s = 5e-3  # stops within v^2 / 2a = 25 um < 31.25 um
     assert lockstep_step_duration(stage, 0.0, 0.25e-3 / 8, 0.02) == 0.02
+
+
+@pytest.mark.parametrize("substeps", [1, 8])
+@pytest.mark.parametrize("speed_mm_s", [2.0, 3.8, 5.0, 10.0])
+def test_default_lockstep_cap_keeps_every_speed_of_U_on_the_grid(params, substeps, speed_mm_s):
+    """At M = 1 too (0.25 mm takes 50 ms at 5 mm/s): the default cap binds only at rest."""
+    step = 0.25e-3 / substeps
+    cap = default_lockstep_max_dt_s(step, params.speed_min_m_per_s)
+    speed = speed_mm_s * 1e-3
+    stage = Stage(0.0, 0.5)
+    stage.advance(1.0, speed)  # cruising
+    start = stage.position_m
+    for _ in range(10):
+        stage.advance(lockstep_step_duration(stage, speed, step, cap), speed)
+    assert stage.position_m - start == pytest.approx(10 * step, rel=1e-12)
+    assert lockstep_step_duration(Stage(0.0), 0.0, step, cap) == cap  # at rest

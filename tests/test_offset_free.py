@@ -350,3 +350,30 @@ def test_loop_estimator_runs_only_with_a_melt_pool_and_uses_the_stage_travel(par
     assert estimate.filter is not None and estimate.height_m == pytest.approx(plant.state[0], rel=1e-2)
     estimator.update(Measurement(plant.time_s, position, 0.0, 0.0, 500.0), 0.0, 0.0)  # laser off
     assert estimator.filter.estimate is None and estimator.filter.scales == NOMINAL_SCALES
+
+
+def test_loop_estimator_freezes_past_the_stop_point(params):
+    """Past L the laser goes off (at the first sample past it), so the samples there show a pool
+    cooling without power: the estimate stays that of the last sample at or before L (the
+    value a next layer carries on), and no filter starts there."""
+    from lapd_ancillary.estimator import DriftStateEstimator
+    from lapd_model.sampling import Measurement
+
+    step, end = 0.25e-3 / 8, 2e-3
+    estimator = DriftStateEstimator(params, EstimatorConfig(), step, end_m=end)
+    plant = SimulatedPlant(params.scaled(1.1, 1.1), 0.7e-3, 2000.0)
+    power, speed = 850.0, 5e-3
+    at_end = None
+    for i in range(int(round(end / step)) + 4):
+        height, temperature = plant.measure()
+        estimate = estimator.update(Measurement(plant.time_s, i * step, speed, height, temperature), power, speed)
+        if i * step <= end + 1e-12:
+            at_end = estimate
+        else:  # frozen: not moved by the cooling pool
+            assert estimate.disturbance == at_end.disturbance and estimate.filter is at_end.filter
+        plant.advance(power if i * step <= end + 1e-12 else 0.0, speed, step / speed,
+                      laser_on=i * step <= end + 1e-12)
+    assert at_end.disturbance != NOMINAL_SCALES
+    estimator.reset()  # laser off ends the track: past L nothing restarts the filter
+    hot = estimator.update(Measurement(plant.time_s, end + 5 * step, speed, 0.7e-3, 2000.0), 0.0, speed)
+    assert hot.filter is None and not estimator.filter.started

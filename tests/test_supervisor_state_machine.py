@@ -164,6 +164,19 @@ def test_lockstep_takes_the_stage_sample_as_it_is():
     assert sup.position_at(1.0) == -1e-5
 
 
+@pytest.mark.parametrize("rounding_m", [-1e-15, 0.0, 1e-15])
+def test_a_lockstep_sample_at_the_start_point_switches_the_laser_on_whatever_its_rounding(rounding_m):
+    """The lockstep stage lands on s = 0 to within the rounding of its summed steps: the laser
+    comes on in the answer to that sample (as at L, 1 nm of slack), not one sample later."""
+    sup = Supervisor(supervisor_config_from_mapping(BASE), extrapolate_position=False)
+    rig = Rig(sup, position=-DT * V)
+    rig.sample()
+    assert sup.start(rig.t) == (True, "RUN_UP")
+    rig.t = round(rig.t + DT, 9)
+    rig.position = rounding_m
+    assert rig.sample().laser_enable and sup.state is State.DEPOSIT
+
+
 def test_deposit_starts_with_initial_power_and_run_up_speed_before_first_proposal():
     rig = started()
     rig.propose = False

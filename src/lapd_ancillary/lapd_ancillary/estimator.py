@@ -51,6 +51,9 @@ __all__ = ["DriftEstimate", "DriftEstimator", "DriftStateEstimator", "EstimatorC
 
 #: Labels of the augmented state, in order.
 STATE_LABELS = AUGMENTED_STATE_LABELS
+#: Slack on the stop-point test against the rounding of the stage's positions [m] (as the
+#: supervisor's and the re-planning schedule's).
+END_SLACK_M = 1e-9
 
 
 # --------------------------------------------------------------------------- #
@@ -289,16 +292,26 @@ class DriftStateEstimator:
     melt pool (T > T_m): Eq. (7) with the laser on is its model, and before ignition or after
     the laser went off that model is not the cell; such a sample restarts the filter, and the
     estimate is the measurement with the nominal scales.
+
+    Past the stop point (``end_m``, the track length L) the filter is frozen: the laser goes
+    off at the first sample past L, so the samples after it show a pool cooling without
+    power, which Eq. (7) with the loop's input does not describe.  A sample at s > L returns
+    the last estimate unchanged (no predict, no update) and does not start a filter; the
+    scales a track ends with are those of its last sample at or before L.
     """
 
-    def __init__(self, params: ModelParameters, config: EstimatorConfig | None, sample_step_m: float) -> None:
+    def __init__(self, params: ModelParameters, config: EstimatorConfig | None, sample_step_m: float,
+                 end_m: float = math.inf) -> None:
         self.filter = DriftEstimator(params, config, sample_step_m)
         self.melting_temperature_K = params.melting_temperature_K
+        self.end_m = float(end_m)
         self._last_stamp_s = self._last_position_m = math.nan
+        self._last: DriftEstimate | None = None  # the estimate of the last sample the filter took
 
     def reset(self) -> None:
         self.filter.reset()
         self._last_stamp_s = self._last_position_m = math.nan
+        self._last = None
 
     def carry_over(self) -> None:
         """End the track keeping the scales it learned (:meth:`DriftEstimator.carry_over`)."""
@@ -306,6 +319,10 @@ class DriftStateEstimator:
         self._last_stamp_s = self._last_position_m = math.nan
 
     def update(self, measurement: Measurement, applied_power_W: float, applied_speed_m_per_s: float) -> DriftEstimate:
+        if measurement.position_m > self.end_m + END_SLACK_M:  # past the stop point: frozen (class notes)
+            if self._last is not None:
+                return self._last
+            return DriftEstimate(measurement.height_m, measurement.temperature_K, self.filter.scales)
         if not measurement.temperature_K > self.melting_temperature_K:
             self.reset()
             return DriftEstimate(measurement.height_m, measurement.temperature_K, NOMINAL_SCALES)
@@ -319,7 +336,8 @@ class DriftStateEstimator:
         self._last_stamp_s = measurement.stamp_s
         self._last_position_m = measurement.position_m
         estimate = self.filter.update(measurement.height_m, measurement.temperature_K)
-        return DriftEstimate(float(estimate.state[0]), float(estimate.state[1]), estimate.scales, estimate)
+        self._last = DriftEstimate(float(estimate.state[0]), float(estimate.state[1]), estimate.scales, estimate)
+        return self._last
 
     def tube_terms(self) -> dict[str, np.ndarray]:
         """What remains uncertain, for the tube (:meth:`DriftEstimator.tube_terms`)."""

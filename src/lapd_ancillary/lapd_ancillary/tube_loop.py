@@ -321,7 +321,7 @@ class TubeLoop:
         if estimator is None and mode == "offset-free":
             from lapd_ancillary.estimator import DriftStateEstimator  # it builds on this module's Estimate
 
-            estimator = DriftStateEstimator(params, controller.estimator, self.sample_step_m)
+            estimator = DriftStateEstimator(params, controller.estimator, self.sample_step_m, end_m=track_length_m)
         self.estimator: StateEstimator = estimator or MeasuredState()
         self.counters = {"samples": 0, "plans": 0, "late_plans": 0, "shifted_plans": 0, "no_plan": 0,
                          "saturated": 0, "fallback": 0, "nmpc_deadline_misses": 0}

@@ -28,7 +28,10 @@ Laser model (also in ``docs/plant_model.md``):
   it is, and Eq. (2) deposits nothing until T > T_m.  A scenario with
   ``initial:`` (the paper's case study) asks for its pre-heated start instead:
   the pool is put at ``initial.height_mm``, ``initial.temperature_K`` at every
-  ignition, as the offline case study assumes at s = 0.  Either way it then
+  ignition, and when the stage reaches the start point s = 0 before any
+  ignition (the paper's pool is there as the deposit begins: the first
+  sample at s = 0 shows it, as in ``lapd-sim``, although the supervisor
+  switches the laser on only in its answer to that sample).  Either way it then
   follows Eq. (7) with the applied power and the actual stage speed (a
   stationary stage gives the stationary-pool rule of ``SimulatedPlant``).
 
@@ -55,6 +58,9 @@ from lapd_plant.simulated_plant import plant_from_scenario
 SENSORS = ("pyrometer", "ccd", "stage")
 
 _EPS = 1e-12
+#: Distance [m] within which the stage is at the start point s = 0 (the lockstep stage lands on
+#: it to within the rounding of its summed steps; the supervisor's track ends use 1 nm too).
+START_TOLERANCE_M = 1e-9
 
 
 # --------------------------------------------------------------------------- stage
@@ -370,6 +376,9 @@ class Cell:
         self._laser_cmd = False
         self._laser_events: deque[tuple[float, bool]] = deque()
         self.ignitions = 0
+        # A pre-heated scenario's pool is put at its initial state when the stage reaches s = 0
+        # before any ignition (module notes); a cold start has nothing to put.
+        self._at_start = scenario.cold_start or self.stage.position_m >= -START_TOLERANCE_M
         seed = scenario.noise_seed if config.seed is None else config.seed
         rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(SENSORS))]
         default_noise = {"pyrometer": scenario.noise_temperature_K, "ccd": scenario.noise_height_m, "stage": 0.0}
@@ -411,6 +420,7 @@ class Cell:
                 if not self.scenario.cold_start:  # the paper's pre-heated start (scenario `initial:`)
                     self.plant.reset_state(self.scenario.initial_height_m, self.scenario.initial_temperature_K)
                 self.ignitions += 1
+                self._at_start = True  # a pool lased before s = 0 is the laser's, not put there
             self._laser_on = on
 
     def advance(self, dt_s: float, power_W: float, speed_cmd_m_per_s: float, laser_on: bool) -> CellState:
@@ -448,6 +458,11 @@ class Cell:
             t = seg_end
         self._time = t0 + dt
         self._apply_laser_events(self._time)
+        if not self._at_start and self.stage.position_m >= -START_TOLERANCE_M:
+            # The paper's pre-heated start: the pool is at the initial state at s = 0 (to within
+            # this call's travel; the lockstep stage lands on s = 0), not one sample later.
+            self._at_start = True
+            self.plant.reset_state(self.scenario.initial_height_m, self.scenario.initial_temperature_K)
         return self.state
 
     # ------------------------------------------------------------------ #
@@ -484,6 +499,18 @@ def lockstep_step_duration(stage: Stage, speed_cmd_m_per_s: float, sample_step_m
     return stage.time_to_travel(sample_step_m, speed_cmd_m_per_s, max_dt_s)
 
 
+def default_lockstep_max_dt_s(sample_step_m: float, speed_min_m_per_s: float) -> float:
+    """The lockstep step's default cap [s]: one sample step at the lowest speed of U, the
+    longest sample of a stage moving inside U, so that the cap binds only at rest or while the
+    stage stops and every sample of the track lands on ``lapd-sim``'s grid (M = 1: 0.25 mm is
+    50 ms at 5 mm/s, 125 ms at 2 mm/s)."""
+    if not (math.isfinite(sample_step_m) and sample_step_m > 0.0):
+        raise ValueError(f"sample_step_m = {sample_step_m!r}: must be > 0")
+    if not (math.isfinite(speed_min_m_per_s) and speed_min_m_per_s > 0.0):
+        raise ValueError(f"speed_min_m_per_s = {speed_min_m_per_s!r}: must be > 0")
+    return sample_step_m / speed_min_m_per_s
+
+
 __all__ = [
     "SENSORS",
     "Stage",
@@ -495,4 +522,5 @@ __all__ = [
     "cell_config_from_mapping",
     "load_cell_config",
     "lockstep_step_duration",
+    "default_lockstep_max_dt_s",
 ]

@@ -20,7 +20,10 @@ QoS), publishes the three sensor topics (sensor-data QoS) and ``/diagnostics``
     every sample), then wait until ``/lapd/sim/step_done`` carries stamp t_k
     (re-publishing clock and sample every ``lockstep_timeout_s`` of wall time
     meanwhile), then advance by
-    :func:`~lapd_plant.cell.lockstep_step_duration` with the latest commands.
+    :func:`~lapd_plant.cell.lockstep_step_duration` with the latest commands: the
+    time the stage takes to travel ``sample_step_m``, so that the samples fall on
+    ``lapd-sim``'s spatial grid (capped at ``lockstep_max_dt_s``, by default that
+    travel at the model's lowest speed: the cap binds only at rest or stopping).
     t_k is the cell time (t_0 = 0, like ``lapd-sim``).  The loop runs in a
     worker thread while the main thread spins the executor.
 
@@ -67,7 +70,7 @@ from lapd_msgs_py.node_params import (
     refuse_sim_time_in_real_time,
 )
 from lapd_msgs_py.time import seconds_to_stamp
-from lapd_plant.cell import Cell, load_cell_config, lockstep_step_duration
+from lapd_plant.cell import Cell, default_lockstep_max_dt_s, load_cell_config, lockstep_step_duration
 
 MODES = ("realtime", "lockstep")
 DEFAULT_SAMPLE_STEP_M = 0.25e-3 / 8
@@ -86,8 +89,10 @@ class PlantNodeSettings:
                                      low_open=True)
     sample_step_m: float = setting(DEFAULT_SAMPLE_STEP_M, doc="lockstep: spatial sample step delta s", unit="m",
                                    low=0.0, low_open=True)
-    lockstep_max_dt_s: float = setting(0.02, doc="lockstep: longest time step (slow stage)", unit="s", low=0.0,
-                                       low_open=True)
+    lockstep_max_dt_s: float = setting(
+        0.0, doc="lockstep: longest time step (stage at rest or stopping); 0 = sample_step_m at the model's lowest "
+                 "speed, so that the samples of a stage moving inside U land on the controllers' spatial grid",
+        unit="s", low=0.0)
     lockstep_timeout_s: float = setting(1.0, doc="lockstep: wall time before a sample is re-published", unit="s",
                                         low=0.0, low_open=True)
     expected_nodes: str = setting(
@@ -180,6 +185,8 @@ class PlantNode(Node):
         except ConfigError as exc:
             raise ConfigError(f"parameter {exc}") from None
         self.cell = Cell(self.scenario, params, load_cell_config(p["cell_file"] or None))
+        if self.lockstep_max_dt_s == 0.0:  # samples on lapd-sim's grid at every speed of U
+            self.lockstep_max_dt_s = default_lockstep_max_dt_s(self.sample_step_m, params.speed_min_m_per_s)
 
     # ------------------------------------------------------------------ commands
     def _command(self, msg, label: str):

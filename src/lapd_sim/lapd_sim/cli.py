@@ -54,8 +54,8 @@ def _parser() -> argparse.ArgumentParser:
                         help="run every drift scenario with the tube and the offset-free controller into DIR "
                              "and print one table")
     parser.add_argument("--graph", action="store_true",
-                        help="with --offset-free-benchmark: run every offset-free case on the lockstep graph too "
-                             "and compare it with lapd-sim")
+                        help="with --offset-free-benchmark: run every case, both controllers, on the lockstep "
+                             "graph too and print it against lapd-sim (relative difference, target 5 %%)")
     parser.add_argument("--controller", choices=MODES, default="tube",
                         help="tube: NMPC + ancillary; nominal: the NMPC alone (the paper's non-tube MPC); "
                              "offset-free: the tube MPC on the drift estimate")

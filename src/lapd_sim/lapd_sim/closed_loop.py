@@ -90,7 +90,8 @@ def run_closed_loop(
     nmpc_config = controller.nmpc
     mpc = planner if planner is not None else NominalMPC(params, nmpc_config)
     loop = TubeLoop(params, controller, scenario.reference, scenario.initial_power_W,
-                    scenario.initial_speed_m_per_s, mode=mode, wait_for_plans=True)
+                    scenario.initial_speed_m_per_s, mode=mode, wait_for_plans=True,
+                    track_length_m=scenario.track_length_m)  # as the ancillary node's
     plant = plant_from_scenario(scenario, params)
     warnings = scenario.feasibility_warnings(params, mpc.tightened_box)
     actuator = InputBox.actuator(params)

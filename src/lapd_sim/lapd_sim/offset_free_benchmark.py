@@ -13,12 +13,18 @@ offset-free controller (docs/controller.md, "Offset-free"): its errors on the di
 scenarios, its estimated scales within 2 % of a constant truth by s = 5 mm, and no more than
 10 % worse than the tube MPC without a disturbance.  It writes every run (``metrics.json``,
 ``trace.csv``, figures) and ``offset_free_benchmark.json``.
+
+With ``--graph`` every case runs, with both controllers, on the lockstep graph as well
+(``scripts/launch_cell.sh --mode lockstep``, the shipped controller file at the case's M) and
+each figure of the table is checked against lapd-sim's: within 5 % relative
+(:data:`GRAPH_RTOL`, floors in :data:`GRAPH_FLOOR`; docs/controller.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import subprocess
 from dataclasses import dataclass
@@ -33,10 +39,17 @@ from lapd_model.scenario import load_scenario
 from lapd_sim.closed_loop import run_closed_loop
 from lapd_sim.metrics import Trace, read_trace_csv
 
-H, T = "max_abs_height_error_mm", "mean_abs_temperature_error_K"
-#: Agreement asked of the lockstep graph: relative, and absolute at the table's resolution.
+H, T, SCALE = "max_abs_height_error_mm", "mean_abs_temperature_error_K", "scale_error_at_5mm"
+#: Agreement asked of the lockstep graph: relative, on every figure of the table.
 GRAPH_RTOL = 0.05
-GRAPH_ATOL = {H: 1e-4, T: 0.005, "scale_error_at_5mm": 1e-4}
+#: Absolute floors of that agreement, where 5 % of a figure is below what the cell's stage
+#: ramp does to it through the NMPC (measured; docs/controller.md, "The lockstep graph against
+#: lapd-sim"): 0.1 um on max |e_H| (the offset-free M = 1 figure is 1 nm), 3 mK on mean |e_T|
+#: (one ill-conditioned plan end per corner of the temperature profile, 0.7 mK each), 1e-5 on
+#: the relative scale error at 5 mm (figures of 1e-9 to 2e-6, differences up to 9e-7).
+GRAPH_FLOOR = {H: 1e-4, T: 3e-3, SCALE: 1e-5}
+#: The figures compared, per controller.
+GRAPH_FIGURES = {"tube": (H, T), "offset-free": (H, T, SCALE)}
 
 
 @dataclass(frozen=True)
@@ -119,11 +132,13 @@ def run_benchmark(params, controller: ControllerConfig, out_dir: str | Path,
         for mode in CONTROLLERS:
             result = run_closed_loop(scenario, model, settings, mode)
             write_run(result, out / case.name(fast) / mode, f"{mode} MPC, {scenario.name}, M = {substeps}")
-            runs[mode] = {"metrics": result.metrics, "scale_error_at_5mm": scale_error_at(result.trace, 5e-3)}
+            runs[mode] = {"metrics": result.metrics, SCALE: scale_error_at(result.trace, 5e-3)}
         checks = _checks(case, runs)
         if graph:
-            runs["graph"] = run_lockstep(scenario, settings, out / case.name(fast) / "graph")
-            checks.update(_graph_checks(runs["offset-free"], runs["graph"]))
+            runs["graph"] = {mode: run_lockstep(scenario, settings, out / case.name(fast) / f"graph_{mode}", mode)
+                             for mode in CONTROLLERS}
+            for mode in CONTROLLERS:
+                checks.update(graph_checks(runs[mode], runs["graph"][mode], mode))
         rows.append({"case": dataclasses.asdict(case), "name": case.name(fast), "scenario": scenario.name,
                      "substeps": substeps, "runs": runs, "checks": checks})
     summary = {"rows": rows, "all_met": all(all(r["checks"].values()) for r in rows)}
@@ -132,20 +147,21 @@ def run_benchmark(params, controller: ControllerConfig, out_dir: str | Path,
     return summary
 
 
-def run_lockstep(scenario, settings: ControllerConfig, out_dir: Path) -> dict[str, Any]:
-    """One offset-free run of ``scenario`` on the lockstep graph (the real launch script, the
-    real nodes, a controller file with ``settings``' M); its metrics and scale error at 5 mm."""
+def run_lockstep(scenario, settings: ControllerConfig, out_dir: Path, mode: str = "offset-free") -> dict[str, Any]:
+    """One run of ``scenario`` with controller ``mode`` on the lockstep graph (the real launch
+    script, the real nodes, the shipped controller file with ``settings``' M); its metrics and
+    scale error at 5 mm."""
     import yaml
 
     repo = Path(os.environ.get("LAPD_REPO", Path(__file__).resolve().parents[3]))
     script = repo / "scripts" / "launch_cell.sh"
     out_dir.mkdir(parents=True, exist_ok=True)
-    controller_file = out_dir.parent / "controller_graph.yaml"
+    controller_file = out_dir.parent / f"controller_graph_M{int(settings.ancillary.substeps)}.yaml"
     data = yaml.safe_load((config_dir() / "controller.yaml").read_text())
     data.setdefault("ancillary", {})["substeps"] = int(settings.ancillary.substeps)
     controller_file.write_text(yaml.safe_dump(data, sort_keys=False))
     command = ["bash", str(script), "--mode", "lockstep", "--scenario", str(Path(scenario.source).resolve()),
-               "--controller", "offset-free", "--controller-config", str(controller_file),
+               "--controller", mode, "--controller-config", str(controller_file),
                "--out", str(out_dir / "run")]
     done = subprocess.run(command, capture_output=True, text=True, timeout=1800)
     if done.returncode != 0:
@@ -153,22 +169,38 @@ def run_lockstep(scenario, settings: ControllerConfig, out_dir: Path) -> dict[st
                            + done.stdout[-2000:] + done.stderr[-2000:])
     metrics = json.loads((out_dir / "run" / "metrics.json").read_text())
     trace = read_trace_csv(out_dir / "run" / "trace.csv")
-    return {"metrics": metrics, "scale_error_at_5mm": scale_error_at(trace, 5e-3, scenario)}
+    return {"metrics": metrics, SCALE: scale_error_at(trace, 5e-3, scenario)}
 
 
-def _close(a, b, key) -> bool:
-    if a is None or b is None:
-        return a is None and b is None
-    return abs(a - b) <= GRAPH_RTOL * max(abs(a), abs(b)) + GRAPH_ATOL[key]
+def figure(run: dict, key: str) -> float | None:
+    """One figure of a run of the table: a metric, or the scale error at 5 mm."""
+    return run[SCALE] if key == SCALE else run["metrics"][key]
 
 
-def _graph_checks(offline: dict, graph: dict) -> dict[str, bool]:
-    return {
-        "graph max|e_H| within 5 % of lapd-sim": _close(offline["metrics"][H], graph["metrics"][H], H),
-        "graph mean|e_T| within 5 % of lapd-sim": _close(offline["metrics"][T], graph["metrics"][T], T),
-        "graph scale error @5mm within 5 % of lapd-sim": _close(
-            offline["scale_error_at_5mm"], graph["scale_error_at_5mm"], "scale_error_at_5mm"),
-    }
+def relative_difference(offline: float | None, graph: float | None) -> float | None:
+    """(graph - lapd-sim) / lapd-sim; 0 when both are 0, None when either is missing."""
+    if offline is None or graph is None:
+        return None
+    if offline == 0.0:
+        return 0.0 if graph == 0.0 else math.inf
+    return (graph - offline) / abs(offline)
+
+
+def graph_close(offline: float | None, graph: float | None, key: str) -> bool:
+    """Whether a graph figure is within :data:`GRAPH_RTOL` of lapd-sim's (or within the
+    figure's :data:`GRAPH_FLOOR`)."""
+    if offline is None or graph is None:
+        return offline is None and graph is None
+    return abs(graph - offline) <= max(GRAPH_RTOL * abs(offline), GRAPH_FLOOR[key])
+
+
+_FIGURE_WORDS = {H: "max|e_H|", T: "mean|e_T|", SCALE: "scale error @5mm"}
+
+
+def graph_checks(offline: dict, graph: dict, mode: str = "offset-free") -> dict[str, bool]:
+    """The checks of one controller's lockstep run against its lapd-sim run."""
+    return {f"graph {mode} {_FIGURE_WORDS[key]} within 5 % of lapd-sim":
+            graph_close(figure(offline, key), figure(graph, key), key) for key in GRAPH_FIGURES[mode]}
 
 
 def _checks(case: BenchmarkCase, runs: dict) -> dict[str, bool]:
@@ -179,7 +211,7 @@ def _checks(case: BenchmarkCase, runs: dict) -> dict[str, bool]:
     if case.temperature_K is not None:
         checks[f"mean|e_T| <= {case.temperature_K:g} K"] = of[T] <= case.temperature_K
     if case.scales_by_5mm:
-        error = runs["offset-free"]["scale_error_at_5mm"]
+        error = runs["offset-free"][SCALE]
         checks["scales within 2 % at s = 5 mm"] = error is not None and error <= 0.02
     if case.no_worse:
         checks["no worse than tube by > 10 %"] = of[H] <= 1.1 * tube[H] and of[T] <= 1.1 * tube[T]
@@ -187,33 +219,66 @@ def _checks(case: BenchmarkCase, runs: dict) -> dict[str, bool]:
     return checks
 
 
+def _table(rows: list[tuple[str, ...]]) -> list[str]:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+             for r in rows]
+    lines.insert(1, "-" * len(lines[0]))
+    return lines
+
+
+def format_graph_comparison(summary: dict[str, Any]) -> str:
+    """The lockstep graph against lapd-sim: every figure of the table, both columns side by
+    side and the relative difference (graph - lapd-sim) / lapd-sim."""
+    header = ("scenario", "M", "controller")
+    for key, unit in ((H, "mm"), (T, "K"), (SCALE, "%")):
+        header += (f"{_FIGURE_WORDS[key]} {unit} lapd-sim", "graph", "diff %")
+    table = [header + ("agreement",)]
+    for row in summary["rows"]:
+        for mode in CONTROLLERS:
+            offline, graph = row["runs"][mode], row["runs"]["graph"][mode]
+            cells: tuple[str, ...] = (row["scenario"], str(row["substeps"]), mode)
+            relative = floor = True
+            for key in (H, T, SCALE):
+                a, b = figure(offline, key), figure(graph, key)
+                diff = relative_difference(a, b)
+                if key in GRAPH_FIGURES[mode]:
+                    relative = relative and diff is not None and abs(diff) <= GRAPH_RTOL
+                    floor = floor and graph_close(a, b, key)
+                if key == SCALE:
+                    a, b = (None if x is None else 100.0 * x for x in (a, b))
+                cells += (_number(a, key), _number(b, key), "-" if diff is None else f"{100.0 * diff:+.2f}")
+            table.append(cells + ("5 %" if relative else "floor" if floor else "NOT MET",))
+    return "\n".join(_table(table))
+
+
+def _number(value, key) -> str:
+    if value is None:
+        return "-"
+    return {H: f"{value:.6f}", T: f"{value:.5f}", SCALE: f"{value:.3g}"}[key]
+
+
 def format_benchmark(summary: dict[str, Any]) -> str:
-    """The benchmark table: per case, the tube MPC and the offset-free tube MPC side by side."""
+    """The benchmark table: per case, the tube MPC and the offset-free tube MPC side by side
+    (and, after a ``--graph`` run, the lockstep graph against lapd-sim)."""
     graph = any("graph" in row["runs"] for row in summary["rows"])
     header = ("scenario", "M", "tube max|e_H| mm", "tube mean|e_T| K", "o-f max|e_H| mm", "o-f mean|e_T| K",
-              "scale err @5mm %", "o-f tube %", "o-f solve p99 ms")
-    if graph:
-        header += ("graph max|e_H| mm", "graph mean|e_T| K", "graph scale err %")
-    header += ("targets",)
+              "scale err @5mm %", "o-f tube %", "o-f solve p99 ms", "targets")
     table = [header]
     for row in summary["rows"]:
         tube, of = row["runs"]["tube"]["metrics"], row["runs"]["offset-free"]["metrics"]
-        error = row["runs"]["offset-free"]["scale_error_at_5mm"]
+        error = row["runs"]["offset-free"][SCALE]
         cells = (
             row["scenario"], str(row["substeps"]),
             f"{tube[H]:.4f}", f"{tube[T]:.3f}", f"{of[H]:.4f}", f"{of[T]:.3f}", _percent(error),
             "-" if of["tube_containment_fraction"] is None else f"{100 * of['tube_containment_fraction']:.1f}",
             f"{of['nmpc_solve_ms']['p99']:.2f}",
         )
-        if graph:
-            lockstep = row["runs"]["graph"]
-            cells += (f"{lockstep['metrics'][H]:.4f}", f"{lockstep['metrics'][T]:.3f}",
-                      _percent(lockstep["scale_error_at_5mm"]))
         table.append(cells + ("met" if all(row["checks"].values()) else "NOT MET",))
-    widths = [max(len(r[i]) for r in table) for i in range(len(header))]
-    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
-             for r in table]
-    lines.insert(1, "-" * len(lines[0]))
+    lines = _table(table)
+    if graph:
+        lines += ["", "lockstep graph (scripts/launch_cell.sh --mode lockstep) against lapd-sim, target |diff| <= 5 %:",
+                  "", *format_graph_comparison(summary).splitlines()]
     lines.append("")
     for row in summary["rows"]:
         for check, ok in row["checks"].items():

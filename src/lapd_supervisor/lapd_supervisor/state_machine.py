@@ -733,7 +733,7 @@ class Supervisor:
             if position > end:
                 self._go(now, State.RUN_OUT, "stage already past the track end")
                 self._decelerating_since = now
-            elif position >= 0.0:
+            elif position >= -POSITION_TOLERANCE_M:  # to within the rounding of the stage's travel, as at L
                 self._go(now, State.DEPOSIT, f"track start reached (s = {position * 1e3:.4f} mm)")
                 self._laser_on_time, self._laser_on_position_m = now, position
                 # The laser switches on at the start-up power: that is the rate-limit base.
