@@ -377,3 +377,31 @@ def test_loop_estimator_freezes_past_the_stop_point(params):
     estimator.reset()  # laser off ends the track: past L nothing restarts the filter
     hot = estimator.update(Measurement(plant.time_s, end + 5 * step, speed, 0.7e-3, 2000.0), 0.0, speed)
     assert hot.filter is None and not estimator.filter.started
+
+
+def test_graph_comparison_is_relative_with_the_measured_floors_and_printed_side_by_side():
+    """The --graph check: 5 % of lapd-sim's figure, or the figure's floor where that is larger;
+    the table prints lapd-sim, graph and their relative difference for every figure."""
+    from lapd_sim.offset_free_benchmark import (
+        GRAPH_FLOOR,
+        SCALE,
+        format_graph_comparison,
+        graph_checks,
+        graph_close,
+        relative_difference,
+    )
+
+    H, T = "max_abs_height_error_mm", "mean_abs_temperature_error_K"
+    assert graph_close(0.6, 0.629, T) and not graph_close(0.6, 0.631, T)  # 5 % relative, no floor added
+    assert graph_close(0.0245, 0.0245 + GRAPH_FLOOR[T], T) and not graph_close(0.0245, 0.0245 + 1.1 * GRAPH_FLOOR[T], T)
+    assert relative_difference(0.02, 0.021) == pytest.approx(0.05) and relative_difference(None, 1.0) is None
+
+    def run(h, t, scale=None):
+        return {"metrics": {H: h, T: t}, SCALE: scale}
+
+    row = {"scenario": "paper_case_study", "substeps": 8, "runs": {
+        "tube": run(0.0129, 0.62), "offset-free": run(0.001, 0.0245, 1e-8),
+        "graph": {"tube": run(0.0127, 0.62), "offset-free": run(0.001, 0.0264, 2e-8)}}}
+    assert all(graph_checks(row["runs"]["tube"], row["runs"]["graph"]["tube"], "tube").values())
+    table = format_graph_comparison({"rows": [row]})
+    assert "-1.55" in table and "+7.76" in table and "floor" in table and "5 %" in table
