@@ -164,6 +164,19 @@ def test_lockstep_takes_the_stage_sample_as_it_is():
     assert sup.position_at(1.0) == -1e-5
 
 
+@pytest.mark.parametrize("rounding_m", [-1e-15, 0.0, 1e-15])
+def test_a_lockstep_sample_at_the_start_point_switches_the_laser_on_whatever_its_rounding(rounding_m):
+    """The lockstep stage lands on s = 0 to within the rounding of its summed steps: the laser
+    comes on in the answer to that sample (as at L, 1 nm of slack), not one sample later."""
+    sup = Supervisor(supervisor_config_from_mapping(BASE), extrapolate_position=False)
+    rig = Rig(sup, position=-DT * V)
+    rig.sample()
+    assert sup.start(rig.t) == (True, "RUN_UP")
+    rig.t = round(rig.t + DT, 9)
+    rig.position = rounding_m
+    assert rig.sample().laser_enable and sup.state is State.DEPOSIT
+
+
 def test_deposit_starts_with_initial_power_and_run_up_speed_before_first_proposal():
     rig = started()
     rig.propose = False
@@ -234,7 +247,7 @@ def test_repeated_step_at_same_time_uses_same_rate_base():
 
 def _silent_pyrometer(rig):
     rig.sensors.discard("temperature")
-    for _ in range(int(0.4 / DT) + 2):  # 2 mm of travel at 5 mm/s
+    for _ in range(int(0.1 / DT) + 2):  # 0.5 mm of travel at 5 mm/s
         rig.advance()
 
 
@@ -396,14 +409,19 @@ def test_a_60_ms_gap_holds_the_commands_and_does_not_fault(sensor):
     assert rig.sup.hold_time_s == pytest.approx(0.06 - 0.04, abs=2 * DT)
 
 
-@pytest.mark.parametrize("sensor", ["temperature", "height", "stage"])
-def test_half_a_second_of_silence_faults(sensor):
+@pytest.mark.parametrize("silent, trip, words", [
+    ({"temperature"}, 0.1, "trip limit 0.100 s"),  # one sensor alone: 0.5 mm at 5 mm/s
+    ({"height"}, 0.1, "trip limit 0.100 s"),
+    ({"stage"}, 0.1, "trip limit 0.100 s"),
+    ({"temperature", "height", "stage"}, 0.4, "common trip limit 0.400 s"),  # all together: 2 mm at 5 mm/s
+])
+def test_half_a_second_of_silence_faults(silent, trip, words):
     rig = in_deposit()
     last = rig.t
-    rig.sensors.discard(sensor)
+    rig.sensors -= silent
     rig.run_to(State.FAULT, limit=int(0.5 / DT))
-    assert "silent" in rig.sup.fault_reason and "trip limit" in rig.sup.fault_reason
-    assert 0.1 < rig.t - last <= 0.1 + DT + 1e-9  # 0.5 mm at 5 mm/s
+    assert "silent" in rig.sup.fault_reason and words in rig.sup.fault_reason
+    assert trip < rig.t - last <= trip + DT + 1e-9
     assert_safe(rig.sup.command)
 
 
@@ -566,3 +584,128 @@ def test_config_defaults_and_missing_key():
     assert (config.sensor_trip_distance_m, config.sensor_trip_min_s, config.sensor_trip_max_s) == (0.5e-3, 0.1, 0.13)
     with pytest.raises(ConfigError, match="missing key track_length_m"):
         supervisor_config_from_mapping({k: v for k, v in BASE.items() if k != "track_length_m"})
+
+
+# ----------------------------------------------------------------- exact switch points
+
+
+def test_next_switch_time_predicts_the_track_start_and_the_stop_point():
+    """In real time the node steps the state machine at the predicted crossing (a one-shot
+    timer), so the laser switches at s = 0 and s = L, not up to a watchdog period late."""
+    rig = Rig(make())
+    rig.sample()
+    assert rig.sup.next_switch_time() is None  # IDLE: nothing ahead
+    rig = started()
+    sup = rig.sup
+    sup.on_stage(-0.05e-3, 5e-3, rig.t)
+    when = sup.next_switch_time()
+    assert when == pytest.approx(rig.t + 0.05e-3 / 5e-3)
+    assert sup.position_at(when) == pytest.approx(0.0, abs=1e-12)
+    assert sup.step(when + 1e-4).laser_enable and sup.state is State.DEPOSIT
+    assert sup.track_events()["laser_on_position_m"] == pytest.approx(5e-3 * 1e-4, abs=1e-9)
+    t = when + 1e-4
+    sup.on_temperature(2000.0, t), sup.on_height(7e-4, t), sup.on_plan(t), sup.on_proposal(900.0, 5e-3, t)
+    sup.on_stage(L - 0.05e-3, 5e-3, t)
+    stop = sup.next_switch_time()
+    assert stop == pytest.approx(t + 0.05e-3 / 5e-3, abs=1e-6)  # L + POSITION_TOLERANCE_M
+    assert not sup.step(stop + 1e-4).laser_enable and sup.state is State.RUN_OUT
+    assert sup.next_switch_time() is None  # nothing ahead in RUN_OUT
+    sup.on_stage(L + 1e-3, 0.0, stop + 1e-3)
+    assert sup.next_switch_time() is None
+
+
+# ----------------------------------------------------------------- stalls of the supervisor itself
+
+
+def test_a_stall_of_the_whole_machine_is_not_sensor_silence():
+    """Under load this machine pauses for ~0.1 s, every process at once (FIFO ones too): no
+    sample, no step, then the queued samples. The supervisor saw nothing of that time, so it is
+    no silence of the sensors (it would trip the 0.1 s limit) nor of the controllers."""
+    rig = in_deposit()
+    for _ in range(5):
+        rig.advance()
+    rig.t = round(rig.t + 0.105, 9)  # nothing runs for 105 ms, the stage moves on
+    rig.position += rig.velocity * 0.105
+    # after the stall the node's first call is a proposal (queued), before the samples
+    rig.sup.on_proposal(900.0, V, rig.t)
+    command = rig.sup.step(rig.t)
+    assert rig.sup.state is State.DEPOSIT and command.laser_enable
+    assert not rig.sup.holding
+    assert rig.sup.counters["stalls"] == 1
+    assert rig.sup.stall_time_s == pytest.approx(0.105 - 0.03, abs=1e-6)  # beyond stall_gap_s
+    for _ in range(10):
+        rig.advance()
+    assert rig.sup.state is State.DEPOSIT and rig.sup.counters["holds"] == 0
+
+
+def test_a_sensor_that_stays_silent_after_a_stall_still_faults():
+    rig = in_deposit()
+    rig.sensors.discard("height")
+    rig.t = round(rig.t + 0.105, 9)
+    rig.sup.step(rig.t)
+    assert rig.sup.state is State.DEPOSIT  # the stall is not counted
+    fault_at = rig.t
+    rig.run_to(State.FAULT, limit=int(0.5 / DT))
+    assert "CCD layer height silent" in rig.sup.fault_reason
+    # counted from the end of the stall: the trip limit less what was seen before it
+    assert rig.t - fault_at <= 0.1 + DT
+
+
+def test_lockstep_does_not_discount_gaps():
+    """In lockstep the clock is the simulation's: a gap between samples is no stall."""
+    sup = Supervisor(supervisor_config_from_mapping(BASE), extrapolate_position=False)
+    sup.on_temperature(2000.0, 0.0)
+    sup.step(0.0)
+    sup.step(0.5)
+    assert sup.counters["stalls"] == 0 and sup.stall_time_s == 0.0
+
+
+@pytest.mark.parametrize("measured, moved_from", [(0.998, 0.998), (None, 1.0), (0.5, 1.0), (1.001, 1.0),
+                                                  (math.nan, 1.0)])
+def test_the_position_moves_on_from_a_plausible_stamp(measured, moved_from):
+    """A stamp on the same clock, a normal delivery before the arrival, is when the position was
+    measured; one from another clock (too old, in the future, not finite) is ignored."""
+    sup = make()
+    sup.on_stage(-1e-3, 5e-3, 1.0, measured_s=measured)
+    assert sup.position_at(1.004) == pytest.approx(-1e-3 + 5e-3 * (1.004 - moved_from), abs=1e-12)
+
+
+# ----------------------------------------------------------------- every sensor late at once
+
+
+def test_every_sensor_late_together_is_held_for_the_common_trip_limit():
+    """A stalled driver (all three topics silent for 0.34 s, as measured here right after a
+    start): held, no FAULT, and the track goes on when the samples return."""
+    rig = in_deposit()
+    rig.sensors.clear()
+    for _ in range(int(0.34 / DT)):
+        rig.advance()
+    assert rig.sup.state is State.DEPOSIT and rig.sup.holding and rig.sup.common_stall
+    rig.sensors.update({"temperature", "height", "stage"})
+    rig.advance()
+    assert rig.sup.state is State.DEPOSIT and not rig.sup.holding and not rig.sup.common_stall
+
+
+def test_after_a_common_stall_one_silent_sensor_trips_at_the_short_limit():
+    rig = in_deposit()
+    rig.sensors.clear()
+    for _ in range(int(0.2 / DT)):
+        rig.advance()
+    rig.sensors.update({"temperature", "height", "stage"})
+    rig.advance()
+    assert not rig.sup.common_stall
+    last = rig.t
+    rig.sensors.discard("temperature")
+    rig.run_to(State.FAULT, limit=int(0.5 / DT))
+    assert "pyrometer temperature silent" in rig.sup.fault_reason and "common" not in rig.sup.fault_reason
+    assert 0.1 < rig.t - last <= 0.1 + DT + 1e-9
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("sensor_common_trip_min_s", 0.05, "sensor_common_trip_min_s = 0.05: must be at least sensor_trip_min_s"),
+    ("sensor_common_trip_max_s", 0.2, "sensor_common_trip_max_s = 0.2: must be at least sensor_common_trip_min_s"),
+])
+def test_common_trip_config_errors_name_the_field(key, value, words):
+    with pytest.raises(ConfigError) as info:
+        supervisor_config_from_mapping({**BASE, key: value})
+    assert words in str(info.value)

@@ -34,7 +34,11 @@ Two levels of sensor loss while running (RUN_UP, DEPOSIT, RUN_OUT):
   proposals ignored), counts the hold, and resumes once every sensor is fresh;
 * a sensor silent beyond the *trip limit* (the time the stage needs to travel
   ``sensor_trip_distance_m`` at its current speed, clamped to
-  [``sensor_trip_min_s``, ``sensor_trip_max_s``]) is lost: FAULT.
+  [``sensor_trip_min_s``, ``sensor_trip_max_s``]) is lost: FAULT;
+* while every sensor is late at once (a common cause: the driver, or the path
+  from it, stalled; one hold episode), the longer *common trip limit*
+  (``sensor_common_trip_distance_m`` in [``sensor_common_trip_min_s``,
+  ``sensor_common_trip_max_s``]) applies to all of them until the hold ends.
 
 Every fault (lost or never-seen sensor, non-finite or out-of-range value,
 over-temperature, no melt pool, silent ancillary or NMPC, abort) goes to
@@ -58,6 +62,9 @@ from lapd_model.validation import ConfigError, require_mapping
 STOPPED_SPEED_M_PER_S = 1e-6
 #: Slack on the track-end test against floating-point noise in the positions [m].
 POSITION_TOLERANCE_M = 1e-9
+#: A stage sample's stamp is used for the position's extrapolation when it is at most this much
+#: older than the sample's arrival [s] (the same clock, a normal delivery).
+STAMP_TRUST_S = 0.02
 
 SENSORS = ("temperature", "height", "stage")
 SENSOR_WORDS = {"temperature": "pyrometer temperature", "height": "CCD layer height", "stage": "stage joint state"}
@@ -133,6 +140,15 @@ class SupervisorConfig:
                                                       "sensor is lost (level 2)", "m")
     sensor_trip_min_s: float = _positive(0.1, "lower bound of the sensor trip limit (the stage fast)", "s")
     sensor_trip_max_s: float = _positive(0.13, "upper bound of the sensor trip limit (the stage slow or at rest)", "s")
+    stall_gap_s: float = _positive(0.03, "a gap longer than this between two of the supervisor's own inputs or "
+                                         "steps means that it was not scheduled (the machine stalled): the excess "
+                                         "does not count towards a watchdog's age (real time only)", "s")
+    sensor_common_trip_distance_m: float = _positive(
+        2.0e-3, "stage travel at the current speed after which sensors that all went late together (a stalled "
+                "driver or transport) are lost", "m")
+    sensor_common_trip_min_s: float = _positive(0.3, "lower bound of the common trip limit (the stage fast)", "s")
+    sensor_common_trip_max_s: float = _positive(0.45, "upper bound of the common trip limit (the stage slow or at "
+                                                      "rest)", "s")
     startup_timeout_s: float = _positive(10.0, "how long IDLE tolerates a sensor never seen", "s")
     proposal_timeout_s: float = _positive(0.5, "largest gap between ancillary proposals in DEPOSIT", "s")
     nmpc_timeout_s: float = _positive(0.6, "largest gap between NMPC plans in DEPOSIT, counted from the first "
@@ -174,16 +190,15 @@ def _check_config(c: SupervisorConfig) -> None:
             f"run_up_speed_m_per_s = {c.run_up_speed_m_per_s!r}: must be in the speed box "
             f"[{c.speed_min_m_per_s:g}, {c.speed_max_m_per_s:g}]"
         )
-    if c.sensor_trip_min_s < c.sensor_timeout_s:
-        raise ConfigError(
-            f"sensor_trip_min_s = {c.sensor_trip_min_s!r}: must be at least sensor_timeout_s = "
-            f"{c.sensor_timeout_s!r} (a sensor is held before it is lost)"
-        )
-    if c.sensor_trip_max_s < c.sensor_trip_min_s:
-        raise ConfigError(
-            f"sensor_trip_max_s = {c.sensor_trip_max_s!r}: must be at least sensor_trip_min_s = "
-            f"{c.sensor_trip_min_s!r}"
-        )
+    # (field, the field it must be at least, why); a sensor is held before it is lost, and sensors
+    # late together are lost no sooner than one alone.
+    for name, floor, why in (("sensor_trip_min_s", "sensor_timeout_s", " (a sensor is held before it is lost)"),
+                             ("sensor_trip_max_s", "sensor_trip_min_s", ""),
+                             ("sensor_common_trip_min_s", "sensor_trip_min_s", ""),
+                             ("sensor_common_trip_max_s", "sensor_common_trip_min_s", "")):
+        value, least = getattr(c, name), getattr(c, floor)
+        if value < least:
+            raise ConfigError(f"{name} = {value!r}: must be at least {floor} = {least!r}{why}")
     low, high = c.position_range_m
     if not (low < 0.0 and high > c.track_length_m + c.run_out_m):
         raise ConfigError(
@@ -237,9 +252,17 @@ class Supervisor:
         between samples.
     """
 
-    def __init__(self, config: SupervisorConfig, extrapolate_position: bool = True) -> None:
+    def __init__(self, config: SupervisorConfig, extrapolate_position: bool = True,
+                 discount_stalls: bool | None = None) -> None:
         self.config = config
         self._extrapolate = bool(extrapolate_position)
+        self._discount_stalls = self._extrapolate if discount_stalls is None else bool(discount_stalls)
+        # Watchdog ages count only the time the supervisor was running (see _touch): the
+        # total unobserved time so far, and its value when each watched reference was set.
+        self._last_event: float | None = None
+        self._unobserved_s = 0.0
+        self._unobserved_at: dict[str, float] = {}
+        self.stall_time_s = 0.0
         self._state = State.IDLE
         self._fault_reason = ""
         self._transitions: list[tuple[float, State, State, str]] = []
@@ -248,6 +271,7 @@ class Supervisor:
         self._height_m: float | None = None
         self._position_m: float | None = None
         self._velocity_m_per_s: float | None = None
+        self._position_time: float | None = None  # when the latest stage sample was measured
         self._proposal: tuple[float, float] | None = None
         self._proposal_time: float | None = None
         self._proposal_seen: float | None = None  # any proposal, in any state (the start interlock)
@@ -274,8 +298,10 @@ class Supervisor:
         self._hold_command: Command | None = None
         self._hold_since: float | None = None
         self._hold_sensors: tuple[str, ...] = ()
+        self._common_stall = False
         self.hold_time_s = 0.0
-        self.counters = {"temperature": 0, "height": 0, "stage": 0, "proposal": 0, "plan": 0, "step": 0, "holds": 0}
+        self.counters = {"temperature": 0, "height": 0, "stage": 0, "proposal": 0, "plan": 0, "step": 0, "holds": 0,
+                         "stalls": 0}
 
     # ---------------------------------------------------------------- properties
     @property
@@ -334,19 +360,52 @@ class Supervisor:
 
     def position_at(self, now_s: float) -> float | None:
         """The stage position [m] at ``now_s``: the latest sample moved on by its velocity."""
-        p, v, seen = self._position_m, self._velocity_m_per_s, self._seen["stage"]
+        p, v, seen = self._position_m, self._velocity_m_per_s, self._position_time
         if p is None or v is None or seen is None or not self._extrapolate:
             return p
         return p + v * max(now_s - seen, 0.0)
 
-    def sensor_trip_s(self) -> float:
+    def next_switch_time(self) -> float | None:
+        """The time [s] at which the extrapolated stage position reaches the next laser switch
+        point (s = 0 in RUN_UP, the stop point L in DEPOSIT), or None when none is ahead.
+
+        A node steps the state machine at that instant (a one-shot timer), so that the laser
+        switches within the sample delivery's travel of the point rather than within a watchdog
+        period's (8 ms, 0.04 mm at 5 mm/s).
+        """
+        p, v, seen = self._position_m, self._velocity_m_per_s, self._position_time
+        if p is None or v is None or seen is None or not self._extrapolate or v <= 0.0:
+            return None
+        if self._state is State.RUN_UP and self._hold_command is None:
+            target = 0.0
+        elif self._state is State.DEPOSIT:
+            target = self.config.track_length_m + POSITION_TOLERANCE_M
+        else:
+            return None
+        if p >= target:
+            return None
+        return seen + (target - p) / v
+
+    def sensor_trip_s(self, common: bool = False) -> float:
         """Trip limit [s]: the time to travel ``sensor_trip_distance_m`` at the current
-        stage speed, clamped to [``sensor_trip_min_s``, ``sensor_trip_max_s``]."""
+        stage speed, clamped to [``sensor_trip_min_s``, ``sensor_trip_max_s``]; with
+        ``common``, the common trip limit (``sensor_common_trip_*``) of sensors that all went
+        late together."""
         c = self.config
+        if common:
+            distance, low, high = (c.sensor_common_trip_distance_m, c.sensor_common_trip_min_s,
+                                   c.sensor_common_trip_max_s)
+        else:
+            distance, low, high = c.sensor_trip_distance_m, c.sensor_trip_min_s, c.sensor_trip_max_s
         speed = abs(self._velocity_m_per_s or 0.0)
-        if speed * c.sensor_trip_max_s <= c.sensor_trip_distance_m:
-            return c.sensor_trip_max_s
-        return _clamp(c.sensor_trip_distance_m / speed, c.sensor_trip_min_s, c.sensor_trip_max_s)
+        if speed * high <= distance:
+            return high
+        return _clamp(distance / speed, low, high)
+
+    @property
+    def common_stall(self) -> bool:
+        """Whether every sensor went late at once in the hold in force (the common trip limit applies)."""
+        return self._common_stall
 
     # ---------------------------------------------------------------- internals
     def _go(self, now: float, to: State, reason: str) -> None:
@@ -355,6 +414,7 @@ class Supervisor:
         self._transitions.append((now, self._state, to, reason))
         self._state = to
         self._state_since = now
+        self._mark("state")
         if to is State.IDLE:
             self._idle_since = now
 
@@ -371,6 +431,29 @@ class Supervisor:
     def _touch(self, now: float) -> None:
         if self._idle_since is None:
             self._idle_since = now
+        last = self._last_event
+        if last is None or now > last:
+            self._last_event = now
+        if last is None or not self._discount_stalls:
+            return
+        # The node steps the machine at its watchdog rate and feeds it every sample: a longer
+        # gap between two of its calls means this process was not scheduled at all (on this
+        # machine the whole VM pauses for ~0.1 s under load, FIFO processes included), so it
+        # saw nothing of that time; the samples that came meanwhile are still queued. Such a
+        # gap beyond stall_gap_s is not counted as silence of the sensors or controllers.
+        unseen = now - last - self.config.stall_gap_s
+        if unseen > 0.0:
+            self._unobserved_s += unseen
+            self.stall_time_s += unseen
+            self.counters["stalls"] += 1
+
+    def _mark(self, key: str) -> None:
+        """A watched reference ``key`` (a sensor, "proposal", "plan", "state", "ignition") was set now."""
+        self._unobserved_at[key] = self._unobserved_s
+
+    def _age(self, key: str, since: float, now: float) -> float:
+        """The age [s] of the reference ``key`` set at ``since``, the supervisor's stalls since then excluded."""
+        return now - since - (self._unobserved_s - self._unobserved_at.get(key, self._unobserved_s))
 
     # ---------------------------------------------------------------- inputs
     def on_temperature(self, temperature_K: float, now_s: float) -> None:
@@ -378,6 +461,7 @@ class Supervisor:
         self._touch(now_s)
         self.counters["temperature"] += 1
         self._seen["temperature"] = now_s
+        self._mark("temperature")
         if not _finite(temperature_K):
             self._fault(now_s, f"pyrometer temperature is not finite ({temperature_K!r})")
             return
@@ -393,6 +477,7 @@ class Supervisor:
         elif self._state is State.DEPOSIT and self._ignition_time is None and t > self.config.melting_temperature_K:
             # The first melt-pool sample: the ignition phase ends, the controllers' plans begin.
             self._ignition_time = now_s
+            self._mark("ignition")
             self._ignition_position_m = self.position_at(now_s)
 
     def on_height(self, height_m: float, now_s: float) -> None:
@@ -400,6 +485,7 @@ class Supervisor:
         self._touch(now_s)
         self.counters["height"] += 1
         self._seen["height"] = now_s
+        self._mark("height")
         if not _finite(height_m):
             self._fault(now_s, f"CCD layer height is not finite ({height_m!r})")
             return
@@ -409,11 +495,21 @@ class Supervisor:
         if not low <= h <= high:
             self._fault(now_s, f"CCD layer height {h * 1e3:g} mm out of range [{low * 1e3:g}, {high * 1e3:g}] mm")
 
-    def on_stage(self, position_m: float, velocity_m_per_s: float, now_s: float) -> None:
-        """A stage sample (position [m], velocity [m/s]) arrived at ``now_s``."""
+    def on_stage(self, position_m: float, velocity_m_per_s: float, now_s: float,
+                 measured_s: float | None = None) -> None:
+        """A stage sample (position [m], velocity [m/s]) arrived at ``now_s``.
+
+        ``measured_s`` is the sample's stamp [s, same clock]: the position is moved on from it
+        rather than from the arrival (the delivery's travel, 1-3 ms here, is not lost), when it
+        is plausible (no later than the arrival, at most ``STAMP_TRUST_S`` before it); a stamp
+        on another clock is ignored.
+        """
         self._touch(now_s)
         self.counters["stage"] += 1
         self._seen["stage"] = now_s
+        trusted = measured_s is not None and _finite(measured_s) and 0.0 <= now_s - measured_s <= STAMP_TRUST_S
+        self._position_time = float(measured_s) if trusted and measured_s is not None else now_s
+        self._mark("stage")
         if not _finite(position_m):
             self._fault(now_s, f"stage position is not finite ({position_m!r})")
             return
@@ -435,6 +531,7 @@ class Supervisor:
             return
         self._proposal = (float(power_W), float(speed_m_per_s))
         self._proposal_time = now_s
+        self._mark("proposal")
         self._proposal_seen = now_s
 
     def on_plan(self, now_s: float) -> None:
@@ -442,6 +539,7 @@ class Supervisor:
         self._touch(now_s)
         self.counters["plan"] += 1
         self._plan_time = now_s
+        self._mark("plan")
 
     def set_nmpc_alive(self, alive: bool) -> None:
         """Whether the NMPC node is (still) on the graph; False faults in DEPOSIT."""
@@ -520,24 +618,42 @@ class Supervisor:
         if self._hold_since is not None:
             self.hold_time_s += max(now - self._hold_since, 0.0)
         self._hold_command, self._hold_since = None, None
+        self._common_stall = False
 
     def _sensor_watch(self, now: float) -> None:
-        """Two levels: late (older than sensor_timeout_s) holds; silent beyond the trip limit faults."""
+        """Two levels: late (older than sensor_timeout_s) holds; silent beyond the trip limit faults.
+
+        Sensors that all went late together share a cause (the driver, or the path from it,
+        stalled: on this machine a normal-priority driver stalls for 0.1-0.35 s now and then),
+        and their driver cannot act on a laser-off until it runs again: the common trip limit
+        applies to them until the hold ends. One sensor silent while the others flow has failed:
+        the trip limit (laser off within 150 ms of its last sample).
+        """
         c = self.config
-        trip = self.sensor_trip_s()
-        late = []
+        ages = {}
         for name in SENSORS:
             seen = self._seen[name]
-            age = math.inf if seen is None else now - seen
+            ages[name] = math.inf if seen is None else self._age(name, seen, now)
+        late = [name for name in SENSORS if ages[name] > c.sensor_timeout_s]
+        if len(late) == len(SENSORS):
+            self._common_stall = True
+        common = self._common_stall
+        trip = self.sensor_trip_s(common=common)
+        for name in SENSORS:
+            age = ages[name]
             if age > trip:
                 speed = abs(self._velocity_m_per_s or 0.0)
-                self._fault(
-                    now, f"{SENSOR_WORDS[name]} silent: {age:.4f} s > trip limit {trip:.3f} s (stage travel "
-                         f"sensor_trip_distance_m {c.sensor_trip_distance_m * 1e3:g} mm at {speed * 1e3:.3g} mm/s, "
-                         f"within [{c.sensor_trip_min_s:g}, {c.sensor_trip_max_s:g}] s)")
+                if common:
+                    what = (f"common trip limit {trip:.3f} s, every sensor late together (stage travel "
+                            f"sensor_common_trip_distance_m {c.sensor_common_trip_distance_m * 1e3:g} mm at "
+                            f"{speed * 1e3:.3g} mm/s, within [{c.sensor_common_trip_min_s:g}, "
+                            f"{c.sensor_common_trip_max_s:g}] s)")
+                else:
+                    what = (f"trip limit {trip:.3f} s (stage travel sensor_trip_distance_m "
+                            f"{c.sensor_trip_distance_m * 1e3:g} mm at {speed * 1e3:.3g} mm/s, within "
+                            f"[{c.sensor_trip_min_s:g}, {c.sensor_trip_max_s:g}] s)")
+                self._fault(now, f"{SENSOR_WORDS[name]} silent: {age:.4f} s > {what}")
                 return
-            if age > c.sensor_timeout_s:
-                late.append(name)
         if late and self._hold_command is None:
             self._hold_command, self._hold_since = self._command, now
             self._hold_sensors = tuple(late)
@@ -573,24 +689,27 @@ class Supervisor:
             # The ancillary answers every sample, during the ignition too.
             pt = self._proposal_time
             since = pt if pt is not None and pt >= entered else entered
-            if now - since > c.proposal_timeout_s:
+            age = self._age("proposal" if since is pt else "state", since, now)
+            if age > c.proposal_timeout_s:
                 what = "ancillary proposal silent" if since is pt else "no ancillary proposal since laser-on"
-                self._fault(now, f"{what}: {now - since:.4f} s > proposal_timeout_s {c.proposal_timeout_s:g} s")
+                self._fault(now, f"{what}: {age:.4f} s > proposal_timeout_s {c.proposal_timeout_s:g} s")
                 return
             ignited = self._ignition_time
             if ignited is None:
-                if now - entered > c.ignition_timeout_s:
+                age = self._age("state", entered, now)
+                if age > c.ignition_timeout_s:
                     self._fault(
                         now, f"no melt pool: the pyrometer stayed below T_m = {c.melting_temperature_K:g} K for "
-                             f"{now - entered:.3f} s after laser-on > ignition_timeout_s {c.ignition_timeout_s:g} s "
+                             f"{age:.3f} s after laser-on > ignition_timeout_s {c.ignition_timeout_s:g} s "
                              f"(the pool never formed: laser, powder or pyrometer failure)")
                 return
             # No plan is asked for before the first melt-pool sample (ReplanSchedule): judge from it.
             lt = self._plan_time
             since = lt if lt is not None and lt >= ignited else ignited
-            if c.require_plans and now - since > c.nmpc_timeout_s:
+            age = self._age("plan" if since is lt else "ignition", since, now)
+            if c.require_plans and age > c.nmpc_timeout_s:
                 what = "NMPC plan silent" if since is lt else "NMPC plan silent since the melt pool formed"
-                self._fault(now, f"{what}: {now - since:.4f} s > nmpc_timeout_s {c.nmpc_timeout_s:g} s")
+                self._fault(now, f"{what}: {age:.4f} s > nmpc_timeout_s {c.nmpc_timeout_s:g} s")
                 return
 
     def _transitions_step(self, now: float) -> None:
@@ -603,7 +722,7 @@ class Supervisor:
             if position > end:
                 self._go(now, State.RUN_OUT, "stage already past the track end")
                 self._decelerating_since = now
-            elif position >= 0.0:
+            elif position >= -POSITION_TOLERANCE_M:  # to within the rounding of the stage's travel, as at L
                 self._go(now, State.DEPOSIT, f"track start reached (s = {position * 1e3:.4f} mm)")
                 self._laser_on_time, self._laser_on_position_m = now, position
                 # The laser switches on at the start-up power: that is the rate-limit base.

@@ -40,6 +40,7 @@ from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+from rclpy.timer import Timer
 from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import Bool, Float64, Float64MultiArray, Header, String
 from std_srvs.srv import Trigger
@@ -84,6 +85,9 @@ LOCKSTEP_ANSWER_TIMEOUT_S = 5.0
 STAMP_TOLERANCE_S = 1e-7
 #: How often the NMPC publisher count is queried [s of node clock].
 NMPC_LIVENESS_PERIOD_S = 0.05
+#: How far past the predicted instant a laser switch step runs [s]: 0.5 um of travel at
+#: 5 mm/s, so that the extrapolated position is at or past the point.
+SWITCH_MARGIN_S = 1e-4
 
 
 
@@ -240,6 +244,8 @@ class SupervisorNode(Node):
 
         self._last_command_wall = -math.inf
         self._last_timer_wall = time.monotonic()
+        self._switch_timer: Timer | None = None
+        self._stalls_logged = 0
 
     def _create_timers(self) -> None:
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -348,6 +354,11 @@ class SupervisorNode(Node):
         self._try_auto_start(now)
         sent = self._publish_command(sup.step(now), force, assert_all)
         self._publish_state()
+        if sup.counters["stalls"] != self._stalls_logged:
+            self._stalls_logged = sup.counters["stalls"]
+            self.get_logger().warn(f"stall {self._stalls_logged}: the supervisor was not scheduled for more than "
+                                   f"stall_gap_s {self.config.stall_gap_s:g} s ({sup.stall_time_s:.3f} s in all), "
+                                   "not counted as sensor or controller silence")
         if sup.holding != self._was_holding:
             self._was_holding = sup.holding
             if sup.holding:
@@ -395,10 +406,36 @@ class SupervisorNode(Node):
         except (ValueError, TypeError) as exc:
             self._bad(topics.STAGE_TOPIC, exc)
             return
-        self.supervisor.on_stage(position, velocity, self._now())
+        self.supervisor.on_stage(position, velocity, self._now(), measured_s=None if self._lockstep else stamp)
         self._stage_stamp = stamp
         if self._lockstep:
             self._try_answer()
+        else:
+            self._schedule_switch()
+
+    def _schedule_switch(self) -> None:
+        """Step the state machine at the instant the stage reaches the next laser switch point
+        (track start or stop point), when that comes before the next-but-one watchdog tick:
+        the laser then switches within a delivery's travel of the point, not a tick's."""
+        if self._switch_timer is not None:
+            self.destroy_timer(self._switch_timer)
+            self._switch_timer = None
+        when = self.supervisor.next_switch_time()
+        if when is None:
+            return
+        # A little past the point, so that the extrapolated position has reached it.
+        delay = when - self._now() + SWITCH_MARGIN_S
+        if delay > 2.0 / self._rate_hz:
+            return
+        if delay <= 0.0:
+            self._tick()
+            return
+        self._switch_timer = self.create_timer(delay, self._on_switch_timer)
+
+    def _on_switch_timer(self) -> None:
+        if self._switch_timer is not None:
+            self._switch_timer.cancel()  # one shot: destroyed when the next one is scheduled
+        self._tick()
 
     def _on_proposal(self, msg: Vector3Stamped) -> None:
         try:
@@ -526,7 +563,10 @@ class SupervisorNode(Node):
             "holding": sup.holding,
             "hold_sensors": " ".join(sup.hold_sensors),
             "hold_time_s": sup.hold_time_s,
+            "stall_time_s": sup.stall_time_s,
             "sensor_trip_s": sup.sensor_trip_s(),
+            "sensor_common_trip_s": sup.sensor_trip_s(common=True),
+            "common_stall": sup.common_stall,
             "ignition_timeout_s": self.config.ignition_timeout_s,
             "ignited": sup.ignited,
         }
