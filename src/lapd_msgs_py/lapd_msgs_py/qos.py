@@ -10,9 +10,11 @@ from __future__ import annotations
 
 from typing import Callable
 
+from rclpy.duration import Duration
 from rclpy.qos import (
     DurabilityPolicy,
     HistoryPolicy,
+    LivelinessPolicy,
     QoSProfile,
     ReliabilityPolicy,
     qos_profile_sensor_data,
@@ -40,6 +42,21 @@ def latched_qos() -> QoSProfile:
     return _profile(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
 
 
+#: Liveliness lease of the NMPC's plan writer [s]: a killed NMPC (no plan for a millimetre of
+#: track, 0.2 s at 5 mm/s) is seen by the supervisor within this (docs/graph.md, "Faults").
+PLAN_LIVELINESS_LEASE_S = 0.1
+
+
+def plan_qos() -> QoSProfile:
+    """The NMPC plan: latched (reliable, transient local, keep last 1) with automatic
+    liveliness and a lease of :data:`PLAN_LIVELINESS_LEASE_S`.  A reader requesting no lease
+    (``latched_qos()``) matches it too."""
+    profile = latched_qos()
+    profile.liveliness = LivelinessPolicy.AUTOMATIC
+    profile.liveliness_lease_duration = Duration(seconds=PLAN_LIVELINESS_LEASE_S)
+    return profile
+
+
 def sample_qos() -> QoSProfile:
     """Trace samples: reliable, volatile, keep last 100."""
     return _profile(100, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
@@ -64,7 +81,7 @@ TOPIC_QOS: dict[str, Callable[[], QoSProfile]] = {
     t.LASER_ENABLE_TOPIC: latched_qos,
     t.SPEED_CMD_TOPIC: command_qos,
     t.DIAGNOSTICS_TOPIC: diagnostics_qos,
-    t.NMPC_REFERENCE_TOPIC: latched_qos,
+    t.NMPC_REFERENCE_TOPIC: plan_qos,
     t.PLAN_REQUEST_TOPIC: command_qos,
     t.ANCILLARY_PROPOSAL_TOPIC: command_qos,
     t.ANCILLARY_SAMPLE_TOPIC: sample_qos,

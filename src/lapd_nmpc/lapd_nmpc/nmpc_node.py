@@ -74,7 +74,7 @@ class NmpcNode(Node):
         self.last_solve_ms = math.nan
         self.last_plan_at_m = math.nan
 
-        self.plan_pub = self.create_publisher(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, qos.latched_qos())
+        self.plan_pub = self.create_publisher(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, qos.plan_qos())
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, qos.diagnostics_qos())
         self.create_subscription(Float64MultiArray, topics.PLAN_REQUEST_TOPIC, self._on_request, qos.command_qos())
         self.create_timer(1.0, self._publish_diagnostics)

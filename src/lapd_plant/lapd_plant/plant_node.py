@@ -266,6 +266,7 @@ class PlantNode(Node):
             ready = self.cell.poll_sensors(now_s)
         if tripped != self._deadman_tripped:
             self._deadman_tripped = tripped
+            self._publish_diagnostics()  # at once: the laser state changed without a command
             if tripped:
                 self.get_logger().error(
                     f"dead-man: no actuator command for {self.command_timeout_s:g} s (enable "

@@ -134,7 +134,8 @@ class SupervisorConfig:
     sensor_trip_min_s: float = _positive(0.1, "lower bound of the sensor trip limit (the stage fast)", "s")
     sensor_trip_max_s: float = _positive(0.13, "upper bound of the sensor trip limit (the stage slow or at rest)", "s")
     startup_timeout_s: float = _positive(10.0, "how long IDLE tolerates a sensor never seen", "s")
-    proposal_timeout_s: float = _positive(0.5, "largest gap between ancillary proposals in DEPOSIT", "s")
+    # The ancillary answers every sample (200 Hz): a lost ancillary is seen within 150 ms.
+    proposal_timeout_s: float = _positive(0.1, "largest gap between ancillary proposals in DEPOSIT", "s")
     nmpc_timeout_s: float = _positive(0.6, "largest gap between NMPC plans in DEPOSIT, counted from the first "
                                            "melt-pool sample", "s")
     temperature_limit_K: float = _positive(3000.0, "over-temperature interlock", "K")

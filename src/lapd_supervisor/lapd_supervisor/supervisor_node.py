@@ -37,6 +37,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, Vector3Stamped
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
@@ -84,6 +85,8 @@ LOCKSTEP_ANSWER_TIMEOUT_S = 5.0
 STAMP_TOLERANCE_S = 1e-7
 #: How often the NMPC publisher count is queried [s of node clock].
 NMPC_LIVENESS_PERIOD_S = 0.05
+#: The NMPC's plan writer must stay without liveliness this long to count as lost [s].
+NMPC_LOST_CONFIRM_S = 0.015
 
 
 
@@ -206,8 +209,11 @@ class SupervisorNode(Node):
         self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, qos.sensor_qos())
         self.create_subscription(Vector3Stamped, topics.ANCILLARY_PROPOSAL_TOPIC, self._on_proposal,
                                  qos.command_qos())
-        self._plan_sub = self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan,
-                                                  qos.latched_qos())
+        # The plan writer's liveliness lease (qos.plan_qos): a killed NMPC is seen within the
+        # lease, not at the next plan (once per millimetre of track).
+        self._plan_sub = self.create_subscription(
+            Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.plan_qos(),
+            event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_plan_liveliness))
 
         for name, handler in ((topics.START_SERVICE, self.supervisor.start),
                               (topics.STOP_SERVICE, self.supervisor.stop),
@@ -216,6 +222,9 @@ class SupervisorNode(Node):
             self.create_service(Trigger, name, self._service(handler))
 
     def _init_bookkeeping(self) -> None:
+        self._last_stamps: dict[str, float] = {}
+        self._stale_samples: collections.Counter[str] = collections.Counter()
+        self._nmpc_lost_since: float | None = None
         self._last_enable: bool | None = None
         self._last_power: float | None = None
         self._last_speed: float | None = None
@@ -223,6 +232,7 @@ class SupervisorNode(Node):
         self._reported_transitions = 0
         self._plan_seen = False
         self._was_holding = False
+        self._nmpc_present = True
         self._next_liveness_s = 0.0
         self._auto_started = False
         self._auto_start_refusal = ""
@@ -253,7 +263,25 @@ class SupervisorNode(Node):
 
     # ------------------------------------------------------------ helpers
     def _now(self) -> float:
+        """The state machine's clock: in real time CLOCK_MONOTONIC (a step of the system clock
+        neither fires nor disables a watchdog); in lockstep the simulated clock."""
+        clock = self.get_clock() if self._lockstep else self._steady
+        return clock.now().nanoseconds * 1e-9
+
+    def _system_now(self) -> float:
+        """The node clock the sensor stamps are on (system time in real time) [s]."""
         return self.get_clock().now().nanoseconds * 1e-9
+
+    def _advanced(self, sensor: str, stamp: float) -> bool:
+        """Whether a sample's stamp advanced past the last one of its sensor.  A sample whose
+        stamp does not advance (a stuck driver re-sending its last sample) is stale: it does
+        not feed the watchdog (freshness by stamp, not by arrival)."""
+        last = self._last_stamps.get(sensor)
+        if last is not None and stamp <= last + STAMP_TOLERANCE_S:
+            self._stale_samples[sensor] += 1
+            return False
+        self._last_stamps[sensor] = stamp
+        return True
 
     def _service(self, handler):
         def callback(request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -343,8 +371,10 @@ class SupervisorNode(Node):
         now = self._now()
         sup = self.supervisor
         if self._plan_seen and now >= self._next_liveness_s:
-            sup.set_nmpc_alive(self.count_publishers(topics.NMPC_REFERENCE_TOPIC) > 0)
+            self._nmpc_present = self.count_publishers(topics.NMPC_REFERENCE_TOPIC) > 0
             self._next_liveness_s = now + NMPC_LIVENESS_PERIOD_S
+        if self._plan_seen:
+            sup.set_nmpc_alive(self._nmpc_present and not self._nmpc_lost())
         self._try_auto_start(now)
         sent = self._publish_command(sup.step(now), force, assert_all)
         self._publish_state()
@@ -370,7 +400,8 @@ class SupervisorNode(Node):
         except (ValueError, TypeError) as exc:
             self._bad(topics.PYROMETER_TOPIC, exc)
             return
-        self.supervisor.on_temperature(kelvin, self._now())
+        if self._advanced("temperature", stamp) or self._lockstep:
+            self.supervisor.on_temperature(kelvin, self._now())
         if self._lockstep:
             if any(_same(stamp, done) for done in self._done_stamps):
                 # A re-published sample (the plant missed our answer): answer again, do not re-run.
@@ -383,11 +414,12 @@ class SupervisorNode(Node):
 
     def _on_height(self, msg: PointStamped) -> None:
         try:
-            height, _position, _stamp = packing.height_from_msg(msg)
+            height, _position, stamp = packing.height_from_msg(msg)
         except (ValueError, TypeError) as exc:
             self._bad(topics.CCD_TOPIC, exc)
             return
-        self.supervisor.on_height(height, self._now())
+        if self._advanced("height", stamp) or self._lockstep:
+            self.supervisor.on_height(height, self._now())
 
     def _on_stage(self, msg: JointState) -> None:
         try:
@@ -395,7 +427,8 @@ class SupervisorNode(Node):
         except (ValueError, TypeError) as exc:
             self._bad(topics.STAGE_TOPIC, exc)
             return
-        self.supervisor.on_stage(position, velocity, self._now())
+        if self._advanced("stage", stamp) or self._lockstep:
+            self.supervisor.on_stage(position, velocity, self._now())
         self._stage_stamp = stamp
         if self._lockstep:
             self._try_answer()
@@ -414,7 +447,20 @@ class SupervisorNode(Node):
             # forward at once: the watchdog period is no part of the loop delay
             if self._tick() and self.supervisor.state is State.DEPOSIT:
                 # The stamp is the measurement's time on the node clock (see loop_latency).
-                self.loop_latency.record(self._now() - stamp)
+                self.loop_latency.record(self._system_now() - stamp)
+
+    def _on_plan_liveliness(self, info) -> None:
+        if info.alive_count == 0 and info.not_alive_count > 0:
+            if self._nmpc_lost_since is None:
+                self._nmpc_lost_since = time.monotonic()
+        elif info.alive_count > 0:
+            self._nmpc_lost_since = None
+
+    def _nmpc_lost(self) -> bool:
+        """The NMPC's plan writer lost its liveliness for NMPC_LOST_CONFIRM_S (a loaded machine
+        can miss one assertion by a millisecond or two: that is no lost NMPC)."""
+        since = self._nmpc_lost_since
+        return since is not None and time.monotonic() - since >= NMPC_LOST_CONFIRM_S
 
     def _on_plan(self, _msg: Float64MultiArray) -> None:
         self._plan_seen = True
@@ -521,6 +567,7 @@ class SupervisorNode(Node):
             "position_m": sup.position_m if sup.position_m is not None else "",
             "transitions": len(sup.transitions),
             "bad_messages": self._bad_messages,
+            "stale_stamp_samples": sum(self._stale_samples.values()),
             "foreign_actuator_publishers": self._rogue_count,
             "lockstep": self._lockstep,
             "holding": sup.holding,
@@ -540,7 +587,7 @@ class SupervisorNode(Node):
             values["loop_latency_samples"] = latency["samples"]
             values["loop_latency_rejected"] = self.loop_latency.rejected
         status = packing.diagnostic_status(NODE_NAME, level, message, values)
-        self._diag_pub.publish(packing.diagnostic_array([status], max(self._now(), 0.0)))
+        self._diag_pub.publish(packing.diagnostic_array([status], max(self._system_now(), 0.0)))
 
     # ------------------------------------------------------------ shutdown
     def publish_safe(self) -> None:
