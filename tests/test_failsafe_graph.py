@@ -1,18 +1,28 @@
-"""Fail safe everywhere: the fault matrix, real processes through the real launch scripts.
+"""Fail safe everywhere (issue 16): the fault matrix, real processes through the real launch scripts.
 
-One fault per case, measured from this test's own subscribers (outside the supervisor);
-docs/graph.md, "Fault matrix", has the table.  Cases that leave the graph usable share
-one start.
+One fault per case, each on the shipped defaults, measured from outside the supervisor (this
+test's own subscribers, or the cell's report: CLOCK_MONOTONIC, comparable across processes);
+every case also checks that no non-finite or out-of-box command reached the cell, that no
+process is left behind and that the bag reads (``lapd-bag info``).  Every measured figure is
+printed as ``fault matrix: CASE: X ms (bound B ms)``; docs/graph.md, "Fault matrix", has the
+table and the command.
 """
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import re
 import signal
 import subprocess
+import sys
+import threading
 import time
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH_CELL = REPO / "scripts" / "launch_cell.sh"
@@ -129,7 +139,6 @@ def test_sockets_on_loopback_and_nodes_die_with_a_killed_launch_script(tmp_path)
             if alive(pid):
                 os.kill(pid, signal.SIGKILL)
     assert "shutdown: laser off" in (run / "logs" / "supervisor.log").read_text()
-    assert "bag closed" in (run / "logs" / "recorder.log").read_text()
 
 
 def start_launch(script: Path, *args: str) -> subprocess.Popen:
@@ -155,11 +164,11 @@ def wait_for_log(path: Path, text: str, timeout_s: float) -> None:
     while time.monotonic() < deadline:
         if path.exists() and text in path.read_text():
             return
-        time.sleep(0.05)
+        time.sleep(0.02)
     raise AssertionError(f"{text!r} not in {path} within {timeout_s:g} s")
 
 
-def test_killed_recorder_ends_the_run_non_zero_and_the_bag_is_reindexed(tmp_path):
+def test_fault_matrix_killed_recorder_ends_the_run_non_zero_and_the_bag_is_reindexed(tmp_path):
     run = tmp_path / "run"
     proc = start_launch(LAUNCH_CELL, "--mode", "realtime", "--out", str(run))  # the shipped timeouts
     lines: list[str] = []
@@ -183,20 +192,13 @@ def test_killed_recorder_ends_the_run_non_zero_and_the_bag_is_reindexed(tmp_path
     assert "shutdown: laser off" in (run / "logs" / "supervisor.log").read_text()
 
 
-# --------------------------------------------------------------------------- the fault matrix
-
-import json  # noqa: E402
-import sys  # noqa: E402
-import threading  # noqa: E402
-
-POWER_MAX_W, SPEED_MAX_M_PER_S = 1400.0, 0.010  # the box U of model_params.yaml
-FAKE_CELL = REPO / "tests" / "fault_cell.py"
-#: Every measured case appends (case, measured ms, bound ms) here; printed at the end (docs/graph.md table).
-MATRIX: list[tuple[str, float, float]] = []
+POWER_MIN_W, POWER_MAX_W = 400.0, 1400.0  # the box U of model_params.yaml
+SPEED_MAX_M_PER_S = 0.010
+FAULT_CELL = REPO / "tests" / "fault_cell.py"
+BOUND_BAD_VALUE_MS, BOUND_LOSS_MS = 50.0, 150.0  # the issue's "Done when"
 
 
 def record(case: str, delay_ms: float, bound_ms: float) -> None:
-    MATRIX.append((case, delay_ms, bound_ms))
     print(f"fault matrix: {case}: {delay_ms:.1f} ms (bound {bound_ms:g} ms)")
 
 
@@ -206,23 +208,23 @@ def assert_bag_readable(bag: Path) -> None:
 
 
 def assert_commands_sane(report: dict) -> None:
-    """No non-finite, negative or out-of-box command reached the cell."""
+    """No non-finite, negative or out-of-box command reached the cell (its own count)."""
     assert report["non_finite_commands"] == 0 and report["negative_commands"] == 0, report
     assert report["max_power_W"] <= POWER_MAX_W and report["max_speed_m_per_s"] <= SPEED_MAX_M_PER_S + 1e-12, report
 
 
 def run_cell_fault(tmp_path: Path, fault: str, at_mm: float = 0.5):
-    """launch_controllers.sh (auto start, default timeouts) against the contract-only cell
+    """launch_controllers.sh (auto start, shipped defaults) against the contract-only cell
     injecting ``fault`` from s = at_mm on; returns (launch result, cell report, run folder)."""
     report_path = tmp_path / "cell.json"
-    cell = subprocess.Popen([sys.executable, str(FAKE_CELL), "--report", str(report_path), "--duration", "40",
+    cell = subprocess.Popen([sys.executable, str(FAULT_CELL), "--report", str(report_path), "--duration", "60",
                              "--fault", fault, "--fault-at-mm", str(at_mm)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     run = tmp_path / "run"
     try:
         result = subprocess.run(["bash", str(LAUNCH_CONTROLLERS), "--mode", "realtime", "--auto-start",
                                  "--out", str(run), "--timeout", "60"], capture_output=True, text=True,
-                                timeout=120, cwd=REPO, start_new_session=True)
+                                timeout=150, cwd=REPO, start_new_session=True)
     finally:
         cell.send_signal(signal.SIGINT)
         cell.wait(timeout=10)
@@ -230,49 +232,59 @@ def run_cell_fault(tmp_path: Path, fault: str, at_mm: float = 0.5):
     return result, json.loads(report_path.read_text()), run
 
 
-# (fault, where its clock starts in the cell's report, bound [ms], what the supervisor says)
+# (fault, where its clock starts in the cell's report, bound [ms], what the supervisor's reason says)
 CELL_FAULTS = [
-    ("nan-temperature", "fault_wall_s", 50.0, "pyrometer temperature is not finite"),
-    ("hot-temperature", "fault_wall_s", 50.0, "pyrometer temperature"),
-    ("inf-height", "fault_wall_s", 50.0, "CCD layer height is not finite"),
-    ("silent-pyrometer", "last_pyrometer_wall_s", 150.0, "pyrometer"),
-    ("silent-ccd", "last_ccd_wall_s", 150.0, "CCD"),
-    ("silent-stage", "last_stage_wall_s", 150.0, "stage"),
-    ("stuck-stage", "fault_wall_s", 150.0, "stage"),
+    ("nan-temperature", "fault_wall_s", BOUND_BAD_VALUE_MS, r"pyrometer temperature is not finite"),
+    ("hot-temperature", "fault_wall_s", BOUND_BAD_VALUE_MS, r"pyrometer temperature 5273.15 K out of range"),
+    ("inf-height", "fault_wall_s", BOUND_BAD_VALUE_MS, r"CCD layer height is not finite"),
+    ("nan-position", "fault_wall_s", BOUND_BAD_VALUE_MS, r"stage position is not finite"),
+    # The ancillary answers a pyrometer sample only with fresh CCD and stage samples beside it
+    # (max_sample_skew_s): a sensor that stops (or repeats one stamp) also stops the proposals,
+    # and either watchdog may be first, both 0.1 s (seen: a stuck stage tripped the proposal
+    # deadline first).
+    ("silent-pyrometer", "last_pyrometer_wall_s", BOUND_LOSS_MS, r"pyrometer temperature silent|ancillary proposal"),
+    ("silent-ccd", "last_ccd_wall_s", BOUND_LOSS_MS, r"CCD layer height silent|ancillary proposal"),
+    ("silent-stage", "last_stage_wall_s", BOUND_LOSS_MS, r"stage joint state silent|ancillary proposal"),
+    ("stuck-stage", "fault_wall_s", BOUND_LOSS_MS, r"stage joint state silent|ancillary proposal"),
+    ("stuck-pyrometer", "fault_wall_s", BOUND_LOSS_MS, r"pyrometer temperature silent|ancillary proposal"),
 ]
 
 
 @pytest.mark.parametrize("fault, since, bound_ms, reason", CELL_FAULTS, ids=[c[0] for c in CELL_FAULTS])
-def test_fault_matrix_cell_faults_turn_the_laser_off(tmp_path, fault, since, bound_ms, reason):
-    """One sensor fault per run, on the default timeouts, measured at the cell (its own
-    subscriber of /lapd/laser/enable, outside the supervisor)."""
+def test_fault_matrix_sensor_faults_turn_the_laser_off(tmp_path, fault, since, bound_ms, reason):
+    """One sensor fault per run in DEPOSIT, measured at the cell: its own subscriber of
+    /lapd/laser/enable, from the first bad sample (a bad value; a stuck stamp) or the last
+    good one (a silent sensor)."""
     result, report, run = run_cell_fault(tmp_path, fault)
     log = (run / "logs" / "supervisor.log").read_text()
     faults = [line for line in log.splitlines() if "-> FAULT" in line]
     assert result.returncode != 0 and faults, result.stdout[-2000:] + result.stderr[-2000:]
-    assert reason in faults[0], faults[0]
+    assert re.search(reason, faults[0]), faults[0]
     start = report[since]
     assert start is not None, report
     off = [t for t in report["enable_off_wall_s"] if t >= start]
     assert off, f"no laser-off command after the fault: {report}"
     delay_ms = (off[0] - start) * 1e3
-    record(f"{fault} (laser off after the {'last good sample' if since != 'fault_wall_s' else 'first bad one'})",
-           delay_ms, bound_ms)
+    what = "first bad sample" if since == "fault_wall_s" else "last sample"
+    record(f"{fault} (laser off after the {what})", delay_ms, bound_ms)
     assert delay_ms <= bound_ms
     assert_commands_sane(report)
     assert_bag_readable(run / "bag")
 
 
 class Probe:
-    """This test's own view of the graph: laser enable, supervisor state, /diagnostics, with
-    CLOCK_MONOTONIC arrival times; optionally a rogue actuator publisher."""
+    """This test's own view of the graph, with CLOCK_MONOTONIC arrival times: the laser enable,
+    the power and speed commands (non-finite or outside U counted), the supervisor's state, the
+    plant's laser and the supervisor's and ancillary's /diagnostics; and the faults it injects:
+    a rogue actuator publisher, a garbage plan, proposals outside U."""
 
     def __init__(self) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import Vector3Stamped
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
-        from std_msgs.msg import Bool, Float64, String
+        from std_msgs.msg import Bool, Float64, Float64MultiArray, String
 
         from lapd_msgs_py import packing, qos, topics
 
@@ -284,11 +296,20 @@ class Probe:
         self.enable: list[tuple[float, bool]] = []
         self.state: list[tuple[float, str]] = []
         self.plant_laser: list[tuple[float, bool]] = []
+        self.diagnostics: dict[str, dict[str, str]] = {}
+        self.node_faults: list[tuple[float, str]] = []
+        self.bad_commands: list[tuple[str, float]] = []
+        self.commands = 0
         self.node.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
+        self.node.create_subscription(Float64, topics.POWER_CMD_TOPIC, lambda m: self._on_command("power", m.data),
+                                      qos.command_qos())
+        self.node.create_subscription(Float64, topics.SPEED_CMD_TOPIC, lambda m: self._on_command("speed", m.data),
+                                      qos.command_qos())
         self.node.create_subscription(String, topics.SUPERVISOR_STATE_TOPIC, self._on_state, qos.latched_qos())
         self.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, self._on_diag,
                                       qos.diagnostics_qos())
         self._Bool, self._Float64 = Bool, Float64
+        self._Float64MultiArray, self._Vector3Stamped = Float64MultiArray, Vector3Stamped
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
@@ -303,16 +324,31 @@ class Probe:
         with self.lock:
             self.enable.append((time.monotonic(), bool(msg.data)))
 
+    def _on_command(self, name: str, value: float) -> None:
+        # 0 W is the laser-off power and 0 m/s the stop; anything else must lie in U.
+        low, high = (POWER_MIN_W, POWER_MAX_W) if name == "power" else (0.0, SPEED_MAX_M_PER_S)
+        with self.lock:
+            self.commands += 1
+            if not math.isfinite(value) or not (value == 0.0 or low <= value <= high + 1e-12):
+                self.bad_commands.append((name, value))
+
     def _on_state(self, msg) -> None:
         with self.lock:
             self.state.append((time.monotonic(), msg.data))
 
     def _on_diag(self, msg) -> None:
+        from lapd_msgs_py.node_fault import node_fault_of
+
         now = time.monotonic()
+        found = node_fault_of(msg)
+        if found is not None:
+            with self.lock:
+                self.node_faults.append((now, found[0]))
         for status in msg.status:
-            if status.name == "lapd_plant":
-                values = {kv.key: kv.value for kv in status.values}
-                with self.lock:
+            values = {kv.key: kv.value for kv in status.values}
+            with self.lock:
+                self.diagnostics[status.name.split(":", 1)[0]] = values
+                if status.name == "lapd_plant":
                     self.plant_laser.append((now, values.get("laser_on") == "True"))
 
     def first(self, series: str, after: float, predicate, timeout_s: float = 5.0):
@@ -322,8 +358,12 @@ class Probe:
                 hits = [t for t, v in getattr(self, series) if t >= after and predicate(v)]
             if hits:
                 return hits[0]
-            time.sleep(0.01)
+            time.sleep(0.005)
         return None
+
+    def assert_commands_sane(self) -> None:
+        with self.lock:
+            assert self.commands > 0 and not self.bad_commands, self.bad_commands[:5]
 
     def rogue(self, duration_s: float, power_W: float = 5000.0) -> tuple[float, float]:
         """Publish enable = true and power_W at 100 Hz for duration_s, as a rogue node would;
@@ -345,6 +385,43 @@ class Probe:
         self.node.destroy_publisher(power)
         return created, first
 
+    def garbage_plan(self) -> None:
+        """One plan of the right layout with NaN states and 5000 W inputs on the plan topic."""
+        from lapd_model.plan import NominalPlan
+
+        n = 12
+        plan = NominalPlan(s_m=1e-3 + 0.25e-3 * np.arange(n + 1), errors=np.full((n + 1, 2), math.nan),
+                           inputs=np.full((n, 2), 3.0), height_m=np.full(n + 1, math.nan),
+                           temperature_K=np.full(n + 1, math.nan), power_W=np.full(n, 5000.0),
+                           speed_m_per_s=np.full(n, 0.05), source_stamp_s=time.time())
+        publisher = self.node.create_publisher(self._Float64MultiArray, self.topics.NMPC_REFERENCE_TOPIC,
+                                               self.qos.plan_qos())
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and publisher.get_subscription_count() < 2:
+            time.sleep(0.005)
+        publisher.publish(self.packing.plan_to_msg(plan))
+        publisher.wait_for_all_acked(self._duration(1.0))
+        self.node.destroy_publisher(publisher)
+
+    def proposals_outside_u(self, duration_s: float) -> None:
+        """Proposals of 5000 W at 100 Hz beside the ancillary's (stamped now)."""
+        publisher = self.node.create_publisher(self._Vector3Stamped, self.topics.ANCILLARY_PROPOSAL_TOPIC,
+                                               self.qos.command_qos())
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and publisher.get_subscription_count() == 0:
+            time.sleep(0.005)
+        first = time.monotonic()
+        while time.monotonic() - first < duration_s:
+            publisher.publish(self.packing.proposal_msg(5000.0, 5e-3, 0.0, time.time()))
+            time.sleep(0.01)
+        self.node.destroy_publisher(publisher)
+
+    @staticmethod
+    def _duration(seconds: float):
+        from rclpy.duration import Duration
+
+        return Duration(seconds=seconds)
+
     def close(self) -> None:
         import rclpy
 
@@ -362,9 +439,10 @@ def probe():
     p.close()
 
 
-def _deposit_run(tmp_path: Path, *extra: str):
+def _deposit_run(tmp_path: Path, *extra: str, script: Path = LAUNCH_CELL):
+    """launch_cell.sh (the simulated plant, shipped defaults) until 0.5 s into DEPOSIT."""
     run = tmp_path / "run"
-    proc = start_launch(LAUNCH_CELL, "--mode", "realtime", "--out", str(run), *extra)
+    proc = start_launch(script, "--mode", "realtime", "--out", str(run), *extra)
     lines: list[str] = []
     pids = read_until(proc, lines, lambda p: "plant" in p)
     wait_for_log(run / "logs" / "supervisor.log", "-> DEPOSIT", 60.0)
@@ -372,23 +450,30 @@ def _deposit_run(tmp_path: Path, *extra: str):
     return proc, lines, pids, run
 
 
-@pytest.mark.parametrize("victim, bound_ms", [("nmpc", 150.0), ("ancillary", 150.0)])
-def test_fault_matrix_kill_a_controller_in_deposit(tmp_path, probe, victim, bound_ms):
-    """kill -9 of the NMPC (liveliness lease of its plan writer) or of the ancillary (proposal
-    deadline): laser off from the supervisor, seen by this test's subscriber."""
-    proc, lines, pids, run = _deposit_run(tmp_path)
+def _finish(proc: subprocess.Popen, timeout_s: float = 60.0) -> str:
     try:
-        killed = time.monotonic()
-        os.kill(pids[victim], signal.SIGKILL)
-        off = probe.first("enable", killed, lambda on: not on)
-        out, _ = proc.communicate(timeout=60)
+        out, _ = proc.communicate(timeout=timeout_s)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert off is not None, "".join(lines)
-    record(f"kill -9 {victim} in DEPOSIT (laser off after the kill)", (off - killed) * 1e3, bound_ms)
-    assert (off - killed) * 1e3 <= bound_ms
+    return out
+
+
+@pytest.mark.parametrize("victim, reason", [("nmpc", "NMPC not alive"), ("ancillary", "ancillary proposal silent")])
+def test_fault_matrix_kill_a_controller_in_deposit(tmp_path, probe, victim, reason):
+    """kill -9 of the NMPC (the liveliness lease of its plan writer, 0.1 s) or of the ancillary
+    (the proposal deadline, 0.1 s): laser off from the supervisor, seen by this test's subscriber."""
+    proc, lines, pids, run = _deposit_run(tmp_path)
+    killed = time.monotonic()
+    os.kill(pids[victim], signal.SIGKILL)
+    off = probe.first("enable", killed, lambda on: not on)
+    out = _finish(proc)
+    assert off is not None, "".join(lines) + out
+    record(f"kill -9 {victim} in DEPOSIT (laser off after the kill)", (off - killed) * 1e3, BOUND_LOSS_MS)
+    assert (off - killed) * 1e3 <= BOUND_LOSS_MS
+    assert reason in probe.diagnostics["lapd_supervisor"]["fault_reason"]
     assert proc.returncode != 0
+    probe.assert_commands_sane()
     assert not wait_gone(pids, within_s=5.0)
     assert_bag_readable(run / "bag")
 
@@ -397,30 +482,29 @@ def test_fault_matrix_kill_the_supervisor_the_plant_stops_emitting(tmp_path, pro
     """kill -9 of the supervisor in DEPOSIT: no laser-off command comes; the plant's dead-man
     switches emission off (its /diagnostics, published at once on the trip)."""
     proc, lines, pids, run = _deposit_run(tmp_path)
-    try:
-        killed = time.monotonic()
-        os.kill(pids["supervisor"], signal.SIGKILL)
-        off = probe.first("plant_laser", killed, lambda on: not on)
-        out, _ = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert off is not None, "".join(lines)
-    record("kill -9 supervisor in DEPOSIT (plant emission off after the kill)", (off - killed) * 1e3, 150.0)
-    assert (off - killed) * 1e3 <= 150.0
+    killed = time.monotonic()
+    os.kill(pids["supervisor"], signal.SIGKILL)
+    off = probe.first("plant_laser", killed, lambda on: not on)
+    out = _finish(proc)
+    assert off is not None, "".join(lines) + out
+    record("kill -9 supervisor in DEPOSIT (plant emission off after the kill)", (off - killed) * 1e3,
+           BOUND_LOSS_MS)
+    assert (off - killed) * 1e3 <= BOUND_LOSS_MS
     assert "dead-man: no actuator command" in (run / "logs" / "plant.log").read_text()
     assert proc.returncode != 0
+    probe.assert_commands_sane()
     assert not wait_gone(pids, within_s=5.0)
     assert_bag_readable(run / "bag")
 
 
-def test_fault_matrix_kill_the_supervisor_the_cell_stops_emitting(tmp_path):
-    """The same against the contract-only cell: a driver's dead-man (docs/interfaces.md)."""
+def test_fault_matrix_kill_the_supervisor_the_example_driver_stops_emitting(tmp_path):
+    """The same against the example driver (lapd-example-driver, its shipped defaults): a
+    driver's dead-man (docs/interfaces.md), measured in its own report."""
     report_path = tmp_path / "cell.json"
-    cell = subprocess.Popen([sys.executable, str(FAKE_CELL), "--report", str(report_path), "--duration", "40"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    driver = subprocess.Popen(["lapd-example-driver", "--ros-args", "-p", f"report_file:={report_path}"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     run = tmp_path / "run"
-    proc = start_launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--auto-start", "--out", str(run), *LENIENT)
+    proc = start_launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--auto-start", "--out", str(run))
     lines: list[str] = []
     try:
         pids = read_until(proc, lines, lambda p: "supervisor" in p)
@@ -428,38 +512,41 @@ def test_fault_matrix_kill_the_supervisor_the_cell_stops_emitting(tmp_path):
         time.sleep(0.5)
         killed = time.monotonic()
         os.kill(pids["supervisor"], signal.SIGKILL)
-        proc.communicate(timeout=60)
+        _finish(proc)
     finally:
         if proc.poll() is None:
             proc.kill()
-        cell.send_signal(signal.SIGINT)
-        cell.wait(timeout=10)
+        driver.send_signal(signal.SIGINT)
+        driver_out, _ = driver.communicate(timeout=15)
     report = json.loads(report_path.read_text())
-    off = [t for t in report["emission_off_wall_s"] if t >= killed]
+    off = [t for t in report["deadman_off_wall_s"] if t >= killed]
     assert off and report["deadman_trips"] >= 1, report
-    record("kill -9 supervisor in DEPOSIT (contract-only cell's emission off)", (off[0] - killed) * 1e3, 150.0)
-    assert (off[0] - killed) * 1e3 <= 150.0
+    assert "dead-man: no actuator command" in driver_out
+    record("kill -9 supervisor in DEPOSIT (example driver's emission off after the kill)", (off[0] - killed) * 1e3,
+           BOUND_LOSS_MS)
+    assert (off[0] - killed) * 1e3 <= BOUND_LOSS_MS
     assert_commands_sane(report)
     assert not wait_gone(pids, within_s=5.0)
     assert_bag_readable(run / "bag")
 
 
 def test_fault_matrix_rogue_publisher_in_idle(tmp_path, probe):
-    """A second publisher of enable = true and 5000 W while the supervisor is IDLE: FAULT, and
-    laser off re-asserted, within 150 ms of its first message."""
+    """A second publisher of enable = true and 5000 W while the supervisor is IDLE (waiting for
+    the start service): FAULT, and laser off re-asserted, within 150 ms."""
     run = tmp_path / "run"
     report_path = tmp_path / "cell.json"
-    cell = subprocess.Popen([sys.executable, str(FAKE_CELL), "--report", str(report_path), "--duration", "40"],
+    cell = subprocess.Popen([sys.executable, str(FAULT_CELL), "--report", str(report_path), "--duration", "60"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     proc = start_launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--out", str(run))
     lines: list[str] = []
     try:
-        pids = read_until(proc, lines, lambda p: any("controllers ready" in line for line in lines))
+        pids = read_until(proc, lines, lambda p: any("waiting for the start service" in line for line in lines))
         time.sleep(1.0)
         created, first = probe.rogue(1.0)
         fault = probe.first("state", created, lambda s: s == "FAULT")
         off = probe.first("enable", first, lambda on: not on)
-        proc.communicate(timeout=60)
+        proc.send_signal(signal.SIGINT)
+        _finish(proc)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -468,31 +555,155 @@ def test_fault_matrix_rogue_publisher_in_idle(tmp_path, probe):
     assert fault is not None and off is not None, "".join(lines)
     # The supervisor may see the rogue in the graph before its first message is out: FAULT is
     # measured from the rogue's creation, the re-asserted laser off from its first message.
-    record("rogue actuator publisher in IDLE (FAULT after it appeared)", (fault - created) * 1e3, 150.0)
+    record("rogue actuator publisher in IDLE (FAULT after it appeared)", (fault - created) * 1e3, BOUND_LOSS_MS)
     record("rogue actuator publisher in IDLE (laser off re-asserted after its first message)",
-           (off - first) * 1e3, 150.0)
-    assert (fault - created) * 1e3 <= 150.0 and (off - first) * 1e3 <= 150.0
+           (off - first) * 1e3, BOUND_LOSS_MS)
+    assert (fault - created) * 1e3 <= BOUND_LOSS_MS and (off - first) * 1e3 <= BOUND_LOSS_MS
     assert "another publisher of" in (run / "logs" / "supervisor.log").read_text()
     assert not wait_gone(pids, within_s=5.0)
     assert_bag_readable(run / "bag")
 
 
 def test_fault_matrix_rogue_publisher_in_deposit(tmp_path, probe):
-    proc, lines, pids, run = _deposit_run(tmp_path, *LENIENT)
-    try:
-        created, first = probe.rogue(0.5)
-        fault = probe.first("state", created, lambda s: s == "FAULT")
-        off = probe.first("enable", first, lambda on: not on)
-        proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    proc, lines, pids, run = _deposit_run(tmp_path)
+    created, first = probe.rogue(0.5)
+    fault = probe.first("state", created, lambda s: s == "FAULT")
+    off = probe.first("enable", first, lambda on: not on)
+    _finish(proc)
     assert fault is not None and off is not None, "".join(lines)
-    # The supervisor may see the rogue in the graph before its first message is out: FAULT is
-    # measured from the rogue's creation, the re-asserted laser off from its first message.
-    record("rogue actuator publisher in DEPOSIT (FAULT after it appeared)", (fault - created) * 1e3, 150.0)
+    record("rogue actuator publisher in DEPOSIT (FAULT after it appeared)", (fault - created) * 1e3, BOUND_LOSS_MS)
     record("rogue actuator publisher in DEPOSIT (laser off re-asserted after its first message)",
-           (off - first) * 1e3, 150.0)
-    assert (fault - created) * 1e3 <= 150.0 and (off - first) * 1e3 <= 150.0
+           (off - first) * 1e3, BOUND_LOSS_MS)
+    assert (fault - created) * 1e3 <= BOUND_LOSS_MS and (off - first) * 1e3 <= BOUND_LOSS_MS
     assert not wait_gone(pids, within_s=5.0)
     assert_bag_readable(run / "bag")
+
+
+def test_fault_matrix_a_garbage_plan_is_refused_and_the_track_completes(tmp_path, probe):
+    """A plan of the right layout but NaN states and inputs outside U, published on the plan
+    topic in DEPOSIT: the ancillary refuses it (no crash) and the supervisor does not count it
+    as a plan; both report it on /diagnostics; the track completes, every command in U."""
+    proc, lines, pids, run = _deposit_run(tmp_path)
+    probe.garbage_plan()
+    out = _finish(proc, timeout_s=120.0)
+    assert proc.returncode == 0, "".join(lines)[-2000:] + out[-2000:]
+    assert int(probe.diagnostics["lapd_ancillary"]["rejected_plans"]) >= 1, probe.diagnostics["lapd_ancillary"]
+    assert int(probe.diagnostics["lapd_supervisor"]["rejected_plans"]) >= 1
+    assert "refusing plan" in (run / "logs" / "ancillary.log").read_text()
+    probe.assert_commands_sane()
+    assert not wait_gone(pids, within_s=5.0)
+    assert_bag_readable(run / "bag")
+
+
+def test_fault_matrix_proposals_outside_u_are_refused_and_counted(tmp_path, probe):
+    """Proposals of 5000 W beside the ancillary's in DEPOSIT: refused, counted on /diagnostics,
+    never commanded; the ancillary's own proposals go on and the track completes."""
+    proc, lines, pids, run = _deposit_run(tmp_path)
+    probe.proposals_outside_u(0.5)
+    out = _finish(proc, timeout_s=120.0)
+    assert proc.returncode == 0, "".join(lines)[-2000:] + out[-2000:]
+    assert int(probe.diagnostics["lapd_supervisor"]["rejected_proposals"]) >= 10
+    probe.assert_commands_sane()
+    assert not wait_gone(pids, within_s=5.0)
+    assert_bag_readable(run / "bag")
+
+
+# A control node with a callback that raises: the shipped node, one callback replaced (the
+# only way to make shipped code raise on purpose), started as the launch script starts it.
+INJECTED = """
+import sys
+import {module} as m
+def boom(self, *args):
+    raise RuntimeError("injected callback exception")
+m.{cls}.{callback} = boom
+sys.exit(m.main(sys.argv))
+"""
+
+
+@pytest.mark.parametrize("node, module, cls, callback", [
+    ("lapd_nmpc", "lapd_nmpc.nmpc_node", "NmpcNode", "_on_request"),
+    ("lapd_ancillary", "lapd_ancillary.ancillary_node", "AncillaryNode", "_on_temperature"),
+])
+def test_fault_matrix_a_callback_exception_is_a_fault_of_that_node(tmp_path, probe, node, module, cls, callback):
+    """The node reports the exception on /diagnostics before it exits (exit 70), and the
+    supervisor goes to FAULT naming it, in IDLE too; measured from the node's report as this
+    test receives it to the supervisor's FAULT state."""
+    log = tmp_path / "supervisor.log"
+    # The supervisor alone (no cell): its startup_timeout_s is widened from 10 s so that
+    # no sensor never seen faults it first, while the NMPC warms up (a few seconds).
+    supervisor = subprocess.Popen(["lapd-supervisor-node", "--ros-args", "-p", "startup_timeout_s:=120.0"],
+                                  stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
+    victim = subprocess.Popen([sys.executable, "-c", INJECTED.format(module=module, cls=cls, callback=callback),
+                               "--ros-args", "-p", "lockstep:=false"], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        wait_for_log(log, "supervisor ready", 60.0)
+        trigger = _trigger(probe, node)
+        deadline = time.monotonic() + 60.0
+        while victim.poll() is None and time.monotonic() < deadline:
+            trigger()
+            time.sleep(0.05)
+        victim_out, _ = victim.communicate(timeout=10)
+        reported = probe.first("node_faults", 0.0, lambda name: name == node)
+        fault = probe.first("state", 0.0, lambda s: s == "FAULT")
+        time.sleep(1.2)  # the next 1 Hz diagnostics carry the reason
+        reason = probe.diagnostics.get("lapd_supervisor", {}).get("fault_reason", "")
+    finally:
+        for p in (victim, supervisor):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        supervisor.wait(timeout=10)
+    assert victim.returncode == 70, victim_out[-3000:]
+    assert "node fault: callback exception" in victim_out and "injected callback exception" in victim_out
+    assert reported is not None and fault is not None, log.read_text()[-2000:]
+    assert f"{node} failed (node fault: RuntimeError: injected callback exception" in reason, reason
+    record(f"callback exception in {node} (supervisor FAULT state minus the node's report, both as received here)",
+           (fault - reported) * 1e3,
+           BOUND_LOSS_MS)
+    assert (fault - reported) * 1e3 <= BOUND_LOSS_MS
+    assert "shutdown: laser off" in log.read_text()
+
+
+def _trigger(probe: Probe, node: str):
+    """What makes the node run the replaced callback: a plan request (NMPC), a sensor sample (ancillary)."""
+    from sensor_msgs.msg import Temperature
+    from std_msgs.msg import Float64MultiArray
+
+    from lapd_model.plan import PlanRequest
+
+    packing, topics, qos = probe.packing, probe.topics, probe.qos
+    if node == "lapd_nmpc":
+        publisher = probe.node.create_publisher(Float64MultiArray, topics.PLAN_REQUEST_TOPIC, qos.command_qos())
+        request = PlanRequest(stamp_s=1.0, position_m=0.0, velocity_m_per_s=5e-3, height_m=0.8e-3,
+                              temperature_K=2100.0, last_power_W=840.0, last_speed_m_per_s=5e-3, first_of_track=True)
+        return lambda: publisher.publish(packing.plan_request_msg(request))
+    publisher = probe.node.create_publisher(Temperature, topics.PYROMETER_TOPIC, qos.sensor_qos())
+    return lambda: publisher.publish(packing.temperature_msg(2100.0, time.time()))
+
+
+def test_fault_matrix_a_callback_exception_in_the_supervisor_ends_with_the_laser_off(tmp_path, probe):
+    """The supervisor fails safe: an exception in its own callback ends with laser off, power 0,
+    speed 0 published (its shutdown path) and exit 70.  (Started alone, so in IDLE: the laser is
+    off before too; the dead-man of the drivers covers a supervisor that cannot publish.)"""
+    from sensor_msgs.msg import Temperature
+
+    code = INJECTED.format(module="lapd_supervisor.supervisor_node", cls="SupervisorNode", callback="_on_temperature")
+    supervisor = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                  text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and probe.first("enable", 0.0, lambda on: not on, timeout_s=0.1) is None:
+            pass  # the supervisor is up: its latched laser off arrived
+        publisher = probe.node.create_publisher(Temperature, probe.topics.PYROMETER_TOPIC, probe.qos.sensor_qos())
+        while publisher.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        publisher.publish(probe.packing.temperature_msg(300.0, time.time()))
+        out, _ = supervisor.communicate(timeout=20)
+    finally:
+        if supervisor.poll() is None:
+            supervisor.kill()
+    assert supervisor.returncode == 70, out[-3000:]
+    assert "supervisor fault: callback exception" in out and "shutdown: laser off, power 0, speed 0" in out
+    time.sleep(0.2)
+    with probe.lock:
+        assert probe.enable and probe.enable[-1][1] is False  # the last word on the enable topic

@@ -240,6 +240,10 @@ def test_sigterm_in_deposit_switches_laser_off(graph, tmp_path):
     ("ignition_margin:=0.5", "ignition_margin = 0.5: must be a number >= 1"),
     ("sensor_trip_min_s:=0.01", "sensor_trip_min_s = 0.01: must be at least sensor_timeout_s"),
     ("realtime_priority:=-3", "realtime_priority = -3: must be an integer in [0, 99]"),
+    # every limit and timeout is bounded (issue 16)
+    ("sensor_trip_max_s:=60.0", "sensor_trip_max_s = 60.0: must be a number in (0, 10]"),
+    ("temperature_limit_K:=9000.0", "temperature_limit_K = 9000.0: must be a number in (0, 5000]"),
+    ("watchdog_rate_hz:=5.0", "watchdog_rate_hz = 5.0: must be a number in [50, 10000]"),
     # in real time nobody publishes /clock: a supervisor on sim time would never time out
     ("use_sim_time:=true", "use_sim_time = True: refused in real time"),
 ])

@@ -188,19 +188,26 @@ def test_start_refused_without_sensors():
 # ----------------------------------------------------------------- clamping and rate limits
 
 
-@pytest.mark.parametrize("proposal, expected", [
-    ((2000.0, V), (1400.0, V)),
-    ((100.0, V), (400.0, V)),
-    ((900.0, 50e-3), (900.0, 10e-3)),
-    ((900.0, 0.0), (900.0, 2e-3)),
-])
-def test_proposal_clamped_to_actuator_box(proposal, expected):
-    rig = in_deposit(max_power_rate_W_per_s=1e9, max_speed_rate_m_per_s2=1e9)
+@pytest.mark.parametrize("proposal", [(2000.0, V), (100.0, V), (900.0, 50e-3), (900.0, 0.0)])
+def test_a_proposal_outside_the_actuator_box_is_refused(proposal):
+    """A controller clips to U: a proposal outside it is refused and counted (issue 16), the
+    command stays at the last proposal used, inside U."""
+    rig = in_deposit(max_power_rate_W_per_s=1e6, max_speed_rate_m_per_s2=100.0)
+    rig.advance()  # at the rig's proposal, (900 W, 5 mm/s)
     rig.proposal = proposal
     command = rig.advance()
     assert command.laser_enable
-    assert command.power_W == pytest.approx(expected[0])
-    assert command.speed_m_per_s == pytest.approx(expected[1])
+    assert (command.power_W, command.speed_m_per_s) == pytest.approx((900.0, V))
+    assert rig.sup.counters["rejected_proposal"] >= 1 and "outside U" in rig.sup.last_rejection
+
+
+@pytest.mark.parametrize("proposal", [(1400.0, 10e-3), (400.0, 2e-3)])
+def test_a_proposal_on_the_edge_of_the_box_is_commanded(proposal):
+    rig = in_deposit(max_power_rate_W_per_s=1e6, max_speed_rate_m_per_s2=100.0)
+    rig.proposal = proposal
+    command = rig.advance()
+    assert (command.power_W, command.speed_m_per_s) == pytest.approx(proposal)
+    assert rig.sup.counters["rejected_proposal"] == 0
 
 
 def test_rate_limits():
@@ -375,7 +382,7 @@ def test_trip_limit_is_the_time_to_travel_half_a_millimetre(speed, trip):
 
 @pytest.mark.parametrize("sensor", ["temperature", "height", "stage"])
 def test_a_60_ms_gap_holds_the_commands_and_does_not_fault(sensor):
-    rig = in_deposit(max_power_rate_W_per_s=1e9)
+    rig = in_deposit(max_power_rate_W_per_s=1e6)
     for _ in range(5):
         rig.advance()
     rig.sensors.discard(sensor)

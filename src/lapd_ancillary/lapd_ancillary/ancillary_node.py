@@ -19,6 +19,12 @@ plan that came in is adopted right after the next answer has gone out, in the
 gap before the following sample.  Laser off ends the track: the next plan is
 the first of a new one.
 
+What arrives is checked before the loop sees it: a plan message that does not unpack, or a
+plan the loop refuses (:func:`lapd_model.plan.check_plan`), and a sensor sample with a
+non-finite value are dropped, logged and counted on ``/diagnostics`` (``malformed_plans``,
+``rejected_plans``, ``refused_samples``).  An exception in a callback is a fault of this
+node (:mod:`lapd_msgs_py.node_fault`): reported on ``/diagnostics``, exit 70.
+
 Parameters (each described by its setting, also the parameter's description):
 ``scenario_file``, ``params_file``, ``controller_file``
 (:class:`~lapd_msgs_py.node_params.RunFiles`), ``lockstep``, ``realtime_priority``
@@ -28,6 +34,7 @@ Parameters (each described by its setting, also the parameter's description):
 
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import dataclass
 
@@ -47,6 +54,7 @@ from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
+from lapd_msgs_py.node_fault import NODE_FAULT_EXIT_CODE, report_node_fault
 from lapd_msgs_py.node_params import (
     NODE_OPTIONS,
     declare_lockstep,
@@ -71,7 +79,7 @@ class AncillaryNodeSettings:
     max_sample_skew_s: float = setting(
         0.03, doc="real time: a pyrometer sample is answered only when the latest CCD and stage samples are "
                   "this close to it (raise it for a camera slower than about 50 Hz)", unit="s", low=0.0,
-        low_open=True)
+        low_open=True, high=1.0)
 
 
 class AncillaryNode(Node):
@@ -89,6 +97,8 @@ class AncillaryNode(Node):
                              self.scenario.initial_speed_m_per_s, mode=own["controller"],
                              wait_for_plans=self.lockstep, track_length_m=self.scenario.track_length_m)
         self.assembler = MeasurementAssembler(by_stamp=self.lockstep, max_skew_s=own["max_sample_skew_s"])
+        self.malformed_plans = 0  # plan messages that do not unpack (the loop counts the plans it refuses)
+        self.refused_samples = 0  # sensor samples with a non-finite value
 
         # Warm up before any endpoint exists: the graph (and the launch scripts, which wait for
         # these publishers) sees this node only once it can answer at once; a sensor sample
@@ -114,13 +124,23 @@ class AncillaryNode(Node):
         )
 
     # ---------------------------------------------------------------- inputs
+    def _finite_sample(self, topic: str, *values: float) -> bool:
+        """A sample with a non-finite value never reaches the loop (the supervisor faults on it)."""
+        if all(math.isfinite(v) for v in values):
+            return True
+        self.refused_samples += 1
+        self.get_logger().warning(f"refusing a non-finite sample on {topic}: {values}", throttle_duration_sec=1.0)
+        return False
+
     def _on_temperature(self, msg: Temperature) -> None:
         temperature_K, stamp = packing.temperature_from_msg(msg)
-        self._handle(self.assembler.add_temperature(temperature_K, stamp))
+        if self._finite_sample(topics.PYROMETER_TOPIC, temperature_K, stamp):
+            self._handle(self.assembler.add_temperature(temperature_K, stamp))
 
     def _on_height(self, msg: PointStamped) -> None:
         height_m, _, stamp = packing.height_from_msg(msg)
-        self._handle(self.assembler.add_height(height_m, stamp))
+        if self._finite_sample(topics.CCD_TOPIC, height_m, stamp):
+            self._handle(self.assembler.add_height(height_m, stamp))
 
     def _on_stage(self, msg: JointState) -> None:
         try:
@@ -128,15 +148,24 @@ class AncillaryNode(Node):
         except ValueError as exc:
             self.get_logger().warning(str(exc), throttle_duration_sec=1.0)
             return
-        self._handle(self.assembler.add_stage(position, velocity, stamp))
+        if self._finite_sample(topics.STAGE_TOPIC, position, velocity, stamp):
+            self._handle(self.assembler.add_stage(position, velocity, stamp))
 
     def _on_plan(self, msg: Float64MultiArray) -> None:
+        # What arrives is checked before the loop sees it: a malformed message here, the plan's
+        # shapes, values and inputs in the loop (TubeLoop.offer_plan, lapd_model.plan.check_plan).
         try:
             plan = packing.plan_from_msg(msg)
         except ValueError as exc:
-            self.get_logger().error(f"refusing plan: {exc}")
+            self.malformed_plans += 1
+            self.get_logger().error(f"refusing plan: {exc}", throttle_duration_sec=1.0)
             return
-        step = self.loop.offer_plan(plan)
+        try:
+            step = self.loop.offer_plan(plan)
+        except ValueError as exc:
+            self.get_logger().error(f"refusing plan {self.loop.counters['rejected_plans']}: {exc}",
+                                    throttle_duration_sec=1.0)
+            return
         if step is not None:  # lockstep: the answer to the sample that asked for it
             self._publish(step)
         # real time: adopted right after the next answer (_handle)
@@ -184,10 +213,15 @@ class AncillaryNode(Node):
     def _publish_diagnostics(self) -> None:
         counters = self.loop.counters
         late = counters["late_plans"]
-        level = "OK" if late == 0 and counters["fallback"] == 0 else "WARN"
+        refused = counters["rejected_plans"] + self.malformed_plans
+        level = "OK" if late == 0 and counters["fallback"] == 0 and refused == 0 else "WARN"
         message = f"{counters['samples']} samples, {counters['plans']} plans, {late} late"
+        if refused:
+            message += f", {refused} plans refused"
         status = packing.diagnostic_status(f"{NODE_NAME}: ancillary loop", level, message,
-                                           {**counters, "skewed_samples": self.assembler.skewed})
+                                           {**counters, "skewed_samples": self.assembler.skewed,
+                                            "malformed_plans": self.malformed_plans,
+                                            "refused_samples": self.refused_samples})
         self.diag_pub.publish(packing.diagnostic_array([status], self.get_clock().now().nanoseconds * 1e-9))
 
 
@@ -205,6 +239,13 @@ def main(args=None) -> int:
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception as exc:  # a callback's exception is this node's FAULT (lapd_msgs_py.node_fault)
+        if node is None:
+            raise
+        if not node.context.ok():  # a call cut short by the shutdown (SIGINT/SIGTERM): no fault
+            return 0
+        report_node_fault(node, node.diag_pub, NODE_NAME, exc)
+        return NODE_FAULT_EXIT_CODE
     finally:
         if executor is not None:
             executor.shutdown()

@@ -69,7 +69,7 @@ from lapd_ancillary.lqr_tube import AncillaryController, AncillaryOutput, Ancill
 from lapd_model.config_files import DEFAULT_CONTROLLER_FILE, load_controller_sections
 from lapd_model.model import NOMINAL_SCALES, InputBox
 from lapd_model.parameters import ModelParameters
-from lapd_model.plan import NominalPlan, PlanRequest
+from lapd_model.plan import NominalPlan, PlanRequest, check_plan
 from lapd_model.reference import ReferencePair
 from lapd_model.sampling import Measurement, ReplanSchedule
 from lapd_model.validation import ConfigError
@@ -297,7 +297,9 @@ class TubeLoop:
         prediction), ``no_plan`` (start-up answers), ``saturated`` and
         ``fallback`` (:class:`~lapd_ancillary.lqr_tube.AncillaryOutput`),
         ``nmpc_deadline_misses`` (plans whose solve took longer than the stage
-        needs to travel one ancillary sample from the request).
+        needs to travel one ancillary sample from the request), ``rejected_plans``
+        (plans refused by :func:`~lapd_model.plan.check_plan`: not finite, wrong shapes or
+        outside U).
     """
 
     def __init__(self, params: ModelParameters, controller: ControllerConfig, reference: ReferencePair,
@@ -324,7 +326,7 @@ class TubeLoop:
             estimator = DriftStateEstimator(params, controller.estimator, self.sample_step_m)
         self.estimator: StateEstimator = estimator or MeasuredState()
         self.counters = {"samples": 0, "plans": 0, "late_plans": 0, "shifted_plans": 0, "no_plan": 0,
-                         "saturated": 0, "fallback": 0, "nmpc_deadline_misses": 0}
+                         "saturated": 0, "fallback": 0, "nmpc_deadline_misses": 0, "rejected_plans": 0}
         self._plans: dict[float, NominalPlan] = {}
         self.reset()
 
@@ -372,7 +374,22 @@ class TubeLoop:
 
         Returns the answer to the sample that waited for it (``wait_for_plans``),
         else None: in real time the plan is adopted by :meth:`adopt_arrived`.
+
+        Raises
+        ------
+        ValueError
+            A plan that fails :func:`~lapd_model.plan.check_plan` (shapes, finite values, the
+            step Delta s, at least N steps, inputs inside U): refused before anything of the
+            loop sees it, and counted in ``counters["rejected_plans"]``; when it answered the
+            pending request, the next sample asks again.
         """
+        try:
+            check_plan(plan, self.actuator, step_m=self.controller.step_m, min_steps=self.reference_steps)
+        except ValueError:
+            self.counters["rejected_plans"] += 1
+            if plan.source_stamp_s == self._request_stamp:
+                self._requested_for = math.nan  # the plan asked for is void: ask again at the next sample
+            raise
         requested = plan.source_stamp_s == self._request_stamp and plan.source_stamp_s not in self._plans
         self._plans[plan.source_stamp_s] = plan
         for old in sorted(self._plans)[:-PLAN_MEMORY]:

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from lapd_bag.bag_reader import iter_decoded, read_metadata
+from lapd_model.plan import check_plan
 from lapd_msgs_py import packing, topics
 
 
@@ -41,8 +42,9 @@ def _int(value):
         return None
 
 
-def collect(bag) -> dict:
-    """The run's raw material from the bag (rows, plans, states, laser samples)."""
+def collect(bag, box=None) -> dict:
+    """The run's raw material from the bag (rows, plans, states, laser samples); with ``box``
+    (the actuator box U) only the plans :func:`~lapd_model.plan.check_plan` passes count."""
     wanted = [topics.ANCILLARY_SAMPLE_TOPIC, topics.NMPC_REFERENCE_TOPIC, topics.SUPERVISOR_STATE_TOPIC,
               topics.LASER_ENABLE_TOPIC, topics.STAGE_TOPIC, topics.DIAGNOSTICS_TOPIC]
     rows, solve_times, failures = [], [], 0
@@ -70,7 +72,12 @@ def collect(bag) -> dict:
         elif record.topic == topics.ANCILLARY_SAMPLE_TOPIC:
             rows.append((wall, packing.sample_from_msg(msg)))
         elif record.topic == topics.NMPC_REFERENCE_TOPIC:
-            plan = packing.plan_from_msg(msg)
+            try:
+                plan = packing.plan_from_msg(msg)
+                if box is not None:
+                    check_plan(plan, box)
+            except ValueError:
+                continue  # a plan the ancillary refused (lapd_model.plan.check_plan): no solve time
             solve_times.append(plan.solve_time_s)
             failures += int(not plan.solved)
         elif record.topic == topics.DIAGNOSTICS_TOPIC:
@@ -116,7 +123,7 @@ def build_report(bag, out_dir, scenario_file: str = "", params_file: str = "") -
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scenario, params = load_scenario_and_parameters(scenario_file, params_file)
-    got = collect(bag)
+    got = collect(bag, InputBox.actuator(params))
     rows = got["rows"]
     if not rows:
         raise ValueError(f"{bag}: no {topics.ANCILLARY_SAMPLE_TOPIC} messages")

@@ -13,9 +13,14 @@ on the other side.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
+
+#: Relative slack of the input-box test of a plan (the solver meets its bounds to ~1e-8).
+PLAN_BOX_TOLERANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -131,3 +136,74 @@ class PlanRequest:
     last_speed_m_per_s: float
     first_of_track: bool
     disturbance: tuple[float, ...] = ()
+
+
+class Box(Protocol):
+    """An input box [W, m/s]: :class:`lapd_model.model.InputBox`, or any object with these bounds
+    (the supervisor's settings)."""
+
+    @property
+    def power_min_W(self) -> float: ...
+
+    @property
+    def power_max_W(self) -> float: ...
+
+    @property
+    def speed_min_m_per_s(self) -> float: ...
+
+    @property
+    def speed_max_m_per_s(self) -> float: ...
+
+
+def check_plan(plan: NominalPlan, box: Box, step_m: float | None = None, min_steps: int = 1) -> None:
+    """Refuse a plan that no NMPC of this contract can have made (a garbage or corrupted message).
+
+    Checked: the shapes (N >= ``min_steps`` steps: N + 1 states, N inputs), every value finite,
+    the grid ``s_m`` uniform with step ``step_m`` (when given) and increasing, and the
+    nominal inputs ``power_W``, ``speed_m_per_s`` inside the actuator box U (within
+    :data:`PLAN_BOX_TOLERANCE` of its size; the NMPC plans inside V, Eq. 19, a box inside U).
+
+    Parameters
+    ----------
+    plan : NominalPlan
+    box : Box
+        The actuator box U [W, m/s] (:meth:`lapd_model.model.InputBox.actuator`).
+    step_m : float, optional
+        The spatial step Delta s of the consumer's NMPC settings [m].
+    min_steps : int
+        Fewest steps accepted (the consumer's N).
+
+    Raises
+    ------
+    ValueError
+        Naming the field, the offending value and the allowed range.
+    """
+    n = int(np.shape(plan.inputs)[0]) if np.ndim(plan.inputs) == 2 else -1
+    expected = {"s_m": (n + 1,), "errors": (n + 1, 2), "inputs": (n, 2), "height_m": (n + 1,),
+                "temperature_K": (n + 1,), "power_W": (n,), "speed_m_per_s": (n,)}
+    if n < min_steps:
+        raise ValueError(f"plan inputs: shape {np.shape(plan.inputs)}, expected (N, 2) with N >= {min_steps}")
+    for name, shape in expected.items():
+        value = np.asarray(getattr(plan, name))
+        if value.shape != shape:
+            raise ValueError(f"plan {name}: shape {value.shape}, expected {shape} (N = {n})")
+        if value.dtype.kind not in "fiu":
+            raise ValueError(f"plan {name}: dtype {value.dtype}, expected numbers")
+        bad = np.flatnonzero(~np.isfinite(value.ravel()))
+        if bad.size:
+            raise ValueError(f"plan {name}: {bad.size} non-finite values (the first: {value.ravel()[bad[0]]!r})")
+    if not (math.isfinite(plan.solve_time_s) and plan.solve_time_s >= 0.0):
+        raise ValueError(f"plan solve_time_s = {plan.solve_time_s!r}: must be a finite number >= 0 s")
+    steps = np.diff(np.asarray(plan.s_m, dtype=float))
+    if not np.all(steps > 0.0):
+        raise ValueError("plan s_m: must increase")
+    if step_m is not None and not np.allclose(steps, step_m, rtol=1e-6, atol=0.0):
+        raise ValueError(f"plan s_m: steps in [{steps.min():g}, {steps.max():g}] m, expected Delta s = {step_m:g} m")
+    for name, low, high, unit in (("power_W", box.power_min_W, box.power_max_W, "W"),
+                                  ("speed_m_per_s", box.speed_min_m_per_s, box.speed_max_m_per_s, "m/s")):
+        value = np.asarray(getattr(plan, name), dtype=float)
+        slack = PLAN_BOX_TOLERANCE * (high - low)
+        outside = np.flatnonzero((value < low - slack) | (value > high + slack))
+        if outside.size:
+            i = int(outside[0])
+            raise ValueError(f"plan {name}[{i}] = {value[i]:g} {unit}: must be in U = [{low:g}, {high:g}] {unit}")

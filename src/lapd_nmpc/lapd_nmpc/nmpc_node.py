@@ -25,7 +25,9 @@ Parameters: ``scenario_file``, ``params_file``, ``controller_file``
 (:class:`~lapd_msgs_py.node_params.ProcessSettings`; the launch scripts put the NMPC under
 SCHED_FIFO below the control loop, so that a solve is preempted by the loop only, not by
 the recorder, the monitor or anything else on the machine).  A bad file or value stops the
-node at start with a message naming the field.
+node at start with a message naming the field.  A plan request that does not unpack or holds
+a non-finite value is refused (``refused_requests`` on ``/diagnostics``); an exception in a
+callback is a fault of this node (:mod:`lapd_msgs_py.node_fault`): reported, exit 70.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
+from lapd_msgs_py.node_fault import NODE_FAULT_EXIT_CODE, report_node_fault
 from lapd_msgs_py.node_params import (
     NODE_OPTIONS,
     declare_lockstep,
@@ -73,6 +76,7 @@ class NmpcNode(Node):
         self.mpc = NominalMPC(self.params, config)
         self.last_solve_ms = math.nan
         self.last_plan_at_m = math.nan
+        self.refused_requests = 0
 
         self.plan_pub = self.create_publisher(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, qos.plan_qos())
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, qos.diagnostics_qos())
@@ -98,12 +102,15 @@ class NmpcNode(Node):
         try:
             request = packing.plan_request_from_msg(msg)
         except ValueError as exc:
-            self.get_logger().error(f"refusing plan request: {exc}")
+            self.refused_requests += 1
+            self.get_logger().error(f"refusing plan request: {exc}", throttle_duration_sec=1.0)
             return
-        values = (request.position_m, request.height_m, request.temperature_K, request.last_power_W,
-                  request.last_speed_m_per_s, *request.disturbance)
+        values = (request.position_m, request.velocity_m_per_s, request.height_m, request.temperature_K,
+                  request.last_power_W, request.last_speed_m_per_s, *request.disturbance)
         if not all(math.isfinite(v) for v in values):
-            self.get_logger().warning(f"refusing a plan request with non-finite values: {request}")
+            self.refused_requests += 1
+            self.get_logger().warning(f"refusing a plan request with non-finite values: {request}",
+                                      throttle_duration_sec=1.0)
             return
         plan = self.mpc.answer(request, self.scenario.reference.at)
         self.plan_pub.publish(packing.plan_to_msg(plan))
@@ -116,7 +123,7 @@ class NmpcNode(Node):
     def _publish_diagnostics(self) -> None:
         stats = self.mpc.statistics
         times = np.asarray(stats.solve_times_s) * 1e3
-        level = "OK" if stats.failures == 0 else "WARN"
+        level = "OK" if stats.failures == 0 and self.refused_requests == 0 else "WARN"
         values = {
             "solves": stats.solves,
             "failures": stats.failures,
@@ -129,6 +136,7 @@ class NmpcNode(Node):
                                       if stats.preparation_times_s else math.nan),
             "reprepared": stats.reprepared,
             "last_plan_at_m": self.last_plan_at_m,
+            "refused_requests": self.refused_requests,
         }
         message = f"{stats.solves} solves, {stats.failures} failures"
         status = packing.diagnostic_status(f"{NODE_NAME}: nominal NMPC", level, message, values)
@@ -149,6 +157,13 @@ def main(args=None) -> int:
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception as exc:  # a callback's exception is this node's FAULT (lapd_msgs_py.node_fault)
+        if node is None:
+            raise
+        if not node.context.ok():  # a call cut short by the shutdown (SIGINT/SIGTERM): no fault
+            return 0
+        report_node_fault(node, node.diag_pub, NODE_NAME, exc)
+        return NODE_FAULT_EXIT_CODE
     finally:
         if executor is not None:
             executor.shutdown()

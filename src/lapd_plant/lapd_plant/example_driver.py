@@ -10,6 +10,14 @@ own process:
   the sensor-data QoS, stamped with the measurement time;
 * obeys the latest laser power and stage speed commands (reliable QoS) and
   emits only while the latest laser enable (latched QoS) is true;
+* obeys the contract's dead-man (docs/interfaces.md, :mod:`lapd_msgs_py.deadman`): the
+  supervisor re-sends all three commands every 25 ms in every state, and when no
+  ``/lapd/laser/enable`` has arrived for ``command_timeout_s`` (0.1 s) the laser stops
+  emitting, when no ``/lapd/stage/speed_cmd`` has, the stage stops (under its acceleration
+  limit), until fresh commands arrive.  A supervisor that dies without a word (kill -9, a
+  crash, a cut cable) so leaves the laser on for at most ``command_timeout_s``, not until
+  someone presses the e-stop: the enable topic is latched, and "obey the latest" alone
+  would lase on.  Arrival is judged on this process's monotonic clock;
 * takes part in no handshake (no ``/clock``, no ``/lapd/sim/step_done``).
 
 Everything a real cell does in hardware is in :class:`SimulatedHardware`: a
@@ -25,21 +33,25 @@ track with ``/lapd/supervisor/start`` (``lapd-start``)::
     lapd-example-driver --ros-args -p report_file:=/tmp/cell.json
     lapd-example-driver --ros-args -p pyrometer_rate_hz:=250.0 -p max_acceleration_m_per_s2:=0.1
 
-ROS parameters (checked at start, exit 2 naming a bad one): ``pyrometer_rate_hz``
+ROS parameters: the fields of :class:`ExampleDriverSettings` (described once, with
+unit and range, in :mod:`lapd_model.settings`, as every lapd node's; ``ros2 param
+describe`` shows them; checked at start, exit 2 naming a bad one): ``pyrometer_rate_hz``
 (250), ``ccd_rate_hz`` (125), ``stage_rate_hz`` (125), ``stage_start_m`` (-5 mm),
 ``max_acceleration_m_per_s2`` (0.1), ``eta_m_scale``, ``eta_q_scale`` (1.1),
-``params_file`` ('' = the default model), ``report_file`` ('' = none), and, to
-rehearse the supervisor's reactions, ``laser_failure`` (the laser emits nothing:
-the pool never forms), ``sensor_gap_topics`` ('' / any of ``pyrometer ccd stage``,
-space-separated), ``sensor_gap_at_m`` and ``sensor_gap_s`` (those topics fall
-silent once, for that long, when the stage passes that position).
+``params_file`` ('' = the default model), ``report_file`` ('' = none),
+``command_timeout_s`` (the dead-man, 0.1 s), and, to rehearse the supervisor's
+reactions, ``laser_failure`` (the laser emits nothing: the pool never forms),
+``sensor_gap_topics`` ('' / any of ``pyrometer ccd stage``, space-separated),
+``sensor_gap_at_m`` and ``sensor_gap_s`` (those topics fall silent once, for that
+long, when the stage passes that position).
 
 At exit (SIGINT, SIGTERM) it writes the report: where the laser was on (the stage
-position at each enable change, ``laser_intervals_mm``, and at every stage sample), when the pool
-formed (the driver's own
-pyrometer), the last pyrometer sample and the laser-off that followed, and how
-regularly each topic was published (the intervals' p50, p99 and max: what the
-controllers' real-time priority left to this normal-priority process).
+position at each change of emission, ``laser_intervals_mm``, and at every stage sample),
+when the pool formed (the driver's own pyrometer), the last pyrometer sample and the
+laser-off that followed, every end of emission (``emission_off_wall_s``, CLOCK_MONOTONIC)
+and the dead-man's trips (``deadman_trips``, ``deadman_off_wall_s``), and how regularly
+each topic was published (the intervals' p50, p99 and max: what the controllers'
+real-time priority left to this normal-priority process).
 """
 
 from __future__ import annotations
@@ -48,6 +60,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -60,7 +73,10 @@ from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import Bool, Float64
 
 from lapd_model.parameters import load_model_parameters
+from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.deadman import COMMAND_TIMEOUT_S, CommandWatch
+from lapd_msgs_py.node_params import declare_settings
 from lapd_plant.cell import Stage
 from lapd_plant.simulated_plant import SimulatedPlant
 
@@ -73,6 +89,12 @@ KELVIN_OFFSET = 273.15  # REP 103: sensor_msgs/Temperature carries deg C
 #: Longest step of the simulated physics [s].
 PHYSICS_STEP_S = 1e-3
 SENSORS = ("pyrometer", "ccd", "stage")
+#: A gap between two dead-man checks longer than this is a stall of this process [s] (the
+#: checks run at every sample, 250 Hz and 2 x 125 Hz)...
+STALL_S = 0.03
+#: ... after which the commands queued meanwhile are read for this long before the dead-man
+#: judges their age [s].
+STALL_GRACE_S = 0.01
 
 
 class SimulatedHardware:
@@ -127,11 +149,36 @@ class SimulatedHardware:
         return self.stage.velocity_m_per_s
 
 
-def _number(node: Node, name: str, default: float, low: float, high: float = math.inf) -> float:
-    value = node.declare_parameter(name, default).value
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
-        raise ConfigError(f"parameter {name} = {value!r}: must be a number in [{low:g}, {high:g}]")
-    return float(value)
+def _rate(doc: str, default: float) -> Any:
+    return setting(default, doc=doc, unit="Hz", low=1.0, high=10000.0)
+
+
+@dataclass(frozen=True)
+class ExampleDriverSettings:
+    """The example driver's parameters (each described once: unit, range, meaning)."""
+
+    pyrometer_rate_hz: float = _rate("pyrometer sample rate", 250.0)
+    ccd_rate_hz: float = _rate("CCD layer-height sample rate", 125.0)
+    stage_rate_hz: float = _rate("stage joint-state sample rate", 125.0)
+    stage_start_m: float = setting(-5e-3, doc="where the stage rests at start (before the start point s = 0)",
+                                   unit="m", low=-1.0, high=0.0)
+    max_acceleration_m_per_s2: float = setting(0.1, doc="the stage's acceleration limit", unit="m/s^2", low=1e-6,
+                                               high=100.0)
+    eta_m_scale: float = setting(1.1, doc="the cell's eta_m0 / Table 1's (its melt pool differs from the model)",
+                                 low=1e-3, high=10.0)
+    eta_q_scale: float = setting(1.1, doc="the cell's eta_q0 / Table 1's", low=1e-3, high=10.0)
+    params_file: str = setting("", doc="model parameter YAML of the simulated melt pool ('' = the default model)")
+    report_file: str = setting("", doc="JSON report written at exit ('' = none)")
+    command_timeout_s: float = setting(
+        COMMAND_TIMEOUT_S, doc="the contract's dead-man: emission off when no laser enable has arrived for this "
+                               "long, the stage stopped when no speed command has", unit="s", low=0.0, high=1.0,
+        low_open=True)
+    laser_failure: bool = setting(False, doc="rehearsal: the laser emits nothing (the pool never forms)")
+    sensor_gap_topics: str = setting("", doc="rehearsal: space-separated sensors (pyrometer ccd stage) that fall "
+                                             "silent once")
+    sensor_gap_at_m: float = setting(0.0, doc="rehearsal: stage position at which the gap begins", unit="m",
+                                     low=-1.0, high=2.0)
+    sensor_gap_s: float = setting(0.0, doc="rehearsal: length of the gap", unit="s", low=0.0, high=3600.0)
 
 
 class _Intervals:
@@ -159,24 +206,13 @@ class ExampleCellDriver(Node):
 
     def __init__(self) -> None:
         super().__init__("lapd_example_driver")
-        rates = {name: _number(self, f"{name}_rate_hz", default, 1.0, 10000.0)
-                 for name, default in (("pyrometer", 250.0), ("ccd", 125.0), ("stage", 125.0))}
-        stage_start = _number(self, "stage_start_m", -5e-3, -1.0, 0.0)
-        acceleration = _number(self, "max_acceleration_m_per_s2", 0.1, 1e-6)
-        eta_m = _number(self, "eta_m_scale", 1.1, 1e-3, 10.0)
-        eta_q = _number(self, "eta_q_scale", 1.1, 1e-3, 10.0)
-        params_file = self.declare_parameter("params_file", "").value
-        self.report_file = self.declare_parameter("report_file", "").value
-        laser_failure = self.declare_parameter("laser_failure", False).value
-        gap_topics = self.declare_parameter("sensor_gap_topics", "").value
-        self.gap_at_m = _number(self, "sensor_gap_at_m", 0.0, -1.0, 2.0)
-        self.gap_s = _number(self, "sensor_gap_s", 0.0, 0.0)
-        for name, value in (("params_file", params_file), ("report_file", self.report_file),
-                            ("sensor_gap_topics", gap_topics)):
-            if not isinstance(value, str):
-                raise ConfigError(f"parameter {name} = {value!r}: must be a string")
-        if not isinstance(laser_failure, bool):
-            raise ConfigError(f"parameter laser_failure = {laser_failure!r}: must be true or false")
+        p = declare_settings(self, ExampleDriverSettings)
+        rates = {name: p[f"{name}_rate_hz"] for name in SENSORS}
+        stage_start, acceleration = p["stage_start_m"], p["max_acceleration_m_per_s2"]
+        eta_m, eta_q = p["eta_m_scale"], p["eta_q_scale"]
+        params_file, self.report_file = p["params_file"], p["report_file"]
+        laser_failure, gap_topics = p["laser_failure"], p["sensor_gap_topics"]
+        self.gap_at_m, self.gap_s = p["sensor_gap_at_m"], p["sensor_gap_s"]
         self.gap_topics = set(gap_topics.split())
         if not self.gap_topics <= set(SENSORS):
             raise ConfigError(f"parameter sensor_gap_topics = {gap_topics!r}: must name some of {' '.join(SENSORS)}")
@@ -184,6 +220,14 @@ class ExampleCellDriver(Node):
         self.hardware = SimulatedHardware(params, stage_start, acceleration, laser_failure)
         self.melting_temperature_K = params.melting_temperature_K
         self.rates_hz = rates
+        # The dead-man (lapd_msgs_py.deadman): the latest commands, and when each arrived.
+        self.command_timeout_s = p["command_timeout_s"]
+        self._watch = CommandWatch(self.command_timeout_s)
+        self._enable_cmd = False
+        self._speed_cmd = 0.0
+        self._tripped = False
+        self._last_obey = time.monotonic()
+        self._grace_until = -math.inf
 
         self.publishers_ = {
             "pyrometer": self.create_publisher(Temperature, PYROMETER, qos_profile_sensor_data),
@@ -200,7 +244,9 @@ class ExampleCellDriver(Node):
             "ignition_time_s": None, "ignition_position_mm": None,
             "laser_on_wall_s": None, "last_pyrometer_wall_s": None, "laser_off_wall_s": None,
             "gap": None, "samples": {name: 0 for name in SENSORS}, "commands": 0,
-            "start_position_mm": stage_start * 1e3,
+            "start_position_mm": stage_start * 1e3, "command_timeout_s": self.command_timeout_s,
+            "emission_off_wall_s": [], "deadman_trips": 0, "deadman_off_wall_s": [],
+            "non_finite_commands": 0, "negative_commands": 0, "max_power_W": 0.0, "max_speed_m_per_s": 0.0,
         }
         self.intervals = {name: _Intervals() for name in SENSORS}
         for name in SENSORS:
@@ -208,32 +254,84 @@ class ExampleCellDriver(Node):
         self.get_logger().info(
             f"example driver: pyrometer {rates['pyrometer']:g} Hz, CCD {rates['ccd']:g} Hz, stage "
             f"{rates['stage']:g} Hz, stage at rest at {stage_start * 1e3:g} mm, {acceleration:g} m/s^2, "
-            f"eta_m x {eta_m:g}, eta_q x {eta_q:g}, cold part" + (", LASER FAILURE" if laser_failure else ""))
+            f"eta_m x {eta_m:g}, eta_q x {eta_q:g}, cold part, dead-man {self.command_timeout_s:g} s"
+            + (", LASER FAILURE" if laser_failure else ""))
 
     # ------------------------------------------------------------ actuators
+    def _valid(self, value: float, largest: str) -> bool:
+        """A command a driver can obey: finite and >= 0 (anything else is ignored and counted)."""
+        if not math.isfinite(value):
+            self.report["non_finite_commands"] += 1
+            return False
+        if value < 0.0:
+            self.report["negative_commands"] += 1
+            return False
+        self.report[largest] = max(self.report[largest], value)
+        return True
+
     def _on_power(self, msg: Float64) -> None:
-        if math.isfinite(msg.data) and msg.data >= 0.0:
+        if self._valid(msg.data, "max_power_W"):
             self.hardware.power_W = msg.data
         self.report["commands"] += 1
 
     def _on_speed(self, msg: Float64) -> None:
-        if math.isfinite(msg.data) and msg.data >= 0.0:
-            self.hardware.speed_cmd_m_per_s = msg.data
+        if self._valid(msg.data, "max_speed_m_per_s"):
+            self._physics()
+            self._speed_cmd = msg.data
+            self._watch.arrived("speed")
+            self._obey()
 
     def _on_enable(self, msg: Bool) -> None:
         self._physics()
+        self._enable_cmd = bool(msg.data)
+        self._watch.arrived("enable")
+        self._obey()
+
+    def _obey(self) -> None:
+        """Apply the latest commands under the dead-man: an enable or speed command not
+        refreshed within ``command_timeout_s`` is void (emission off, stage stopping)."""
         now = time.monotonic()
-        position_mm, speed_mm_s = self.hardware.position_m() * 1e3, self.hardware.velocity_m_per_s() * 1e3
-        if msg.data and not self.hardware.emitting:
+        if now - self._last_obey > STALL_S:
+            # This process was not scheduled for a while: the executor runs the sample timers
+            # before the commands that arrived meanwhile, so let those be read before judging
+            # (a stall of the driver is not a silent supervisor).
+            self._grace_until = now + STALL_GRACE_S
+        self._last_obey = now
+        fresh_enable, fresh_speed = self._watch.fresh("enable"), self._watch.fresh("speed")
+        if now < self._grace_until and not self._tripped:
+            fresh_enable, fresh_speed = True, True
+        tripped = (self._enable_cmd and not fresh_enable) or (self._speed_cmd > 0.0 and not fresh_speed)
+        if tripped != self._tripped:
+            self._tripped = tripped
+            if tripped:
+                self.report["deadman_trips"] += 1
+                self.get_logger().error(
+                    f"dead-man: no actuator command for {self.command_timeout_s:g} s (enable "
+                    f"{self._watch.age_s('enable'):.3f} s, speed {self._watch.age_s('speed'):.3f} s ago): "
+                    "laser off, stage stopping")
+            else:
+                self.get_logger().info("dead-man: actuator commands are back")
+        self.hardware.speed_cmd_m_per_s = self._speed_cmd if fresh_speed else 0.0
+        self._set_emitting(self._enable_cmd and fresh_enable, now, by_deadman=tripped)
+
+    def _set_emitting(self, on: bool, now: float, by_deadman: bool = False) -> None:
+        hw = self.hardware
+        if on == hw.emitting:
+            return
+        position_mm, speed_mm_s = hw.position_m() * 1e3, hw.velocity_m_per_s() * 1e3
+        if on:
             self.report["laser_on_wall_s"] = self.report["laser_on_wall_s"] or now
             self.report["laser_intervals_mm"].append([position_mm, None])
             self.report["laser_speeds_mm_s"].append([speed_mm_s, None])
-        if self.hardware.emitting and not msg.data:
+        else:
             if self.report["laser_off_wall_s"] is None:
                 self.report["laser_off_wall_s"] = now
+            self.report["emission_off_wall_s"].append(now)
+            if by_deadman:
+                self.report["deadman_off_wall_s"].append(now)
             self.report["laser_intervals_mm"][-1][1] = position_mm
             self.report["laser_speeds_mm_s"][-1][1] = speed_mm_s
-        self.hardware.emitting = bool(msg.data)
+        hw.emitting = on
 
     # ------------------------------------------------------------ sensors
     def _physics(self) -> None:
@@ -241,6 +339,7 @@ class ExampleCellDriver(Node):
         # The hardware does not pause when this process is not scheduled: all the time passes.
         self.hardware.advance(min(now - self._last_physics, 1.0))
         self._last_physics = now
+        self._obey()  # the dead-man is judged at every sample and command (>= 125 Hz)
 
     def _silent(self, name: str, now: float) -> bool:
         if name not in self.gap_topics:

@@ -83,13 +83,13 @@ class PlantNodeSettings:
     # 200 Hz: the cell's RK4 sub-steps keep the integration accurate at any tick rate, and a
     # faster timer takes CPU the control loop needs on a 2-core machine.
     physics_rate_hz: float = setting(200.0, doc="realtime: physics timer rate", unit="Hz", low=0.0,
-                                     low_open=True)
+                                     low_open=True, high=10000.0)
     sample_step_m: float = setting(DEFAULT_SAMPLE_STEP_M, doc="lockstep: spatial sample step delta s", unit="m",
-                                   low=0.0, low_open=True)
+                                   low=0.0, low_open=True, high=0.01)
     lockstep_max_dt_s: float = setting(0.02, doc="lockstep: longest time step (slow stage)", unit="s", low=0.0,
-                                       low_open=True)
+                                       low_open=True, high=1.0)
     lockstep_timeout_s: float = setting(1.0, doc="lockstep: wall time before a sample is re-published", unit="s",
-                                        low=0.0, low_open=True)
+                                        low=0.0, low_open=True, high=60.0)
     expected_nodes: str = setting(
         "", doc="comma-separated node names: the first sample waits, at most 5 s, until these nodes are in "
                 "the graph and every sensor subscription is matched (the launch scripts pass the nodes they "

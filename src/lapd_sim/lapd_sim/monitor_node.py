@@ -29,6 +29,7 @@ from std_msgs.msg import Bool, Float64MultiArray, String
 
 from lapd_model.config_files import load_scenario_and_parameters
 from lapd_model.model import InputBox
+from lapd_model.plan import check_plan
 from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
@@ -106,7 +107,13 @@ class MonitorNode(Node):
         self.rows.append(packing.sample_from_msg(msg))
 
     def _on_plan(self, msg: Float64MultiArray) -> None:
-        plan = packing.plan_from_msg(msg)
+        # Only plans the ancillary can take count (its check): a garbage one has no solve time.
+        try:
+            plan = packing.plan_from_msg(msg)
+            check_plan(plan, self.actuator)
+        except ValueError as exc:
+            self.get_logger().warning(f"ignoring plan: {exc}", throttle_duration_sec=1.0)
+            return
         self.solve_times_s.append(plan.solve_time_s)
         self.plan_failures += int(not plan.solved)
 

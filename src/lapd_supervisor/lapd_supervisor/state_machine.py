@@ -58,6 +58,8 @@ from lapd_model.validation import ConfigError, require_mapping
 STOPPED_SPEED_M_PER_S = 1e-6
 #: Slack on the track-end test against floating-point noise in the positions [m].
 POSITION_TOLERANCE_M = 1e-9
+#: Relative slack of the input-box test of a proposal (a controller clipping to U exactly).
+BOX_TOLERANCE = 1e-9
 
 SENSORS = ("temperature", "height", "stage")
 SENSOR_WORDS = {"temperature": "pyrometer temperature", "height": "CCD layer height", "stage": "stage joint state"}
@@ -93,8 +95,16 @@ class Command:
 SAFE_COMMAND = Command(False, 0.0, 0.0)
 
 
-def _positive(default: float, doc: str, unit: str) -> Any:
-    return setting(default, doc=doc, unit=unit, low=0.0, low_open=True)
+#: Upper bound of every watchdog timeout [s] (the hand-driven lockstep tests widen them to
+#: 10 s of simulated time; in real time the defaults keep a lost input within 150 ms).
+MAX_TIMEOUT_S = 10.0
+#: Upper bound of the temperature settings [K]: no pyrometer range or limit beyond it is
+#: plausible for a metal melt pool (steels boil near 3100 K).
+MAX_TEMPERATURE_K = 5000.0
+
+
+def _positive(default: float, doc: str, unit: str, high: float) -> Any:
+    return setting(default, doc=doc, unit=unit, low=0.0, low_open=True, high=high)
 
 
 @dataclass(frozen=True)
@@ -120,33 +130,40 @@ class SupervisorConfig:
                                        low_open=True)
     speed_max_m_per_s: float = setting(kind="float", doc="upper stage speed bound of U", unit="m/s", low=0.0,
                                        low_open=True)
-    max_power_rate_W_per_s: float = _positive(20000.0, "laser power rate limit in DEPOSIT", "W/s")
-    max_speed_rate_m_per_s2: float = _positive(0.5, "stage speed command rate limit in DEPOSIT", "m/s^2")
+    max_power_rate_W_per_s: float = _positive(20000.0, "laser power rate limit in DEPOSIT", "W/s", 1.0e6)
+    max_speed_rate_m_per_s2: float = _positive(0.5, "stage speed command rate limit in DEPOSIT", "m/s^2",
+                                              100.0)
     run_out_m: float = setting(2.0e-3, doc="travel past the stop point s = L at the last speed, laser off, before "
-                                           "the stage decelerates to rest", unit="m", low=0.0)
+                                           "the stage decelerates to rest", unit="m", low=0.0, high=0.1)
     melting_temperature_K: float = _positive(1809.0, "T_m: a pyrometer sample above it shows a melt pool (Eq. 2)",
-                                             "K")
-    ignition_timeout_s: float = _positive(1.0, "longest time from laser-on to the first melt-pool sample", "s")
+                                             "K", MAX_TEMPERATURE_K)
+    ignition_timeout_s: float = _positive(1.0, "longest time from laser-on to the first melt-pool sample", "s",
+                                          MAX_TIMEOUT_S)
     sensor_timeout_s: float = _positive(0.04, "age of a sensor sample beyond which the supervisor holds "
-                                              "(level 1)", "s")
+                                              "(level 1)", "s", MAX_TIMEOUT_S)
     sensor_trip_distance_m: float = _positive(0.5e-3, "stage travel at the current speed after which a silent "
-                                                      "sensor is lost (level 2)", "m")
-    sensor_trip_min_s: float = _positive(0.1, "lower bound of the sensor trip limit (the stage fast)", "s")
-    sensor_trip_max_s: float = _positive(0.13, "upper bound of the sensor trip limit (the stage slow or at rest)", "s")
-    startup_timeout_s: float = _positive(10.0, "how long IDLE tolerates a sensor never seen", "s")
+                                                      "sensor is lost (level 2)", "m", 0.01)
+    sensor_trip_min_s: float = _positive(0.1, "lower bound of the sensor trip limit (the stage fast)", "s",
+                                         MAX_TIMEOUT_S)
+    sensor_trip_max_s: float = _positive(0.13, "upper bound of the sensor trip limit (the stage slow or at rest)",
+                                         "s", MAX_TIMEOUT_S)
+    # IDLE has the laser off: a longer bound, for a cell whose drivers take long to come up.
+    startup_timeout_s: float = _positive(10.0, "how long IDLE tolerates a sensor never seen", "s", 600.0)
     # The ancillary answers every sample (200 Hz): a lost ancillary is seen within 150 ms.
-    proposal_timeout_s: float = _positive(0.1, "largest gap between ancillary proposals in DEPOSIT", "s")
+    proposal_timeout_s: float = _positive(0.1, "largest gap between ancillary proposals in DEPOSIT", "s",
+                                          MAX_TIMEOUT_S)
     nmpc_timeout_s: float = _positive(0.6, "largest gap between NMPC plans in DEPOSIT, counted from the first "
-                                           "melt-pool sample", "s")
-    temperature_limit_K: float = _positive(3000.0, "over-temperature interlock", "K")
+                                           "melt-pool sample", "s", MAX_TIMEOUT_S)
+    temperature_limit_K: float = _positive(3000.0, "over-temperature interlock (above T_m, at most the top of "
+                                                   "temperature_range_K)", "K", MAX_TEMPERATURE_K)
     temperature_range_K: tuple[float, float] = setting(
         (200.0, 3500.0), doc="plausible pyrometer range (the low end applies in DEPOSIT only)", unit="K",
-        ordered=True)
+        low=0.0, high=MAX_TEMPERATURE_K, ordered=True)
     height_range_m: tuple[float, float] = setting(
         (-1e-4, 5e-3), doc="plausible layer height range (the low end allows -0.1 mm of noise)", unit="m",
-        ordered=True)
+        low=-0.01, high=0.05, ordered=True)
     position_range_m: tuple[float, float] = setting(
-        (-1.0, 2.0), doc="plausible stage position range", unit="m", ordered=True)
+        (-1.0, 2.0), doc="plausible stage position range", unit="m", low=-10.0, high=10.0, ordered=True)
     require_plans: bool = setting(
         True, doc="whether DEPOSIT needs the NMPC (its plans, its liveness, its plan topic matched before a "
                   "start); false for an open-loop input sequence that proposes without plans, the identification "
@@ -169,6 +186,11 @@ def _check_config(c: SupervisorConfig) -> None:
         raise ConfigError(
             f"speed_min_m_per_s = {c.speed_min_m_per_s!r}: must be below "
             f"speed_max_m_per_s = {c.speed_max_m_per_s!r}"
+        )
+    if not c.power_min_W <= c.initial_power_W <= c.power_max_W:
+        raise ConfigError(
+            f"initial_power_W = {c.initial_power_W!r}: must be in the power box "
+            f"[{c.power_min_W:g}, {c.power_max_W:g}] W"
         )
     if not c.speed_min_m_per_s <= c.run_up_speed_m_per_s <= c.speed_max_m_per_s:
         raise ConfigError(
@@ -195,6 +217,13 @@ def _check_config(c: SupervisorConfig) -> None:
         raise ConfigError(
             f"temperature_limit_K = {c.temperature_limit_K!r}: must be above the low end of "
             f"temperature_range_K = {list(c.temperature_range_K)!r}"
+        )
+    # The model (Eqs. 2-7) describes a melt pool: a limit at or below T_m would trip on every
+    # pool, and one above the plausible range would never trip before the range check does.
+    if not c.melting_temperature_K < c.temperature_limit_K <= c.temperature_range_K[1]:
+        raise ConfigError(
+            f"temperature_limit_K = {c.temperature_limit_K!r}: must be in (melting_temperature_K, "
+            f"temperature_range_K[1]] = ({c.melting_temperature_K:g}, {c.temperature_range_K[1]:g}] K"
         )
 
 
@@ -276,7 +305,11 @@ class Supervisor:
         self._hold_since: float | None = None
         self._hold_sensors: tuple[str, ...] = ()
         self.hold_time_s = 0.0
-        self.counters = {"temperature": 0, "height": 0, "stage": 0, "proposal": 0, "plan": 0, "step": 0, "holds": 0}
+        self.counters = {"temperature": 0, "height": 0, "stage": 0, "proposal": 0, "plan": 0, "step": 0, "holds": 0,
+                         "rejected_proposal": 0}
+        # Proposals refused (outside U) since the last one used, and why the last one was.
+        self._rejected_since_valid = 0
+        self.last_rejection = ""
 
     # ---------------------------------------------------------------- properties
     @property
@@ -428,13 +461,28 @@ class Supervisor:
             self._fault(now_s, f"stage position {p * 1e3:g} mm out of range [{low * 1e3:g}, {high * 1e3:g}] mm")
 
     def on_proposal(self, power_W: float, speed_m_per_s: float, now_s: float) -> None:
-        """An ancillary proposal (power [W], speed [m/s]) arrived at ``now_s``."""
+        """An ancillary proposal (power [W], speed [m/s]) arrived at ``now_s``: a non-finite one
+        faults, one outside U is refused and counted (``counters["rejected_proposal"]``)."""
         self._touch(now_s)
         self.counters["proposal"] += 1
         if not (_finite(power_W) and _finite(speed_m_per_s)):
             self._fault(now_s, f"ancillary proposal is not finite (power {power_W!r} W, speed {speed_m_per_s!r} m/s)")
             return
-        self._proposal = (float(power_W), float(speed_m_per_s))
+        power, speed = float(power_W), float(speed_m_per_s)
+        c = self.config
+        slack_p, slack_v = BOX_TOLERANCE * c.power_max_W, BOX_TOLERANCE * c.speed_max_m_per_s
+        if not (c.power_min_W - slack_p <= power <= c.power_max_W + slack_p
+                and c.speed_min_m_per_s - slack_v <= speed <= c.speed_max_m_per_s + slack_v):
+            # A controller clips its input to U: one outside it is broken.  Refused (not used,
+            # and it does not feed the proposal watchdog), counted and reported.
+            self.counters["rejected_proposal"] += 1
+            self._rejected_since_valid += 1
+            self.last_rejection = (f"proposal (power {power:g} W, speed {speed * 1e3:g} mm/s) outside U = "
+                                   f"[{c.power_min_W:g}, {c.power_max_W:g}] W x [{c.speed_min_m_per_s * 1e3:g}, "
+                                   f"{c.speed_max_m_per_s * 1e3:g}] mm/s")
+            return
+        self._rejected_since_valid = 0
+        self._proposal = (power, speed)
         self._proposal_time = now_s
         self._proposal_seen = now_s
 
@@ -576,6 +624,8 @@ class Supervisor:
             since = pt if pt is not None and pt >= entered else entered
             if now - since > c.proposal_timeout_s:
                 what = "ancillary proposal silent" if since is pt else "no ancillary proposal since laser-on"
+                if self._rejected_since_valid:
+                    what += f" ({self._rejected_since_valid} refused meanwhile, the last: {self.last_rejection})"
                 self._fault(now, f"{what}: {now - since:.4f} s > proposal_timeout_s {c.proposal_timeout_s:g} s")
                 return
             ignited = self._ignition_time

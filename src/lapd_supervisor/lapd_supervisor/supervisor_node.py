@@ -18,8 +18,14 @@ each is described by its setting, which is also the parameter's description):
 In real time ``/diagnostics`` also carries the loop latency
 (:mod:`lapd_supervisor.loop_latency`).
 
-On shutdown (SIGINT, SIGTERM, external shutdown) the node publishes laser
-off, power 0 and speed 0 before it is destroyed.
+What arrives is checked: a plan that fails :func:`lapd_model.plan.check_plan` (malformed,
+non-finite, inputs outside U) does not feed the NMPC watchdog, a proposal outside U is not
+commanded (both counted on ``/diagnostics``); a control node's fault report on
+``/diagnostics`` (:mod:`lapd_msgs_py.node_fault`) is a FAULT naming the node.
+
+On shutdown (SIGINT, SIGTERM, external shutdown, or an exception in one of its own
+callbacks: then exit 70) the node publishes laser off, power 0 and speed 0 before it is
+destroyed.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import math
 import signal
 import sys
 import time
+import traceback
 from dataclasses import MISSING, dataclass
 from typing import Any, Mapping
 
@@ -47,6 +54,7 @@ from std_srvs.srv import Trigger
 
 from lapd_model.config_files import load_scenario_and_parameters
 from lapd_model.parameters import ModelParameters
+from lapd_model.plan import check_plan
 from lapd_model.scenario import Scenario
 from lapd_model.settings import setting, settings_of
 from lapd_model.startup import IGNITION_MARGIN, ignition_timeout_s
@@ -55,6 +63,7 @@ from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.deadman import COMMAND_REFRESH_PERIOD_S
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
+from lapd_msgs_py.node_fault import NODE_FAULT_EXIT_CODE, node_fault_of
 from lapd_msgs_py.node_params import (
     NODE_OPTIONS,
     declare_lockstep,
@@ -96,15 +105,17 @@ class SupervisorNodeSettings:
 
     auto_start: bool = setting(False, doc="start the track once all three sensors have been seen")
     # 125 Hz: a lost sensor is seen within sensor_timeout_s + 8 ms (40 + 8 < 50 ms) without the
-    # CPU a faster timer takes from the control loop on a 2-core machine.
-    watchdog_rate_hz: float = setting(125.0, doc="rate of the watchdog/command timer", unit="Hz", low=0.0,
-                                      high=10000.0, low_open=True)
+    # CPU a faster timer takes from the control loop on a 2-core machine.  At least 50 Hz: the
+    # watchdog period adds to every trip limit (0.13 s + 20 ms = 150 ms).
+    watchdog_rate_hz: float = setting(125.0, doc="rate of the watchdog/command timer", unit="Hz", low=50.0,
+                                      high=10000.0)
     ignition_timeout_s: float = setting(
         0.0, doc="longest laser-on time without a melt pool (0 = ignition_margin times the model's melt-pool "
                  "formation time at the scenario's start-up input, lapd_model.startup.ignition_timeout_s)",
-        unit="s", low=0.0)
+        unit="s", low=0.0, high=10.0)
     ignition_margin: float = setting(IGNITION_MARGIN, doc="ignition timeout / the model's melt-pool formation "
-                                                          "time, when ignition_timeout_s is 0 (>= 1)", low=0.0)
+                                                          "time, when ignition_timeout_s is 0 (>= 1)", low=0.0,
+                                     high=10.0)
 
 
 #: The :class:`SupervisorConfig` fields that come from the run (scenario, model, start-up input).
@@ -214,6 +225,9 @@ class SupervisorNode(Node):
         self._plan_sub = self.create_subscription(
             Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.plan_qos(),
             event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_plan_liveliness))
+        # A control node that fails reports it here before it exits (lapd_msgs_py.node_fault).
+        self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, self._on_diagnostics,
+                                 qos.diagnostics_qos())
 
         for name, handler in ((topics.START_SERVICE, self.supervisor.start),
                               (topics.STOP_SERVICE, self.supervisor.stop),
@@ -225,6 +239,8 @@ class SupervisorNode(Node):
         self._last_stamps: dict[str, float] = {}
         self._stale_samples: collections.Counter[str] = collections.Counter()
         self._nmpc_lost_since: float | None = None
+        self._rejected_plans = 0
+        self._node_faults: list[str] = []
         self._last_enable: bool | None = None
         self._last_power: float | None = None
         self._last_speed: float | None = None
@@ -439,13 +455,16 @@ class SupervisorNode(Node):
         except (ValueError, TypeError) as exc:
             self._bad(topics.ANCILLARY_PROPOSAL_TOPIC, exc)
             return
+        refused = self.supervisor.counters["rejected_proposal"]
         self.supervisor.on_proposal(power, speed, self._now())
+        refused = self.supervisor.counters["rejected_proposal"] > refused
         self._proposal_stamps.append(stamp)
         if self._lockstep:
             self._try_answer()
         else:
-            # forward at once: the watchdog period is no part of the loop delay
-            if self._tick() and self.supervisor.state is State.DEPOSIT:
+            # forward at once: the watchdog period is no part of the loop delay (a refused
+            # proposal answered nothing: no latency sample)
+            if self._tick() and self.supervisor.state is State.DEPOSIT and not refused:
                 # The stamp is the measurement's time on the node clock (see loop_latency).
                 self.loop_latency.record(self._system_now() - stamp)
 
@@ -462,9 +481,26 @@ class SupervisorNode(Node):
         since = self._nmpc_lost_since
         return since is not None and time.monotonic() - since >= NMPC_LOST_CONFIRM_S
 
-    def _on_plan(self, _msg: Float64MultiArray) -> None:
+    def _on_plan(self, msg: Float64MultiArray) -> None:
+        # Only a plan the ancillary can use shows a working NMPC: a malformed one, or one with
+        # non-finite values or inputs outside U, does not feed the plan watchdog (counted).
+        try:
+            check_plan(packing.plan_from_msg(msg), self.config)
+        except ValueError as exc:
+            self._rejected_plans += 1
+            self.get_logger().error(f"refusing plan {self._rejected_plans}: {exc}", throttle_duration_sec=1.0)
+            return
         self._plan_seen = True
         self.supervisor.on_plan(self._now())
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        found = node_fault_of(msg)
+        if found is None:
+            return
+        node, what = found
+        self._node_faults.append(node)
+        self.supervisor.fault(self._now(), f"{node} failed (node fault: {what})")
+        self._tick()
 
     def _watch_actuator_publishers(self) -> bool:
         """FAULT, laser off re-asserted, while any other node publishes an actuator topic.
@@ -568,6 +604,10 @@ class SupervisorNode(Node):
             "transitions": len(sup.transitions),
             "bad_messages": self._bad_messages,
             "stale_stamp_samples": sum(self._stale_samples.values()),
+            "rejected_plans": self._rejected_plans,
+            "rejected_proposals": sup.counters["rejected_proposal"],
+            "last_rejected_proposal": sup.last_rejection,
+            "node_faults": " ".join(self._node_faults),
             "foreign_actuator_publishers": self._rogue_count,
             "lockstep": self._lockstep,
             "holding": sup.holding,
@@ -646,6 +686,15 @@ def main(args: list[str] | None = None) -> int:
         rc = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception as exc:  # the supervisor fails safe: laser off (finally), then a non-zero exit
+        if node is None:
+            raise
+        # (the supervisor handles SIGINT/SIGTERM itself: its context is only shut down after
+        # the laser-off below, so any exception here is a fault)
+        node.get_logger().fatal(f"supervisor fault: callback exception, laser off and stop: "
+                                f"{type(exc).__name__}: {exc}")
+        traceback.print_exc()
+        rc = NODE_FAULT_EXIT_CODE
     finally:
         if node is not None:
             try:

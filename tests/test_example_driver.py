@@ -1,0 +1,78 @@
+"""The example driver (lapd-example-driver) as a user runs it: its parameters through the one
+settings path, and the contract's dead-man (docs/interfaces.md): no enable for its command
+timeout, emission off; no speed command, the stage stops."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import pytest
+
+from lapd_msgs_py.deadman import COMMAND_REFRESH_PERIOD_S, COMMAND_TIMEOUT_S
+
+
+def driver(*params: str) -> subprocess.Popen:
+    args = sum((["-p", p] for p in params), [])
+    return subprocess.Popen(["lapd-example-driver", "--ros-args", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+@pytest.mark.parametrize("param, message", [
+    ("command_timeout_s:=5.0", "parameter command_timeout_s = 5.0: must be a number in (0, 1]"),
+    ("pyrometer_rate_hz:=0.0", "parameter pyrometer_rate_hz = 0.0: must be a number in [1, 10000]"),
+    ("laser_failure:=3", "parameter laser_failure = 3: must be true or false"),
+    ("sensor_gap_topics:=camera", "parameter sensor_gap_topics = 'camera': must name some of pyrometer ccd stage"),
+])
+def test_a_bad_parameter_stops_the_driver_naming_it(param, message):
+    proc = driver(param)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and message in out, out
+
+
+def test_the_dead_man_switches_emission_off_and_stops_the_stage(tmp_path):
+    """Commands refreshed as the supervisor does (every 25 ms), then none: the driver stops
+    emitting one command timeout (0.1 s) after the last enable, and says so."""
+    import rclpy
+    from rclpy.context import Context
+    from std_msgs.msg import Bool, Float64
+
+    from lapd_msgs_py import qos, topics
+
+    report = tmp_path / "cell.json"
+    proc = driver(f"report_file:={report}")
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("dead_man_test", context=context)
+    try:
+        enable = node.create_publisher(Bool, topics.LASER_ENABLE_TOPIC, qos.latched_qos())
+        power = node.create_publisher(Float64, topics.POWER_CMD_TOPIC, qos.command_qos())
+        speed = node.create_publisher(Float64, topics.SPEED_CMD_TOPIC, qos.command_qos())
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and min(p.get_subscription_count() for p in (enable, power, speed)) == 0:
+            time.sleep(0.05)
+        started = time.monotonic()
+        while time.monotonic() - started < 1.0:
+            power.publish(Float64(data=800.0))
+            speed.publish(Float64(data=5e-3))
+            enable.publish(Bool(data=True))
+            last = time.monotonic()
+            time.sleep(COMMAND_REFRESH_PERIOD_S)
+        time.sleep(0.5)  # silence: the latched enable = true is still the latest
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=15)
+    data = json.loads(report.read_text())
+    assert data["deadman_trips"] == 1, data
+    [off] = data["deadman_off_wall_s"]
+    delay_ms = (off - last) * 1e3
+    print(f"example driver dead-man: emission off {delay_ms:.1f} ms after the last enable")
+    # the timeout, plus at most one dead-man check (every sample, >= 125 Hz) and delivery
+    assert COMMAND_TIMEOUT_S * 1e3 <= delay_ms <= COMMAND_TIMEOUT_S * 1e3 + 30.0
+    assert len(data["laser_intervals_mm"]) == 1 and data["laser_intervals_mm"][0][1] is not None
+    assert "dead-man: no actuator command" in out
+    assert data["max_power_W"] == 800.0 and data["non_finite_commands"] == 0
