@@ -445,7 +445,11 @@ def _deposit_run(tmp_path: Path, *extra: str, script: Path = LAUNCH_CELL):
     proc = start_launch(script, "--mode", "realtime", "--out", str(run), *extra)
     lines: list[str] = []
     pids = read_until(proc, lines, lambda p: "plant" in p)
-    wait_for_log(run / "logs" / "supervisor.log", "-> DEPOSIT", 60.0)
+    try:
+        wait_for_log(run / "logs" / "supervisor.log", "-> DEPOSIT", 120.0)
+    except AssertionError:
+        proc.send_signal(signal.SIGINT)
+        raise AssertionError("no DEPOSIT: " + "".join(lines)[-3000:] + _finish(proc, timeout_s=30.0)[-3000:]) from None
     time.sleep(0.5)
     return proc, lines, pids, run
 
@@ -566,6 +570,12 @@ def test_fault_matrix_rogue_publisher_in_idle(tmp_path, probe):
 
 def test_fault_matrix_rogue_publisher_in_deposit(tmp_path, probe):
     proc, lines, pids, run = _deposit_run(tmp_path)
+    with probe.lock:
+        before = probe.state[-1][1] if probe.state else ""
+    # (seen once on the shared machine: a 0.11 s stall of the whole host before the rogue,
+    # CCD silent at the supervisor and no command at the plant at the same moment; both tripped)
+    assert before == "DEPOSIT", f"not in DEPOSIT before the rogue: {before}; " + \
+        (run / "logs" / "supervisor.log").read_text()[-1500:]
     created, first = probe.rogue(0.5)
     fault = probe.first("state", created, lambda s: s == "FAULT")
     off = probe.first("enable", first, lambda on: not on)
