@@ -466,7 +466,7 @@ def _finish(proc: subprocess.Popen, timeout_s: float = 60.0) -> str:
 @pytest.mark.parametrize("victim, reason", [("nmpc", "NMPC not alive"), ("ancillary", "ancillary proposal silent")])
 def test_fault_matrix_kill_a_controller_in_deposit(tmp_path, probe, victim, reason):
     """kill -9 of the NMPC (the liveliness lease of its plan writer, 0.1 s) or of the ancillary
-    (the proposal deadline, 0.1 s): laser off from the supervisor, seen by this test's subscriber."""
+    (the proposal deadline, 0.13 s): laser off from the supervisor, seen by this test's subscriber."""
     proc, lines, pids, run = _deposit_run(tmp_path)
     killed = time.monotonic()
     os.kill(pids[victim], signal.SIGKILL)

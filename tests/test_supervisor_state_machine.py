@@ -366,7 +366,7 @@ def test_no_proposal_ever_in_deposit_faults():
     entered = rig.t
     rig.run_to(State.FAULT)
     assert "no ancillary proposal since laser-on" in rig.sup.fault_reason
-    assert rig.t - entered == pytest.approx(0.1, abs=2 * DT)  # proposal_timeout_s (the ancillary answers at 200 Hz)
+    assert rig.t - entered == pytest.approx(0.13, abs=2 * DT)  # proposal_timeout_s (= sensor_trip_max_s)
 
 
 # ----------------------------------------------------------------- two-level sensor loss

@@ -149,8 +149,11 @@ class SupervisorConfig:
                                          "s", MAX_TIMEOUT_S)
     # IDLE has the laser off: a longer bound, for a cell whose drivers take long to come up.
     startup_timeout_s: float = _positive(10.0, "how long IDLE tolerates a sensor never seen", "s", 600.0)
-    # The ancillary answers every sample (200 Hz): a lost ancillary is seen within 150 ms.
-    proposal_timeout_s: float = _positive(0.1, "largest gap between ancillary proposals in DEPOSIT", "s",
+    # The ancillary answers a pyrometer sample only with fresh CCD and stage samples beside it,
+    # so its answers are no more regular than the sensors, whose silence is tolerated up to
+    # sensor_trip_max_s (0.13 s): the same deadline (a 0.11 s gap of answers was seen with the
+    # example driver at the normal priority); a lost ancillary is still seen within 150 ms.
+    proposal_timeout_s: float = _positive(0.13, "largest gap between ancillary proposals in DEPOSIT", "s",
                                           MAX_TIMEOUT_S)
     nmpc_timeout_s: float = _positive(0.6, "largest gap between NMPC plans in DEPOSIT, counted from the first "
                                            "melt-pool sample", "s", MAX_TIMEOUT_S)
