@@ -88,15 +88,15 @@ class PlantNodeSettings:
     # 200 Hz: the cell's RK4 sub-steps keep the integration accurate at any tick rate, and a
     # faster timer takes CPU the control loop needs on a 2-core machine.
     physics_rate_hz: float = setting(200.0, doc="realtime: physics timer rate", unit="Hz", low=0.0,
-                                     low_open=True)
+                                     low_open=True, high=10000.0)
     sample_step_m: float = setting(DEFAULT_SAMPLE_STEP_M, doc="lockstep: spatial sample step delta s", unit="m",
-                                   low=0.0, low_open=True)
+                                   low=0.0, low_open=True, high=0.01)
     lockstep_max_dt_s: float = setting(
         0.0, doc="lockstep: longest time step (stage at rest or stopping); 0 = sample_step_m at the model's lowest "
                  "speed, so that the samples of a stage moving inside U land on the controllers' spatial grid",
-        unit="s", low=0.0)
+        unit="s", low=0.0, high=1.0)
     lockstep_timeout_s: float = setting(1.0, doc="lockstep: wall time before a sample is re-published", unit="s",
-                                        low=0.0, low_open=True)
+                                        low=0.0, low_open=True, high=60.0)
     expected_nodes: str = setting(
         "", doc="comma-separated node names: the first sample waits, at most 5 s, until these nodes are in "
                 "the graph and every sensor subscription is matched (the launch scripts pass the nodes they "
@@ -270,6 +270,7 @@ class PlantNode(Node):
             ready = self.cell.poll_sensors(now_s)
         if tripped != self._deadman_tripped:
             self._deadman_tripped = tripped
+            self._publish_diagnostics()  # at once: the laser state changed without a command
             if tripped:
                 self.get_logger().error(
                     f"dead-man: no actuator command for {self.command_timeout_s:g} s (enable "

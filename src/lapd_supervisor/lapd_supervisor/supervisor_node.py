@@ -18,8 +18,14 @@ each is described by its setting, which is also the parameter's description):
 In real time ``/diagnostics`` also carries the loop latency
 (:mod:`lapd_supervisor.loop_latency`).
 
-On shutdown (SIGINT, SIGTERM, external shutdown) the node publishes laser
-off, power 0 and speed 0 before it is destroyed.
+What arrives is checked: a plan that fails :func:`lapd_model.plan.check_plan` (malformed,
+non-finite, inputs outside U) does not feed the NMPC watchdog, a proposal outside U is not
+commanded (both counted on ``/diagnostics``); a control node's fault report on
+``/diagnostics`` (:mod:`lapd_msgs_py.node_fault`) is a FAULT naming the node.
+
+On shutdown (SIGINT, SIGTERM, external shutdown, or an exception in one of its own
+callbacks: then exit 70) the node publishes laser off, power 0 and speed 0 before it is
+destroyed.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import math
 import signal
 import sys
 import time
+import traceback
 from dataclasses import MISSING, dataclass
 from typing import Any, Mapping
 
@@ -37,6 +44,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, Vector3Stamped
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
@@ -47,6 +55,7 @@ from std_srvs.srv import Trigger
 
 from lapd_model.config_files import load_scenario_and_parameters
 from lapd_model.parameters import ModelParameters
+from lapd_model.plan import check_plan
 from lapd_model.scenario import Scenario
 from lapd_model.settings import setting, settings_of
 from lapd_model.startup import IGNITION_MARGIN, ignition_timeout_s
@@ -55,6 +64,7 @@ from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.deadman import COMMAND_REFRESH_PERIOD_S
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
+from lapd_msgs_py.node_fault import NODE_FAULT_EXIT_CODE, node_fault_of
 from lapd_msgs_py.node_params import (
     NODE_OPTIONS,
     declare_lockstep,
@@ -88,6 +98,8 @@ NMPC_LIVENESS_PERIOD_S = 0.05
 #: How far past the predicted instant a laser switch step runs [s]: 0.5 um of travel at
 #: 5 mm/s, so that the extrapolated position is at or past the point.
 SWITCH_MARGIN_S = 1e-4
+#: The NMPC's plan writer must stay without liveliness this long to count as lost [s].
+NMPC_LOST_CONFIRM_S = 0.015
 
 
 
@@ -97,15 +109,17 @@ class SupervisorNodeSettings:
 
     auto_start: bool = setting(False, doc="start the track once all three sensors have been seen")
     # 125 Hz: a lost sensor is seen within sensor_timeout_s + 8 ms (40 + 8 < 50 ms) without the
-    # CPU a faster timer takes from the control loop on a 2-core machine.
-    watchdog_rate_hz: float = setting(125.0, doc="rate of the watchdog/command timer", unit="Hz", low=0.0,
-                                      high=10000.0, low_open=True)
+    # CPU a faster timer takes from the control loop on a 2-core machine.  At least 50 Hz: the
+    # watchdog period adds to every trip limit (0.13 s + 20 ms = 150 ms).
+    watchdog_rate_hz: float = setting(125.0, doc="rate of the watchdog/command timer", unit="Hz", low=50.0,
+                                      high=10000.0)
     ignition_timeout_s: float = setting(
         0.0, doc="longest laser-on time without a melt pool (0 = ignition_margin times the model's melt-pool "
                  "formation time at the scenario's start-up input, lapd_model.startup.ignition_timeout_s)",
-        unit="s", low=0.0)
+        unit="s", low=0.0, high=10.0)
     ignition_margin: float = setting(IGNITION_MARGIN, doc="ignition timeout / the model's melt-pool formation "
-                                                          "time, when ignition_timeout_s is 0 (>= 1)", low=0.0)
+                                                          "time, when ignition_timeout_s is 0 (>= 1)", low=0.0,
+                                     high=10.0)
 
 
 #: The :class:`SupervisorConfig` fields that come from the run (scenario, model, start-up input).
@@ -210,8 +224,14 @@ class SupervisorNode(Node):
         self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, qos.sensor_qos())
         self.create_subscription(Vector3Stamped, topics.ANCILLARY_PROPOSAL_TOPIC, self._on_proposal,
                                  qos.command_qos())
-        self._plan_sub = self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan,
-                                                  qos.latched_qos())
+        # The plan writer's liveliness lease (qos.plan_qos): a killed NMPC is seen within the
+        # lease, not at the next plan (once per millimetre of track).
+        self._plan_sub = self.create_subscription(
+            Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.plan_qos(),
+            event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_plan_liveliness))
+        # A control node that fails reports it here before it exits (lapd_msgs_py.node_fault).
+        self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, self._on_diagnostics,
+                                 qos.diagnostics_qos())
 
         for name, handler in ((topics.START_SERVICE, self.supervisor.start),
                               (topics.STOP_SERVICE, self.supervisor.stop),
@@ -220,6 +240,11 @@ class SupervisorNode(Node):
             self.create_service(Trigger, name, self._service(handler))
 
     def _init_bookkeeping(self) -> None:
+        self._last_stamps: dict[str, float] = {}
+        self._stale_samples: collections.Counter[str] = collections.Counter()
+        self._nmpc_lost_since: float | None = None
+        self._rejected_plans = 0
+        self._node_faults: list[str] = []
         self._last_enable: bool | None = None
         self._last_power: float | None = None
         self._last_speed: float | None = None
@@ -227,6 +252,7 @@ class SupervisorNode(Node):
         self._reported_transitions = 0
         self._plan_seen = False
         self._was_holding = False
+        self._nmpc_present = True
         self._next_liveness_s = 0.0
         self._auto_started = False
         self._auto_start_refusal = ""
@@ -259,7 +285,25 @@ class SupervisorNode(Node):
 
     # ------------------------------------------------------------ helpers
     def _now(self) -> float:
+        """The state machine's clock: in real time CLOCK_MONOTONIC (a step of the system clock
+        neither fires nor disables a watchdog); in lockstep the simulated clock."""
+        clock = self.get_clock() if self._lockstep else self._steady
+        return clock.now().nanoseconds * 1e-9
+
+    def _system_now(self) -> float:
+        """The node clock the sensor stamps are on (system time in real time) [s]."""
         return self.get_clock().now().nanoseconds * 1e-9
+
+    def _advanced(self, sensor: str, stamp: float) -> bool:
+        """Whether a sample's stamp advanced past the last one of its sensor.  A sample whose
+        stamp does not advance (a stuck driver re-sending its last sample) is stale: it does
+        not feed the watchdog (freshness by stamp, not by arrival)."""
+        last = self._last_stamps.get(sensor)
+        if last is not None and stamp <= last + STAMP_TOLERANCE_S:
+            self._stale_samples[sensor] += 1
+            return False
+        self._last_stamps[sensor] = stamp
+        return True
 
     def _service(self, handler):
         def callback(request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -349,8 +393,10 @@ class SupervisorNode(Node):
         now = self._now()
         sup = self.supervisor
         if self._plan_seen and now >= self._next_liveness_s:
-            sup.set_nmpc_alive(self.count_publishers(topics.NMPC_REFERENCE_TOPIC) > 0)
+            self._nmpc_present = self.count_publishers(topics.NMPC_REFERENCE_TOPIC) > 0
             self._next_liveness_s = now + NMPC_LIVENESS_PERIOD_S
+        if self._plan_seen:
+            sup.set_nmpc_alive(self._nmpc_present and not self._nmpc_lost())
         self._try_auto_start(now)
         sent = self._publish_command(sup.step(now), force, assert_all)
         self._publish_state()
@@ -381,7 +427,8 @@ class SupervisorNode(Node):
         except (ValueError, TypeError) as exc:
             self._bad(topics.PYROMETER_TOPIC, exc)
             return
-        self.supervisor.on_temperature(kelvin, self._now())
+        if self._advanced("temperature", stamp) or self._lockstep:
+            self.supervisor.on_temperature(kelvin, self._now())
         if self._lockstep:
             if any(_same(stamp, done) for done in self._done_stamps):
                 # A re-published sample (the plant missed our answer): answer again, do not re-run.
@@ -394,11 +441,12 @@ class SupervisorNode(Node):
 
     def _on_height(self, msg: PointStamped) -> None:
         try:
-            height, _position, _stamp = packing.height_from_msg(msg)
+            height, _position, stamp = packing.height_from_msg(msg)
         except (ValueError, TypeError) as exc:
             self._bad(topics.CCD_TOPIC, exc)
             return
-        self.supervisor.on_height(height, self._now())
+        if self._advanced("height", stamp) or self._lockstep:
+            self.supervisor.on_height(height, self._now())
 
     def _on_stage(self, msg: JointState) -> None:
         try:
@@ -406,7 +454,8 @@ class SupervisorNode(Node):
         except (ValueError, TypeError) as exc:
             self._bad(topics.STAGE_TOPIC, exc)
             return
-        self.supervisor.on_stage(position, velocity, self._now(), measured_s=None if self._lockstep else stamp)
+        if self._advanced("stage", stamp) or self._lockstep:
+            self.supervisor.on_stage(position, velocity, self._now(), measured_s=None if self._lockstep else stamp)
         self._stage_stamp = stamp
         if self._lockstep:
             self._try_answer()
@@ -443,19 +492,52 @@ class SupervisorNode(Node):
         except (ValueError, TypeError) as exc:
             self._bad(topics.ANCILLARY_PROPOSAL_TOPIC, exc)
             return
+        refused = self.supervisor.counters["rejected_proposal"]
         self.supervisor.on_proposal(power, speed, self._now())
+        refused = self.supervisor.counters["rejected_proposal"] > refused
         self._proposal_stamps.append(stamp)
         if self._lockstep:
             self._try_answer()
         else:
-            # forward at once: the watchdog period is no part of the loop delay
-            if self._tick() and self.supervisor.state is State.DEPOSIT:
+            # forward at once: the watchdog period is no part of the loop delay (a refused
+            # proposal answered nothing: no latency sample)
+            if self._tick() and self.supervisor.state is State.DEPOSIT and not refused:
                 # The stamp is the measurement's time on the node clock (see loop_latency).
-                self.loop_latency.record(self._now() - stamp)
+                self.loop_latency.record(self._system_now() - stamp)
 
-    def _on_plan(self, _msg: Float64MultiArray) -> None:
+    def _on_plan_liveliness(self, info) -> None:
+        if info.alive_count == 0 and info.not_alive_count > 0:
+            if self._nmpc_lost_since is None:
+                self._nmpc_lost_since = time.monotonic()
+        elif info.alive_count > 0:
+            self._nmpc_lost_since = None
+
+    def _nmpc_lost(self) -> bool:
+        """The NMPC's plan writer lost its liveliness for NMPC_LOST_CONFIRM_S (a loaded machine
+        can miss one assertion by a millisecond or two: that is no lost NMPC)."""
+        since = self._nmpc_lost_since
+        return since is not None and time.monotonic() - since >= NMPC_LOST_CONFIRM_S
+
+    def _on_plan(self, msg: Float64MultiArray) -> None:
+        # Only a plan the ancillary can use shows a working NMPC: a malformed one, or one with
+        # non-finite values or inputs outside U, does not feed the plan watchdog (counted).
+        try:
+            check_plan(packing.plan_from_msg(msg), self.config)
+        except ValueError as exc:
+            self._rejected_plans += 1
+            self.get_logger().error(f"refusing plan {self._rejected_plans}: {exc}", throttle_duration_sec=1.0)
+            return
         self._plan_seen = True
         self.supervisor.on_plan(self._now())
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        found = node_fault_of(msg)
+        if found is None:
+            return
+        node, what = found
+        self._node_faults.append(node)
+        self.supervisor.fault(self._now(), f"{node} failed (node fault: {what})")
+        self._tick()
 
     def _watch_actuator_publishers(self) -> bool:
         """FAULT, laser off re-asserted, while any other node publishes an actuator topic.
@@ -558,6 +640,11 @@ class SupervisorNode(Node):
             "position_m": sup.position_m if sup.position_m is not None else "",
             "transitions": len(sup.transitions),
             "bad_messages": self._bad_messages,
+            "stale_stamp_samples": sum(self._stale_samples.values()),
+            "rejected_plans": self._rejected_plans,
+            "rejected_proposals": sup.counters["rejected_proposal"],
+            "last_rejected_proposal": sup.last_rejection,
+            "node_faults": " ".join(self._node_faults),
             "foreign_actuator_publishers": self._rogue_count,
             "lockstep": self._lockstep,
             "holding": sup.holding,
@@ -580,7 +667,7 @@ class SupervisorNode(Node):
             values["loop_latency_samples"] = latency["samples"]
             values["loop_latency_rejected"] = self.loop_latency.rejected
         status = packing.diagnostic_status(NODE_NAME, level, message, values)
-        self._diag_pub.publish(packing.diagnostic_array([status], max(self._now(), 0.0)))
+        self._diag_pub.publish(packing.diagnostic_array([status], max(self._system_now(), 0.0)))
 
     # ------------------------------------------------------------ shutdown
     def publish_safe(self) -> None:
@@ -639,6 +726,15 @@ def main(args: list[str] | None = None) -> int:
         rc = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception as exc:  # the supervisor fails safe: laser off (finally), then a non-zero exit
+        if node is None:
+            raise
+        # (the supervisor handles SIGINT/SIGTERM itself: its context is only shut down after
+        # the laser-off below, so any exception here is a fault)
+        node.get_logger().fatal(f"supervisor fault: callback exception, laser off and stop: "
+                                f"{type(exc).__name__}: {exc}")
+        traceback.print_exc()
+        rc = NODE_FAULT_EXIT_CODE
     finally:
         if node is not None:
             try:
