@@ -18,9 +18,9 @@ prepare_run
 trap 'on_signal INT 130' INT
 trap 'on_signal TERM 143' TERM
 
-echo "lapd: cell in ${mode} mode, controller ${controller}, run folder ${out}"
+echo "lapd: cell in ${mode} mode, controller ${controller}${build:+, build ${build}}, run folder ${out}"
 start_recorder
-start_node monitor lapd-monitor-node "${common[@]}" -p "out_dir:=${out}"
+start_node monitor lapd-monitor-node "${common[@]}" "${monitor_params[@]}"
 start_node nmpc lapd-nmpc-node "${common[@]}" "${sim[@]}" -p "controller_file:=${controller_config:-''}"
 start_node ancillary lapd-ancillary-node "${common[@]}" "${sim[@]}" -p "controller_file:=${controller_config:-''}" \
     -p "controller:=${controller}"

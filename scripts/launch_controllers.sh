@@ -23,7 +23,7 @@ start_flag=false
 [ "$auto_start" -eq 1 ] && start_flag=true
 echo "lapd: controllers in ${mode} mode, controller ${controller}, auto start ${start_flag}, run folder ${out}"
 start_recorder
-start_node monitor lapd-monitor-node "${common[@]}" -p "out_dir:=${out}"
+start_node monitor lapd-monitor-node "${common[@]}" "${monitor_params[@]}"
 start_node nmpc lapd-nmpc-node "${common[@]}" "${sim[@]}" -p "controller_file:=${controller_config:-''}"
 start_node ancillary lapd-ancillary-node "${common[@]}" "${sim[@]}" -p "controller_file:=${controller_config:-''}" \
     -p "controller:=${controller}"

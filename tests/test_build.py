@@ -264,3 +264,71 @@ def test_offset_free_layers_start_from_the_drift_the_last_layer_learned(wall_dat
     assert second.trace.eta_q_scale_est[0] == pytest.approx(learned, rel=2e-3)
     for entry in result.metrics["layers"]:
         assert entry["inputs_within_bounds"] and not entry["any_nan"]
+
+
+# ------------------------------------------------------------------ the graph's per-layer metrics
+def _rows_of(result, track_length_m, dwell_s=2.0):
+    """The offline layers as a graph would publish them: rows stamped on one clock, with run-up
+    and run-out samples, and the supervisor's build states between them."""
+    rows, events, t = [], [], 0.0
+    columns = [name for name in result.layers[0].trace.__dataclass_fields__]
+    for run in result.layers:
+        events.append((t, run.index, "LAYER"))
+        rows.append({"stamp_s": t, "s_m": -1e-3, **{c: 0.0 for c in columns if c != "s_m"}})  # run-up
+        for i in range(len(run.trace)):
+            row = {c: float(getattr(run.trace, c)[i]) for c in columns}
+            rows.append({"stamp_s": t + 0.01 + float(run.trace.time_s[i] - run.trace.time_s[0]), **row})
+        t = rows[-1]["stamp_s"] + 0.01
+        rows.append({**rows[-1], "stamp_s": t, "s_m": track_length_m + 5e-4, "height_m": 0.0})  # run-out: not the layer
+        t += 0.1
+        events.append((t, run.index + 1, "DWELL") if run.index + 1 < len(result.layers) else (t, run.index, "DONE"))
+        t += dwell_s
+    return rows, events
+
+
+def test_graph_build_metrics_split_the_rows_by_the_build_states_as_lapd_sim(short_build):
+    from lapd_model.model import InputBox
+    from lapd_sim.build_graph import graph_build_metrics, layer_segments
+
+    build, result = short_build
+    params = build.scenario.nominal_parameters()
+    rows, events = _rows_of(result, build.track_length_m)
+    assert [layer for layer, _, _ in layer_segments(events)] == [0, 1, 2, 3]
+    metrics, runs = graph_build_metrics(build, rows, events, [], InputBox.actuator(params), 12.0)
+    assert metrics["layers_run"] == [0, 1, 2, 3] and metrics["wall_s"] == 12.0
+    for graph, offline in zip(metrics["layers"], result.metrics["layers"]):
+        for key in ("max_abs_height_error_mm", "mean_abs_temperature_error_K", "samples"):
+            assert graph[key] == pytest.approx(offline[key], rel=1e-12), key
+        assert graph["direction"] == offline["direction"]
+    for key in ("max_abs_height_error_mm", "mean_abs_temperature_error_K", "samples"):
+        assert metrics[key] == pytest.approx(result.metrics[key], rel=1e-12), key
+
+
+def test_a_layer_run_twice_counts_by_its_last_run(short_build):
+    from lapd_model.model import InputBox
+    from lapd_sim.build_graph import graph_build_metrics
+
+    build, result = short_build
+    params = build.scenario.nominal_parameters()
+    rows, events = _rows_of(result, build.track_length_m)
+    # layer 1 faulted early (its rows spoiled), then ran again from a resume
+    start = next(t for t, layer, phase in events if layer == 1 and phase == "LAYER")
+    spoiled = [{**row, "stamp_s": start - 100.0 + row["stamp_s"] - start, "height_m": 1e-3} for row in rows
+               if start <= row["stamp_s"] < start + 1.0]
+    events = [(start - 100.0, 1, "LAYER"), (start - 99.0, 1, "FAULT")] + events
+    events.sort()
+    metrics, _ = graph_build_metrics(build, spoiled + rows, events, [], InputBox.actuator(params))
+    assert metrics["layers_run"] == [0, 1, 2, 3]
+    assert metrics["layers"][1]["max_abs_height_error_mm"] == pytest.approx(
+        result.metrics["layers"][1]["max_abs_height_error_mm"], rel=1e-12)
+
+
+def test_a_run_file_names_a_scenario_or_a_build_not_both(wall_file, config_dir):
+    from lapd_model.config_files import load_run_files
+
+    scenario, _, build = load_run_files(build_file=wall_file)
+    assert build is not None and scenario is build.scenario
+    with pytest.raises(ConfigError, match="give one of them"):
+        load_run_files(config_dir / "scenarios" / "paper_case_study.yaml", build_file=wall_file)
+    with pytest.raises(ConfigError, match="build_file = 'nowhere.yaml'"):
+        load_run_files(build_file="nowhere.yaml")

@@ -298,3 +298,33 @@ def test_lockstep_step_of_a_stopping_stage_is_capped():
     stage = Stage(0.0, max_acceleration_m_per_s2=0.5)
     stage.velocity_m_per_s = 5e-3  # stops within v^2 / 2a = 25 um < 31.25 um
     assert lockstep_step_duration(stage, 0.0, 0.25e-3 / 8, 0.02) == 0.02
+
+
+# --------------------------------------------------------------------------- builds
+
+
+def test_the_head_goes_to_the_next_layers_run_up_position_only_at_rest_with_the_laser_off(scenario, params):
+    from lapd_plant.part_heat import PartHeat, PartHeatConfig
+
+    part = PartHeat(PartHeatConfig(), params.ambient_temperature_K, 293.0)
+    cell = Cell(scenario, params, CellConfig(stage_start_m=-2e-3), part)
+    cell.advance(0.5, 0.0, 5e-3, False)  # run-up
+    cell.advance(1.0, 900.0, 5e-3, True)  # on the track: the part takes heat
+    heated = cell.part_temperature_K
+    assert heated > 293.0
+    cell.request_layer(1)
+    cell.advance(0.1, 0.0, 5e-3, False)  # laser off, still moving: not yet
+    assert cell.layer == 0 and cell.stage.position_m > 0.0
+    cell.advance(0.1, 0.0, 0.0, False)  # decelerates to rest within the step
+    assert cell.stage.velocity_m_per_s == 0.0 and cell.layer == 0
+    cell.advance(0.5, 0.0, 0.0, False)  # at rest, laser off: the head goes back (in the dwell)
+    assert cell.layer == 1 and cell.repositions == 1
+    assert cell.stage.position_m == -2e-3 and cell.plant.track_position_m == pytest.approx(-2e-3)
+    assert cell.part_temperature_K < heated  # the part cools in the dwell
+    cell.advance(0.1, 0.0, 5e-3, False)  # moving
+    cell.request_layer(1)  # a resume at the same layer takes the head back again
+    cell.advance(0.001, 0.0, 0.0, False)
+    assert cell.repositions == 1  # not while it moves
+    cell.advance(0.1, 0.0, 0.0, False)  # to rest
+    cell.advance(0.1, 0.0, 0.0, False)
+    assert cell.repositions == 2 and cell.stage.position_m == -2e-3

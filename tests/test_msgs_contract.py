@@ -30,7 +30,7 @@ def _type(name):
 # --------------------------------------------------------------------------- names, types, QoS
 
 def test_topic_tables_cover_every_topic():
-    assert len(set(topics.ALL_TOPICS)) == len(topics.ALL_TOPICS) == 16
+    assert len(set(topics.ALL_TOPICS)) == len(topics.ALL_TOPICS) == 17
     assert set(topics.SENSOR_TOPICS) | set(topics.ACTUATOR_TOPICS) <= set(topics.ALL_TOPICS)
     assert set(topics.TOPIC_TYPES) == set(topics.ALL_TOPICS) == set(qos.TOPIC_QOS)
     assert topics.STAGE_JOINT_NAME == 'track'
@@ -62,6 +62,7 @@ def test_packers_produce_the_declared_types():
         topics.ANCILLARY_SAMPLE_TOPIC: pk.sample_msg({}),
         topics.TUBE_TOPIC: pk.tube_msg([0.0], [1e-3], [2000.0], 1e-4, 10.0),
         topics.SUPERVISOR_STATE_TOPIC: pk.state_msg('IDLE'),
+        topics.BUILD_STATE_TOPIC: pk.build_state_msg(1.0, 0, 3, 'LAYER', False),
         topics.STEP_DONE_TOPIC: pk.step_done_msg(1.0),
     }
     for topic, msg in produced.items():
@@ -247,6 +248,26 @@ def test_tube_round_trip():
 
 
 # --------------------------------------------------------------------------- supervisor, diagnostics
+
+@pytest.mark.parametrize('phase', ['IDLE', 'LAYER', 'DWELL', 'DONE', 'FAULT'])
+def test_build_state_round_trip(phase):
+    msg = pk.build_state_msg(12.5, 3, 10, phase, True, 0.012 if phase == 'FAULT' else math.nan)
+    got = pk.build_state_from_msg(msg)
+    assert (got['stamp_s'], got['layer'], got['layer_count'], got['phase'], got['reversed']) == (12.5, 3, 10, phase,
+                                                                                               True)
+    assert got['position_m'] == 0.012 if phase == 'FAULT' else math.isnan(got['position_m'])
+    assert [d.label for d in msg.layout.dim] == ['field'] and len(msg.data) == len(pk.BUILD_FIELDS)
+
+
+@pytest.mark.parametrize('args, message', [((1.0, 0, 3, 'RUN'), 'unknown phase'), ((1.0, 3, 3, 'LAYER'), 'layer 3')])
+def test_build_state_refuses_bad_values(args, message):
+    with pytest.raises(ValueError, match=message):
+        pk.build_state_msg(*args, False)
+    bad = pk.build_state_msg(1.0, 0, 3, 'LAYER', False)
+    bad.data[3] = 9.0
+    with pytest.raises(ValueError, match='phase'):
+        pk.build_state_from_msg(bad)
+
 
 def test_supervisor_state_and_step_done():
     for name in pk.SUPERVISOR_STATES:

@@ -31,10 +31,11 @@ def node_settings():
     from lapd_ancillary.ancillary_node import AncillaryNodeSettings
     from lapd_plant.plant_node import PlantNodeSettings
     from lapd_sim.monitor_node import MonitorSettings
+    from lapd_supervisor.build_runner import BuildSettings
     from lapd_supervisor.supervisor_node import SupervisorNodeSettings
 
-    return [AncillaryNodeSettings, PlantNodeSettings, MonitorSettings, SupervisorNodeSettings, RunFiles,
-            ProcessSettings]
+    return [AncillaryNodeSettings, PlantNodeSettings, MonitorSettings, SupervisorNodeSettings, BuildSettings,
+            RunFiles, ProcessSettings]
 
 
 @pytest.mark.parametrize("cls", [NmpcConfig, AncillaryConfig, SupervisorConfig])

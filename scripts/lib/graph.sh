@@ -17,6 +17,10 @@ usage: $(basename "$0") [--scenario FILE] [--params FILE] [--mode realtime|locks
   --controller-config FILE  controller settings (default lapd_ws/config/controller.yaml in lockstep,
                             controller_realtime.yaml in real time)
   --timeout S               give up after S seconds of wall time (default 600)
+  --build FILE              a multi-layer build (docs/builds.md) instead of --scenario: the supervisor runs
+                            it layer after layer; metrics.json gets the per-layer metrics
+  --build-resume-wait S     with --build: after a fault, wait S s (wall time) for a reset and a start that
+                            resumes the build (at the faulted layer) before the run ends (default 0)
   --supervisor-param K:=V   a supervisor parameter (timeouts and limits, docs/graph.md); repeatable
   --live                    serve the run live to Foxglove/Lichtblick (lapd-foxglove-node on
                             127.0.0.1, port 8765; the URL is printed; README "Watching a run live")
@@ -29,7 +33,7 @@ USAGE
 }
 
 scenario="" params="" mode="realtime" out="" controller="tube" controller_config="" timeout_s=600
-cell_file="" auto_start=0 live=0 live_port=8765
+cell_file="" auto_start=0 live=0 live_port=8765 build="" build_resume_wait_s=0
 supervisor_params=()
 expect_nodes=()
 
@@ -37,6 +41,8 @@ parse_args() {
     while [ "$#" -gt 0 ]; do
         case "$1" in
             --scenario) scenario="${2:?--scenario needs a file}"; shift 2 ;;
+            --build) build="${2:?--build needs a file}"; shift 2 ;;
+            --build-resume-wait) build_resume_wait_s="${2:?--build-resume-wait needs seconds}"; shift 2 ;;
             --params) params="${2:?--params needs a file}"; shift 2 ;;
             --mode) mode="${2:?--mode needs realtime or lockstep}"; shift 2 ;;
             --out) out="${2:?--out needs a directory}"; shift 2 ;;
@@ -56,7 +62,11 @@ parse_args() {
     case "$mode" in realtime|lockstep) ;; *) echo "$(basename "$0"): --mode must be realtime or lockstep, got '$mode'" >&2; exit 2 ;; esac
     case "${LAPD_SCHED:-fifo}" in fifo|nice) ;; *) echo "$(basename "$0"): LAPD_SCHED must be fifo or nice, got '${LAPD_SCHED}'" >&2; exit 2 ;; esac
     case "$controller" in tube|nominal|offset-free) ;; *) echo "$(basename "$0"): --controller must be tube, nominal or offset-free, got '$controller'" >&2; exit 2 ;; esac
-    for f in "$scenario" "$params" "$controller_config" "$cell_file"; do
+    if [ -n "$build" ] && [ -n "$scenario" ]; then
+        echo "$(basename "$0"): give --scenario or --build, not both (a build file holds its scenario)" >&2; exit 2
+    fi
+    case "$build_resume_wait_s" in ''|*[!0-9]*) echo "$(basename "$0"): --build-resume-wait must be whole seconds" >&2; exit 2 ;; esac
+    for f in "$scenario" "$params" "$controller_config" "$cell_file" "$build"; do
         if [ -n "$f" ] && [ ! -f "$f" ]; then echo "$(basename "$0"): file not found: $f" >&2; exit 2; fi
     done
     case "$timeout_s" in ''|*[!0-9]*) echo "$(basename "$0"): --timeout must be whole seconds" >&2; exit 2 ;; esac
@@ -75,7 +85,7 @@ prepare_run() {
         # Real time has loop delay; see the header of controller_realtime.yaml.
         controller_config="${LAPD_CONFIG_DIR}/controller_realtime.yaml"
     fi
-    scenario="$(abspath "$scenario")"; params="$(abspath "$params")"
+    scenario="$(abspath "$scenario")"; params="$(abspath "$params")"; build="$(abspath "$build")"
     controller_config="$(abspath "$controller_config")"; cell_file="$(abspath "$cell_file")"
     out="${out:-${LAPD_WS}/runs/$(date +%Y%m%d-%H%M%S)-$$}"
     if [ -e "$out/bag" ]; then
@@ -93,7 +103,9 @@ prepare_run() {
     # it and the supervisor switches the laser off one step before the stop point.
     sample_step_m="$(python -m lapd_sim.launch_info sample-step --controller-config "${controller_config}")"
     # An empty value is passed as '' (rcl refuses 'name:=').
-    common=(-p "scenario_file:=${scenario:-''}" -p "params_file:=${params:-''}")
+    common=(-p "scenario_file:=${scenario:-''}" -p "params_file:=${params:-''}" -p "build_file:=${build:-''}")
+    # The run monitor of a build may wait for a resume after a fault (--build-resume-wait).
+    monitor_params=(-p "out_dir:=${out}" -p "build_resume_wait_s:=${build_resume_wait_s}.0")
     if [ "$mode" = lockstep ]; then sim=(-p use_sim_time:=true -p lockstep:=true); else sim=(-p lockstep:=false); fi
 }
 
@@ -266,6 +278,7 @@ controller_topics() {
         /lapd/nmpc/reference \
         /lapd/supervisor/state /lapd/laser/enable /lapd/laser/power_cmd /lapd/stage/speed_cmd
     [ "$mode" = lockstep ] && echo /lapd/sim/step_done
+    [ -n "$build" ] && echo /lapd/supervisor/build
     [ "$controller" = offset-free ] && echo /lapd/estimator/state
     return 0
 }

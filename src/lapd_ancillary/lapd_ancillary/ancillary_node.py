@@ -40,7 +40,7 @@ from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import Bool, Float64MultiArray
 
 from lapd_ancillary.tube_loop import MODES, LoopStep, TubeLoop, load_controller_config
-from lapd_model.config_files import load_scenario_and_parameters
+from lapd_model.config_files import load_run_files
 from lapd_model.sampling import Measurement, MeasurementAssembler
 from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
@@ -83,7 +83,10 @@ class AncillaryNode(Node):
         self.lockstep = declare_lockstep(self)
         self.realtime_priority = declare_realtime_priority(self)
         own = declare_settings(self, AncillaryNodeSettings)
-        self.scenario, self.params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
+        self.scenario, self.params, self.build = load_run_files(files["scenario_file"], files["params_file"],
+                                                                files["build_file"])
+        self.layer = 0
+        self._laser_enabled = False
         config = load_controller_config(files["controller_file"])
         self.loop = TubeLoop(self.params, config, self.scenario.reference, self.scenario.initial_power_W,
                              self.scenario.initial_speed_m_per_s, mode=own["controller"],
@@ -107,6 +110,8 @@ class AncillaryNode(Node):
         self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, sensor)
         self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.latched_qos())
         self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
+        if self.build is not None:  # each layer's reference, from the layer the supervisor's build names
+            self.create_subscription(Float64MultiArray, topics.BUILD_STATE_TOPIC, self._on_build, qos.latched_qos())
         self.create_timer(1.0, self._publish_diagnostics)
         ancillary = config.ancillary
         self.get_logger().info(
@@ -142,8 +147,30 @@ class AncillaryNode(Node):
         # real time: adopted right after the next answer (_handle)
 
     def _on_enable(self, msg: Bool) -> None:
-        if not msg.data:
-            self.loop.reset()  # laser off ends the track (or a fault): the next plan is a new track's first
+        on, was_on = bool(msg.data), self._laser_enabled
+        self._laser_enabled = on
+        if on:
+            return
+        # Laser off ends the track (or a fault): the next plan is a new track's first.  In a build
+        # the estimator keeps what it learned on this layer for the next (docs/builds.md): taken
+        # once, at the laser-off edge, not from the cooling pool the run-out samples show.
+        carry_over = getattr(self.loop.estimator, "carry_over", None)
+        if self.build is not None and was_on and carry_over is not None:
+            carry_over()
+        self.loop.reset()
+
+    def _on_build(self, msg: Float64MultiArray) -> None:
+        try:
+            layer = packing.build_state_from_msg(msg)["layer"]
+        except ValueError as exc:
+            self.get_logger().error(f"refusing a build state: {exc}")
+            return
+        if self.build is None or layer == self.layer or not 0 <= layer < len(self.build.layers):
+            return
+        # Between layers (laser off): layer k's reference in its own track coordinate s.
+        self.layer = layer
+        self.loop.reference = self.build.layers[layer].scenario.reference
+        self.get_logger().info(f"build layer {layer}: {self.build.layers[layer].scenario.name}")
 
     # ---------------------------------------------------------------- the one call
     def _handle(self, m: Measurement | None) -> None:

@@ -17,7 +17,11 @@ Rebuilds what the run monitor computes, from the recorded messages:
   ``laser_on_min/max_position_mm`` (the monitor stops at DONE).
 
 Writes ``metrics.json`` (the keys of ``lapd-sim`` plus the monitor's graph keys),
-``trace.csv``, ``laser_samples.csv`` and Figs. 7-9.  ``--scenario``/``--params`` give
+``trace.csv``, ``laser_samples.csv`` and Figs. 7-9.  A build's bag (``--build FILE``,
+docs/builds.md) gives the build's metrics with ``layers`` as the run monitor does
+(:func:`lapd_sim.build_graph.graph_build_metrics` on the rows, the
+``/lapd/supervisor/build`` states and the plans of the whole bag), ``layers/NN/trace.csv``
+and ``wall.png``.  ``--scenario``/``--params`` give
 the files of the run (skip length and actuator box; default files otherwise).
 """
 
@@ -44,7 +48,11 @@ def _int(value):
 def collect(bag) -> dict:
     """The run's raw material from the bag (rows, plans, states, laser samples)."""
     wanted = [topics.ANCILLARY_SAMPLE_TOPIC, topics.NMPC_REFERENCE_TOPIC, topics.SUPERVISOR_STATE_TOPIC,
-              topics.LASER_ENABLE_TOPIC, topics.STAGE_TOPIC, topics.DIAGNOSTICS_TOPIC]
+              topics.LASER_ENABLE_TOPIC, topics.STAGE_TOPIC, topics.DIAGNOSTICS_TOPIC, topics.BUILD_STATE_TOPIC]
+    build_events: list[tuple[float, int, str]] = []
+    plans: list = []
+    all_rows: list[dict] = []
+    build_end_wall = math.nan
     rows, solve_times, failures = [], [], 0
     state, deposit_wall, end_wall, finished = "", math.nan, math.nan, False
     laser_on, laser_samples, laser_events = False, [], []
@@ -52,11 +60,20 @@ def collect(bag) -> dict:
     late_samples = []
     for record, msg in iter_decoded(bag, wanted):
         wall = record.publish_time or record.log_time
+        if record.topic == topics.ANCILLARY_SAMPLE_TOPIC:  # a build's metrics take the whole bag
+            all_rows.append(packing.sample_from_msg(msg))
+        elif record.topic == topics.NMPC_REFERENCE_TOPIC:
+            plans.append(packing.plan_from_msg(msg))
         if record.topic == topics.LASER_ENABLE_TOPIC:
             laser_events.append((wall, 0, bool(msg.data), None))
         elif record.topic == topics.STAGE_TOPIC:  # the laser check covers the whole bag
             position, _, stamp = packing.stage_from_msg(msg)
             laser_events.append((wall, 1, None, (stamp, position)))
+        elif record.topic == topics.BUILD_STATE_TOPIC:  # a build: the whole bag, layer by layer
+            b = packing.build_state_from_msg(msg)
+            build_events.append((b["stamp_s"], b["layer"], b["phase"]))
+            if b["phase"] in ("DONE", "FAULT"):
+                build_end_wall = wall
         elif finished:
             if record.topic == topics.ANCILLARY_SAMPLE_TOPIC:
                 late_samples.append((record, msg))
@@ -94,13 +111,18 @@ def collect(bag) -> dict:
     else:
         rows = [row for _, row in rows]
     wall_s = (end_wall - deposit_wall) * 1e-9 if math.isfinite(deposit_wall) and math.isfinite(end_wall) else math.nan
+    build_wall_s = ((build_end_wall - deposit_wall) * 1e-9 if math.isfinite(deposit_wall)
+                    and math.isfinite(build_end_wall) else math.nan)
     return dict(rows=rows, solve_times=solve_times, failures=failures, state=state, wall_s=wall_s,
-                laser_samples=laser_samples, nmpc_values=nmpc_values, ancillary_values=ancillary_values)
+                laser_samples=laser_samples, nmpc_values=nmpc_values, ancillary_values=ancillary_values,
+                build_events=build_events, all_rows=all_rows, build_wall_s=build_wall_s,
+                plans=[(p.source_stamp_s, p.solve_time_s, bool(p.solved)) for p in plans])
 
 
-def build_report(bag, out_dir, scenario_file: str = "", params_file: str = "") -> dict:
-    """Write metrics.json, trace.csv, laser_samples.csv and Figs. 7-9 of a bag; return the metrics."""
-    from lapd_model.config_files import load_scenario_and_parameters
+def build_report(bag, out_dir, scenario_file: str = "", params_file: str = "", build_file: str = "") -> dict:
+    """Write metrics.json, trace.csv, laser_samples.csv and Figs. 7-9 of a bag (a build's: the wall);
+    return the metrics."""
+    from lapd_model.config_files import load_run_files
     from lapd_model.model import InputBox
     from lapd_sim.figures import write_figures
     from lapd_sim.metrics import (
@@ -115,8 +137,10 @@ def build_report(bag, out_dir, scenario_file: str = "", params_file: str = "") -
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    scenario, params = load_scenario_and_parameters(scenario_file, params_file)
+    scenario, params, build = load_run_files(scenario_file, params_file, build_file)
     got = collect(bag)
+    if build is not None:
+        return _build_report(bag, out, build, params, got)
     rows = got["rows"]
     if not rows:
         raise ValueError(f"{bag}: no {topics.ANCILLARY_SAMPLE_TOPIC} messages")
@@ -150,15 +174,56 @@ def build_report(bag, out_dir, scenario_file: str = "", params_file: str = "") -
     return metrics
 
 
+def _build_report(bag, out: Path, build, params, got: dict) -> dict:
+    """A build's bag: the run monitor's build metrics (lapd_sim.build_graph) from the whole bag."""
+    from lapd_model.model import InputBox
+    from lapd_sim.build_graph import graph_build_metrics
+    from lapd_sim.figures import write_wall_figure
+    from lapd_sim.metrics import CSV_COLUMNS, Trace, write_metrics_json, write_trace_csv
+
+    if not got["build_events"]:
+        raise ValueError(f"{bag}: no {topics.BUILD_STATE_TOPIC} messages (not a build's bag?)")
+    metrics, runs = graph_build_metrics(build, got["all_rows"], got["build_events"], got["plans"],
+                                        InputBox.actuator(params), got["build_wall_s"])
+    on = [position for _, position, laser in got["laser_samples"] if laser]
+    last = got["build_events"][-1]
+    metrics.update(
+        scenario=build.scenario.name,
+        final_state=last[2],
+        fault_reason=f"supervisor reported FAULT in layer {last[1]}" if last[2] == "FAULT" else "",
+        laser_on_min_position_mm=min(on) * 1e3 if on else None,
+        laser_on_max_position_mm=max(on) * 1e3 if on else None,
+        stage_samples=len(got["laser_samples"]),
+        nmpc_deadline_misses=_int(got["ancillary_values"].get("nmpc_deadline_misses")),
+        ancillary_late_plans=_int(got["ancillary_values"].get("late_plans")),
+        bag=str(Path(bag).resolve()),
+        bag_duration_s=read_metadata(bag)["duration"]["nanoseconds"] * 1e-9,
+    )
+    write_metrics_json(metrics, out / "metrics.json")
+    rows = got["all_rows"]
+    write_trace_csv(Trace(**{name: np.array([row.get(name, math.nan) for row in rows]) for name in CSV_COLUMNS}),
+                    out / "trace.csv")
+    for run in runs:
+        write_trace_csv(run.trace, out / "layers" / f"{run.index:02d}" / "trace.csv")
+    write_wall_figure(runs, metrics["layers"], build.track_length_m, out / "wall.png", f"bag: {Path(bag).name}")
+    with open(out / "laser_samples.csv", "w") as handle:
+        handle.write("stamp_s,position_mm,laser_on\n")
+        for stamp, position, laser in got["laser_samples"]:
+            handle.write(f"{stamp!r},{position * 1e3!r},{int(laser)}\n")
+    return metrics
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="lapd-report", description="metrics, trace and Figs. 7-9 of a recorded run")
     parser.add_argument("bag", help="bag folder (metadata.yaml + .mcap files)")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--scenario", default="", help="scenario YAML of the run (default: the default scenario)")
     parser.add_argument("--params", default="", help="model parameter YAML (default: the scenario's or the default)")
+    parser.add_argument("--build", default="", help="build YAML of a multi-layer run (docs/builds.md): per-layer "
+                                                    "metrics; replaces --scenario")
     args = parser.parse_args(argv)
     try:
-        metrics = build_report(args.bag, args.out, args.scenario, args.params)
+        metrics = build_report(args.bag, args.out, args.scenario, args.params, args.build)
     except (OSError, ValueError, KeyError) as exc:
         print(f"lapd-report: {exc}", file=sys.stderr)
         return 2

@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Mapping
 
+from lapd_model.build import Build, load_build
 from lapd_model.parameters import ModelParameters, config_dir, load_model_parameters
 from lapd_model.scenario import Scenario, load_scenario
 from lapd_model.validation import ConfigError, check_keys, load_yaml, require_mapping
@@ -44,6 +45,33 @@ def load_scenario_and_parameters(scenario_file: str | Path = "",
     except ConfigError as exc:
         raise ConfigError(f"params_file = {str(params_file)!r}: {exc}") from None
     return scenario, params
+
+
+def load_run_files(scenario_file: str | Path = "", params_file: str | Path = "",
+                   build_file: str | Path = "") -> tuple[Scenario, ModelParameters, Build | None]:
+    """:func:`load_scenario_and_parameters`, or with ``build_file`` a build (docs/builds.md).
+
+    Returns ``(scenario, params, build)``: with a build file its first layer's scenario (the
+    track, the start-up input, the plant's disturbances and the metrics of every layer) and the
+    :class:`~lapd_model.build.Build`; without one ``build`` is None.  A build file replaces the
+    scenario file: naming both is refused.
+    """
+    if not str(build_file):
+        scenario, params = load_scenario_and_parameters(scenario_file, params_file)
+        return scenario, params, None
+    if str(scenario_file):
+        raise ConfigError(f"build_file = {str(build_file)!r} and scenario_file = {str(scenario_file)!r}: "
+                          "give one of them (a build file holds its scenario)")
+    try:
+        build = load_build(build_file)
+    except (ConfigError, OSError) as exc:
+        raise ConfigError(f"build_file = {str(build_file)!r}: {exc}") from None
+    scenario = build.scenario
+    try:
+        params = load_model_parameters(params_file) if str(params_file) else scenario.nominal_parameters()
+    except ConfigError as exc:
+        raise ConfigError(f"params_file = {str(params_file)!r}: {exc}") from None
+    return scenario, params, build
 
 
 def load_controller_sections(controller_file: str | Path = "") -> dict[str, Mapping[str, Any]]:

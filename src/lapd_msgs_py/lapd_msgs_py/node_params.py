@@ -33,6 +33,8 @@ class RunFiles:
     scenario_file: str = setting("", doc="scenario YAML ('' = scenarios/paper_case_study.yaml of the config folder)")
     params_file: str = setting("", doc="model parameter YAML ('' = the scenario's or the default file)")
     controller_file: str = setting("", doc="controller settings YAML ('' = controller.yaml of the config folder)")
+    build_file: str = setting("", doc="multi-layer build YAML (docs/builds.md; '' = a single track); it replaces "
+                                      "scenario_file: its first layer is the run's scenario")
 
 
 @dataclass(frozen=True)
@@ -73,7 +75,8 @@ def declare_settings(node, cls: type, names: Iterable[str] | None = None, **defa
     return values
 
 
-def declare_run_parameters(node, names=("scenario_file", "params_file", "controller_file")) -> dict[str, str]:
+def declare_run_parameters(node, names=("scenario_file", "params_file", "controller_file", "build_file")) \
+        -> dict[str, str]:
     """Declare the file parameters (:class:`RunFiles`) on ``node`` and return their values."""
     return declare_settings(node, RunFiles, names)
 

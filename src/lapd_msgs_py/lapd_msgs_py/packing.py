@@ -544,6 +544,42 @@ def state_from_msg(msg: String) -> str:
     return str(msg.data)
 
 
+#: Phases of a multi-layer build (``/lapd/supervisor/build``, docs/builds.md): no build
+#: running, a layer on the track (RUN_UP .. DONE of the track state machine), the dwell
+#: before ``layer`` (the head goes to that layer's run-up position), the build done, a fault.
+BUILD_PHASES = ("IDLE", "LAYER", "DWELL", "DONE", "FAULT")
+#: Fields of ``/lapd/supervisor/build`` (one dim ``"field"``).
+BUILD_FIELDS = ("stamp_s", "layer", "layer_count", "phase", "reversed", "position_m")
+
+
+def build_state_msg(stamp_s: float, layer: int, layer_count: int, phase: str, reversed_: bool,
+                    position_m: float = math.nan) -> Float64MultiArray:
+    """The build's state (:data:`BUILD_FIELDS`): when it was entered [s, the supervisor's clock],
+    the layer index (0 = on the substrate; in ``DWELL`` the layer that comes next), the number of
+    layers, the phase (index into :data:`BUILD_PHASES`), whether the layer runs back (1) and, in
+    ``FAULT``, the stage position in the layer's track coordinate where it happened [m] (else NaN)."""
+    if phase not in BUILD_PHASES:
+        raise ValueError(f"{topics.BUILD_STATE_TOPIC}: unknown phase {phase!r}")
+    if not 0 <= int(layer) < max(int(layer_count), 1):
+        raise ValueError(f"{topics.BUILD_STATE_TOPIC}: layer {layer!r} not in [0, {layer_count!r})")
+    values = np.array([stamp_s, int(layer), int(layer_count), BUILD_PHASES.index(phase), float(bool(reversed_)),
+                       position_m], dtype=float)
+    return _multiarray(values, ("field",))
+
+
+def build_state_from_msg(msg: Float64MultiArray) -> dict:
+    """``{"stamp_s", "layer", "layer_count", "phase" (name), "reversed" (bool), "position_m"}``;
+    ValueError on a bad layout or phase."""
+    values = _from_multiarray(msg, ("field",), topics.BUILD_STATE_TOPIC)
+    if values.size != len(BUILD_FIELDS):
+        raise ValueError(f"{topics.BUILD_STATE_TOPIC}: {values.size} fields, expected {len(BUILD_FIELDS)}")
+    phase = int(values[3]) if math.isfinite(values[3]) else -1
+    if not 0 <= phase < len(BUILD_PHASES):
+        raise ValueError(f"{topics.BUILD_STATE_TOPIC}: phase {values[3]!r} not in [0, {len(BUILD_PHASES)})")
+    return {"stamp_s": float(values[0]), "layer": int(values[1]), "layer_count": int(values[2]),
+            "phase": BUILD_PHASES[phase], "reversed": bool(values[4]), "position_m": float(values[5])}
+
+
 def step_done_msg(stamp_s: float) -> Header:
     """Lockstep handshake: the sensor sample stamped ``stamp_s`` [s] has been answered."""
     return _header(stamp_s)

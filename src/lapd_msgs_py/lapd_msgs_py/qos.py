@@ -71,6 +71,7 @@ TOPIC_QOS: dict[str, Callable[[], QoSProfile]] = {
     t.TUBE_TOPIC: latched_qos,
     t.ESTIMATOR_TOPIC: sample_qos,
     t.SUPERVISOR_STATE_TOPIC: latched_qos,
+    t.BUILD_STATE_TOPIC: latched_qos,
     t.STEP_DONE_TOPIC: command_qos,
     t.CLOCK_TOPIC: clock_qos,
 }

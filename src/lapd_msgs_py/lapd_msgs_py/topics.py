@@ -22,6 +22,8 @@ TUBE_TOPIC = "/lapd/ancillary/tube"
 #: The offset-free controller's drift estimate: state and covariance of its EKF, per sample.
 ESTIMATOR_TOPIC = "/lapd/estimator/state"
 SUPERVISOR_STATE_TOPIC = "/lapd/supervisor/state"
+#: Multi-layer builds (docs/builds.md): the build's phase and layer, published by the supervisor.
+BUILD_STATE_TOPIC = "/lapd/supervisor/build"
 
 # Lockstep simulation only.
 STEP_DONE_TOPIC = "/lapd/sim/step_done"
@@ -47,6 +49,7 @@ INTERNAL_TOPICS = (
     TUBE_TOPIC,
     ESTIMATOR_TOPIC,
     SUPERVISOR_STATE_TOPIC,
+    BUILD_STATE_TOPIC,
     STEP_DONE_TOPIC,
     CLOCK_TOPIC,
 )
@@ -69,6 +72,7 @@ TOPIC_TYPES: dict[str, str] = {
     TUBE_TOPIC: "std_msgs/msg/Float64MultiArray",
     ESTIMATOR_TOPIC: "std_msgs/msg/Float64MultiArray",
     SUPERVISOR_STATE_TOPIC: "std_msgs/msg/String",
+    BUILD_STATE_TOPIC: "std_msgs/msg/Float64MultiArray",
     STEP_DONE_TOPIC: "std_msgs/msg/Header",
     CLOCK_TOPIC: "rosgraph_msgs/msg/Clock",
 }

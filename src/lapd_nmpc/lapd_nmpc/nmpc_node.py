@@ -40,7 +40,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from lapd_model.config_files import load_controller_sections, load_scenario_and_parameters
+from lapd_model.config_files import load_controller_sections, load_run_files
 from lapd_model.stability import StabilityConditionError
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
@@ -67,7 +67,10 @@ class NmpcNode(Node):
         files = declare_run_parameters(self)
         declare_lockstep(self)  # accepted like every node's; plans are event-driven
         self.realtime_priority = declare_realtime_priority(self)
-        self.scenario, self.params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
+        self.scenario, self.params, self.build = load_run_files(files["scenario_file"], files["params_file"],
+                                                                files["build_file"])
+        self.reference = self.scenario.reference
+        self.layer = 0
         sections = load_controller_sections(files["controller_file"])
         config = nmpc_config_from_mapping(sections["nmpc"])
         self.mpc = NominalMPC(self.params, config)
@@ -77,6 +80,8 @@ class NmpcNode(Node):
         self.plan_pub = self.create_publisher(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, qos.latched_qos())
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, qos.diagnostics_qos())
         self.create_subscription(Float64MultiArray, topics.PLAN_REQUEST_TOPIC, self._on_request, qos.command_qos())
+        if self.build is not None:  # each layer's reference, from the layer the supervisor's build names
+            self.create_subscription(Float64MultiArray, topics.BUILD_STATE_TOPIC, self._on_build, qos.latched_qos())
         self.create_timer(1.0, self._publish_diagnostics)
         self._warm_up()
         self.get_logger().info(
@@ -93,6 +98,19 @@ class NmpcNode(Node):
         self.mpc.reset()
         self.mpc.statistics = SolverStatistics()  # the warm-up is not a solve of the run
 
+    def _on_build(self, msg: Float64MultiArray) -> None:
+        try:
+            layer = packing.build_state_from_msg(msg)["layer"]
+        except ValueError as exc:
+            self.get_logger().error(f"refusing a build state: {exc}")
+            return
+        if self.build is None or layer == self.layer or not 0 <= layer < len(self.build.layers):
+            return
+        # Between layers: layer k's reference, in its own track coordinate s.
+        self.layer = layer
+        self.reference = self.build.layers[layer].scenario.reference
+        self.get_logger().info(f"build layer {layer}: {self.build.layers[layer].scenario.name}")
+
     # ---------------------------------------------------------------- the one call
     def _on_request(self, msg: Float64MultiArray) -> None:
         try:
@@ -105,10 +123,10 @@ class NmpcNode(Node):
         if not all(math.isfinite(v) for v in values):
             self.get_logger().warning(f"refusing a plan request with non-finite values: {request}")
             return
-        plan = self.mpc.answer(request, self.scenario.reference.at)
+        plan = self.mpc.answer(request, self.reference.at)
         self.plan_pub.publish(packing.plan_to_msg(plan))
         # rti: linearise for the next plan now, while the stage travels to it (no-op otherwise).
-        self.mpc.prepare(self.scenario.reference.at)
+        self.mpc.prepare(self.reference.at)
         self.last_solve_ms = plan.solve_time_s * 1e3
         self.last_plan_at_m = request.position_m
 

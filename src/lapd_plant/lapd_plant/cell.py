@@ -48,7 +48,7 @@ import numpy as np
 
 from lapd_model.parameters import ModelParameters
 from lapd_model.validation import ConfigError, Number, check_keys, load_yaml, positive, read_numbers, require_mapping
-from lapd_plant.part_heat import PartHeatConfig, part_heat_config_from_mapping
+from lapd_plant.part_heat import PartHeat, PartHeatConfig, part_heat_config_from_mapping
 from lapd_plant.simulated_plant import plant_from_scenario
 
 #: Sensor channel names, in publishing order.
@@ -355,13 +355,27 @@ class Cell:
         Nominal model parameters (the true plant scales them per the scenario).
     config : CellConfig, optional
         Cell settings (defaults if omitted).
+    part : PartHeat, optional
+        The part's lumped heat of a multi-layer build (:mod:`lapd_plant.part_heat`): its
+        temperature is the pool's T_0 of Eq. (7).  None: the paper's single track on a part at T_0.
+
+    Multi-layer builds: :meth:`request_layer` asks for the head to go to the next layer's
+    run-up position; the cell does it (the head's return, or turn, in the dwell) as soon as
+    the laser is off and the stage at rest, and from then on the stage reports the position
+    in that layer's track coordinate (s < 0 before its start point).  The pool then forms on
+    top of the previous layer, so the CCD sees the new layer's height.
     """
 
-    def __init__(self, scenario, params: ModelParameters, config: CellConfig | None = None) -> None:
+    def __init__(self, scenario, params: ModelParameters, config: CellConfig | None = None,
+                 part: PartHeat | None = None) -> None:
         self.config = config = config if config is not None else CellConfig()
         self.scenario = scenario
+        self.part = part
+        self.layer = 0
+        self._pending_layer: int | None = None
+        self.repositions = 0
         # The plant's track position is the stage's: a moving scale follows the stage.
-        self.plant = plant_from_scenario(scenario, params, position_offset_m=config.stage_start_m)
+        self.plant = plant_from_scenario(scenario, params, position_offset_m=config.stage_start_m, part=part)
         self._ambient_K = self.plant.params.ambient_temperature_K
         self.plant.reset_state(0.0, self._ambient_K)  # cold start, laser off
         self.stage = Stage(config.stage_start_m, config.max_acceleration_m_per_s2)
@@ -403,6 +417,32 @@ class Cell:
             self._time, self.stage.position_m, self.stage.velocity_m_per_s, height, temperature, self._laser_on
         )
 
+    @property
+    def part_temperature_K(self) -> float | None:
+        """The part's temperature T_p [K] of a build (None without a part)."""
+        return None if self.part is None else self.part.temperature_K
+
+    def request_layer(self, index: int) -> None:
+        """Take the head to layer ``index``'s run-up position once the laser is off and the stage at rest
+        (also for the layer it is on: a build resumed at the layer that faulted)."""
+        self._pending_layer = int(index)
+
+    def set_layer(self, index: int) -> None:
+        """The layer now on the track (its run-up started where the head already was)."""
+        self.layer = int(index)
+        self._pending_layer = None
+
+    def _reposition(self) -> None:
+        if self._pending_layer is None or self._laser_on or self._laser_cmd or self._laser_events \
+                or self.stage.velocity_m_per_s != 0.0:
+            return
+        # The head's move between layers (up by a layer, back or turned) takes place in the
+        # dwell; the stage then counts from the next layer's run-up position, like at start.
+        self.layer, self._pending_layer = self._pending_layer, None
+        self.stage.position_m = self.config.stage_start_m
+        self.plant.position_offset_m = self.config.stage_start_m - self.plant.distance_m
+        self.repositions += 1
+
     # ------------------------------------------------------------------ #
     def _apply_laser_events(self, t: float) -> None:
         while self._laser_events and self._laser_events[0][0] <= t + _EPS:
@@ -426,6 +466,7 @@ class Cell:
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{label} = {value!r}: must be finite and >= 0")
         t0 = self._time
+        self._reposition()
         if bool(laser_on) != self._laser_cmd:
             self._laser_cmd = bool(laser_on)
             self._laser_events.append((t0 + self.config.laser_response_s, self._laser_cmd))

@@ -49,9 +49,9 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState, Temperature
-from std_msgs.msg import Bool, Float64, Header
+from std_msgs.msg import Bool, Float64, Float64MultiArray, Header
 
-from lapd_model.config_files import load_scenario_and_parameters
+from lapd_model.config_files import load_run_files
 from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
@@ -68,6 +68,7 @@ from lapd_msgs_py.node_params import (
 )
 from lapd_msgs_py.time import seconds_to_stamp
 from lapd_plant.cell import Cell, load_cell_config, lockstep_step_duration
+from lapd_plant.part_heat import PartHeat
 
 MODES = ("realtime", "lockstep")
 DEFAULT_SAMPLE_STEP_M = 0.25e-3 / 8
@@ -136,6 +137,8 @@ class PlantNode(Node):
         self.create_subscription(Float64, topics.POWER_CMD_TOPIC, self._on_power, qos.command_qos())
         self.create_subscription(Float64, topics.SPEED_CMD_TOPIC, self._on_speed, qos.command_qos())
         self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
+        if self.build is not None:  # the head goes to the layer the supervisor's build names
+            self.create_subscription(Float64MultiArray, topics.BUILD_STATE_TOPIC, self._on_build, qos.latched_qos())
         self.create_timer(1.0, self._publish_diagnostics)
 
         self._thread = None
@@ -161,7 +164,7 @@ class PlantNode(Node):
 
     # ------------------------------------------------------------------ parameters
     def _read_parameters(self) -> None:
-        files = declare_run_parameters(self, ("scenario_file", "params_file"))
+        files = declare_run_parameters(self, ("scenario_file", "params_file", "build_file"))
         p = declare_settings(self, PlantNodeSettings)
         self.realtime_priority = declare_realtime_priority(self)
         self.mode = p["mode"]
@@ -176,10 +179,15 @@ class PlantNode(Node):
             if path and not Path(path).is_file():
                 raise ConfigError(f"parameter {name} = {path!r}: file not found")
         try:
-            self.scenario, params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
+            self.scenario, params, self.build = load_run_files(files["scenario_file"], files["params_file"],
+                                                               files["build_file"])
         except ConfigError as exc:
             raise ConfigError(f"parameter {exc}") from None
-        self.cell = Cell(self.scenario, params, load_cell_config(p["cell_file"] or None))
+        cell_config = load_cell_config(p["cell_file"] or None)
+        # A build's part stores the heat of its layers (cell.yaml part_heat): the pool's T_0, Eq. (7).
+        part = None if self.build is None else PartHeat(cell_config.part_heat, params.ambient_temperature_K,
+                                                        self.build.substrate_temperature_K)
+        self.cell = Cell(self.scenario, params, cell_config, part)
 
     # ------------------------------------------------------------------ commands
     def _command(self, msg, label: str):
@@ -202,6 +210,18 @@ class PlantNode(Node):
             with self._lock:
                 self._speed_m_per_s = value
                 self._watch.arrived("speed")
+
+    def _on_build(self, msg: Float64MultiArray) -> None:
+        try:
+            build = packing.build_state_from_msg(msg)
+        except ValueError as exc:
+            self.get_logger().warning(f"ignoring a build state: {exc}", throttle_duration_sec=1.0)
+            return
+        with self._lock:
+            if build["phase"] == "DWELL":
+                self.cell.request_layer(build["layer"])
+            elif build["phase"] == "LAYER" and build["layer"] != self.cell.layer:
+                self.cell.set_layer(build["layer"])
 
     def _on_enable(self, msg: Bool) -> None:
         with self._lock:
@@ -237,6 +257,9 @@ class PlantNode(Node):
             "deadman_tripped": self._deadman_tripped,
             "deadman_expirations": self._watch.expirations,
         }
+        if self.cell.part is not None:
+            values.update(layer=self.cell.layer, part_temperature_K=self.cell.part.temperature_K,
+                          part_absorbed_J=self.cell.part.absorbed_J, head_repositions=self.cell.repositions)
         if self.mode == "lockstep":
             values.update(steps=self.steps, resends=self.resends)
         else:

@@ -112,6 +112,10 @@ def main(argv: list[str] | None = None) -> int:
                         "laser_on_max_position_mm", "ignition_distance_mm"):
                 if key in metrics:
                     print(f"  {key} = {metrics[key]}")
+            for layer in metrics.get("layers") or []:  # a build (docs/builds.md)
+                print(f"  layer {layer['layer']:3d} {layer.get('direction', ''):5s}  max|e_H| "
+                      f"{layer['max_abs_height_error_mm']:.4f} mm  mean|e_T| "
+                      f"{layer['mean_abs_temperature_error_K']:.3f} K  samples {layer['samples']}")
     except ConfigError as exc:
         print(f"launch_info: {exc}", file=sys.stderr)
         return 2

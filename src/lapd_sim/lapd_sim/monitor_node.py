@@ -8,7 +8,16 @@ definitions of ``lapd-sim``, plus graph-only figures), ``trace.csv``, the
 Figs. 7-9 and ``laser_samples.csv``, then exits 0.  On FAULT it writes the same
 with the fault reason and exits 3.
 
-Parameters: ``scenario_file``, ``params_file``, ``out_dir`` (required).
+A build (``build_file``, docs/builds.md) ends with the build, not with a layer:
+the monitor writes the build's metrics (:mod:`lapd_sim.build_graph`: the
+single-track keys over the whole build plus ``layers``), ``trace.csv`` (every
+sample), ``layers/NN/trace.csv`` and ``wall.png`` when ``/lapd/supervisor/build``
+reports DONE (exit 0) or FAULT (exit 3; with ``build_resume_wait_s`` > 0 it
+writes them and waits that long of wall time for the build to resume, e.g. a
+reset and a start at the faulted layer, before it exits).
+
+Parameters: ``scenario_file``, ``params_file``, ``build_file``, ``out_dir`` (required),
+``build_resume_wait_s``.
 """
 
 from __future__ import annotations
@@ -27,7 +36,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
 
-from lapd_model.config_files import load_scenario_and_parameters
+from lapd_model.config_files import load_run_files
 from lapd_model.model import InputBox
 from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
@@ -35,7 +44,8 @@ from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters, declare_settings
-from lapd_sim.figures import write_figures
+from lapd_sim.build_graph import graph_build_metrics
+from lapd_sim.figures import write_figures, write_wall_figure
 from lapd_sim.metrics import (
     CSV_COLUMNS,
     Trace,
@@ -54,6 +64,9 @@ class MonitorSettings:
     """The run monitor's own parameter (with ``scenario_file`` and ``params_file``)."""
 
     out_dir: str = setting("", doc="the run folder: metrics.json, trace.csv, figures (required)")
+    build_resume_wait_s: float = setting(
+        0.0, doc="build: after a FAULT, how long (wall time) to wait for the build to resume before the run ends "
+                 "(0 = it ends at the fault)", unit="s", low=0.0)
 
 EXIT_FAULT = 3
 
@@ -71,13 +84,19 @@ class MonitorNode(Node):
 
     def __init__(self) -> None:
         super().__init__(NODE_NAME, **NODE_OPTIONS)
-        files = declare_run_parameters(self, names=("scenario_file", "params_file"))
-        out_dir = declare_settings(self, MonitorSettings)["out_dir"]
+        files = declare_run_parameters(self, names=("scenario_file", "params_file", "build_file"))
+        own = declare_settings(self, MonitorSettings)
+        out_dir, self.resume_wait_s = own["out_dir"], own["build_resume_wait_s"]
         if not out_dir:
             raise ConfigError(f"parameter out_dir = {out_dir!r}: must name the run folder")
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.scenario, self.params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
+        self.scenario, self.params, self.build = load_run_files(files["scenario_file"], files["params_file"],
+                                                                files["build_file"])
+        self.build_events: list[tuple[float, int, str]] = []
+        self.plans: list[tuple[float, float, bool]] = []
+        self.build_fault = ""
+        self._resume_deadline = math.inf
         self.actuator = InputBox.actuator(self.params)
         self.rows: list[dict[str, float]] = []
         self.solve_times_s: list[float] = []
@@ -100,6 +119,9 @@ class MonitorNode(Node):
         self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, qos.sensor_qos())
         self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, self._on_diagnostics,
                                  qos.diagnostics_qos())
+        if self.build is not None:
+            self.create_subscription(Float64MultiArray, topics.BUILD_STATE_TOPIC, self._on_build, qos.latched_qos())
+            self.create_timer(0.2, self._check_resume_wait)
 
     # ---------------------------------------------------------------- inputs
     def _on_sample(self, msg: Float64MultiArray) -> None:
@@ -109,6 +131,7 @@ class MonitorNode(Node):
         plan = packing.plan_from_msg(msg)
         self.solve_times_s.append(plan.solve_time_s)
         self.plan_failures += int(not plan.solved)
+        self.plans.append((plan.source_stamp_s, plan.solve_time_s, bool(plan.solved)))
 
     def _on_enable(self, msg: Bool, info) -> None:
         self.enable_events.append((int(info["source_timestamp"]), bool(msg.data)))
@@ -135,10 +158,32 @@ class MonitorNode(Node):
             elif status.name.startswith("lapd_ancillary"):
                 self.ancillary_values = packing.diagnostic_values(status)
 
+    def _on_build(self, msg: Float64MultiArray) -> None:
+        b = packing.build_state_from_msg(msg)
+        self.build_events.append((b["stamp_s"], b["layer"], b["phase"]))
+        if b["phase"] == "LAYER":
+            self._resume_deadline, self.build_fault = math.inf, ""
+        elif b["phase"] == "DONE":
+            self._finish(0)
+        elif b["phase"] == "FAULT":
+            where = f" at s = {b['position_m'] * 1e3:.3f} mm" if math.isfinite(b["position_m"]) else ""
+            self.build_fault = f"supervisor reported FAULT in layer {b['layer']}{where}"
+            if self.resume_wait_s <= 0.0:
+                self._finish(EXIT_FAULT)
+            self._write_outputs()  # a user has the build so far while it waits for a resume
+            self._resume_deadline = time.monotonic() + self.resume_wait_s
+            self.get_logger().info(f"build FAULT in layer {b['layer']}: waiting {self.resume_wait_s:g} s for a resume")
+
+    def _check_resume_wait(self) -> None:
+        if time.monotonic() > self._resume_deadline:
+            self._finish(EXIT_FAULT)
+
     def _on_state(self, msg: String) -> None:
         self.state = msg.data
         if self.state == "DEPOSIT" and math.isnan(self.deposit_wall_s):
             self.deposit_wall_s = time.perf_counter()
+        if self.build is not None:
+            return  # a build ends with /lapd/supervisor/build, not with a layer's track
         if self.state == "DONE":
             self._finish(0)
         elif self.state == "FAULT":
@@ -171,18 +216,55 @@ class MonitorNode(Node):
         )
         return metrics, trace, laser_samples
 
-    def _finish(self, code: int) -> None:
-        if not self.rows:
-            self.get_logger().error("the track ended before any controlled sample arrived")
-            raise RunFinished(EXIT_FAULT)
-        metrics, trace, laser_samples = self.metrics()
-        write_metrics_json(metrics, self.out_dir / "metrics.json")
-        write_trace_csv(trace, self.out_dir / "trace.csv")
-        write_figures(trace, self.out_dir, f"graph run: {self.scenario.name}")
+    def build_metrics(self) -> tuple[dict, list]:
+        """A build's metrics (lapd_sim.build_graph) plus the monitor's graph keys, and its layer runs."""
+        wall = time.perf_counter() - self.deposit_wall_s if math.isfinite(self.deposit_wall_s) else math.nan
+        assert self.build is not None
+        metrics, runs = graph_build_metrics(self.build, self.rows, self.build_events, self.plans, self.actuator, wall)
+        on = [position for _, position, laser in self.laser_samples() if laser]
+        phases = [phase for _, _, phase in self.build_events]
+        metrics.update(
+            scenario=self.scenario.name,
+            final_state=phases[-1] if phases else self.state,
+            fault_reason=self.build_fault,
+            laser_on_min_position_mm=min(on) * 1e3 if on else None,
+            laser_on_max_position_mm=max(on) * 1e3 if on else None,
+            nmpc_deadline_misses=_int(self.ancillary_values.get("nmpc_deadline_misses")),
+            ancillary_late_plans=_int(self.ancillary_values.get("late_plans")),
+        )
+        return metrics, runs
+
+    def _write_outputs(self) -> None:
+        if self.build is not None:
+            try:
+                metrics, runs = self.build_metrics()
+            except ValueError as exc:
+                self.get_logger().error(f"no build metrics: {exc}")
+                return
+            metrics["stage_samples"] = len(self.laser_samples())
+            write_metrics_json(metrics, self.out_dir / "metrics.json")
+            trace = Trace(**{name: np.array([row.get(name, math.nan) for row in self.rows]) for name in CSV_COLUMNS})
+            write_trace_csv(trace, self.out_dir / "trace.csv")
+            for run in runs:
+                write_trace_csv(run.trace, self.out_dir / "layers" / f"{run.index:02d}" / "trace.csv")
+            write_wall_figure(runs, metrics["layers"], self.build.track_length_m, self.out_dir / "wall.png",
+                              f"graph build: {self.build.name}")
+            laser_samples = self.laser_samples()
+        else:
+            metrics, trace, laser_samples = self.metrics()
+            write_metrics_json(metrics, self.out_dir / "metrics.json")
+            write_trace_csv(trace, self.out_dir / "trace.csv")
+            write_figures(trace, self.out_dir, f"graph run: {self.scenario.name}")
         with open(self.out_dir / "laser_samples.csv", "w") as f:
             f.write("stamp_s,position_mm,laser_on\n")
             for stamp, position, laser in laser_samples:
                 f.write(f"{stamp!r},{position * 1e3!r},{int(laser)}\n")
+
+    def _finish(self, code: int) -> None:
+        if not self.rows:
+            self.get_logger().error("the track ended before any controlled sample arrived")
+            raise RunFinished(EXIT_FAULT)
+        self._write_outputs()
         self.get_logger().info(f"run {self.state}: wrote {self.out_dir / 'metrics.json'}")
         raise RunFinished(code)
 

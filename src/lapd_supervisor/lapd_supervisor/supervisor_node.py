@@ -44,7 +44,7 @@ from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import Bool, Float64, Float64MultiArray, Header, String
 from std_srvs.srv import Trigger
 
-from lapd_model.config_files import load_scenario_and_parameters
+from lapd_model.config_files import load_run_files
 from lapd_model.parameters import ModelParameters
 from lapd_model.scenario import Scenario
 from lapd_model.settings import setting, settings_of
@@ -63,6 +63,7 @@ from lapd_msgs_py.node_params import (
     enter_realtime_priority,
     refuse_sim_time_in_real_time,
 )
+from lapd_supervisor.build_runner import BuildRunner, BuildSettings
 from lapd_supervisor.loop_latency import LoopLatency
 from lapd_supervisor.state_machine import (
     SAFE_COMMAND,
@@ -156,7 +157,7 @@ class SupervisorNode(Node):
 
     # ------------------------------------------------------------ configuration
     def _configure(self) -> None:
-        files = declare_run_parameters(self, ("scenario_file", "params_file"))
+        files = declare_run_parameters(self, ("scenario_file", "params_file", "build_file"))
         own = declare_settings(self, SupervisorNodeSettings)
         self._auto_start, self._rate_hz = own["auto_start"], own["watchdog_rate_hz"]
         self._lockstep = declare_lockstep(self)
@@ -164,7 +165,8 @@ class SupervisorNode(Node):
         refuse_sim_time_in_real_time(self, self._lockstep)
         limits = declare_settings(self, SupervisorConfig, LIMIT_PARAMETERS)
         try:
-            scenario, params = load_scenario_and_parameters(files["scenario_file"], files["params_file"])
+            scenario, params, build = load_run_files(files["scenario_file"], files["params_file"],
+                                                     files["build_file"])
         except ConfigError as exc:
             raise ConfigError(f"parameter {exc}") from None
         # The start-up input (the scenario's, lapd_model.startup) sets the run-up speed, the
@@ -179,6 +181,12 @@ class SupervisorNode(Node):
         self.ignition_timeout_s = float(ignition_timeout)
         self.config = config = supervisor_config_for_run(scenario, params, self.ignition_timeout_s, limits)
         self.supervisor = Supervisor(config, extrapolate_position=not self._lockstep)
+        # A build (docs/builds.md) runs the track state machine layer after layer.
+        self.sequencer: Supervisor | BuildRunner = self.supervisor
+        if build is not None:
+            self._build_settings = declare_settings(self, BuildSettings)
+            self.sequencer = BuildRunner(self.supervisor, [layer.reversed for layer in build.layers], build.dwell_s,
+                                         self._build_settings["head_return_timeout_s"])
         self._create_endpoints()
         self._init_bookkeeping()
         self._create_timers()
@@ -209,10 +217,12 @@ class SupervisorNode(Node):
         self._plan_sub = self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan,
                                                   qos.latched_qos())
 
-        for name, handler in ((topics.START_SERVICE, self.supervisor.start),
-                              (topics.STOP_SERVICE, self.supervisor.stop),
-                              (topics.ABORT_SERVICE, self.supervisor.abort),
-                              (topics.RESET_SERVICE, self.supervisor.reset)):
+        self._build_pub = self.create_publisher(Float64MultiArray, topics.BUILD_STATE_TOPIC, qos.latched_qos())
+        self._build_revision = -1
+        for name, handler in ((topics.START_SERVICE, self.start),
+                              (topics.STOP_SERVICE, self.sequencer.stop),
+                              (topics.ABORT_SERVICE, self.sequencer.abort),
+                              (topics.RESET_SERVICE, self.sequencer.reset)):
             self.create_service(Trigger, name, self._service(handler))
 
     def _init_bookkeeping(self) -> None:
@@ -254,6 +264,13 @@ class SupervisorNode(Node):
     # ------------------------------------------------------------ helpers
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
+
+    def start(self, now_s: float) -> tuple[bool, str]:
+        """The start request: the track's; in a build the build's, at ``build_start_layer`` (read now)."""
+        if not isinstance(self.sequencer, BuildRunner):
+            return self.supervisor.start(now_s)
+        layer = int(self.get_parameter("build_start_layer").value)
+        return self.sequencer.start(now_s, None if layer < 0 else layer)
 
     def _service(self, handler):
         def callback(request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -320,6 +337,17 @@ class SupervisorNode(Node):
         if sup.state is not self._published_state:
             self._state_pub.publish(packing.state_msg(sup.state.value))
             self._published_state = sup.state
+        runner = self.sequencer
+        if isinstance(runner, BuildRunner) and runner.revision != self._build_revision:
+            self._build_revision = runner.revision
+            b = runner.build_state()
+            self._build_pub.publish(packing.build_state_msg(b.stamp_s, b.layer, b.layer_count, b.phase, b.reversed,
+                                                            b.position_m))
+            text = f"build {b.phase} layer {b.layer} of {b.layer_count}"
+            if b.phase == "FAULT":  # (one call site per severity: rclpy's logger insists)
+                self.get_logger().error(f"{text}: {runner.fault_reason}")
+            else:
+                self.get_logger().info(text)
 
     def _try_auto_start(self, now: float) -> bool:
         """Start the track if auto_start is pending and the start interlock passes; True once started."""
@@ -328,7 +356,7 @@ class SupervisorNode(Node):
             # matched in DDS, not only present in the graph (see the start interlock)
             sup.set_nmpc_connected(self._plan_sub.get_publisher_count() > 0)
         if self._auto_start and not self._auto_started and sup.state is State.IDLE and sup.sensors_seen():
-            ok, message = sup.start(now)
+            ok, message = self.start(now)
             if ok:
                 self._auto_started = True
                 self.get_logger().info("auto_start: started")
@@ -346,7 +374,7 @@ class SupervisorNode(Node):
             sup.set_nmpc_alive(self.count_publishers(topics.NMPC_REFERENCE_TOPIC) > 0)
             self._next_liveness_s = now + NMPC_LIVENESS_PERIOD_S
         self._try_auto_start(now)
-        sent = self._publish_command(sup.step(now), force, assert_all)
+        sent = self._publish_command(self.sequencer.step(now), force, assert_all)
         self._publish_state()
         if sup.holding != self._was_holding:
             self._was_holding = sup.holding
@@ -469,7 +497,7 @@ class SupervisorNode(Node):
             return
         sup = self.supervisor
         now = self._now()
-        sup.step(now)  # transitions first: whether a proposal is needed depends on the state
+        self.sequencer.step(now)  # transitions first: whether a proposal is needed depends on the state
         if sup.state is State.DEPOSIT and not any(_same(stamp, p) for p in self._proposal_stamps):
             return
         # Under auto_start the simulated clock waits in IDLE until the start interlock passes
@@ -508,7 +536,7 @@ class SupervisorNode(Node):
         sup = self.supervisor
         state = sup.state
         level = "ERROR" if state is State.FAULT else ("WARN" if sup.holding else "OK")
-        message = f"FAULT: {sup.fault_reason}" if state is State.FAULT else state.value
+        message = f"FAULT: {self.sequencer.fault_reason}" if state is State.FAULT else state.value
         if sup.holding:
             message += f" (holding: {', '.join(sup.hold_sensors)} late)"
         command = sup.command
@@ -531,6 +559,10 @@ class SupervisorNode(Node):
             "ignited": sup.ignited,
         }
         values.update({k: ("" if v is None else v) for k, v in sup.track_events().items()})
+        if isinstance(self.sequencer, BuildRunner):
+            runner = self.sequencer
+            values.update(runner.diagnostic_values(), fault_reason=runner.fault_reason)
+            message += f" (build {runner.phase} layer {runner.layer} of {runner.layer_count})"
         values.update({f"{k}_count": v for k, v in sup.counters.items()})
         values.update({f"published_{k}": v for k, v in self.publish_counts.items()})
         if not self._lockstep:
