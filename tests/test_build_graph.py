@@ -155,3 +155,23 @@ def test_a_fault_in_layer_1_names_it_with_the_laser_off_and_a_resume_at_layer_1_
     assert f"layer 1 (back) at s = {fault['position_m'] * 1e3:.3f} mm: abort requested" in log
     live = assert_report_equals_live(run, tmp_path)
     assert live["final_state"] == "DONE" and live["layers_run"] == [0, 1, 2]
+
+
+def test_realtime_build_close_to_lapd_sim_layer_by_layer_and_the_bag_gives_the_same_layers(tmp_path, config_dir):
+    """Real time, the shipped defaults: every layer within the single track's real-time bound (30 % of
+    lapd-sim --build with the controller launch_cell.sh uses in real time)."""
+    run = tmp_path / "build"
+    proc = launch("--mode", "realtime", "--build", str(BUILD), "--out", str(run))
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, out[-4000:]
+    live = assert_report_equals_live(run, tmp_path)
+    assert live["final_state"] == "DONE" and live["layers_run"] == [0, 1, 2]
+    build = load_build(BUILD)
+    sim = run_build(build, build.scenario.nominal_parameters(),
+                    load_controller_config(config_dir / "controller_realtime.yaml")).metrics
+    for graph, offline in zip(live["layers"], sim["layers"]):
+        print(f"layer {graph['layer']}: real time max|e_H| {graph['max_abs_height_error_mm']:.4f} mm, mean|e_T| "
+              f"{graph['mean_abs_temperature_error_K']:.3f} K; lapd-sim {offline['max_abs_height_error_mm']:.4f} mm, "
+              f"{offline['mean_abs_temperature_error_K']:.3f} K")
+        for key in ("max_abs_height_error_mm", "mean_abs_temperature_error_K"):
+            assert graph[key] == pytest.approx(offline[key], rel=0.30), (graph["layer"], key)
