@@ -24,7 +24,7 @@ start_flag=false
 [ "$auto_start" -eq 1 ] && start_flag=true
 echo "lapd: controllers in ${mode} mode, controller ${controller}, auto start ${start_flag}, run folder ${out}"
 start_recorder
-start_node monitor lapd-monitor-node "${common[@]}" -p "out_dir:=${out}"
+start_node monitor lapd-monitor-node "${common[@]}" "${monitor_params[@]}"
 start_controllers -p "auto_start:=${start_flag}" \
     "${supervisor_params[@]}"
 # Tell the cell (or lapd-bag play --lockstep) when the controllers listen and the recorder
