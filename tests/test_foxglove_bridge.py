@@ -10,13 +10,13 @@ from rclpy.serialization import serialize_message
 
 from lapd_bag import msgdefs
 from lapd_foxglove.channels import (
+    BridgeSettings,
     cdr_stamp_ns,
     channel_spec,
     first_field_type,
     is_loopback,
     log_time_ns,
     validate_host,
-    validate_port,
     websocket_url,
 )
 from lapd_model.validation import ConfigError
@@ -87,13 +87,20 @@ def test_bad_host_names_the_parameter(host):
 
 @pytest.mark.parametrize("port", [0, 1, 8765, 65535])
 def test_valid_ports(port):
-    assert validate_port(port) == port
+    assert BridgeSettings(port=port).port == port
 
 
-@pytest.mark.parametrize("port", [-1, 65536, "8765", 8765.0, True])
+# An integral float (8765.0) is an integer, as everywhere in the settings (lapd_model.settings).
+@pytest.mark.parametrize("port", [-1, 65536, "8765", 8765.5, True])
 def test_bad_port_names_the_parameter_and_range(port):
-    with pytest.raises(ConfigError, match=r"parameter port .*\[1, 65535\]"):
-        validate_port(port)
+    with pytest.raises(ConfigError, match=r"parameter port = .*: must be an integer in \[0, 65535\] \(.*0 = any free"):
+        BridgeSettings(port=port)
+
+
+@pytest.mark.parametrize("topics", [(), ("",), "/lapd/sensors/pyrometer", (5,)])
+def test_bad_topic_list_names_the_parameter(topics):
+    with pytest.raises(ConfigError, match="parameter topics = .*: must be a non-empty list of non-empty strings"):
+        BridgeSettings(topics=topics)
 
 
 @pytest.mark.parametrize(("host", "loopback"), [("127.0.0.1", True), ("127.3.4.5", True), ("::1", True),
@@ -172,7 +179,7 @@ def test_layout_sample_indices_match_the_contract():
 
 
 @pytest.mark.parametrize(("args", "message"), [
-    (["-p", "port:=99999"], "parameter port = 99999: must be an integer in [1, 65535]"),
+    (["-p", "port:=99999"], "parameter port = 99999: must be an integer in [0, 65535]"),
     (["-p", "host:=not a host"], "parameter host = 'not a host'"),
     (["-p", "topics:=['/lapd/no_such_topic']"], "parameter topics: /lapd/no_such_topic not in the lapd contract"),
 ])

@@ -64,9 +64,10 @@ def _config_file():
 
 @pytest.mark.parametrize("mapping, message", [
     ({"scale_randm_walk": 1.0}, "unknown key estimator.'scale_randm_walk'"),
-    ({"measurement_noise_temperature_K": 0.0}, "estimator.measurement_noise_temperature_K = 0.0: must be in (0, inf)"),
-    ({"process_noise_height_m": -1.0}, "estimator.process_noise_height_m = -1.0: must be in [0, inf)"),
-    ({"scale_min": 1.2}, "estimator.scale_min = 1.2: must be in (0, 1]"),
+    ({"measurement_noise_temperature_K": 0.0},
+     "estimator.measurement_noise_temperature_K = 0.0: must be a number in (0, inf)"),
+    ({"process_noise_height_m": -1.0}, "estimator.process_noise_height_m = -1.0: must be a number in [0, inf)"),
+    ({"scale_min": 1.2}, "estimator.scale_min = 1.2: must be a number in (0, 1]"),
     ({"scale_max": "1.5"}, "estimator.scale_max = '1.5': must be a number"),
     ({"scale_max": 1.0}, "the box must hold the nominal scale 1.0 inside"),
 ])

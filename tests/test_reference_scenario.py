@@ -112,7 +112,7 @@ def test_profile_from_mapping_forms(tmp_path):
     "mapping, fragment",
     [
         ({"type": "sine", "offset": 0.8, "amplitude": 0.2, "period_mm": -1.0},
-         "reference.height_mm.period_mm = -1.0: must be in (0, inf)"),
+         "reference.height_mm.period_mm = -1.0: must be a number in (0, inf)"),
         ({"type": "spline"}, "reference.height_mm.type = 'spline': unknown profile type (allowed: sine, "
                              "piecewise_linear, csv)"),
         ({"type": "sine", "offset": 0.8, "amplitude": 0.2, "period_mm": 5.0, "wiggle": 1},
@@ -178,7 +178,7 @@ def test_unknown_key_refused(paper_data, tmp_path):
 def test_negative_track_length_refused(paper_data, tmp_path):
     data = copy.deepcopy(paper_data)
     data["track_length_mm"] = -50.0
-    _refused(data, tmp_path, "track_length_mm = -50.0: must be in (0, inf)")
+    _refused(data, tmp_path, "track_length_mm = -50.0: must be a number in (0, inf)")
 
 
 def test_unknown_reference_type_refused(paper_data, tmp_path):
@@ -208,7 +208,7 @@ def test_string_where_number_refused(paper_data, tmp_path):
 def test_other_ranges_refused(paper_data, tmp_path):
     data = copy.deepcopy(paper_data)
     data["plant"]["noise"]["seed"] = -1
-    _refused(data, tmp_path, "plant.noise.seed = -1: must be an integer >= 0")
+    _refused(data, tmp_path, "plant.noise.seed = -1: must be an integer in [0, inf)")
     data = copy.deepcopy(paper_data)
     data["metrics"]["skip_mm"] = 60.0
     _refused(data, tmp_path, "metrics.skip_mm = 60.0: must be below track_length_mm")

@@ -27,9 +27,9 @@ A thin rclpy adapter over :class:`lapd_bag.bag_writer.BagWriter`, recording like
   code 3 (the launch scripts end the run with it); a bag that could not be closed, or whose
   recorder was killed, is recovered by ``lapd-bag reindex``.
 
-Parameters: ``output_dir`` (bag folder, must not exist; '' = ``$LAPD_WS/bags/<run id>``),
-``topics`` (string list; default every topic of :mod:`lapd_msgs_py.topics`),
-``max_bag_size_bytes`` (int, 0 = no split), ``max_bag_duration_s`` (float, 0 = no split).
+Parameters: :class:`RecorderSettings` (``output_dir``, ``topics``, ``max_bag_size_bytes``,
+``max_bag_duration_s``; ``ros2 param describe`` shows each); a bad value exits 2 with a
+message naming the parameter.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ import os
 import signal
 import sys
 import time
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
@@ -48,10 +49,13 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from lapd_bag.bag_writer import BagWriter, BagWriterError, Qos, adapt_request_qos
+from lapd_model.settings import check_fields, setting
+from lapd_model.validation import ConfigError
 from lapd_msgs_py import qos as lapd_qos
 from lapd_msgs_py import topics as lapd_topics
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
+from lapd_msgs_py.node_params import NODE_OPTIONS, declare_settings
 
 NODE_NAME = "lapd_recorder"
 POLL_PERIOD_S = 0.1
@@ -114,19 +118,32 @@ def default_output_dir() -> Path:
     return ws / "bags" / f"{datetime.now():%Y%m%d-%H%M%S}-{os.getpid()}"
 
 
+@dataclass(frozen=True)
+class RecorderSettings:
+    """The parameters of ``lapd-recorder-node`` (each field's setting says what it is)."""
+
+    output_dir: str = setting("", doc="bag folder, which must not exist ('' = $LAPD_WS/bags/<run id>)")
+    topics: tuple[str, ...] = setting(lapd_topics.ALL_TOPICS, kind="strings",
+                                      doc="the topics recorded (default: every topic of the lapd contract)")
+    max_bag_size_bytes: int = setting(0, doc="size at which the bag is split into a new file, 0 = no split",
+                                      unit="B", low=0)
+    max_bag_duration_s: float = setting(0.0, doc="duration at which the bag is split into a new file, 0 = no split",
+                                        unit="s", low=0.0)
+
+    def __post_init__(self) -> None:
+        check_fields(self, "parameter ")
+
+
 class RecorderNode(Node):
     """Subscribes the configured topics as their publishers appear and writes the bag."""
 
     def __init__(self) -> None:
-        super().__init__(NODE_NAME, start_parameter_services=False)
-        output_dir = self.declare_parameter("output_dir", "").value
-        wanted = self.declare_parameter("topics", list(lapd_topics.ALL_TOPICS)).value
-        max_size = int(self.declare_parameter("max_bag_size_bytes", 0).value)
-        max_duration_s = float(self.declare_parameter("max_bag_duration_s", 0.0).value)
-        self.wanted = [str(t) for t in wanted if str(t)]
-        self.output_dir = Path(output_dir) if output_dir else default_output_dir()
-        self.writer = BagWriter(self.output_dir, max_bag_size_bytes=max_size,
-                                max_bag_duration_ns=int(round(max_duration_s * 1e9)))
+        super().__init__(NODE_NAME, **NODE_OPTIONS)
+        settings = RecorderSettings(**declare_settings(self, RecorderSettings))
+        self.wanted = list(settings.topics)
+        self.output_dir = Path(settings.output_dir) if settings.output_dir else default_output_dir()
+        self.writer = BagWriter(self.output_dir, max_bag_size_bytes=settings.max_bag_size_bytes,
+                                max_bag_duration_ns=int(round(settings.max_bag_duration_s * 1e9)))
         self.subscriptions_by_topic: dict[str, tuple] = {}  # topic -> (subscription, request Qos)
         self.offers: dict[str, dict] = {}  # topic -> {endpoint gid: Qos}
         self.early: dict[str, list] = {}  # topic -> [(data, log ns, publish ns)] before its offers are known
@@ -246,7 +263,7 @@ def main(args=None) -> int:
                 node.writer.flush()
                 next_flush = time.monotonic() + FLUSH_PERIOD_S
             executor.spin_once(timeout_sec=0.05)
-    except BagWriterError as exc:
+    except (BagWriterError, ConfigError) as exc:
         print(f"lapd-recorder-node: {exc}", file=sys.stderr)
         code = 2
     except OSError as exc:

@@ -24,10 +24,8 @@ It must not slow the control loop:
   log times come from the stamps, so the batching does not show in the viewer;
 * it runs at normal priority (no nice level, no SCHED_FIFO).
 
-Parameters: ``host`` (string, default ``127.0.0.1``: this machine only; any other address
-serves the run to whoever reaches the port, with no authentication), ``port`` (int,
-default 8765, 0 = any free port), ``topics`` (string list, default every contract topic;
-each must be a contract topic).  A bad value exits 2 with a message naming the parameter.
+Parameters: :class:`~lapd_foxglove.channels.BridgeSettings` (``host``, ``port``, ``topics``;
+``ros2 param describe`` shows each).  A bad value exits 2 with a message naming the parameter.
 """
 
 from __future__ import annotations
@@ -47,13 +45,12 @@ from lapd_bag.recorder_node import message_class
 from lapd_foxglove.channels import (
     MESSAGE_ENCODING,
     SCHEMA_ENCODING,
+    BridgeSettings,
     ChannelSpec,
     ClientSubscriptions,
     channel_spec,
     is_loopback,
     log_time_ns,
-    validate_host,
-    validate_port,
     websocket_url,
 )
 from lapd_model.validation import ConfigError
@@ -61,7 +58,7 @@ from lapd_msgs_py import qos as lapd_qos
 from lapd_msgs_py import topics as lapd_topics
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
-from lapd_msgs_py.node_params import NODE_OPTIONS
+from lapd_msgs_py.node_params import NODE_OPTIONS, declare_settings
 
 NODE_NAME = "lapd_live"
 #: Reader history of the best-effort subscriptions: a stall of the bridge of up to this many
@@ -85,9 +82,8 @@ class LiveBridgeNode(Node):
 
     def __init__(self) -> None:
         super().__init__(NODE_NAME, **NODE_OPTIONS)
-        self.host = validate_host(self.declare_parameter("host", "127.0.0.1").value)
-        self.requested_port = validate_port(self.declare_parameter("port", 8765).value)
-        wanted = [str(t) for t in self.declare_parameter("topics", list(lapd_topics.ALL_TOPICS)).value if str(t)]
+        settings = BridgeSettings(**declare_settings(self, BridgeSettings))
+        self.host, self.requested_port, wanted = settings.host, settings.port, settings.topics
         unknown = [t for t in wanted if t not in lapd_topics.TOPIC_TYPES or t not in lapd_qos.TOPIC_QOS]
         if unknown:
             raise ConfigError(f"parameter topics: {', '.join(unknown)} not in the lapd contract "

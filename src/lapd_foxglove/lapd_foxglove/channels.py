@@ -20,7 +20,9 @@ import threading
 from dataclasses import dataclass
 
 from lapd_bag import msgdefs
+from lapd_model.settings import check_fields, setting
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.topics import ALL_TOPICS
 
 #: Message encoding and schema encoding of every channel (Foxglove's ROS 2 convention).
 MESSAGE_ENCODING = "cdr"
@@ -119,18 +121,19 @@ def validate_host(host: object) -> str:
     return host
 
 
-def validate_port(port: object) -> int:
-    """The ``port`` parameter: a TCP port in [1, 65535], or 0 for any free port.
+@dataclass(frozen=True)
+class BridgeSettings:
+    """The parameters of ``lapd-foxglove-node`` (each field's setting says what it is)."""
 
-    Raises
-    ------
-    ConfigError
-        Not an integer in [0, 65535].
-    """
-    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
-        raise ConfigError(f"parameter port = {port!r}: must be an integer in [1, 65535] "
-                          "(0 = any free port; default 8765)")
-    return port
+    host: str = setting("127.0.0.1", doc="address the WebSocket server binds to (127.0.0.1: this machine only; "
+                                         "any other serves the run to whoever reaches the port, unauthenticated)")
+    port: int = setting(8765, doc="TCP port of the WebSocket server, 0 = any free port", low=0, high=65535)
+    topics: tuple[str, ...] = setting(ALL_TOPICS, kind="strings",
+                                      doc="the topics served, each a topic of the lapd contract of docs/interfaces.md")
+
+    def __post_init__(self) -> None:
+        check_fields(self, "parameter ")
+        object.__setattr__(self, "host", validate_host(self.host))
 
 
 def is_loopback(host: str) -> bool:

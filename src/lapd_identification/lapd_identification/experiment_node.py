@@ -14,21 +14,21 @@ supervisor reaches DONE after a DEPOSIT, 3 when it reports FAULT, so a launch sc
 for it as it waits for the run monitor.  It writes ``experiment_run.json`` into ``out_dir``
 (if given): the stamp of the first melt-pool sample and of each segment's start.
 
-Parameters: ``experiment_file`` ('' = the default experiment), ``params_file`` ('' = the
-default: T_m and the actuator box U, which the experiment must lie in), the program's rate
-limits ``max_power_rate_W_per_s`` and ``max_speed_rate_m_per_s2``, ``out_dir``,
-``realtime_priority``.  A bad parameter or experiment: exit 2.
+Parameters: :class:`ExperimentNodeSettings` (the experiment file, the program's rate limits,
+``out_dir``), ``params_file`` (the model file: T_m and the actuator box U, which the
+experiment must lie in) and ``realtime_priority``; ``ros2 param describe`` shows each.  A
+bad parameter or experiment: exit 2.
 """
 
 from __future__ import annotations
 
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import rclpy
 from geometry_msgs.msg import Vector3Stamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import JointState, Temperature
@@ -41,14 +41,34 @@ from lapd_identification.experiment import (
     load_experiment,
 )
 from lapd_model.parameters import load_model_parameters
+from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
-from lapd_msgs_py.node_params import NODE_OPTIONS, declare_realtime_priority, enter_realtime_priority
+from lapd_msgs_py.node_params import (
+    NODE_OPTIONS,
+    declare_realtime_priority,
+    declare_run_parameters,
+    declare_settings,
+    enter_realtime_priority,
+)
 
 NODE_NAME = "lapd_experiment"
 EXIT_DONE, EXIT_FAULT = 0, 3
+
+
+@dataclass(frozen=True)
+class ExperimentNodeSettings:
+    """The parameters of ``lapd-experiment-node`` beside the shared ``params_file`` and
+    ``realtime_priority`` (:mod:`lapd_msgs_py.node_params`)."""
+
+    experiment_file: str = setting("", doc="step experiment YAML ('' = the default experiment)")
+    out_dir: str = setting("", doc="folder for experiment_run.json ('' = none)")
+    max_power_rate_W_per_s: float = setting(PROGRAM_MAX_POWER_RATE_W_PER_S, doc="rate limit of the proposed power",
+                                            unit="W/s", low=0.0, low_open=True)
+    max_speed_rate_m_per_s2: float = setting(PROGRAM_MAX_SPEED_RATE_M_PER_S2, doc="rate limit of the proposed speed",
+                                             unit="m/s^2", low=0.0, low_open=True)
 
 
 class ExperimentNode(Node):
@@ -57,21 +77,10 @@ class ExperimentNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **{**NODE_OPTIONS, **kwargs})
 
-        def declare(name, default, doc):
-            return self.declare_parameter(name, default, ParameterDescriptor(description=doc,
-                                                                             dynamic_typing=True)).value
-
-        experiment_file = declare("experiment_file", "", "step experiment YAML ('' = the default experiment)")
-        params_file = declare("params_file", "", "model parameter YAML: T_m and U ('' = the default file)")
-        out_dir = declare("out_dir", "", "folder for experiment_run.json ('' = none)")
-        power_rate = declare("max_power_rate_W_per_s", PROGRAM_MAX_POWER_RATE_W_PER_S,
-                             "rate limit of the proposed power, W/s")
-        speed_rate = declare("max_speed_rate_m_per_s2", PROGRAM_MAX_SPEED_RATE_M_PER_S2,
-                             "rate limit of the proposed speed, m/s^2")
-        for name, value in (("experiment_file", experiment_file), ("params_file", params_file),
-                            ("out_dir", out_dir)):
-            if not isinstance(value, str):
-                raise ConfigError(f"parameter {name} = {value!r}: must be a string")
+        own = declare_settings(self, ExperimentNodeSettings)
+        experiment_file, out_dir = own["experiment_file"], own["out_dir"]
+        power_rate, speed_rate = own["max_power_rate_W_per_s"], own["max_speed_rate_m_per_s2"]
+        params_file = declare_run_parameters(self, ("params_file",))["params_file"]
         self.realtime_priority = declare_realtime_priority(self)
         try:
             params = load_model_parameters(params_file or None)

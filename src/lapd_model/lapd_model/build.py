@@ -32,16 +32,33 @@ import numpy as np
 
 from lapd_model.reference import ReferencePair
 from lapd_model.scenario import SCENARIO_KEYS, Scenario, scenario_from_mapping
-from lapd_model.validation import ConfigError, Number, check_keys, load_yaml, positive, read_numbers, require_mapping
+from lapd_model.settings import from_mapping, setting, settings_of
+from lapd_model.validation import ConfigError, check_keys, load_yaml, require_mapping
 
 #: Directions of travel of the layers.
 DIRECTIONS = ("same", "alternating")
 #: Keys a build file adds to a scenario file.
 BUILD_KEYS = ("layers", "direction", "dwell_s", "substrate", "layer_references")
-_DWELL = Number("dwell_s", low=0.0, doc="time between the end of a layer and the start of the next, s")
-_SUBSTRATE = (positive("temperature_K", "part (substrate) temperature before the first layer, K"),)
 #: Most layers a build file may ask for (a guard against a typo such as 1000).
 MAX_LAYERS = 200
+
+
+@dataclass(frozen=True)
+class BuildKeys:
+    """The keys a build file adds to a scenario file (beside ``substrate`` and ``layer_references``)."""
+
+    layers: int = setting(kind="int", doc="number of layers", low=1, high=MAX_LAYERS)
+    direction: str = setting(kind="str", doc="direction of travel of the layers", choices=DIRECTIONS)
+    dwell_s: float = setting(kind="float", doc="time between the end of a layer and the start of the next",
+                             unit="s", low=0.0)
+
+
+@dataclass(frozen=True)
+class SubstrateSection:
+    """``substrate``: the part before the first layer."""
+
+    temperature_K: float = setting(kind="float", doc="part (substrate) temperature before the first layer",
+                                   unit="K", low=0.0, low_open=True)
 
 
 @dataclass(frozen=True)
@@ -125,12 +142,6 @@ class Build:
         return self.layers[0].scenario
 
 
-def _layer_count(value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_LAYERS:
-        raise ConfigError(f"layers = {value!r}: must be an integer in [1, {MAX_LAYERS}] (number of layers)")
-    return int(value)
-
-
 def build_from_mapping(data: Any, source: str = "", base_dir: str | Path | None = None) -> Build:
     """Validate a build mapping (the parsed YAML) and convert it to SI.
 
@@ -144,15 +155,11 @@ def build_from_mapping(data: Any, source: str = "", base_dir: str | Path | None 
     try:
         data = require_mapping(data, "build file")
         check_keys(data, SCENARIO_KEYS + BUILD_KEYS, "")
-        for key in ("layers", "direction", "dwell_s", "substrate"):
-            if key not in data:
-                raise ConfigError(f"missing key {key}")
-        count = _layer_count(data["layers"])
-        direction = data["direction"]
-        if direction not in DIRECTIONS:
-            raise ConfigError(f"direction = {direction!r}: must be one of {', '.join(DIRECTIONS)}")
-        dwell_s = _DWELL.check(data["dwell_s"], "")
-        substrate = read_numbers(data["substrate"], _SUBSTRATE, "substrate.")
+        keys = from_mapping(BuildKeys, {key: data[key] for key in settings_of(BuildKeys) if key in data})
+        if "substrate" not in data:
+            raise ConfigError("missing key substrate")
+        substrate = from_mapping(SubstrateSection, data["substrate"], "substrate.")
+        count, direction, dwell_s = keys.layers, keys.direction, keys.dwell_s
         track = {key: value for key, value in data.items() if key not in BUILD_KEYS}
         references = data.get("layer_references")
         if references is not None:
@@ -186,7 +193,7 @@ def build_from_mapping(data: Any, source: str = "", base_dir: str | Path | None 
                 ))
             layers.append(BuildLayer(index, backwards, replace(scenario, name=f"{scenario.name} layer {index}",
                                                                source=source)))
-        return Build(str(base.name), tuple(layers), direction, dwell_s, substrate["temperature_K"], source)
+        return Build(str(base.name), tuple(layers), direction, dwell_s, substrate.temperature_K, source)
     except ConfigError as exc:
         raise ConfigError(prefix + str(exc)) from None
 

@@ -7,6 +7,7 @@ Subcommands::
                        [--box actuator|tightened] [--tightening 0.9] [--json]
     lapd-model check   FILE
     lapd-model map     --out DIR [--params FILE] [--tightening F]
+    lapd-model settings MODULE.CLASS[=PREFIX] ...
 
 Inputs are in SI units (W, m/s, m, K).  Exit status: 0 on success, 1 when
 ``inverse`` finds no feasible inputs, 2 on a configuration or usage error
@@ -108,6 +109,27 @@ def _cmd_map(args) -> int:
     return 0
 
 
+def _cmd_settings(args) -> int:
+    import importlib
+
+    from lapd_model.settings import settings_of, settings_table
+
+    sections = []
+    for spec in args.classes:
+        dotted, _, prefix = spec.partition("=")
+        module_name, _, class_name = dotted.rpartition(".")
+        try:
+            cls = getattr(importlib.import_module(module_name), class_name)
+        except (ImportError, AttributeError, ValueError):
+            raise ConfigError(f"{dotted!r}: no such class (MODULE.CLASS, e.g. lapd_model.scenario.NoiseSection)") \
+                from None
+        if not settings_of(cls):
+            raise ConfigError(f"{dotted}: not a dataclass of settings")
+        sections.append((cls, prefix))
+    print("\n".join(settings_table(sections)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``lapd-model``."""
     parser = argparse.ArgumentParser(
@@ -148,6 +170,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tightening", type=float, default=0.9, metavar="F",
                    help="tightening factor of the box V drawn on the maps (default 0.9)")
     p.set_defaults(func=_cmd_map)
+
+    p = sub.add_parser("settings", help="print the Markdown table of settings dataclasses (as in the docs)")
+    p.add_argument("classes", nargs="+", metavar="MODULE.CLASS[=PREFIX]",
+                   help="a dataclass of settings and the prefix of its keys, e.g. lapd_model.scenario.NoiseSection="
+                        "plant.noise.")
+    p.set_defaults(func=_cmd_settings)
     return parser
 
 

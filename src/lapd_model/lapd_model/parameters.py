@@ -12,63 +12,23 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass
 from pathlib import Path
 from typing import Any
 
-from lapd_model.validation import (
-    ConfigError,
-    Number,
-    check_keys,
-    fraction,
-    load_yaml,
-    positive,
-    read_numbers,
-    require_mapping,
-)
+from lapd_model.settings import read_section, setting, settings_of
+from lapd_model.validation import ConfigError, check_keys, load_yaml, require_mapping
 
 #: File name of the default parameter file in the configuration folder.
 DEFAULT_PARAMETER_FILE = "model_params.yaml"
 
-_IDENTIFIED = (
-    positive("tau_H_s", "time constant of the layer height, s"),
-    positive("tau_T_s", "time constant of the melt-pool temperature, s"),
-    fraction("eta_m0", "maximum powder catch efficiency, 1"),
-    positive("k_T_per_K", "powder catch efficiency rate, 1/K"),
-    fraction("eta_q0", "laser absorptivity scale, 1"),
-    positive("k_q_per_W", "laser absorptivity power rate, 1/W"),
-    Number("k_v_s_per_m", low=0.0, doc="laser absorptivity speed rate, s/m"),
-    Number("D_s_per_m_W", doc="aspect-ratio constant D, s/m/W"),
-    Number("E_s_per_m", doc="aspect-ratio constant E, s/m"),
-)
-_PROCESS = (
-    positive("melting_temperature_K", "melting temperature T_m, K"),
-    positive("ambient_temperature_K", "ambient temperature T_0, K"),
-    positive("track_width_m", "deposited track width W_0, m"),
-    positive("density_kg_per_m3", "material density rho_l, kg/m^3"),
-    positive("liquid_heat_capacity_J_per_kg_K", "liquid heat capacity C_l, J/kg/K"),
-    positive("solid_heat_capacity_J_per_kg_K", "solid heat capacity C_s, J/kg/K"),
-    positive("solid_liquid_convection_W_per_m2_K", "liquid/solid convection h_s, W/m^2/K"),
-    positive("gas_convection_W_per_m2_K", "liquid/gas convection h_g, W/m^2/K"),
-    Number("latent_heat_J_per_kg", low=0.0, doc="latent heat of fusion, J/kg"),
-    positive("powder_feed_rate_kg_per_s", "powder feed rate m_P, kg/s"),
-    positive("height_scale_m", "layer height constant H_0 of Eq. (12), m"),
-)
-_INPUT_BOUNDS = (
-    Number("power_min_W", low=0.0, doc="lower laser power bound, W"),
-    positive("power_max_W", "upper laser power bound q_bar, W"),
-    positive("speed_min_m_per_s", "lower scanning speed bound, m/s"),
-    positive("speed_max_m_per_s", "upper scanning speed bound v_bar, m/s"),
-)
-_VALIDITY = (
-    fraction("min_aspect_ratio", "floor of L/W = 1 + (D q + E) v, 1", default=0.05),
-)
-_SECTIONS = {
-    "identified": _IDENTIFIED,
-    "process": _PROCESS,
-    "input_bounds": _INPUT_BOUNDS,
-    "validity": _VALIDITY,
-}
+def _positive(doc: str, unit: str) -> Any:
+    return setting(kind="float", doc=doc, unit=unit, low=0.0, low_open=True)
+
+
+def _fraction(doc: str) -> Any:
+    return setting(kind="float", doc=doc, unit="1", low=0.0, high=1.0, low_open=True)
+
 
 #: Names of the identified parameter vector Theta of Sec. 2.3, in the paper's order.
 THETA_NAMES = (
@@ -88,39 +48,42 @@ THETA_NAMES = (
 class ModelParameters:
     """Immutable parameter set of the MIMO model, SI units.
 
-    Attributes are named after the paper's symbols with their unit; see
-    ``lapd_ws/config/model_params.yaml`` for the meaning of each.
+    Attributes are named after the paper's symbols with their unit; each field's setting
+    says what it is and which values a parameter file may give it (the sections of the
+    file: :data:`SECTIONS`).  A constructed set is not range-checked (:meth:`scaled` may
+    take eta_m0, eta_q0 past 1, or CasADi symbols); the rules between fields are.
     """
 
     # Table 1, identified
-    tau_H_s: float
-    tau_T_s: float
-    eta_m0: float
-    k_T_per_K: float
-    eta_q0: float
-    k_q_per_W: float
-    k_v_s_per_m: float
-    D_s_per_m_W: float
-    E_s_per_m: float
+    tau_H_s: float = _positive("time constant of the layer height", "s")
+    tau_T_s: float = _positive("time constant of the melt-pool temperature", "s")
+    eta_m0: float = _fraction("maximum powder catch efficiency")
+    k_T_per_K: float = _positive("powder catch efficiency rate", "1/K")
+    eta_q0: float = _fraction("laser absorptivity scale")
+    k_q_per_W: float = _positive("laser absorptivity power rate", "1/W")
+    k_v_s_per_m: float = setting(kind="float", doc="laser absorptivity speed rate", unit="s/m", low=0.0)
+    D_s_per_m_W: float = setting(kind="float", doc="aspect-ratio constant D", unit="s/m/W")
+    E_s_per_m: float = setting(kind="float", doc="aspect-ratio constant E", unit="s/m")
     # Table 3, process
-    melting_temperature_K: float
-    ambient_temperature_K: float
-    track_width_m: float
-    density_kg_per_m3: float
-    liquid_heat_capacity_J_per_kg_K: float
-    solid_heat_capacity_J_per_kg_K: float
-    solid_liquid_convection_W_per_m2_K: float
-    gas_convection_W_per_m2_K: float
-    latent_heat_J_per_kg: float
-    powder_feed_rate_kg_per_s: float
-    height_scale_m: float
+    melting_temperature_K: float = _positive("melting temperature T_m", "K")
+    ambient_temperature_K: float = _positive("ambient temperature T_0", "K")
+    track_width_m: float = _positive("deposited track width W_0", "m")
+    density_kg_per_m3: float = _positive("material density rho_l", "kg/m^3")
+    liquid_heat_capacity_J_per_kg_K: float = _positive("liquid heat capacity C_l", "J/kg/K")
+    solid_heat_capacity_J_per_kg_K: float = _positive("solid heat capacity C_s", "J/kg/K")
+    solid_liquid_convection_W_per_m2_K: float = _positive("liquid/solid convection h_s", "W/m^2/K")
+    gas_convection_W_per_m2_K: float = _positive("liquid/gas convection h_g", "W/m^2/K")
+    latent_heat_J_per_kg: float = setting(kind="float", doc="latent heat of fusion", unit="J/kg", low=0.0)
+    powder_feed_rate_kg_per_s: float = _positive("powder feed rate m_P", "kg/s")
+    height_scale_m: float = _positive("layer height constant H_0 of Eq. (12)", "m")
     # Table 3, actuator box U
-    power_min_W: float
-    power_max_W: float
-    speed_min_m_per_s: float
-    speed_max_m_per_s: float
+    power_min_W: float = setting(kind="float", doc="lower laser power bound", unit="W", low=0.0)
+    power_max_W: float = _positive("upper laser power bound q_bar", "W")
+    speed_min_m_per_s: float = _positive("lower scanning speed bound", "m/s")
+    speed_max_m_per_s: float = _positive("upper scanning speed bound v_bar", "m/s")
     # validity guard
-    min_aspect_ratio: float = 0.05
+    min_aspect_ratio: float = setting(0.05, doc="floor of L/W = 1 + (D q + E) v", unit="1", low=0.0, high=1.0,
+                                      low_open=True)
 
     def __post_init__(self) -> None:
         if self.power_min_W >= self.power_max_W:
@@ -161,9 +124,22 @@ class ModelParameters:
     def to_mapping(self) -> dict[str, dict[str, float]]:
         """The parameters as the sections of a parameter file."""
         return {
-            section: {f.name: float(getattr(self, f.name)) for f in fields}
-            for section, fields in _SECTIONS.items()
+            section: {name: float(getattr(self, name)) for name in names}
+            for section, names in SECTIONS.items()
         }
+
+
+#: The sections of a parameter file and the fields each one holds, in the file's order.
+SECTIONS: dict[str, tuple[str, ...]] = {
+    "identified": ("tau_H_s", "tau_T_s", "eta_m0", "k_T_per_K", "eta_q0", "k_q_per_W", "k_v_s_per_m",
+                   "D_s_per_m_W", "E_s_per_m"),
+    "process": ("melting_temperature_K", "ambient_temperature_K", "track_width_m", "density_kg_per_m3",
+                "liquid_heat_capacity_J_per_kg_K", "solid_heat_capacity_J_per_kg_K",
+                "solid_liquid_convection_W_per_m2_K", "gas_convection_W_per_m2_K", "latent_heat_J_per_kg",
+                "powder_feed_rate_kg_per_s", "height_scale_m"),
+    "input_bounds": ("power_min_W", "power_max_W", "speed_min_m_per_s", "speed_max_m_per_s"),
+    "validity": ("min_aspect_ratio",),
+}
 
 
 def parameters_from_mapping(data: Any, source: str = "") -> ModelParameters:
@@ -178,15 +154,15 @@ def parameters_from_mapping(data: Any, source: str = "") -> ModelParameters:
     prefix = f"{source}: " if source else ""
     try:
         data = require_mapping(data, "parameter file")
-        check_keys(data, _SECTIONS, "")
+        check_keys(data, SECTIONS, "")
+        described = settings_of(ModelParameters)
         values: dict[str, float] = {}
-        for section, fields in _SECTIONS.items():
-            if section not in data and all(f.default is not None for f in fields):
-                values.update({f.name: float(f.default) for f in fields if f.default is not None})
-                continue
+        for section, names in SECTIONS.items():
             if section not in data:
-                raise ConfigError(f"missing section {section!r}")
-            values.update(read_numbers(data[section], fields, f"{section}."))
+                if any(described[name][1] is MISSING for name in names):
+                    raise ConfigError(f"missing section {section!r}")
+                continue  # every key of it takes its default
+            values.update(read_section(ModelParameters, data[section], f"{section}.", names))
         return ModelParameters(**values)
     except ConfigError as exc:
         raise ConfigError(prefix + str(exc)) from None

@@ -26,12 +26,13 @@ import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Protocol, Sequence, runtime_checkable
+from typing import Any, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
 from lapd_model.model import ReferencePoint
-from lapd_model.validation import ConfigError, Number, check_keys, positive, require_mapping
+from lapd_model.settings import Setting, from_mapping, setting, settings_of
+from lapd_model.validation import ConfigError, check_keys, require_mapping
 
 #: Profile types accepted by :func:`profile_from_mapping`.
 PROFILE_TYPES = ("sine", "piecewise_linear", "csv")
@@ -198,12 +199,19 @@ class ReferencePair:
 # --------------------------------------------------------------------------- #
 # YAML forms                                                                   #
 # --------------------------------------------------------------------------- #
-def _number(field: Number, section: Mapping[str, Any], where: str) -> float:
-    if field.name not in section:
-        if field.default is None:
-            raise ConfigError(f"missing key {where}{field.name} ({field.doc or 'required'})")
-        return field.default
-    return field.check(section[field.name], where)
+@dataclass(frozen=True)
+class SineSection:
+    """A ``type: sine`` profile in the file's units (the channel's: mm or K; positions in mm)."""
+
+    offset: float = setting(kind="float", doc="mean value")
+    amplitude: float = setting(kind="float", doc="amplitude", low=0.0)
+    period_mm: float = setting(kind="float", doc="period", unit="mm", low=0.0, low_open=True)
+    phase_deg: float = setting(0.0, doc="phase at s = 0", unit="deg")
+
+
+#: An entry [s_mm, value] of a ``points_mm`` list.
+POINT_POSITION = Setting(doc="position", unit="mm")
+POINT_VALUE = Setting(doc="value")
 
 
 def _piecewise_from_points(points: Any, unit_scale: float, where: str) -> PiecewiseLinearProfile:
@@ -215,8 +223,8 @@ def _piecewise_from_points(points: Any, unit_scale: float, where: str) -> Piecew
     for i, pair in enumerate(points):
         if isinstance(pair, (str, bytes)) or not isinstance(pair, Sequence) or len(pair) != 2:
             raise ConfigError(f"{label}[{i}] = {pair!r}: must be a pair [s_mm, value]")
-        s = Number(f"points_mm[{i}][0]", doc="position, mm").check(pair[0], f"{where}.")
-        v = Number(f"points_mm[{i}][1]", doc="value").check(pair[1], f"{where}.")
+        s = POINT_POSITION.check(pair[0], f"{label}[{i}][0]")
+        v = POINT_VALUE.check(pair[1], f"{label}[{i}][1]")
         if s_mm and s <= s_mm[-1]:
             raise ConfigError(
                 f"{label}[{i}][0] = {s!r}: must be > previous s = {s_mm[-1]!r} mm "
@@ -259,19 +267,13 @@ def profile_from_mapping(
         )
     prefix = f"{where}."
     if kind == "sine":
-        fields = (
-            Number("offset", doc="mean value"),
-            Number("amplitude", low=0.0, doc="amplitude"),
-            positive("period_mm", "period, mm"),
-            Number("phase_deg", doc="phase at s = 0, deg", default=0.0),
-        )
-        check_keys(mapping, ["type"] + [f.name for f in fields], prefix)
-        values = {f.name: _number(f, mapping, prefix) for f in fields}
+        check_keys(mapping, ["type", *settings_of(SineSection)], prefix)
+        sine = from_mapping(SineSection, {k: v for k, v in mapping.items() if k != "type"}, prefix)
         return SineProfile(
-            offset=values["offset"] * unit_scale,
-            amplitude=values["amplitude"] * unit_scale,
-            period_m=values["period_mm"] * 1e-3,
-            phase_rad=math.radians(values["phase_deg"]),
+            offset=sine.offset * unit_scale,
+            amplitude=sine.amplitude * unit_scale,
+            period_m=sine.period_mm * 1e-3,
+            phase_rad=math.radians(sine.phase_deg),
         )
     if kind == "piecewise_linear":
         check_keys(mapping, ["type", "points_mm"], prefix)

@@ -27,10 +27,24 @@ from typing import Any, Sequence
 import numpy as np
 
 from lapd_model.reference import PiecewiseLinearProfile, _piecewise_from_points
-from lapd_model.validation import ConfigError, Number, check_keys, positive, require_mapping
+from lapd_model.settings import Setting
+from lapd_model.validation import ConfigError, check_keys, require_mapping
 
 #: Schedule types accepted by :func:`scale_schedule_from_value`.
 SCHEDULE_TYPES = ("step", "ramp", "piecewise_linear")
+#: The keys of a ``type: ramp`` schedule ("from" is no Python name, so no dataclass field).
+RAMP_KEYS = {
+    "start_mm": Setting(doc="where the ramp starts", unit="mm", low=0.0),
+    "end_mm": Setting(doc="where the ramp ends", unit="mm", low=0.0),
+    "from": Setting(doc="scale up to start_mm", unit="1", low=0.0, low_open=True),
+    "to": Setting(doc="scale from end_mm on", unit="1", low=0.0, low_open=True),
+}
+#: A scale given as a number.
+CONSTANT_SCALE = Setting(doc="true/nominal scale", unit="1", low=0.0, low_open=True)
+#: ``type: step``: the scale before the first step, and an entry [s_mm, scale] of ``steps_mm``.
+STEP_INITIAL = Setting(doc="scale before the first step", unit="1", low=0.0, low_open=True)
+STEP_POSITION = Setting(doc="step position", unit="mm", low=0.0)
+STEP_VALUE = Setting(doc="scale from there on", unit="1", low=0.0, low_open=True)
 
 
 @dataclass(frozen=True)
@@ -80,7 +94,7 @@ def _positive_values(values: Sequence[float] | np.ndarray, label: str) -> None:
 
 
 def scale_schedule_from_value(value: Any, section: str, name: str,
-                              doc: str = "true/nominal scale, 1") -> ScaleSchedule:
+                              constant: Setting = CONSTANT_SCALE) -> ScaleSchedule:
     """A :class:`ScaleSchedule` from a scenario's ``plant.eta_m_scale`` (number or mapping).
 
     Parameters
@@ -89,8 +103,8 @@ def scale_schedule_from_value(value: Any, section: str, name: str,
         The YAML value.
     section, name : str
         Where it is, for messages: ``"plant."`` and ``"eta_m_scale"``.
-    doc : str
-        What a constant value means, for messages.
+    constant : Setting
+        What a constant value means and which values it takes.
 
     Raises
     ------
@@ -99,7 +113,7 @@ def scale_schedule_from_value(value: Any, section: str, name: str,
     """
     where = f"{section}{name}"
     if not isinstance(value, dict):
-        return ScaleSchedule.constant(positive(name, doc).check(value, section))
+        return ScaleSchedule.constant(constant.check(value, where))
     mapping = require_mapping(value, where)
     kind = mapping.get("type")
     if kind not in SCHEDULE_TYPES:
@@ -114,15 +128,12 @@ def scale_schedule_from_value(value: Any, section: str, name: str,
         _positive_values(profile.values, f"{prefix}points_mm")
         return ScaleSchedule(tuple(profile.points_s_m.tolist()), tuple(profile.values.tolist()))
     if kind == "ramp":
-        fields = (Number("start_mm", low=0.0, doc="where the ramp starts, mm"),
-                  Number("end_mm", low=0.0, doc="where the ramp ends, mm"),
-                  positive("from", "scale up to start_mm, 1"), positive("to", "scale from end_mm on, 1"))
-        check_keys(mapping, ["type"] + [f.name for f in fields], prefix)
+        check_keys(mapping, ["type", *RAMP_KEYS], prefix)
         got = {}
-        for f in fields:
-            if f.name not in mapping:
-                raise ConfigError(f"missing key {prefix}{f.name} ({f.doc})")
-            got[f.name] = f.check(mapping[f.name], prefix)
+        for key, described in RAMP_KEYS.items():
+            if key not in mapping:
+                raise ConfigError(f"missing key {prefix}{key} ({described.meaning()})")
+            got[key] = described.check(mapping[key], f"{prefix}{key}")
         if not got["end_mm"] > got["start_mm"]:
             raise ConfigError(f"{prefix}end_mm = {got['end_mm']!r}: must be > start_mm = {got['start_mm']!r}")
         return ScaleSchedule((got["start_mm"] * 1e-3, got["end_mm"] * 1e-3), (got["from"], got["to"]))
@@ -131,7 +142,7 @@ def scale_schedule_from_value(value: Any, section: str, name: str,
     for key in ("initial", "steps_mm"):
         if key not in mapping:
             raise ConfigError(f"missing key {prefix}{key}")
-    initial = positive("initial", "scale before the first step, 1").check(mapping["initial"], prefix)
+    initial = STEP_INITIAL.check(mapping["initial"], f"{prefix}initial")
     steps = mapping["steps_mm"]
     if isinstance(steps, (str, bytes)) or not isinstance(steps, Sequence) or len(steps) == 0:
         raise ConfigError(f"{prefix}steps_mm = {steps!r}: must be a non-empty list of [s_mm, value] pairs")
@@ -140,8 +151,8 @@ def scale_schedule_from_value(value: Any, section: str, name: str,
     for i, pair in enumerate(steps):
         if isinstance(pair, (str, bytes)) or not isinstance(pair, Sequence) or len(pair) != 2:
             raise ConfigError(f"{prefix}steps_mm[{i}] = {pair!r}: must be a pair [s_mm, value]")
-        s = Number(f"steps_mm[{i}][0]", low=0.0, doc="step position, mm").check(pair[0], prefix)
-        v = positive(f"steps_mm[{i}][1]", "scale from there on, 1").check(pair[1], prefix)
+        s = STEP_POSITION.check(pair[0], f"{prefix}steps_mm[{i}][0]")
+        v = STEP_VALUE.check(pair[1], f"{prefix}steps_mm[{i}][1]")
         if s <= last_s:
             raise ConfigError(f"{prefix}steps_mm[{i}][0] = {s!r}: must be > previous s = {last_s!r} mm")
         last_s = s

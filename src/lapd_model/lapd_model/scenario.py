@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -32,41 +32,79 @@ from lapd_model.model import InputBox
 from lapd_model.parameters import ModelParameters, load_model_parameters
 from lapd_model.reference import ReferencePair, profile_from_mapping
 from lapd_model.scale_schedule import ScaleSchedule, scale_schedule_from_value
+from lapd_model.settings import Setting, from_mapping, setting
 from lapd_model.startup import reference_startup_input
 from lapd_model.steady_state import inverse_steady_state
-from lapd_model.validation import (
-    ConfigError,
-    Number,
-    check_keys,
-    load_yaml,
-    positive,
-    read_numbers,
-    require_mapping,
-)
+from lapd_model.validation import ConfigError, check_keys, load_yaml, require_mapping
 
 #: Top-level keys of a scenario file.
 SCENARIO_KEYS = ("name", "track_length_mm", "reference", "initial", "plant", "metrics", "parameters")
 _REFERENCE_KEYS = ("height_mm", "temperature_K")
-_INITIAL = (
-    Number("height_mm", low=0.0, doc="initial layer height, mm"),
-    positive("temperature_K", "initial melt-pool temperature, K"),
-    Number("power_W", low=0.0, doc="laser power applied before the first control move, W"),
-    Number("speed_mm_s", low=0.0, doc="scanning speed applied before the first control move, mm/s"),
-)
-_PLANT_SCALES = {
-    "eta_m_scale": "true/nominal powder catch efficiency eta_m0, 1",
-    "eta_q_scale": "true/nominal laser absorptivity eta_q0, 1",
+#: The plant's scales: a number (described here) or a schedule (:mod:`lapd_model.scale_schedule`).
+PLANT_SCALES = {
+    "eta_m_scale": Setting(doc="true/nominal powder catch efficiency eta_m0", unit="1", low=0.0, low_open=True),
+    "eta_q_scale": Setting(doc="true/nominal laser absorptivity eta_q0", unit="1", low=0.0, low_open=True),
 }
-_NOISE = (
-    Number("height_mm", low=0.0, doc="std dev of the height measurement noise, mm", default=0.0),
-    Number("temperature_K", low=0.0, doc="std dev of the temperature measurement noise, K", default=0.0),
-)
-_ADDITIVE = (
-    Number("height_mm_per_s", low=0.0, doc="bound of the additive disturbance on dH/dt, mm/s", default=0.0),
-    Number("temperature_K_per_s", low=0.0, doc="bound of the additive disturbance on dT/dt, K/s", default=0.0),
-    positive("hold_s", "time between redraws of the additive disturbance, s", default=0.01),
-)
-_METRICS = (Number("skip_mm", low=0.0, doc="start transient excluded from the metrics, mm", default=0.0),)
+
+
+_HEADER_KEYS = ("name", "track_length_mm", "parameters")
+
+
+# The sections of a scenario file, in the file's units (mm); :class:`Scenario` holds them in SI.
+@dataclass(frozen=True)
+class ScenarioHeader:
+    """The top-level numbers and names of a scenario file."""
+
+    name: str = setting(kind="str", doc="name of the scenario")
+    track_length_mm: float = setting(kind="float", doc="track length", unit="mm", low=0.0, low_open=True)
+    parameters: str | None = setting(
+        None, kind="str", doc="model parameter file of the controllers' nominal model, relative to the scenario "
+                              "file, the default file if absent")
+
+
+@dataclass(frozen=True)
+class InitialSection:
+    """``initial``: the pre-heated melt pool at s = 0 (absent: a cold start)."""
+
+    height_mm: float = setting(kind="float", doc="initial layer height", unit="mm", low=0.0)
+    temperature_K: float = setting(kind="float", doc="initial melt-pool temperature", unit="K", low=0.0,
+                                   low_open=True)
+    power_W: float = setting(kind="float", doc="laser power applied before the first control move", unit="W",
+                             low=0.0)
+    speed_mm_s: float = setting(kind="float", doc="scanning speed applied before the first control move",
+                                unit="mm/s", low=0.0)
+
+
+def _seed(doc: str) -> Any:
+    return setting(0, doc=f"seed of the {doc} generator", low=0)
+
+
+@dataclass(frozen=True)
+class NoiseSection:
+    """``plant.noise``: zero-mean Gaussian measurement noise."""
+
+    height_mm: float = setting(0.0, doc="std dev of the height measurement noise", unit="mm", low=0.0)
+    temperature_K: float = setting(0.0, doc="std dev of the temperature measurement noise", unit="K", low=0.0)
+    seed: int = _seed("measurement noise")
+
+
+@dataclass(frozen=True)
+class AdditiveSection:
+    """``plant.additive``: a bounded additive disturbance on dH/dt and dT/dt."""
+
+    height_mm_per_s: float = setting(0.0, doc="bound of the additive disturbance on dH/dt", unit="mm/s", low=0.0)
+    temperature_K_per_s: float = setting(0.0, doc="bound of the additive disturbance on dT/dt", unit="K/s",
+                                         low=0.0)
+    hold_s: float = setting(0.01, doc="time between redraws of the additive disturbance", unit="s", low=0.0,
+                            low_open=True)
+    seed: int = _seed("additive disturbance")
+
+
+@dataclass(frozen=True)
+class MetricsSection:
+    """``metrics``: what the closed-loop errors are taken over."""
+
+    skip_mm: float = setting(0.0, doc="start transient excluded from the metrics", unit="mm", low=0.0)
 
 
 @dataclass(frozen=True)
@@ -191,20 +229,6 @@ class Scenario:
         return warnings
 
 
-def _seed(section: Mapping[str, Any], where: str) -> int:
-    value = section.get("seed", 0)
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-        raise ConfigError(f"{where}seed = {value!r}: must be an integer >= 0")
-    return int(value)
-
-
-def _numbers_and_seed(section: Any, fields, where: str) -> tuple[dict[str, float], int]:
-    section = require_mapping(section, where.rstrip("."))
-    check_keys(section, [f.name for f in fields] + ["seed"], where)
-    rest = {k: v for k, v in section.items() if k != "seed"}
-    return read_numbers(rest, fields, where), _seed(section, where)
-
-
 def _check_profile_range(reference: ReferencePair, track_length_m: float) -> None:
     """Desired height > 0 and temperature > 0 along the track (grid + breakpoints)."""
     for attr, key, scale, unit in (
@@ -247,13 +271,14 @@ def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | No
     try:
         data = require_mapping(data, "scenario file")
         check_keys(data, SCENARIO_KEYS, "")
-        for key in ("name", "track_length_mm", "reference"):
-            if key not in data:
-                raise ConfigError(f"missing key {key}")
-        name = data["name"]
-        if not isinstance(name, str) or not name.strip():
+        header = from_mapping(ScenarioHeader, {k: v for k, v in data.items() if k in _HEADER_KEYS
+                                               and not (k == "parameters" and v is None)})
+        if "reference" not in data:
+            raise ConfigError("missing key reference")
+        name = header.name
+        if not name.strip():
             raise ConfigError(f"name = {name!r}: must be a non-empty string")
-        track_length_m = positive("track_length_mm", "track length, mm").check(data["track_length_mm"], "") * 1e-3
+        track_length_m = header.track_length_mm * 1e-3
 
         reference_section = require_mapping(data["reference"], "reference")
         check_keys(reference_section, _REFERENCE_KEYS, "reference.")
@@ -268,27 +293,27 @@ def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | No
         )
         _check_profile_range(reference, track_length_m)
 
-        initial = read_numbers(data["initial"], _INITIAL, "initial.") if data.get("initial") is not None else None
+        initial = from_mapping(InitialSection, data["initial"], "initial.") if data.get("initial") is not None else None
 
         plant = require_mapping(data.get("plant", {}) or {}, "plant")
-        check_keys(plant, list(_PLANT_SCALES) + ["noise", "additive"], "plant.")
-        schedules = {key: scale_schedule_from_value(plant.get(key, 1.0), "plant.", key, doc)
-                     for key, doc in _PLANT_SCALES.items()}
-        noise, noise_seed = _numbers_and_seed(plant.get("noise", {}) or {}, _NOISE, "plant.noise.")
-        additive, additive_seed = _numbers_and_seed(plant.get("additive", {}) or {}, _ADDITIVE, "plant.additive.")
+        check_keys(plant, list(PLANT_SCALES) + ["noise", "additive"], "plant.")
+        schedules = {key: scale_schedule_from_value(plant.get(key, 1.0), "plant.", key, constant)
+                     for key, constant in PLANT_SCALES.items()}
+        noise = from_mapping(NoiseSection, plant.get("noise") or {}, "plant.noise.")
+        additive = from_mapping(AdditiveSection, plant.get("additive") or {}, "plant.additive.")
 
-        metrics = read_numbers(data.get("metrics", {}) or {}, _METRICS, "metrics.")
-        skip_m = metrics["skip_mm"] * 1e-3
+        metrics = from_mapping(MetricsSection, data.get("metrics") or {}, "metrics.")
+        skip_m = metrics.skip_mm * 1e-3
         if skip_m >= track_length_m:
             raise ConfigError(
-                f"metrics.skip_mm = {metrics['skip_mm']!r}: must be below track_length_mm = "
+                f"metrics.skip_mm = {metrics.skip_mm!r}: must be below track_length_mm = "
                 f"{track_length_m * 1e3!r}"
             )
 
         parameter_file = None
-        if data.get("parameters") is not None:
-            value = data["parameters"]
-            if not isinstance(value, str) or not value.strip():
+        if header.parameters is not None:
+            value = header.parameters
+            if not value.strip():
                 raise ConfigError(f"parameters = {value!r}: must be a file name (relative to the scenario file)")
             parameter_file = Path(value)
             if not parameter_file.is_absolute() and base_dir is not None:
@@ -301,28 +326,28 @@ def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | No
             # start-up input of the model (lapd_model.startup) until the melt pool forms.
             nominal = load_model_parameters(parameter_file)
             power, speed = reference_startup_input(reference, nominal)
-            initial = {"height_mm": 0.0, "temperature_K": nominal.ambient_temperature_K,
-                       "power_W": power, "speed_mm_s": speed * 1e3}
+            initial = InitialSection(height_mm=0.0, temperature_K=nominal.ambient_temperature_K, power_W=power,
+                                     speed_mm_s=speed * 1e3)
         return Scenario(
             name=name,
             track_length_m=track_length_m,
             reference=reference,
-            initial_height_m=initial["height_mm"] * 1e-3,
-            initial_temperature_K=initial["temperature_K"],
-            initial_power_W=initial["power_W"],
-            initial_speed_m_per_s=initial["speed_mm_s"] * 1e-3,
+            initial_height_m=initial.height_mm * 1e-3,
+            initial_temperature_K=initial.temperature_K,
+            initial_power_W=initial.power_W,
+            initial_speed_m_per_s=initial.speed_mm_s * 1e-3,
             cold_start=data.get("initial") is None,
             eta_m_scale=float(schedules["eta_m_scale"].value(0.0)),
             eta_q_scale=float(schedules["eta_q_scale"].value(0.0)),
             eta_m_schedule=None if schedules["eta_m_scale"].is_constant else schedules["eta_m_scale"],
             eta_q_schedule=None if schedules["eta_q_scale"].is_constant else schedules["eta_q_scale"],
-            noise_height_m=noise["height_mm"] * 1e-3,
-            noise_temperature_K=noise["temperature_K"],
-            noise_seed=noise_seed,
-            additive_height_m_per_s=additive["height_mm_per_s"] * 1e-3,
-            additive_temperature_K_per_s=additive["temperature_K_per_s"],
-            additive_seed=additive_seed,
-            additive_hold_s=additive["hold_s"],
+            noise_height_m=noise.height_mm * 1e-3,
+            noise_temperature_K=noise.temperature_K,
+            noise_seed=noise.seed,
+            additive_height_m_per_s=additive.height_mm_per_s * 1e-3,
+            additive_temperature_K_per_s=additive.temperature_K_per_s,
+            additive_seed=additive.seed,
+            additive_hold_s=additive.hold_s,
             metrics_skip_m=skip_m,
             parameter_file=parameter_file,
             source=source,

@@ -13,7 +13,10 @@ The same description
 
 The kind of a setting comes from its default (or ``kind`` for a required
 one): ``float``, ``int``, ``bool``, ``str`` (optionally one of ``choices``),
-or ``pair``, a 2-tuple of numbers (``ordered``: low < high).
+``pair``, a 2-tuple of numbers (``ordered``: low < high), or ``strings``, a
+non-empty tuple of non-empty strings (a ROS string-array parameter).  A setting whose
+default is None (``kind`` given) is optional: None means "absent", e.g. "the
+scenario's value"; a value given in a file is checked like any other.
 """
 
 from __future__ import annotations
@@ -26,9 +29,9 @@ from typing import Any, Mapping, TypeVar
 
 from lapd_model.validation import ConfigError, check_keys, require_mapping
 
-__all__ = ["Setting", "check_fields", "from_mapping", "setting", "settings_of"]
+__all__ = ["Setting", "check_fields", "from_mapping", "read_section", "setting", "settings_of", "settings_table"]
 
-KINDS = ("float", "int", "bool", "str", "pair")
+KINDS = ("float", "int", "bool", "str", "pair", "strings")
 T = TypeVar("T")
 
 
@@ -42,7 +45,7 @@ class Setting:
         What it is, in a few words (no unit: see ``unit``).
     unit : str
         SI unit ('' for a pure number, a name or a switch).
-    kind : {"float", "int", "bool", "str", "pair"}
+    kind : {"float", "int", "bool", "str", "pair", "strings"}
     low, high : float or None
         Bounds of a number (each entry of a pair); None = unbounded.
     low_open, high_open : bool
@@ -74,6 +77,8 @@ class Setting:
             return "true or false"
         if self.kind == "str":
             return f"one of {', '.join(self.choices)}" if self.choices else "a string"
+        if self.kind == "strings":
+            return "a non-empty list of non-empty strings"
         left = "(" if self.low_open or self.low is None else "["
         right = ")" if self.high_open or self.high is None else "]"
         if self.kind == "int":
@@ -108,6 +113,11 @@ class Setting:
             return value
         if self.kind == "pair":
             return self._check_pair(value, label)
+        if self.kind == "strings":
+            if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) == 0 or not all(
+                    isinstance(entry, str) and entry.strip() for entry in value):
+                raise self._error(label, value)
+            return tuple(value)
         if self.kind == "int":
             if isinstance(value, float) and value.is_integer():
                 value = int(value)
@@ -182,10 +192,49 @@ def settings_of(cls: type) -> dict[str, tuple[Setting, Any]]:
 def check_fields(instance: Any, where: str = "") -> None:
     """Validate and convert every described field of a frozen dataclass instance in place.
 
-    Call it first in ``__post_init__``; cross-field rules follow it there.
+    Call it first in ``__post_init__``; cross-field rules follow it there.  An optional
+    setting (default None) left at None is not checked.
     """
-    for name, (described, _) in settings_of(type(instance)).items():
-        object.__setattr__(instance, name, described.check(getattr(instance, name), f"{where}{name}"))
+    for name, (described, default) in settings_of(type(instance)).items():
+        value = getattr(instance, name)
+        if value is None and default is None:
+            continue
+        object.__setattr__(instance, name, described.check(value, f"{where}{name}"))
+
+
+def read_section(cls: type, mapping: Mapping[str, Any] | None, where: str = "",
+                 names: Sequence[str] | None = None) -> dict[str, Any]:
+    """The validated values of the keys a YAML section gives (absent ones are left out).
+
+    Parameters
+    ----------
+    cls : dataclass type
+        Its fields described by :func:`setting`.
+    mapping : mapping or None
+        The section (None = empty).
+    where : str
+        Prefix naming the section in messages, e.g. ``"nmpc."``.
+    names : sequence of str, optional
+        The fields the section may hold (default: every described field of ``cls``).
+
+    Raises
+    ------
+    ConfigError
+        On an unknown key, or a value out of its setting's range (naming the field, its
+        value and the allowed range); on a missing key of a setting without default.
+    """
+    section = require_mapping(mapping if mapping is not None else {}, where.rstrip(".") or "section")
+    described = settings_of(cls)
+    keys = list(described) if names is None else list(names)
+    check_keys(section, keys, where)
+    values = {}
+    for name in keys:
+        setting_, default = described[name]
+        if name in section:
+            values[name] = setting_.check(section[name], f"{where}{name}")
+        elif default is MISSING:
+            raise ConfigError(f"missing key {where}{name} ({setting_.meaning()})")
+    return values
 
 
 def from_mapping(cls: type[T], mapping: Mapping[str, Any] | None, where: str = "",
@@ -209,18 +258,45 @@ def from_mapping(cls: type[T], mapping: Mapping[str, Any] | None, where: str = "
     ConfigError
         Naming the field, its value and the allowed range.
     """
-    section = require_mapping(mapping if mapping is not None else {}, where.rstrip(".") or "section")
-    described = settings_of(cls)
-    keys = [name for name in described if name not in given]
-    check_keys(section, keys, where)
-    values = dict(given)
-    for name in keys:
-        setting_, default = described[name]
-        if name in section:
-            values[name] = setting_.check(section[name], f"{where}{name}")
-        elif default is MISSING:
-            raise ConfigError(f"missing key {where}{name} ({setting_.meaning()})")
+    names = [name for name in settings_of(cls) if name not in given]
+    values = {**given, **read_section(cls, mapping, where, names)}
     try:
         return cls(**values)
     except ConfigError as exc:  # a rule between fields (each one is valid by now)
         raise ConfigError(f"{where}{exc}") from None
+
+
+# ---------------------------------------------------------------------- docs
+#: Header of a settings table in the docs (:func:`settings_table`).
+TABLE_HEADER = ("| key | unit | allowed | default | meaning |", "|---|---|---|---|---|")
+
+
+def _shown(default: Any) -> str:
+    if default is MISSING:
+        return "required"
+    if default is None:
+        return "absent"
+    if isinstance(default, bool):
+        return str(default).lower()
+    if isinstance(default, float):
+        return repr(default)
+    if isinstance(default, str):
+        return f"`{default!r}`" if default == "" else f"`{default}`"
+    if isinstance(default, tuple):
+        return "[" + ", ".join(_shown(entry) for entry in default) + "]"
+    return str(default)
+
+
+def settings_table(sections: Sequence[tuple[type, str]]) -> list[str]:
+    """The Markdown rows (header included) describing the settings of ``(cls, prefix)`` pairs.
+
+    The docs show the settings through these tables, so that a setting is described only by
+    its field (``lapd-model settings`` prints one; a test compares the docs with them).
+    """
+    rows = list(TABLE_HEADER)
+    for cls, prefix in sections:
+        for name, (described, default) in settings_of(cls).items():
+            allowed = described.allowed().replace("|", "\\|")
+            rows.append(f"| `{prefix}{name}` | {described.unit or '-'} | {allowed} | {_shown(default)} "
+                        f"| {described.doc} |")
+    return rows

@@ -1,16 +1,15 @@
-"""Schema-driven validation of configuration mappings.
+"""Reading and checking configuration files: the error type, the key and mapping checks, YAML.
 
 Every configuration file of the project (model parameters, controller
-settings, scenarios) is a YAML mapping of sections.  This module checks one
-section against a declared list of fields and raises :class:`ConfigError`
-with a message that names the offending field, its value and the allowed
-range, so that a bad file is refused at start with one readable line.
+settings, cell, scenarios, builds, experiments) is a YAML mapping of sections,
+each described by the settings of a dataclass (:mod:`lapd_model.settings`: a
+field's unit, range and meaning).  A bad file raises :class:`ConfigError` with
+one readable line that names the offending field, its value and the allowed
+range, so that it is refused at start.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -19,72 +18,6 @@ import yaml
 
 class ConfigError(ValueError):
     """A configuration value is missing, unknown, of the wrong type or out of range."""
-
-
-@dataclass(frozen=True)
-class Number:
-    """A real-valued field and its allowed range.
-
-    Parameters
-    ----------
-    name : str
-        Key in the YAML section.
-    low, high : float or None
-        Bounds; ``None`` means unbounded on that side.
-    low_open, high_open : bool
-        Whether the bound itself is excluded.
-    doc : str
-        What the field means, with its unit; used in error messages.
-    default : float or None
-        Value used when the key is absent; ``None`` makes the key required.
-    """
-
-    name: str
-    low: float | None = None
-    high: float | None = None
-    low_open: bool = False
-    high_open: bool = False
-    doc: str = ""
-    default: float | None = None
-
-    def allowed(self) -> str:
-        """Human-readable allowed range, e.g. ``(0, 1]``."""
-        left = "(" if self.low_open or self.low is None else "["
-        right = ")" if self.high_open or self.high is None else "]"
-        lo = "-inf" if self.low is None else f"{self.low:g}"
-        hi = "inf" if self.high is None else f"{self.high:g}"
-        return f"{left}{lo}, {hi}{right}"
-
-    def check(self, value: Any, where: str) -> float:
-        """Return ``value`` as a float or raise :class:`ConfigError`."""
-        label = f"{where}{self.name}"
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(
-                f"{label} = {value!r}: must be a number in {self.allowed()}"
-                + (f" ({self.doc})" if self.doc else "")
-            )
-        value = float(value)
-        bad = not math.isfinite(value)
-        if self.low is not None:
-            bad |= value <= self.low if self.low_open else value < self.low
-        if self.high is not None:
-            bad |= value >= self.high if self.high_open else value > self.high
-        if bad:
-            raise ConfigError(
-                f"{label} = {value!r}: must be in {self.allowed()}"
-                + (f" ({self.doc})" if self.doc else "")
-            )
-        return value
-
-
-def positive(name: str, doc: str = "", default: float | None = None) -> Number:
-    """A strictly positive field."""
-    return Number(name, low=0.0, low_open=True, doc=doc, default=default)
-
-
-def fraction(name: str, doc: str = "", default: float | None = None) -> Number:
-    """A field in (0, 1]."""
-    return Number(name, low=0.0, high=1.0, low_open=True, doc=doc, default=default)
 
 
 def check_keys(section: Mapping[str, Any], allowed: Iterable[str], where: str) -> None:
@@ -102,37 +35,6 @@ def require_mapping(value: Any, where: str) -> Mapping[str, Any]:
     if not isinstance(value, Mapping):
         raise ConfigError(f"{where or 'file'}: must be a mapping, got {type(value).__name__}")
     return value
-
-
-def read_numbers(section: Any, fields: Iterable[Number], where: str) -> dict[str, float]:
-    """Validate a section of numeric fields.
-
-    Parameters
-    ----------
-    section : mapping
-        The YAML section.
-    fields : iterable of Number
-        Its declared fields.
-    where : str
-        Prefix naming the section in messages, e.g. ``"identified."``.
-
-    Returns
-    -------
-    dict
-        Field name to validated float.
-    """
-    fields = list(fields)
-    section = require_mapping(section, where.rstrip("."))
-    check_keys(section, [f.name for f in fields], where)
-    values = {}
-    for field in fields:
-        if field.name not in section:
-            if field.default is None:
-                raise ConfigError(f"missing key {where}{field.name} ({field.doc or 'required'})")
-            values[field.name] = field.default
-        else:
-            values[field.name] = field.check(section[field.name], where)
-    return values
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):

@@ -38,6 +38,7 @@ velocity is never negative.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -47,7 +48,8 @@ from typing import Any, Callable
 import numpy as np
 
 from lapd_model.parameters import ModelParameters
-from lapd_model.validation import ConfigError, Number, check_keys, load_yaml, positive, read_numbers, require_mapping
+from lapd_model.settings import check_fields, read_section, setting, settings_of
+from lapd_model.validation import ConfigError, check_keys, load_yaml, require_mapping
 from lapd_plant.part_heat import PartHeatConfig, part_heat_config_from_mapping
 from lapd_plant.simulated_plant import plant_from_scenario
 
@@ -230,69 +232,56 @@ DEFAULT_SLOW_RATE_HZ = 100.0
 
 @dataclass(frozen=True)
 class ChannelConfig:
-    """One sensor channel: rate [Hz], noise std (None = the scenario's), latency [s], dropout probability."""
+    """One sensor channel (section ``pyrometer``, ``ccd`` or ``stage`` of ``cell.yaml``)."""
 
-    rate_hz: float = DEFAULT_PYROMETER_RATE_HZ
-    noise: float | None = None
-    latency_s: float = 0.0
-    dropout_probability: float = 0.0
+    rate_hz: float = setting(DEFAULT_PYROMETER_RATE_HZ, doc="sample rate", unit="Hz", low=0.0, low_open=True)
+    noise: float | None = setting(None, kind="float", doc="noise standard deviation, the scenario's plant.noise "
+                                                          "if absent (the stage's: 0)",
+                                  unit="K (pyrometer) or m (ccd height, stage position)", low=0.0)
+    latency_s: float = setting(0.0, doc="delay from measurement to publication", unit="s", low=0.0)
+    dropout_probability: float = setting(0.0, doc="probability that a sample is lost", unit="1", low=0.0, high=1.0,
+                                         high_open=True)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 @dataclass(frozen=True)
 class CellConfig:
     """Settings of the simulated cell (``lapd_ws/config/cell.yaml``), SI units.
 
-    Attributes
-    ----------
-    stage_start_m : float
-        Stage position at start [m]; it starts at rest before the start point s = 0.
-    max_acceleration_m_per_s2 : float
-        Stage acceleration limit [m/s^2].
-    laser_response_s : float
-        Delay between the enable command and the laser state [s].
-    pyrometer, ccd, stage : ChannelConfig
-        Sensor channels; noise in K (pyrometer), m (ccd height, stage position).
-        ``noise=None`` takes the scenario's ``plant.noise`` (pyrometer, ccd);
-        the stage position noise defaults to 0.
-    seed : int or None
-        Seed of the sensor noise/dropout generators (None: the scenario's noise seed).
-    part_heat : PartHeatConfig
-        The lumped part of multi-layer builds (:mod:`lapd_plant.part_heat`).
+    The numbers at the top of the file are described by their settings; the sections are
+    the sensor channels ``pyrometer``, ``ccd`` and ``stage`` (:class:`ChannelConfig`; the
+    CCD and the stage encoder report at a camera's frame rate, the pyrometer, which the
+    ancillary loop runs on, faster) and ``part_heat``, the lumped part of multi-layer
+    builds (:class:`~lapd_plant.part_heat.PartHeatConfig`).
     """
 
-    stage_start_m: float = -2e-3
-    max_acceleration_m_per_s2: float = 0.5
-    laser_response_s: float = 0.0
+    stage_start_m: float = setting(-2e-3, doc="stage position at start (at rest, before the start point s = 0)",
+                                   unit="m")
+    max_acceleration_m_per_s2: float = setting(0.5, doc="stage acceleration limit", unit="m/s^2", low=0.0,
+                                               low_open=True)
+    laser_response_s: float = setting(0.0, doc="delay of the laser after the enable command", unit="s", low=0.0)
+    seed: int | None = setting(None, kind="int", doc="seed of the sensor noise and dropout generators, the "
+                                                     "scenario's noise seed if absent", low=0)
     pyrometer: ChannelConfig = field(default_factory=ChannelConfig)
-    # The CCD and the stage encoder report at a camera's frame rate; the pyrometer, which the
-    # ancillary loop runs on, is faster.
     ccd: ChannelConfig = field(default_factory=lambda: ChannelConfig(rate_hz=DEFAULT_SLOW_RATE_HZ))
     stage: ChannelConfig = field(default_factory=lambda: ChannelConfig(rate_hz=DEFAULT_SLOW_RATE_HZ, noise=0.0))
-    seed: int | None = None
     part_heat: PartHeatConfig = field(default_factory=PartHeatConfig)
 
-
-_TOP = (
-    Number("stage_start_m", doc="stage position at start, m", default=-2e-3),
-    positive("max_acceleration_m_per_s2", "stage acceleration limit, m/s^2", default=0.5),
-    Number("laser_response_s", low=0.0, doc="delay of the laser after the enable command, s", default=0.0),
-)
-_NOISE_UNIT = {"pyrometer": "K", "ccd": "m", "stage": "m"}
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
-def _channel_fields(name: str) -> tuple[Number, ...]:
-    return (
-        positive("rate_hz", "sample rate, Hz",
-                 default=DEFAULT_PYROMETER_RATE_HZ if name == "pyrometer" else DEFAULT_SLOW_RATE_HZ),
-        Number("noise", low=0.0, doc=f"noise standard deviation, {_NOISE_UNIT[name]}", default=-1.0),
-        Number("latency_s", low=0.0, doc="delay from measurement to publication, s", default=0.0),
-        Number("dropout_probability", low=0.0, high=1.0, high_open=True,
-               doc="probability that a sample is lost, 1", default=0.0),
-    )
+#: The sections of a cell file beside its top-level settings.
+CELL_SECTIONS = SENSORS + ("part_heat",)
 
 
 def cell_config_from_mapping(data: Any, source: str = "") -> CellConfig:
     """Validate a cell mapping (the parsed YAML; None or {} = all defaults).
+
+    A channel section changes the keys it gives of that channel's defaults (the
+    pyrometer's rate is not the CCD's).
 
     Raises
     ------
@@ -302,21 +291,15 @@ def cell_config_from_mapping(data: Any, source: str = "") -> CellConfig:
     prefix = f"{source}: " if source else ""
     try:
         data = {} if data is None else require_mapping(data, "cell file")
-        check_keys(data, [f.name for f in _TOP] + list(SENSORS) + ["seed", "part_heat"], "")
-        top = read_numbers({k: v for k, v in data.items() if k not in SENSORS + ("seed", "part_heat")}, _TOP, "")
-        channels = {}
+        top = list(settings_of(CellConfig))
+        check_keys(data, top + list(CELL_SECTIONS), "")
+        defaults = CellConfig()
+        values: dict[str, Any] = read_section(CellConfig, {k: v for k, v in data.items() if k in top}, "")
         for name in SENSORS:
-            section = data.get(name)
-            section = {} if section is None else require_mapping(section, name)
-            values = read_numbers(section, _channel_fields(name), f"{name}.")
-            if "noise" not in section:
-                values["noise"] = 0.0 if name == "stage" else None
-            channels[name] = ChannelConfig(**values)
-        seed = data.get("seed")
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
-            raise ConfigError(f"seed = {seed!r}: must be an integer >= 0 (or absent: the scenario's noise seed)")
-        part_heat = part_heat_config_from_mapping(data.get("part_heat"))
-        return CellConfig(**top, **channels, seed=seed, part_heat=part_heat)
+            values[name] = dataclasses.replace(getattr(defaults, name),
+                                               **read_section(ChannelConfig, data.get(name), f"{name}."))
+        values["part_heat"] = part_heat_config_from_mapping(data.get("part_heat"))
+        return CellConfig(**values)
     except ConfigError as exc:
         raise ConfigError(prefix + str(exc)) from None
 

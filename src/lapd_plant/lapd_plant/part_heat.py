@@ -30,7 +30,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from lapd_model.validation import fraction, positive, read_numbers, require_mapping
+from lapd_model.settings import check_fields, from_mapping, setting
 
 #: Defaults (``docs/plant_model.md``): a 100 x 20 x 5 mm steel substrate strip (78 g, C_s = 658 J/kg K)
 #: with the wall on it; convection and linearised radiation from its 0.0052 m^2 plus the fixture;
@@ -39,23 +39,21 @@ DEFAULT_HEAT_CAPACITY_J_PER_K = 51.0
 DEFAULT_LOSS_COEFFICIENT_W_PER_K = 0.2
 DEFAULT_ABSORPTIVITY = 0.35
 
-#: Fields of the ``part_heat`` section of ``cell.yaml``.
-PART_HEAT_FIELDS = (
-    positive("heat_capacity_J_per_K", "lumped heat capacity of the part, J/K",
-             default=DEFAULT_HEAT_CAPACITY_J_PER_K),
-    positive("loss_coefficient_W_per_K", "heat loss of the part to the environment, W/K",
-             default=DEFAULT_LOSS_COEFFICIENT_W_PER_K),
-    fraction("absorptivity", "fraction of the laser power the part absorbs, 1", default=DEFAULT_ABSORPTIVITY),
-)
-
 
 @dataclass(frozen=True)
 class PartHeatConfig:
     """Parameters of the lumped part (``cell.yaml`` section ``part_heat``), SI units."""
 
-    heat_capacity_J_per_K: float = DEFAULT_HEAT_CAPACITY_J_PER_K
-    loss_coefficient_W_per_K: float = DEFAULT_LOSS_COEFFICIENT_W_PER_K
-    absorptivity: float = DEFAULT_ABSORPTIVITY
+    heat_capacity_J_per_K: float = setting(DEFAULT_HEAT_CAPACITY_J_PER_K, doc="lumped heat capacity of the part",
+                                           unit="J/K", low=0.0, low_open=True)
+    loss_coefficient_W_per_K: float = setting(DEFAULT_LOSS_COEFFICIENT_W_PER_K,
+                                              doc="heat loss of the part to the environment", unit="W/K", low=0.0,
+                                              low_open=True)
+    absorptivity: float = setting(DEFAULT_ABSORPTIVITY, doc="fraction of the laser power the part absorbs",
+                                  unit="1", low=0.0, high=1.0, low_open=True)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
     @property
     def time_constant_s(self) -> float:
@@ -65,8 +63,7 @@ class PartHeatConfig:
 
 def part_heat_config_from_mapping(section: Any, where: str = "part_heat.") -> PartHeatConfig:
     """Validate a ``part_heat`` section (None or {}: the defaults)."""
-    section = {} if section is None else section
-    return PartHeatConfig(**read_numbers(require_mapping(section, where.rstrip(".")), PART_HEAT_FIELDS, where))
+    return from_mapping(PartHeatConfig, section, where)
 
 
 class PartHeat:
@@ -110,4 +107,4 @@ class PartHeat:
         return self._temperature
 
 
-__all__ = ["PART_HEAT_FIELDS", "PartHeat", "PartHeatConfig", "part_heat_config_from_mapping"]
+__all__ = ["PartHeat", "PartHeatConfig", "part_heat_config_from_mapping"]

@@ -1,0 +1,247 @@
+"""Every setting is described once (issue 11): the rule, checked over the source tree.
+
+A setting is a dataclass field declared with :func:`lapd_model.settings.setting`; its
+unit, range and meaning validate the YAML files and declare the ROS parameters.  These
+tests read every module of ``src`` and refuse the other ways a setting used to be
+described: a ``declare_parameter`` call of a node's own, a ``ParameterDescriptor`` written
+by hand, a module-level table of defaults, docs or number ranges, a dataclass docstring that
+describes its settings again.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import importlib
+import re
+from pathlib import Path
+
+import pytest
+
+from lapd_model.parameters import SECTIONS, ModelParameters
+from lapd_model.settings import (
+    TABLE_HEADER,
+    Setting,
+    check_fields,
+    from_mapping,
+    read_section,
+    setting,
+    settings_of,
+    settings_table,
+)
+from lapd_model.validation import ConfigError
+
+SRC = Path(__file__).resolve().parent.parent / "src"
+#: The one module that talks to rclpy's parameter API (lapd_msgs_py.node_params.declare_settings).
+DECLARING_MODULE = "lapd_msgs_py/lapd_msgs_py/node_params.py"
+#: Modules converted on their own branch (issue 11), still declaring by hand here; the last test
+#: below fails once one of them no longer does, so that it leaves this list.
+PENDING = {"lapd_plant/lapd_plant/example_driver.py"}
+#: Names of the tables that described settings beside their dataclass (_DEFAULTS, _DOCS, ...).
+TABLE_NAME = re.compile(r"^_?[A-Z0-9_]*(DEFAULTS|DOCS|NUMBERS|PAIRS|FIELDS|PARAMETERS)$")
+#: A table of defaults or docs is refused whatever it holds; one of the others (_NUMBERS, _FIELDS,
+#: ...) when it holds calls, e.g. ``positive("tau_H_s", ...)`` (a tuple of message field names is none).
+ALWAYS_A_TABLE = re.compile(r"(DEFAULTS|DOCS)$")
+
+
+def _modules() -> list[Path]:
+    return sorted(p for p in SRC.glob("*/*/*.py") if "__pycache__" not in p.parts)
+
+
+def _relative(path: Path) -> str:
+    return path.relative_to(SRC).as_posix()
+
+
+def _tree(path: Path) -> ast.Module:
+    return ast.parse(path.read_text(), filename=str(path))
+
+
+def _declares_by_hand(path: Path) -> list[int]:
+    """Lines of ``<anything>.declare_parameter(...)`` calls and ``ParameterDescriptor`` uses."""
+    lines = []
+    for node in ast.walk(_tree(path)):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and \
+                node.func.attr in ("declare_parameter", "declare_parameters"):
+            lines.append(node.lineno)
+        elif isinstance(node, ast.Name) and node.id == "ParameterDescriptor":
+            lines.append(node.lineno)
+    return lines
+
+
+def test_no_node_declares_a_parameter_by_hand():
+    """Every ROS parameter of every node is declared by declare_settings from a settings dataclass."""
+    offenders = {}
+    for path in _modules():
+        name = _relative(path)
+        if name == DECLARING_MODULE or name in PENDING:
+            continue
+        lines = _declares_by_hand(path)
+        if lines:
+            offenders[name] = lines
+    assert not offenders, f"parameters declared outside lapd_msgs_py.node_params.declare_settings: {offenders}"
+
+
+def _module(path: Path):
+    return importlib.import_module(".".join(path.relative_to(SRC).with_suffix("").parts[1:]))
+
+
+def _resolve(expression: ast.expr, module):
+    """The object a callee expression (``Name`` or ``a.b.Name``) names in ``module``."""
+    if isinstance(expression, ast.Attribute):
+        return getattr(_resolve(expression.value, module), expression.attr)
+    assert isinstance(expression, ast.Name), ast.unparse(expression)
+    return getattr(module, expression.id)
+
+
+def _is_record(callee) -> bool:
+    """A dataclass that is no description of a value (no doc or bounds of its own), e.g. a benchmark case."""
+    if not (isinstance(callee, type) and dataclasses.is_dataclass(callee)):
+        return False
+    return not {f.name for f in dataclasses.fields(callee)} & {"doc", "low", "high", "default"}
+
+
+def test_no_module_keeps_a_table_of_defaults_or_docs():
+    """A module-level table of defaults, docs or number ranges (_DEFAULTS, _DOCS, _NUMBERS, a tuple of
+    ``positive("tau_H_s", ...)``) describes settings beside their dataclass; a table of calls holds
+    :class:`~lapd_model.settings.Setting` entries (a list entry, a key that is no Python name) or records."""
+    pytest.importorskip("rclpy")
+    offenders = []
+    for path in _modules():
+        for node in _tree(path).body:
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target] \
+                if isinstance(node, ast.AnnAssign) else []
+            value = getattr(node, "value", None)
+            if not isinstance(value, (ast.Dict, ast.Tuple, ast.List, ast.Set)):
+                continue
+            entries = value.values if isinstance(value, ast.Dict) else value.elts
+            calls = [entry for entry in entries if isinstance(entry, ast.Call)]
+            for target in targets:
+                if not isinstance(target, ast.Name):
+                    continue
+                named = TABLE_NAME.match(target.id)
+                if named and (ALWAYS_A_TABLE.search(target.id) or calls):
+                    offenders.append(f"{_relative(path)}:{node.lineno} {target.id}")
+                    continue
+                module = _module(path) if calls else None
+                for call in calls:
+                    callee = _resolve(call.func, module)
+                    if callee is not Setting and not _is_record(callee):
+                        offenders.append(f"{_relative(path)}:{node.lineno} {target.id}: {ast.unparse(call.func)}")
+                        break
+    assert not offenders, offenders
+
+
+def _settings_dataclasses() -> list[type]:
+    """Every dataclass of ``src`` with at least one described field (importing every module)."""
+    pytest.importorskip("rclpy")
+    found: dict[str, type] = {}
+    for path in _modules():
+        if path.name == "__init__.py":
+            continue
+        for value in vars(_module(path)).values():
+            if isinstance(value, type) and dataclasses.is_dataclass(value) and settings_of(value):
+                found[f"{value.__module__}.{value.__qualname__}"] = value
+    return [found[name] for name in sorted(found)]
+
+
+def test_every_field_of_a_settings_dataclass_is_described():
+    """A field is a setting, or a section: a nested dataclass whose own fields are settings."""
+    classes = _settings_dataclasses()
+    assert len(classes) >= 20, [c.__name__ for c in classes]
+    for cls in classes:
+        described = settings_of(cls)
+        for f in dataclasses.fields(cls):
+            if f.name in described:
+                setting_ = described[f.name][0]
+                assert isinstance(setting_, Setting) and setting_.doc == setting_.doc.strip() != "", (cls, f.name)
+                continue
+            default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+            assert dataclasses.is_dataclass(default) and settings_of(type(default)), \
+                f"{cls.__module__}.{cls.__qualname__}.{f.name}: neither a setting nor a section of settings"
+
+
+def test_no_docstring_describes_a_setting_again():
+    """The field's setting is its description: no numpydoc entry for it in the class docstring."""
+    offenders = []
+    for cls in _settings_dataclasses():
+        doc = cls.__doc__ or ""
+        for name in settings_of(cls):
+            entry = rf"^\s*(\w+\s*,\s*)*{re.escape(name)}(\s*,\s*\w+)*\s*:"
+            if re.search(entry, doc, re.MULTILINE):
+                offenders.append(f"{cls.__module__}.{cls.__qualname__}.{name}")
+    assert not offenders, offenders
+
+
+def test_the_parameter_file_sections_hold_every_model_parameter_once():
+    names = [name for section in SECTIONS.values() for name in section]
+    assert sorted(names) == sorted(f.name for f in dataclasses.fields(ModelParameters))
+    assert len(names) == len(set(names))
+
+
+def test_pending_conversions_are_still_pending():
+    """A module of PENDING that declares from settings now must leave the list (and be checked)."""
+    for name in PENDING:
+        path = SRC / name
+        assert path.exists() and _declares_by_hand(path), f"{name} no longer declares by hand: drop it from PENDING"
+
+
+DOCS = SRC.parent / "docs"
+BLOCK = re.compile(r"<!-- settings: (?P<spec>[^>]*?) -->\n(?P<table>.*?)<!-- end settings -->", re.DOTALL)
+
+
+def _sections(spec: str) -> list[tuple[type, str]]:
+    sections = []
+    for entry in spec.split():
+        dotted, _, prefix = entry.partition("=")
+        module_name, _, class_name = dotted.rpartition(".")
+        sections.append((getattr(importlib.import_module(module_name), class_name), prefix))
+    return sections
+
+
+def test_the_docs_show_the_settings_as_their_fields_describe_them():
+    """A settings table of the docs is the rendering of the settings (``lapd-model settings``)."""
+    blocks = [(path.name, m) for path in sorted(DOCS.glob("*.md")) for m in BLOCK.finditer(path.read_text())]
+    assert blocks, "no settings table in docs/"
+    for name, match in blocks:
+        expected = "\n".join(settings_table(_sections(match["spec"]))) + "\n"
+        assert match["table"] == expected, f"docs/{name}: regenerate with lapd-model settings {match['spec']}"
+
+
+def test_lapd_model_settings_prints_the_table(capsys):
+    from lapd_model.cli import main
+
+    assert main(["settings", "lapd_model.scenario.NoiseSection=plant.noise."]) == 0
+    rows = capsys.readouterr().out.splitlines()
+    assert rows[:2] == list(TABLE_HEADER)
+    assert rows[2] == ("| `plant.noise.height_mm` | mm | a number in [0, inf) | 0.0 "
+                       "| std dev of the height measurement noise |")
+    assert main(["settings", "lapd_model.scenario.Nothing"]) == 2
+
+
+# --------------------------------------------------------------------------- the kinds the nodes and files need
+@dataclasses.dataclass(frozen=True)
+class _Listed:
+    topics: tuple[str, ...] = setting(("/a", "/b"), kind="strings", doc="topics")
+    seed: int | None = setting(None, kind="int", doc="seed, the scenario's if absent", low=0)
+
+    def __post_init__(self):
+        check_fields(self)
+
+
+def test_a_string_list_and_an_optional_setting():
+    assert _Listed() == _Listed(("/a", "/b"), None)
+    assert from_mapping(_Listed, {"topics": ["/c"], "seed": 3}) == _Listed(("/c",), 3)
+    for topics in ([], [""], "/c", [5]):
+        with pytest.raises(ConfigError, match=r"x\.topics = .*: must be a non-empty list of non-empty strings"):
+            from_mapping(_Listed, {"topics": topics}, "x.")
+    with pytest.raises(ConfigError, match=r"x\.seed = -1: must be an integer in \[0, inf\) \(seed, the scenario's"):
+        from_mapping(_Listed, {"seed": -1}, "x.")
+    with pytest.raises(ConfigError, match=r"seed = 1\.5: must be an integer"):
+        _Listed(seed=1.5)
+
+
+def test_read_section_gives_only_the_keys_present():
+    assert read_section(_Listed, {"seed": 2}, "x.") == {"seed": 2}
+    assert read_section(_Listed, None) == {}
+    with pytest.raises(ConfigError, match=r"unknown key x\.'topics' \(allowed: seed\)"):
+        read_section(_Listed, {"topics": ["/c"]}, "x.", names=("seed",))
