@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable, Sequence, TypedDict
 
 import casadi as ca
 import numpy as np
@@ -74,6 +74,7 @@ __all__ = [
     "AncillaryController",
     "AncillaryOutput",
     "AncillaryPlanSamples",
+    "TubeTerms",
     "build_linearisation",
     "discretise",
     "discretise_steps",
@@ -81,6 +82,15 @@ __all__ = [
     "lqr_gains",
     "reduce_generators",
 ]
+
+
+class TubeTerms(TypedDict, total=False):
+    """What remains uncertain, as :meth:`AncillaryController.set_plan` takes it (the offset-free
+    estimator's :meth:`~lapd_ancillary.estimator.DriftEstimator.tube_terms`)."""
+
+    scale_uncertainty: np.ndarray
+    model_error: np.ndarray
+    measurement_error: np.ndarray
 
 
 # --------------------------------------------------------------------------- #
@@ -472,7 +482,7 @@ class AncillaryController:
         self,
         plan: NominalPlan,
         reference_points: Sequence[ReferencePoint] | None = None,
-        reference_at: Callable[[float], ReferencePoint] | None = None,
+        reference_at: Callable[[np.ndarray], ReferencePoint] | None = None,
         scales=NOMINAL_SCALES,
         scale_uncertainty=None,
         model_error=None,
@@ -533,6 +543,7 @@ class AncillaryController:
                 f"plan step {plan.step_m!r} m differs from the controller step_m {self.step_m!r} m"
             )
         if reference_points is None:  # one vectorised evaluation at s_0 .. s_{N-1}
+            assert reference_at is not None  # one of the two is given (checked above)
             step_refs = reference_matrix(reference_at(np.asarray(s_grid[:-1])), steps).T
         else:
             if len(reference_points) != steps:

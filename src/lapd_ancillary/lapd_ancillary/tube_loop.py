@@ -59,13 +59,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, cast
 
 import numpy as np
 
 from lapd_ancillary.config import AncillaryConfig, ancillary_config_from_mapping
 from lapd_ancillary.estimator_config import EstimatorConfig, estimator_config_from_mapping
-from lapd_ancillary.lqr_tube import AncillaryController, AncillaryOutput, AncillaryPlanSamples
+from lapd_ancillary.lqr_tube import AncillaryController, AncillaryOutput, AncillaryPlanSamples, TubeTerms
 from lapd_model.config_files import DEFAULT_CONTROLLER_FILE, load_controller_sections
 from lapd_model.model import NOMINAL_SCALES, InputBox
 from lapd_model.parameters import ModelParameters
@@ -78,11 +78,13 @@ from lapd_nmpc.config import NmpcConfig, nmpc_config_from_mapping
 __all__ = [
     "MODES",
     "ControllerConfig",
+    "DriftStateEstimating",
     "Estimate",
     "HeldInitialInput",
     "LoopAnswer",
     "LoopStep",
     "MeasuredState",
+    "ScaleEstimate",
     "StartupInput",
     "StateEstimator",
     "TubeLoop",
@@ -154,6 +156,24 @@ class StateEstimator(Protocol):
     def update(self, measurement: Measurement, applied_power_W: float,
                applied_speed_m_per_s: float) -> Estimate:
         """The estimate at ``measurement``, the input applied since the last sample being the given one."""
+
+
+class DriftStateEstimating(StateEstimator, Protocol):
+    """What the offset-free mode needs of its estimator beyond a :class:`StateEstimator`
+    (:class:`lapd_ancillary.estimator.DriftStateEstimator`, the default there)."""
+
+    def tube_terms(self) -> TubeTerms:
+        """What remains uncertain: the tube's keyword arguments of
+        :meth:`~lapd_ancillary.lqr_tube.AncillaryController.set_plan`."""
+
+
+class ScaleEstimate(Protocol):
+    """What the offset-free mode's estimates hold beyond an :class:`Estimate`
+    (:class:`lapd_ancillary.estimator.DriftEstimate`)."""
+
+    @property
+    def scale_std(self) -> tuple[float, float]:
+        """Standard deviations of the two scales."""
 
 
 class MeasuredState:
@@ -476,7 +496,7 @@ class TubeLoop:
             # ancillary linearises the same model, and its tube holds what remains uncertain.
             scales = self.plan_estimate.disturbance if self.plan_estimate is not None else NOMINAL_SCALES
             self.controller.set_plan(plan.head(steps), reference_at=self.reference.at, scales=scales,
-                                     **self.estimator.tube_terms())
+                                     **cast(DriftStateEstimating, self.estimator).tube_terms())
         else:
             self.controller.set_plan(plan.head(steps), reference_at=self.reference.at)
         self.active, self.active_end_m, self._fell_back = source, float(plan.s_m[steps]), False
@@ -500,7 +520,7 @@ class TubeLoop:
         row = trace_row(measurement, out, power, speed, tube, self.reference)
         if self.mode == "offset-free":
             row.update(eta_m_scale_est=estimate.disturbance[0], eta_q_scale_est=estimate.disturbance[1])
-            row.update(zip(("eta_m_scale_std", "eta_q_scale_std"), estimate.scale_std))
+            row.update(zip(("eta_m_scale_std", "eta_q_scale_std"), cast(ScaleEstimate, estimate).scale_std))
         return self._applied(measurement, power, speed, row, estimate)
 
     def _applied(self, measurement: Measurement, power_W: float, speed_m_per_s: float,

@@ -149,7 +149,7 @@ class NominalMPC:
         Q = ca.diag(ca.DM([c.q11, c.q22]))
         R = ca.diag(ca.DM([c.r11, c.r22]))
 
-        cost = 0
+        cost: ca.SX | int = 0
         gaps, rates = [], []
         previous_state, previous_input = z0, last_input
         for k in range(Np):
@@ -164,8 +164,8 @@ class NominalMPC:
         cost += 0.5 * ca.dot(terminal, terminal)  # Eq. (18)
 
         constraints = [ca.vertcat(*gaps), ca.vertcat(*rates)]
-        lbg = [np.zeros(2 * Np), -np.tile(self.rate_limit, Np)]
-        ubg = [np.zeros(2 * Np), np.tile(self.rate_limit, Np)]
+        lbg: list[np.ndarray | list[float]] = [np.zeros(2 * Np), -np.tile(self.rate_limit, Np)]
+        ubg: list[np.ndarray | list[float]] = [np.zeros(2 * Np), np.tile(self.rate_limit, Np)]
         if c.terminal_constraint:
             terminal_ref = ReferencePoint(*ca.vertsplit(refs[:, n_ref - 1]))
             constraints.append(terminal_constraint(terminal[0], terminal[1], inputs[0, Np - 1], terminal_ref,
@@ -176,7 +176,7 @@ class NominalMPC:
 
         decision = ca.vertcat(ca.vec(states), ca.vec(inputs))
         parameters = ca.vertcat(z0, last_input, ca.vec(refs), theta)
-        nlp = {"x": decision, "p": parameters, "f": cost, "g": ca.vertcat(*constraints)}
+        nlp: dict[str, ca.SX] = {"x": decision, "p": parameters, "f": cost, "g": ca.vertcat(*constraints)}
         self._lbg = np.concatenate(lbg)
         self._ubg = np.concatenate(ubg)
         big = 1e3  # error states are O(0.1); a loose box keeps the QP bounded
@@ -184,17 +184,15 @@ class NominalMPC:
         self._ubx = np.concatenate([np.full(2 * Np, big), np.tile(self.input_high, Np)])
         self._gauss_newton_hessian = self._build_gauss_newton_hessian(nlp)
         self._constraints = ca.Function("nmpc_g", [decision, parameters], [nlp["g"]])
-        self._condensed = None
+        self._condensed: CondensedGaussNewton | None = None
+        self._solver: ca.Function | None = None
         if c.solver in CONDENSED_SOLVERS:
-            terminal = None
-            if c.terminal_constraint:
-                def terminal(z_end, gamma_end, ref_end, scales):  # Eq. (21) at the horizon's end
-                    return terminal_constraint(z_end[0], z_end[1], gamma_end[0], ReferencePoint(*ca.vertsplit(ref_end)),
-                                               c.r22, c.K2, p.scaled(scales[0], scales[1]))
+            def horizon_end(z_end, gamma_end, ref_end, scales):  # Eq. (21) at the horizon's end
+                return terminal_constraint(z_end[0], z_end[1], gamma_end[0], ReferencePoint(*ca.vertsplit(ref_end)),
+                                           c.r22, c.K2, p.scaled(scales[0], scales[1]))
             self._condensed = CondensedGaussNewton(
                 self._interval, Np, c.step_m, n_sub, [c.q11, c.q22], [c.r11, c.r22], self.input_low,
-                self.input_high, self.rate_limit, terminal, compile=c.compile)
-            self._solver = None
+                self.input_high, self.rate_limit, horizon_end if c.terminal_constraint else None, compile=c.compile)
         else:
             self._solver = self._make_solver(nlp, c.solver, c.hessian)
         self._rescue_solver = (None if c.rescue_solver == "none"
@@ -328,6 +326,7 @@ class NominalMPC:
         else:
             guess = self._initial_guess(z0, last_input, ref_matrix, scales)
             started = time.perf_counter()
+            assert self._solver is not None  # built whenever the condensed QP is not
             x, g, stats, success = self._solve(self._solver, dict(x0=guess, p=parameters))
         if not success and self._rescue_solver is not None:
             self.statistics.rescues += 1
@@ -380,18 +379,19 @@ class NominalMPC:
         c = self.config
         offsets = self.reference_offsets_m
         scales = np.asarray(scales, dtype=float).reshape(2)
-        shifted = self._shifted()
-        if shifted is not None:
+        shifted, previous = self._shifted(), self._previous
+        if shifted is not None and previous is not None:  # a shifted plan comes from a previous one
             ref_matrix = reference_matrix(reference_at(s0_m + offsets), offsets.size)
             N = c.reference_steps
-            z0 = self._previous[0][N - 1]
-            last_input = self._previous[1][N - 1]
+            z0 = previous[0][N - 1]
+            last_input = previous[1][N - 1]
             guess = np.concatenate([shifted[0].ravel(), shifted[1].ravel()])
         else:
+            assert measured is not None  # without a plan the caller passes the measurement
             z0, last_input, ref_matrix = measured
             guess = self._initial_guess(z0, last_input, ref_matrix, scales)
         fixed = CondensedGaussNewton.fixed_vector(z0, ref_matrix, scales, last_input)
-        self._prepared = (s0_m, self._condensed.prepare(guess, fixed), z0, last_input, tuple(scales))
+        self._prepared = (s0_m, self._condensed_qp().prepare(guess, fixed), z0, last_input, tuple(scales))
 
     def _feedback_ready(self, s0_m: float, z0, last_input, ref_matrix, reference_at: ReferenceFunction,
                         scales) -> float:
@@ -412,11 +412,18 @@ class NominalMPC:
             self.statistics.preparation_times_s.append(time.perf_counter() - started)
         return time.perf_counter()
 
+    def _condensed_qp(self) -> CondensedGaussNewton:
+        """The condensed QP of the rti and sqp-condensed solvers."""
+        if self._condensed is None:
+            raise RuntimeError(f"solver {self.config.solver!r} has no condensed QP")
+        return self._condensed
+
     def _rti_feedback(self, z0, last_input, parameters):
         """Real-time iteration, feedback phase: the prepared QP from the measured state."""
+        assert self._prepared is not None  # _feedback_ready made it
         _, linearisation, z0_prepared, last_prepared, _ = self._prepared
         self._prepared = None
-        x, violation = self._condensed.feedback(linearisation,
+        x, violation = self._condensed_qp().feedback(linearisation,
                                                 np.concatenate([z0 - z0_prepared, last_input - last_prepared]))
         success = violation <= 1e-6 and bool(np.all(np.isfinite(x)))
         return self._condensed_result(x, parameters, {"iter_count": 1, "return_status": "rti"}, success)
@@ -425,7 +432,7 @@ class NominalMPC:
         """The converged Gauss-Newton SQP on the condensed QP."""
         c = self.config
         fixed = CondensedGaussNewton.fixed_vector(z0, ref_matrix, scales, last_input)
-        x, iterations, converged = self._condensed.solve(guess, fixed, c.tolerance, c.max_iterations)
+        x, iterations, converged = self._condensed_qp().solve(guess, fixed, c.tolerance, c.max_iterations)
         status = "converged" if converged else "not converged"
         return self._condensed_result(x, parameters, {"iter_count": iterations, "return_status": status},
                                       converged and bool(np.all(np.isfinite(x))))
@@ -518,8 +525,7 @@ class NominalMPC:
         for k, gamma in enumerate(inputs):
             z = np.asarray(self._interval(z, gamma, ref_matrix[:, n2 * k: n2 * (k + 1) + 1], scales)).ravel()
             states.append(z)
-        states = np.array(states)
-        return np.nan_to_num(states, nan=0.0, posinf=0.0, neginf=0.0)
+        return np.nan_to_num(np.array(states), nan=0.0, posinf=0.0, neginf=0.0)
 
     def _make_plan(self, s0, z0, states, inputs, ref_matrix, success, elapsed, stats, terminal_active,
                    source_stamp_s):
