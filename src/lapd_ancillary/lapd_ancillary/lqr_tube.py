@@ -528,93 +528,23 @@ class AncillaryController:
         """
         if reference_points is None and reference_at is None:
             raise ValueError("set_plan needs reference_points or reference_at")
+        s_grid, errors, inputs = self._checked_plan(plan)
         steps = plan.steps
-        s_grid = np.asarray(plan.s_m, dtype=float)
-        errors = np.asarray(plan.errors, dtype=float)
-        inputs = np.asarray(plan.inputs, dtype=float)
-        if steps < 1 or s_grid.shape != (steps + 1,) or errors.shape != (steps + 1, 2) or inputs.shape != (steps, 2):
-            raise ValueError(
-                f"malformed plan: s_m {s_grid.shape}, errors {errors.shape}, inputs {inputs.shape}"
-            )
-        if not (np.all(np.isfinite(s_grid)) and np.all(np.isfinite(errors)) and np.all(np.isfinite(inputs))):
-            raise ValueError("plan holds non-finite values")
-        if not np.allclose(np.diff(s_grid), self.step_m, rtol=1e-6, atol=0.0):
-            raise ValueError(
-                f"plan step {plan.step_m!r} m differs from the controller step_m {self.step_m!r} m"
-            )
-        if reference_points is None:  # one vectorised evaluation at s_0 .. s_{N-1}
-            assert reference_at is not None  # one of the two is given (checked above)
-            step_refs = reference_matrix(reference_at(np.asarray(s_grid[:-1])), steps).T
-        else:
-            if len(reference_points) != steps:
-                raise ValueError(f"{len(reference_points)} reference points for a plan of {steps} steps")
-            step_refs = np.array([_reference_vector(r) for r in reference_points])
-        if not np.all(np.isfinite(step_refs)):
-            raise ValueError("non-finite reference point")
-
-        M = self.substeps
-        delta = self.sample_step_m
-        s0 = float(s_grid[0])
-        P = steps * M
-        n = self.integration_steps
-        sample_s = s0 + delta * np.arange(P + 1)
-        sample_s[::M] = s_grid  # exact step starts
-        # The reference at every RK4 node of every sample, in one vectorised evaluation.
-        node_s = (sample_s[:-1, None] + reference_nodes(delta, n)[None, :]).ravel()
-        node_step = np.repeat(np.arange(P) // M, 2 * n + 1)
-        node_refs = self._references(node_s, node_step, s_grid, step_refs, reference_at)
-        node_refs = node_refs.reshape(4, P, 2 * n + 1)
-        sample_refs = np.zeros((P + 1, 4))
-        sample_refs[:P] = node_refs[:, :, 0].T
-        sample_refs[P] = self._references(sample_s[P:], np.array([steps - 1]), s_grid, step_refs,
-                                          reference_at)[:, 0]
-        # Steps 1-3 of the module notes for all N reference steps at once: one CasADi call,
-        # one batched expm and one batched doubling DARE per plan, not N of each (the gains of
-        # a plan cost 1.3 instead of 3.3 ms at N = 4, M = 1, and a sensor sample that arrives
-        # meanwhile waits).
+        step_refs = self._step_references(s_grid, reference_points, reference_at)
+        sample_s, node_refs, sample_refs = self._sample_references(s_grid, step_refs, reference_at)
         scales = np.asarray(scales, dtype=float).reshape(2)
         if not (np.all(np.isfinite(scales)) and np.all(scales > 0.0)):
             raise ValueError(f"scales = {scales.tolist()}: must be finite and > 0")
+        # Steps 1-3 of the module notes for all N reference steps at once: one CasADi call,
+        # one batched expm and one batched doubling DARE per plan, not N of each.
         F, A, B, G = self._linearise_steps(errors[:steps], inputs, step_refs, scales)
         c = F - np.einsum("kij,kj->ki", A, errors[:steps]) - np.einsum("kij,kj->ki", B, inputs)
-        A_d, B_d, c_d = discretise_steps(A, B, c, delta)
+        A_d, B_d, c_d = discretise_steps(A, B, c, self.sample_step_m)
         gains, _, gain_ok = lqr_gains(A_d, B_d, self.Q, self.R)  # K = 0: feed-forward only there
         closed = A_d + B_d @ gains
-        discrete = [(A_d[k], B_d[k], c_d[k]) for k in range(steps)]
-        # Nominal trajectory at the samples of every step, restarted from z_k (all steps at once).
-        nominal = np.zeros((P + 1, 2))
-        integrate = self._mapped(self._sample_integrator, steps)
-        state = errors[:steps].copy()
-        for j in range(M):
-            samples = np.arange(steps) * M + j
-            nominal[samples] = state
-            state = np.asarray(integrate(state.T, inputs.T, node_refs[:, samples, :].reshape(4, -1), scales)).T
-        end_mismatch = np.max(np.abs(state - errors[1:steps + 1]), axis=1)
-        nominal[P] = errors[steps]
-        if not np.all(np.isfinite(nominal)):
-            raise ValueError("nominal trajectory is not finite (model integration failed)")
-
-        # Tube, Eq. (30): R_0 = {0}, R_{i+1} = A_K,i R_i (+) W_sub.
-        if scale_uncertainty is None:
-            step_disturbance = np.broadcast_to(self.disturbance_generators, (steps, 2, 2))
-        else:
-            spread = np.asarray(scale_uncertainty, dtype=float).reshape(2)
-            if not (np.all(np.isfinite(spread)) and np.all(spread >= 0.0)):
-                raise ValueError(f"scale_uncertainty = {spread.tolist()}: must be finite and >= 0")
-            # The box hull of G dtheta delta s over |dtheta_j| <= spread_j, one per step.
-            step_disturbance = np.zeros((steps, 2, 2))
-            step_disturbance[:, [0, 1], [0, 1]] = np.abs(G) @ spread * delta
-            if model_error is not None:
-                step_disturbance[:, [0, 1], [0, 1]] += self._normalised_halfwidths(model_error, "model_error")
-        noise = (np.zeros(2) if measurement_error is None
-                 else self._normalised_halfwidths(measurement_error, "measurement_error"))
-        widths = np.zeros((P + 1, 2))
-        widths[0] = noise
-        generators = np.zeros((2, 0))
-        for i in range(P):
-            generators = np.hstack([closed[i // M] @ generators, step_disturbance[i // M]])
-            generators = reduce_generators(generators, self.max_generators)
-            widths[i + 1] = np.sum(np.abs(generators), axis=1) + noise
+        nominal, end_mismatch = self._nominal_samples(errors, inputs, node_refs, scales)
+        step_disturbance = self._step_disturbance(G, scale_uncertainty, model_error)
+        widths = self._tube_widths(closed, step_disturbance, measurement_error)
 
         heights, temperatures = state_from_errors(
             nominal[:, 0], nominal[:, 1],
@@ -632,11 +562,122 @@ class AncillaryController:
         self._inputs = inputs
         self._gains = gains
         self._closed = closed
-        self._discrete = discrete
+        self._discrete = [(A_d[k], B_d[k], c_d[k]) for k in range(steps)]
         self._widths = widths
         self.gain_ok = gain_ok
         #: max |integrated end of step k - plan.errors[k+1]| (normalised): plan consistency.
         self.end_mismatch = end_mismatch
+
+    # The named steps of set_plan, in its order.
+    def _checked_plan(self, plan: NominalPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s_m, errors, inputs) of a plan as float arrays: well-formed, finite, on the grid ``step_m``."""
+        steps = plan.steps
+        s_grid = np.asarray(plan.s_m, dtype=float)
+        errors = np.asarray(plan.errors, dtype=float)
+        inputs = np.asarray(plan.inputs, dtype=float)
+        if steps < 1 or s_grid.shape != (steps + 1,) or errors.shape != (steps + 1, 2) or inputs.shape != (steps, 2):
+            raise ValueError(
+                f"malformed plan: s_m {s_grid.shape}, errors {errors.shape}, inputs {inputs.shape}"
+            )
+        if not (np.all(np.isfinite(s_grid)) and np.all(np.isfinite(errors)) and np.all(np.isfinite(inputs))):
+            raise ValueError("plan holds non-finite values")
+        if not np.allclose(np.diff(s_grid), self.step_m, rtol=1e-6, atol=0.0):
+            raise ValueError(
+                f"plan step {plan.step_m!r} m differs from the controller step_m {self.step_m!r} m"
+            )
+        return s_grid, errors, inputs
+
+    @staticmethod
+    def _step_references(s_grid: np.ndarray, reference_points: Sequence[ReferencePoint] | None,
+                         reference_at: Callable[[np.ndarray], ReferencePoint] | None) -> np.ndarray:
+        """(N, 4) reference (value, slope of H and T) at the step starts s_0 .. s_{N-1}: the
+        linearisation points."""
+        steps = len(s_grid) - 1
+        if reference_points is None:  # one vectorised evaluation at s_0 .. s_{N-1}
+            assert reference_at is not None  # set_plan refuses a call with neither
+            step_refs = reference_matrix(reference_at(np.asarray(s_grid[:-1])), steps).T
+        else:
+            if len(reference_points) != steps:
+                raise ValueError(f"{len(reference_points)} reference points for a plan of {steps} steps")
+            step_refs = np.array([_reference_vector(r) for r in reference_points])
+        if not np.all(np.isfinite(step_refs)):
+            raise ValueError("non-finite reference point")
+        return step_refs
+
+    def _sample_references(self, s_grid: np.ndarray, step_refs: np.ndarray,
+                           reference_at: Callable[[np.ndarray], ReferencePoint] | None,
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The ancillary grid of the plan: sample positions (P + 1,), the reference at every RK4
+        node of every sample (4, P, 2 n + 1) and at every sample (P + 1, 4)."""
+        steps = len(s_grid) - 1
+        M = self.substeps
+        delta = self.sample_step_m
+        P = steps * M
+        n = self.integration_steps
+        sample_s = float(s_grid[0]) + delta * np.arange(P + 1)
+        sample_s[::M] = s_grid  # exact step starts
+        # The reference at every RK4 node of every sample, in one vectorised evaluation.
+        node_s = (sample_s[:-1, None] + reference_nodes(delta, n)[None, :]).ravel()
+        node_step = np.repeat(np.arange(P) // M, 2 * n + 1)
+        node_refs = self._references(node_s, node_step, s_grid, step_refs, reference_at)
+        node_refs = node_refs.reshape(4, P, 2 * n + 1)
+        sample_refs = np.zeros((P + 1, 4))
+        sample_refs[:P] = node_refs[:, :, 0].T
+        sample_refs[P] = self._references(sample_s[P:], np.array([steps - 1]), s_grid, step_refs,
+                                          reference_at)[:, 0]
+        return sample_s, node_refs, sample_refs
+
+    def _nominal_samples(self, errors: np.ndarray, inputs: np.ndarray, node_refs: np.ndarray,
+                         scales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nominal errors z at the (P + 1) samples, each step restarted from z_k (all steps at
+        once), and max |integrated end of step k - z_{k+1}| per step."""
+        steps = inputs.shape[0]
+        M = self.substeps
+        P = steps * M
+        nominal = np.zeros((P + 1, 2))
+        integrate = self._mapped(self._sample_integrator, steps)
+        state = errors[:steps].copy()
+        for j in range(M):
+            samples = np.arange(steps) * M + j
+            nominal[samples] = state
+            state = np.asarray(integrate(state.T, inputs.T, node_refs[:, samples, :].reshape(4, -1), scales)).T
+        end_mismatch = np.max(np.abs(state - errors[1:steps + 1]), axis=1)
+        nominal[P] = errors[steps]
+        if not np.all(np.isfinite(nominal)):
+            raise ValueError("nominal trajectory is not finite (model integration failed)")
+        return nominal, end_mismatch
+
+    def _step_disturbance(self, G: np.ndarray, scale_uncertainty, model_error) -> np.ndarray:
+        """(N, 2, 2) generators of the disturbance set per sample at each reference step: W / M,
+        or what the scale uncertainty (and the model error) can do over one sample."""
+        steps = G.shape[0]
+        if scale_uncertainty is None:
+            return np.broadcast_to(self.disturbance_generators, (steps, 2, 2))
+        spread = np.asarray(scale_uncertainty, dtype=float).reshape(2)
+        if not (np.all(np.isfinite(spread)) and np.all(spread >= 0.0)):
+            raise ValueError(f"scale_uncertainty = {spread.tolist()}: must be finite and >= 0")
+        # The box hull of G dtheta delta s over |dtheta_j| <= spread_j, one per step.
+        step_disturbance = np.zeros((steps, 2, 2))
+        step_disturbance[:, [0, 1], [0, 1]] = np.abs(G) @ spread * self.sample_step_m
+        if model_error is not None:
+            step_disturbance[:, [0, 1], [0, 1]] += self._normalised_halfwidths(model_error, "model_error")
+        return step_disturbance
+
+    def _tube_widths(self, closed: np.ndarray, step_disturbance: np.ndarray, measurement_error) -> np.ndarray:
+        """Box-hull half-widths (P + 1, 2) of the tube, Eq. (30): R_0 = {0},
+        R_{i+1} = A_K,i R_i (+) W_sub, each widened by the sensor noise."""
+        M = self.substeps
+        P = closed.shape[0] * M
+        noise = (np.zeros(2) if measurement_error is None
+                 else self._normalised_halfwidths(measurement_error, "measurement_error"))
+        widths = np.zeros((P + 1, 2))
+        widths[0] = noise
+        generators = np.zeros((2, 0))
+        for i in range(P):
+            generators = np.hstack([closed[i // M] @ generators, step_disturbance[i // M]])
+            generators = reduce_generators(generators, self.max_generators)
+            widths[i + 1] = np.sum(np.abs(generators), axis=1) + noise
+        return widths
 
     def _normalised_halfwidths(self, halfwidths, label: str) -> np.ndarray:
         """(H [m], T [K]) half-widths in the normalised errors of Eq. (12)."""
