@@ -12,7 +12,7 @@
 #                           supervisor's answering command; and the command's DDS delivery), ancillary
 #                           rate, CPU time and wake-ups per lockstep step of each process
 #                           (lapd_sim.proc_usage); medians over the runs and each run's figure
-#                           (lapd_sim.graph_bench); the runs in DIR/graph/<layout>/run<k>/
+#                           (lapd_bag.graph_bench); the runs in DIR/graph/<layout>/run<k>/
 #   --live-overhead: instead of the above, DIR/bench_live.json: the real-time loop latency
 #                           without the live bridge and with it (--live) and a Foxglove client
 #                           (tests/js, npm) subscribed to every channel: N pairs of runs (default
@@ -191,4 +191,4 @@ for k in $(seq 1 "$runs"); do
         cleanup
     done
 done
-python -m lapd_sim.graph_bench --runs-dir "$out/graph" --out "$out/bench_graph.json"
+python -m lapd_bag.graph_bench --runs-dir "$out/graph" --out "$out/bench_graph.json"

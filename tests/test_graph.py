@@ -280,7 +280,7 @@ def test_pyrometer_loss_turns_the_laser_off_at_the_trip_limit(tmp_path):
     fault = faults(log)
     assert result.returncode != 0  # the track did not complete
     assert fault and "pyrometer temperature silent" in fault[0], log[-2000:]
-    assert "hold 1: pyrometer" in log  # held first
+    assert re.search(r"hold \d+: pyrometer", log), log[-3000:]  # held first (an earlier hold may have come and gone)
     assert data["laser_off_wall_s"] is not None, "the laser was never switched off"
     delay_ms = (data["laser_off_wall_s"] - data["last_pyrometer_wall_s"]) * 1e3
     trip_ms = float(re.search(r"trip limit ([0-9.]+) s", fault[0]).group(1)) * 1e3

@@ -1,10 +1,10 @@
-"""The graph benchmark's arithmetic (lapd_sim.graph_bench, lapd_sim.proc_usage): what bench.sh
+"""The graph benchmark's arithmetic (lapd_bag.graph_bench, lapd_sim.proc_usage): what bench.sh
 writes into bench_graph.json from each run's files."""
 import os
 
 import pytest
 
-from lapd_sim.graph_bench import over_runs, per_process_over_runs
+from lapd_bag.graph_bench import over_runs, per_process_over_runs
 from lapd_sim.proc_usage import context_switches, cpu_seconds, usage_between
 
 

@@ -17,14 +17,18 @@ rclpy = pytest.importorskip("rclpy")
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PointStamped, Vector3Stamped  # noqa: E402
+from plans import make_plan  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.signals import SignalHandlerOptions  # noqa: E402
 from sensor_msgs.msg import JointState, Temperature  # noqa: E402
 from std_msgs.msg import Bool, Float64, Float64MultiArray, Header, String  # noqa: E402
 
+from lapd_model.parameters import load_model_parameters  # noqa: E402
 from lapd_msgs_py import packing, qos, topics  # noqa: E402
 
+#: A plan the supervisor accepts (lapd_model.plan.check_plan: shapes, finite, the grid, inside U).
+VALID_PLAN_MSG = packing.plan_to_msg(make_plan(load_model_parameters(), steps=8))
 SCENARIO = Path(__file__).resolve().parent.parent / "lapd_ws" / "config" / "scenarios" / "paper_case_study.yaml"
 RATE_HZ = 250.0
 SPEED = 5e-3
@@ -40,7 +44,7 @@ class FakeCell(Node):
         self.ccd_pub = self.create_publisher(PointStamped, topics.CCD_TOPIC, qos.sensor_qos())
         self.stage_pub = self.create_publisher(JointState, topics.STAGE_TOPIC, qos.sensor_qos())
         self.proposal_pub = self.create_publisher(Vector3Stamped, topics.ANCILLARY_PROPOSAL_TOPIC, qos.command_qos())
-        self.plan_pub = self.create_publisher(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, qos.latched_qos())
+        self.plan_pub = self.create_publisher(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, qos.plan_qos())
         self.received = {"enable": [], "power": [], "speed": [], "state": [], "diagnostics": []}
         self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._rx("enable"), qos.latched_qos())
         self.create_subscription(Float64, topics.POWER_CMD_TOPIC, self._rx("power"), qos.command_qos())
@@ -52,7 +56,7 @@ class FakeCell(Node):
         self.pyrometer_on = True
         self.last_pyrometer_wall = None
         self.position = -1e-3
-        self.proposal_power = 2000.0
+        self.proposal_power = 1400.0  # the top of U (one outside U is refused, tests/test_input_checks.py)
         self.order = []  # (topic, value) in arrival order, for the shutdown test
         self.sent = {}  # topic -> [(source timestamp s, value)]
         self.last_pyrometer_system = None
@@ -83,7 +87,7 @@ class FakeCell(Node):
                     self.received["diagnostics"].append((time.monotonic(), packing.diagnostic_values(status)))
 
     def _plan(self):
-        self.plan_pub.publish(Float64MultiArray(data=[1.0]))
+        self.plan_pub.publish(VALID_PLAN_MSG)
 
     def _sample(self):
         now = self.get_clock().now().nanoseconds * 1e-9
@@ -169,7 +173,7 @@ def test_auto_start_deposit_clamp_and_pyrometer_loss(graph, tmp_path):
     proc, log = _supervisor(tmp_path, "auto_start:=true")
     try:
         on = _start_and_reach_deposit(cell, proc, log)
-        # 2000 W proposals are clamped to the 1400 W of U (rate-limited from 840 W on the way).
+        # 1400 W proposals (the top of U) are followed, rate-limited from 840 W on the way.
         cell.wait_for(lambda r: [p for p in r["power"] if p[1] == pytest.approx(1400.0)], 2.0, "power 1400 W")
         with cell.lock:
             # From the command sent with the laser-on (just before the enable) onwards; the
@@ -263,6 +267,7 @@ def test_lockstep_answers_each_sample_after_its_proposal(graph, tmp_path):
     # test_graph.py and in the real-time tests above), so they are widened out of the way.
     proc, log = _supervisor(tmp_path, "auto_start:=true", "lockstep:=true", "sensor_timeout_s:=10.0",
                             "sensor_trip_min_s:=10.0", "sensor_trip_max_s:=10.0",
+                            "sensor_common_trip_min_s:=10.0", "sensor_common_trip_max_s:=10.0",
                             "proposal_timeout_s:=10.0", "nmpc_timeout_s:=10.0")
 
     def sample(stamp, position):
@@ -289,16 +294,16 @@ def test_lockstep_answers_each_sample_after_its_proposal(graph, tmp_path):
         cell.wait_for(done(100.0), 2.0, "step_done 100.0")
         cell.wait_for(lambda r: r["state"][-1][1] == "RUN_UP", 1.0, "RUN_UP")
         # First sample on the track: DEPOSIT, answered only once the matching proposal is in.
-        cell.plan_pub.publish(Float64MultiArray(data=[1.0]))
+        cell.plan_pub.publish(VALID_PLAN_MSG)
         sample(100.004, 0.02e-3)
         time.sleep(0.3)
         with cell.lock:
             assert not done(100.004)(cell.received), "answered before the proposal"
-        cell.proposal_pub.publish(packing.proposal_msg(2000.0, SPEED, 0.02e-3, 99.0))  # stale stamp: ignored
+        cell.proposal_pub.publish(packing.proposal_msg(1400.0, SPEED, 0.02e-3, 99.0))  # stale stamp: ignored
         time.sleep(0.1)
         with cell.lock:
             assert not done(100.004)(cell.received), "answered a proposal for another sample"
-        cell.proposal_pub.publish(packing.proposal_msg(2000.0, SPEED, 0.02e-3, 100.004))
+        cell.proposal_pub.publish(packing.proposal_msg(1400.0, SPEED, 0.02e-3, 100.004))
         cell.wait_for(done(100.004), 2.0, "step_done 100.004")
         cell.wait_for(lambda r: [e for e in r["enable"] if e[1] is True], 1.0, "enable=True")
         cell.wait_for(lambda r: [p for p in r["power"] if 840.0 < p[1] <= 1400.0], 1.0, "power above 840 W")

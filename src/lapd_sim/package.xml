@@ -12,7 +12,6 @@
   <exec_depend>lapd_ancillary</exec_depend>
   <exec_depend>lapd_plant</exec_depend>
   <exec_depend>lapd_supervisor</exec_depend>
-  <exec_depend>lapd_bag</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
 
   <exec_depend>lapd_msgs_py</exec_depend>

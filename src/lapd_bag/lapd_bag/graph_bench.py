@@ -1,6 +1,6 @@
 """The graph benchmark's summary (``scripts/bench.sh``, ``bench_graph.json``).
 
-``python -m lapd_sim.graph_bench --runs-dir DIR --out FILE`` reads the runs that
+``python -m lapd_bag.graph_bench --runs-dir DIR --out FILE`` reads the runs that
 ``scripts/bench.sh`` made of the paper track, per layout (``separate``: one process per
 node; ``composed``: the controller nodes in one process, ``--compose``) and run
 (``DIR/<layout>/run<k>/``), and writes JSON with the machine:
@@ -190,7 +190,7 @@ def build_report(runs_dir: Path, machine: dict[str, Any]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     from lapd_sim.bench import load_average, machine_info
 
-    parser = argparse.ArgumentParser(prog="python -m lapd_sim.graph_bench")
+    parser = argparse.ArgumentParser(prog="python -m lapd_bag.graph_bench")
     parser.add_argument("--runs-dir", type=Path, required=True, help="the runs: DIR/<layout>/run<k>/")
     parser.add_argument("--out", type=Path, required=True, help="bench_graph.json")
     args = parser.parse_args(argv)
