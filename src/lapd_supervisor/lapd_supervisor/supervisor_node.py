@@ -304,6 +304,14 @@ class SupervisorNode(Node):
         """The node clock the sensor stamps are on (system time in real time) [s]."""
         return self.get_clock().now().nanoseconds * 1e-9
 
+    def _from_stamp(self, stamp_s: float) -> float:
+        """A time on the node clock (a message stamp) as a time on the state machine's [s]."""
+        return stamp_s if self._lockstep else self._now() - (self._system_now() - stamp_s)
+
+    def _to_stamp(self, time_s: float) -> float:
+        """A time on the state machine's clock as a stamp on the node clock, for the wire [s]."""
+        return time_s if self._lockstep else self._system_now() - (self._now() - time_s)
+
     def _advanced(self, sensor: str, stamp: float) -> bool:
         """Whether a sample's stamp advanced past the last one of its sensor.  A sample whose
         stamp does not advance (a stuck driver re-sending its last sample) is stale: it does
@@ -390,7 +398,8 @@ class SupervisorNode(Node):
         if isinstance(runner, BuildRunner) and runner.revision != self._build_revision:
             self._build_revision = runner.revision
             b = runner.build_state()
-            self._build_pub.publish(packing.build_state_msg(b.stamp_s, b.layer, b.layer_count, b.phase, b.reversed,
+            self._build_pub.publish(packing.build_state_msg(self._to_stamp(b.stamp_s), b.layer, b.layer_count,
+                                                            b.phase, b.reversed,
                                                             b.position_m))
             text = f"build {b.phase} layer {b.layer} of {b.layer_count}"
             if b.phase == "FAULT":  # (one call site per severity: rclpy's logger insists)
@@ -482,7 +491,8 @@ class SupervisorNode(Node):
             self._bad(topics.STAGE_TOPIC, exc)
             return
         if self._advanced("stage", stamp) or self._lockstep:
-            self.supervisor.on_stage(position, velocity, self._now(), measured_s=None if self._lockstep else stamp)
+            self.supervisor.on_stage(position, velocity, self._now(),
+                                     measured_s=None if self._lockstep else self._from_stamp(stamp))
         self._stage_stamp = stamp
         if self._lockstep:
             self._try_answer()
