@@ -161,7 +161,7 @@ def test_a_proposal_outside_u_is_refused_counted_and_never_commanded(power, spee
     # Only refused proposals: the proposal deadline runs out and the reason says why (the
     # supervisor stepped every 5 ms meanwhile, as its node does: a gap without steps would be
     # a stall of its own, not counted).
-    for _ in range(40):
+    for _ in range(70):  # 0.35 s, past proposal_timeout_s (0.25 s)
         t += 0.005
         sup.on_temperature(2100.0, t)
         sup.on_height(0.8e-3, t)

@@ -379,7 +379,7 @@ def test_no_proposal_ever_in_deposit_faults():
     entered = rig.t
     rig.run_to(State.FAULT)
     assert "no ancillary proposal since laser-on" in rig.sup.fault_reason
-    assert rig.t - entered == pytest.approx(0.13, abs=2 * DT)  # proposal_timeout_s (= sensor_trip_max_s)
+    assert rig.t - entered == pytest.approx(0.25, abs=2 * DT)  # proposal_timeout_s
 
 
 # ----------------------------------------------------------------- two-level sensor loss

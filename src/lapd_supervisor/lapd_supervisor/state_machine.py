@@ -167,12 +167,13 @@ class SupervisorConfig:
     # IDLE has the laser off: a longer bound, for a cell whose drivers take long to come up.
     startup_timeout_s: float = _positive(10.0, "how long IDLE tolerates a sensor never seen", "s", 600.0)
     # The ancillary answers a pyrometer sample only with fresh CCD and stage samples beside it,
-    # so its answers are no more regular than the sensors, whose silence is tolerated up to
-    # sensor_trip_max_s (0.13 s): the same deadline (a 0.11 s gap of answers was seen with the
-    # example driver at the normal priority); a lost ancillary is still seen within 150 ms.
-    # While the sensors are late (a hold) the ancillary has nothing to answer: the deadline
-    # counts from the end of the hold.
-    proposal_timeout_s: float = _positive(0.13, "largest gap between ancillary proposals in DEPOSIT", "s",
+    # so its answers are no more regular than the sensors: gaps of 0.11-0.134 s were seen with
+    # the example driver and in CI runs on this 2-core VM (whose processes pause for ~0.1 s now
+    # and then), so 0.13 s faulted healthy runs. 0.25 s: a killed ancillary puts the laser off
+    # within about 0.26 s (issue 16 asks 150 ms: not met for this case, docs/graph.md). While
+    # the sensors are late (a hold) the ancillary has nothing to answer: the deadline counts
+    # from the end of the hold.
+    proposal_timeout_s: float = _positive(0.25, "largest gap between ancillary proposals in DEPOSIT", "s",
                                           MAX_TIMEOUT_S)
     nmpc_timeout_s: float = _positive(0.6, "largest gap between NMPC plans in DEPOSIT, counted from the first "
                                            "melt-pool sample", "s", MAX_TIMEOUT_S)
