@@ -325,7 +325,9 @@ def test_a_pool_that_never_forms_faults_with_the_ignition_reason_and_the_laser_o
     assert data["ignition_time_s"] is None
     [(on, off)] = data["laser_intervals_mm"]
     laser_on_s = data["laser_off_wall_s"] - data["laser_on_wall_s"]
-    assert timeout_s <= laser_on_s <= timeout_s + 0.1, f"laser on for {laser_on_s:.3f} s"
+    # The driver times its own receipt of the two commands: the laser-on's delivery may be a few
+    # ms later than the laser-off's (4 ms seen), so the emission can be that much shorter.
+    assert timeout_s - 0.01 <= laser_on_s <= timeout_s + 0.1, f"laser on for {laser_on_s:.3f} s"
     assert_all_gone(started_pids(result.stdout))
 
 
