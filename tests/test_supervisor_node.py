@@ -74,7 +74,7 @@ class FakeCell(Node):
         def callback(msg, info):
             with self.lock:
                 value = msg.data
-                self.received[key].append((time.monotonic(), value, self.position))
+                self.received[key].append((time.monotonic(), value, self.true_position()))
                 self.order.append((key, value))
                 # When the supervisor published it (DDS source timestamp, system clock) [s].
                 self.sent.setdefault(key, []).append((info["source_timestamp"] * 1e-9, value))
@@ -88,6 +88,13 @@ class FakeCell(Node):
 
     def _plan(self):
         self.plan_pub.publish(VALID_PLAN_MSG)
+
+    def true_position(self) -> float:
+        """Where the stage is now [m] (between samples too: the supervisor switches the laser at
+        the predicted crossing of s = 0, not at a sample); call with the lock held."""
+        if self.moving:
+            return -1e-3 + SPEED * (time.monotonic() - self.move_start)
+        return self.position
 
     def _sample(self):
         now = self.get_clock().now().nanoseconds * 1e-9
@@ -161,7 +168,7 @@ def _start_and_reach_deposit(cell, proc, log):
     with cell.lock:
         cell.moving, cell.move_start = True, time.monotonic()
     on = cell.wait_for(lambda r: [e for e in r["enable"] if e[1] is True], 3.0, "enable=True")[0]
-    # Laser on once the stage passed 0 (the position we had published when the enable arrived).
+    # Laser on once the stage passed 0 (where it was when the enable arrived).
     assert on[2] >= 0.0, f"laser on at s = {on[2] * 1e3:.3f} mm"
     assert on[2] < 0.3e-3
     assert cell.wait_for(lambda r: any(v == "DEPOSIT" for _, v, _ in r["state"]), 1.0, "DEPOSIT")
