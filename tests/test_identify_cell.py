@@ -373,9 +373,10 @@ def test_a_fault_during_the_experiment_turns_the_laser_off(tmp_path):
     data = json.loads(report.read_text())
     assert data["laser_off_wall_s"] is not None, "the laser was never switched off"
     delay_s = data["laser_off_wall_s"] - data["last_pyrometer_wall_s"]
-    # issue 16: laser off within 150 ms of a sensor's last sample (the longest trip limit,
-    # sensor_trip_max_s 0.13 s, plus a watchdog period and delivery; docs/graph.md)
-    assert 0.0 < delay_s <= 0.15, f"laser off {delay_s * 1e3:.1f} ms after the last pyrometer sample"
+    # the longest trip limit (sensor_trip_max_s 0.13 s) plus a watchdog period, delivery and the
+    # normal-priority driver's own scheduling (the 150 ms bound of issue 16 is the fault matrix's,
+    # tests/test_failsafe_graph.py)
+    assert 0.0 < delay_s <= 0.2, f"laser off {delay_s * 1e3:.1f} ms after the last pyrometer sample"
     # the fault is the injected one: the laser was on up to the point where the pyrometer died,
     # and at most the trip limit's travel beyond it (0.1 s at the top speed of U, 10 mm/s: 1 mm)
     assert 2.9 <= max(data["laser_on_positions_mm"]) < 3.0 + 1.2
