@@ -37,6 +37,13 @@ def command_qos() -> QoSProfile:
     return _profile(10, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 
 
+def step_done_qos() -> QoSProfile:
+    """The lockstep handshake: reliable, volatile, keep last 100. A reliable keep-last writer
+    drops its oldest unacknowledged sample for a reader that lags by more than its depth: with
+    10, the recorder (behind the faster lockstep loop) lost one answer in 3000 of a run's bag."""
+    return _profile(100, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
+
+
 def latched_qos() -> QoSProfile:
     """Latched state: reliable, transient local, keep last 1 (late joiners get the last value)."""
     return _profile(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
@@ -89,6 +96,6 @@ TOPIC_QOS: dict[str, Callable[[], QoSProfile]] = {
     t.ESTIMATOR_TOPIC: sample_qos,
     t.SUPERVISOR_STATE_TOPIC: latched_qos,
     t.BUILD_STATE_TOPIC: latched_qos,
-    t.STEP_DONE_TOPIC: command_qos,
+    t.STEP_DONE_TOPIC: step_done_qos,
     t.CLOCK_TOPIC: clock_qos,
 }
