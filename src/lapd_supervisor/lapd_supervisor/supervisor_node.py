@@ -432,7 +432,10 @@ class SupervisorNode(Node):
             self._nmpc_present = self.count_publishers(topics.NMPC_REFERENCE_TOPIC) > 0
             self._next_liveness_s = now + NMPC_LIVENESS_PERIOD_S
         if self._plan_seen:
-            sup.set_nmpc_alive(self._nmpc_present and not self._nmpc_lost())
+            # The liveliness lease is wall time: in lockstep a loaded machine pauses the NMPC for
+            # longer than it without harm (the lockstep watchdog covers a stuck graph), so there
+            # only the plan writer's presence counts.
+            sup.set_nmpc_alive(self._nmpc_present and (self._lockstep or not self._nmpc_lost()))
         self._try_auto_start(now)
         sent = self._publish_command(self.sequencer.step(now), force, assert_all)
         self._publish_state()
