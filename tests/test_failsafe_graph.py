@@ -479,10 +479,10 @@ def test_fault_matrix_kill_a_controller_in_deposit(tmp_path, probe, victim, reas
     off = probe.first("enable", killed, lambda on: not on)
     out = _finish(proc)
     assert off is not None, "".join(lines) + out
-    # The NMPC: its plan writer's liveliness lease (0.1 s), the supervisor's publisher-count
-    # query period (NMPC_LIVENESS_PERIOD_S, 0.05 s) and delivery: 64.5 ms measured, 160 ms once
-    # in a CI run, so the 150 ms is not always met (docs/graph.md).
-    bound_ms = 200.0 if victim == "nmpc" else PROPOSAL_TIMEOUT_S * 1e3 + 50.0
+    # The NMPC: its plan writer's liveliness lease (0.1 s), the supervisor's confirmation
+    # (NMPC_LOST_CONFIRM_S, 0.1 s: a healthy NMPC missed the lease under load), the publisher-count
+    # query period (0.05 s) and delivery; the 150 ms is not met (docs/graph.md).
+    bound_ms = 300.0 if victim == "nmpc" else PROPOSAL_TIMEOUT_S * 1e3 + 50.0
     record(f"kill -9 {victim} in DEPOSIT (laser off after the kill)", (off - killed) * 1e3, bound_ms)
     assert (off - killed) * 1e3 <= bound_ms, "".join(lines) + out
     assert reason in probe.diagnostics["lapd_supervisor"]["fault_reason"]

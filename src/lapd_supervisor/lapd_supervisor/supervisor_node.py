@@ -99,8 +99,10 @@ NMPC_LIVENESS_PERIOD_S = 0.05
 #: How far past the predicted instant a laser switch step runs [s]: 0.5 um of travel at
 #: 5 mm/s, so that the extrapolated position is at or past the point.
 SWITCH_MARGIN_S = 1e-4
-#: The NMPC's plan writer must stay without liveliness this long to count as lost [s].
-NMPC_LOST_CONFIRM_S = 0.015
+#: The NMPC's plan writer must stay without liveliness this long to count as lost [s]: on this
+#: 2-core VM a healthy NMPC missed its 0.1 s lease by more than 15 ms under load (a real-time
+#: run with the live bridge faulted), so a killed NMPC is seen after about 0.2-0.25 s.
+NMPC_LOST_CONFIRM_S = 0.1
 
 
 
