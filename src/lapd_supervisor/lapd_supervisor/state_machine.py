@@ -336,6 +336,7 @@ class Supervisor:
         self._hold_since: float | None = None
         self._hold_sensors: tuple[str, ...] = ()
         self._common_stall = False
+        self._stale_sample_at: float | None = None
         self._hold_ended_at: float | None = None
         self.hold_time_s = 0.0
         self.counters = {"temperature": 0, "height": 0, "stage": 0, "proposal": 0, "plan": 0, "step": 0, "holds": 0,
@@ -442,6 +443,11 @@ class Supervisor:
         if speed * high <= distance:
             return high
         return _clamp(distance / speed, low, high)
+
+    def on_stale_sample(self, now_s: float) -> None:
+        """A sample arrived whose stamp did not advance (a stuck driver re-sending it): the
+        driver runs, so sensors late together are no stall of it (the short trip limit holds)."""
+        self._stale_sample_at = float(now_s)
 
     @property
     def common_stall(self) -> bool:
@@ -693,8 +699,11 @@ class Supervisor:
             seen = self._seen[name]
             ages[name] = math.inf if seen is None else self._age(name, seen, now)
         late = [name for name in SENSORS if ages[name] > c.sensor_timeout_s]
-        if len(late) == len(SENSORS):
+        stuck = self._stale_sample_at is not None and now - self._stale_sample_at <= c.sensor_timeout_s
+        if len(late) == len(SENSORS) and not stuck:
             self._common_stall = True
+        if stuck:
+            self._common_stall = False
         common = self._common_stall
         trip = self.sensor_trip_s(common=common)
         for name in SENSORS:

@@ -321,6 +321,7 @@ class SupervisorNode(Node):
         last = self._last_stamps.get(sensor)
         if last is not None and stamp <= last + STAMP_TOLERANCE_S:
             self._stale_samples[sensor] += 1
+            self.supervisor.on_stale_sample(self._now())
             return False
         self._last_stamps[sensor] = stamp
         return True
