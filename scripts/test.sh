@@ -19,6 +19,8 @@ fi
 # shellcheck source=../lapd_ws/env.sh
 source lapd_ws/env.sh
 export ROS_PYTHON_CHECK_FIELDS=1
+# A node that crashes (SIGSEGV, SIGABRT) prints the Python stack of every thread to its log.
+export PYTHONFAULTHANDLER=1
 
 echo "lapd test: ROS_DOMAIN_ID=${ROS_DOMAIN_ID} ROS_AUTOMATIC_DISCOVERY_RANGE=${ROS_AUTOMATIC_DISCOVERY_RANGE}"
 # Run the whole suite, or only the test files/node ids given as arguments.

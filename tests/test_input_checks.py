@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
+import types
 
 import numpy as np
 import pytest
@@ -18,7 +20,7 @@ from lapd_model.plan import check_plan
 from lapd_model.sampling import Measurement
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing
-from lapd_msgs_py.node_fault import NODE_FAULT_KEY, node_fault_of, node_fault_status
+from lapd_msgs_py.node_fault import NODE_FAULT_KEY, node_fault_of, node_fault_status, wait_for_readers
 from lapd_nmpc.nominal_mpc import NominalMPC
 from lapd_supervisor.state_machine import State, Supervisor, SupervisorConfig, supervisor_config_from_mapping
 
@@ -236,3 +238,37 @@ def test_ordinary_diagnostics_are_no_node_fault():
                 packing.diagnostic_status("lapd_nmpc: nominal NMPC", "ERROR", "x", {"failures": 3}),
                 packing.diagnostic_status("lapd_plant", "ERROR", "x", {NODE_FAULT_KEY: "not a control node"})]
     assert node_fault_of(DiagnosticArray(status=statuses)) is None
+
+
+class _Graph:
+    """A node and publisher whose discovery comes in over a few polls (the order seen when a
+    node fails in its first callback: the test's reader is matched, the supervisor's not yet)."""
+
+    def __init__(self, steps):
+        self.steps = list(steps)  # per poll: (node names of the readers in the graph, matched count)
+        self.topic_name = "/diagnostics"
+        self.polls = 0
+
+    def get_subscriptions_info_by_topic(self, topic):
+        assert topic == "/diagnostics"
+        self.current = self.steps[min(self.polls, len(self.steps) - 1)]
+        self.polls += 1
+        return [types.SimpleNamespace(node_name=name) for name in self.current[0]]
+
+    def get_subscription_count(self):
+        return self.current[1]
+
+
+@pytest.mark.parametrize("steps, polls, reached", [
+    ([(["probe"], 1), (["probe", "lapd_supervisor"], 1), (["probe", "lapd_supervisor"], 2)], 3, True),
+    ([(["lapd_supervisor"], 1)], 1, True),
+    ([(["probe"], 1)], None, False),  # no supervisor in the graph: give up at the deadline
+])
+def test_a_node_fault_report_waits_for_the_supervisors_reader(steps, polls, reached):
+    graph = _Graph(steps)
+    started = time.monotonic()
+    assert wait_for_readers(graph, graph, started + 0.2, poll_s=0.001) is reached
+    if polls is not None:
+        assert graph.polls == polls
+    else:
+        assert time.monotonic() - started >= 0.2

@@ -206,7 +206,7 @@ def test_lockstep_one_step_per_step_done(tester, tmp_path):
         assert tester.spin_until(lambda: stage[-1][0] > last, 2.0)
     finally:
         stop_plant(proc)
-    assert proc.returncode == 0
+    assert proc.returncode == 0, (tmp_path / "plant.log").read_text()[-3000:]
 
     steps = sorted({s[0]: s for s in stage}.values())
     assert set(clocks) >= {s[0] for s in steps[:-1]}  # /clock t_k precedes sample t_k

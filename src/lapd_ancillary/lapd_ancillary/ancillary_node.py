@@ -64,6 +64,7 @@ from lapd_msgs_py.node_params import (
     declare_settings,
     enter_realtime_priority,
 )
+from lapd_msgs_py.shutdown import quiesce_signals
 
 NODE_NAME = "lapd_ancillary"
 
@@ -281,13 +282,14 @@ def main(args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as exc:  # a callback's exception is this node's FAULT (lapd_msgs_py.node_fault)
+        if not rclpy.ok():  # a call cut short by the shutdown (SIGINT/SIGTERM, also while starting): no fault
+            return 0
         if node is None:
             raise
-        if not node.context.ok():  # a call cut short by the shutdown (SIGINT/SIGTERM): no fault
-            return 0
         report_node_fault(node, node.diag_pub, NODE_NAME, exc)
         return NODE_FAULT_EXIT_CODE
     finally:
+        quiesce_signals()  # rclpy's signal thread joined before teardown (lapd_msgs_py.shutdown)
         if executor is not None:
             executor.shutdown()
         if node is not None:

@@ -37,6 +37,7 @@ import numpy as np
 from lapd_bag.bag_reader import open_any_reader, read_metadata, read_records
 from lapd_bag.bag_writer import Qos, adapt_offer_qos
 from lapd_model.progress import Progress
+from lapd_msgs_py.shutdown import quiesce_signals
 
 
 def _qos_list(connection) -> list[Qos]:
@@ -129,6 +130,7 @@ def play(bag, rate: float, topics: list[str] | None, clock: bool) -> int:
     except KeyboardInterrupt:
         code = 130
     finally:
+        quiesce_signals()  # rclpy's signal thread joined before teardown (lapd_msgs_py.shutdown)
         node.destroy_node()
         rclpy.try_shutdown()
     return code
@@ -213,6 +215,7 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
     except (KeyboardInterrupt, ExternalShutdownException):
         return 130
     finally:
+        quiesce_signals()  # rclpy's signal thread joined before teardown (lapd_msgs_py.shutdown)
         player.node.destroy_node()
         rclpy.try_shutdown()
 

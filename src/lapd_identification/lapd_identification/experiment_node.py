@@ -53,6 +53,7 @@ from lapd_msgs_py.node_params import (
     declare_settings,
     enter_realtime_priority,
 )
+from lapd_msgs_py.shutdown import quiesce_signals
 
 NODE_NAME = "lapd_experiment"
 EXIT_DONE, EXIT_FAULT = 0, 3
@@ -196,6 +197,7 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         rc = 1
     finally:
+        quiesce_signals()  # rclpy's signal thread joined before teardown (lapd_msgs_py.shutdown)
         if node is not None:
             node.write_summary()
             node.destroy_node()

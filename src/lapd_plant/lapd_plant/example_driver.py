@@ -77,6 +77,7 @@ from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
 from lapd_msgs_py.deadman import COMMAND_TIMEOUT_S, CommandWatch
 from lapd_msgs_py.node_params import declare_settings
+from lapd_msgs_py.shutdown import quiesce_signals
 from lapd_plant.cell import Stage
 from lapd_plant.simulated_plant import SimulatedPlant
 
@@ -405,6 +406,7 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        quiesce_signals()  # rclpy's signal thread joined before teardown (lapd_msgs_py.shutdown)
         if node is not None:
             node.write_report()
             node.destroy_node()

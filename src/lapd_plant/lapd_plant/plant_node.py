@@ -71,6 +71,7 @@ from lapd_msgs_py.node_params import (
     enter_realtime_priority,
     refuse_sim_time_in_real_time,
 )
+from lapd_msgs_py.shutdown import quiesce_signals
 from lapd_msgs_py.time import seconds_to_stamp
 from lapd_plant.cell import Cell, default_lockstep_max_dt_s, load_cell_config, lockstep_step_duration
 from lapd_plant.part_heat import PartHeat
@@ -434,6 +435,10 @@ def main(args=None) -> int:
         except (ConfigError, ValueError) as exc:
             print(f"lapd-plant-node: {exc}", file=sys.stderr, flush=True)
             return 2
+        except Exception:
+            if not rclpy.ok():  # SIGINT/SIGTERM while starting: the context is gone, no failure
+                return 0
+            raise
         executor = LeanExecutor(node)
         enter_realtime_priority(node, node.realtime_priority)
         if node.mode == "lockstep":
@@ -443,6 +448,7 @@ def main(args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        quiesce_signals()  # rclpy's signal thread joined before teardown (lapd_msgs_py.shutdown)
         if executor is not None:
             executor.shutdown()
         if node is not None:

@@ -45,6 +45,7 @@ from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters, declare_settings
+from lapd_msgs_py.shutdown import quiesce_signals
 from lapd_sim.build_graph import graph_build_metrics
 from lapd_sim.figures import write_figures, write_wall_figure
 from lapd_sim.metrics import (
@@ -300,6 +301,7 @@ def main(args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 130
     finally:
+        quiesce_signals()  # rclpy's signal thread joined before teardown (lapd_msgs_py.shutdown)
         if executor is not None:
             executor.shutdown()
         if node is not None:

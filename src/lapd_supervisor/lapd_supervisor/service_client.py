@@ -21,6 +21,7 @@ from rclpy.executors import ExternalShutdownException
 from std_srvs.srv import Trigger
 
 from lapd_msgs_py import topics
+from lapd_msgs_py.shutdown import quiesce_signals
 
 SERVICES = {"start": topics.START_SERVICE, "stop": topics.STOP_SERVICE, "abort": topics.ABORT_SERVICE,
             "reset": topics.RESET_SERVICE}
@@ -67,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         return 130
     finally:
+        quiesce_signals()  # rclpy's signal thread joined before teardown (lapd_msgs_py.shutdown)
         node.destroy_node()
         rclpy.try_shutdown()
 
