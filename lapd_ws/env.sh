@@ -54,7 +54,9 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE
 export ROS_DOMAIN_ID
 # DDS transports on loopback for real: the discovery range above limits discovery only, and
 # Fast DDS's default transports listen on 0.0.0.0 and every interface address.  This profile
-# keeps shared memory and UDPv4 on 127.0.0.1 (docs/graph.md, "Network exposure").  Your own
+# keeps shared memory and UDPv4 on 127.0.0.1 and does the LOCALHOST range itself; lapd's nodes
+# then hand rmw SYSTEM_DEFAULT (lapd_msgs_py.dds) so that rmw adds no transport of its own
+# (docs/graph.md, "Network exposure").  Your own
 # profile (FASTRTPS_DEFAULT_PROFILES_FILE or FASTDDS_DEFAULT_PROFILES_FILE) wins;
 # LAPD_DDS_LOOPBACK=0 leaves Fast DDS's defaults.
 if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ] && [ -z "${FASTDDS_DEFAULT_PROFILES_FILE:-}" ] \

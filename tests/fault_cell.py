@@ -36,8 +36,8 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import Bool, Float64
 
-from lapd_model.model import time_derivatives
 from lapd_model.parameters import load_model_parameters
+from lapd_plant.simulated_plant import SimulatedPlant
 
 RATE_HZ = 100.0
 #: The contract's dead-man timeout (lapd_msgs_py.deadman.COMMAND_TIMEOUT_S; written out: a
@@ -110,7 +110,9 @@ def main() -> int:
     node.create_subscription(Float64, "/lapd/stage/speed_cmd", on_speed, command)
     node.create_subscription(Bool, "/lapd/laser/enable", on_enable, latched)
 
-    state = {"s": STAGE_START_M, "v": 0.0, "H": 0.0, "T": params.ambient_temperature_K, "was_on": False,
+    # Cold: nothing deposited, the part at ambient; the pool forms under the model (Eq. 7).
+    pool = SimulatedPlant(params, 0.0, params.ambient_temperature_K, max_step_s=1e-3)
+    state = {"s": STAGE_START_M, "v": 0.0, "H": 0.0, "T": params.ambient_temperature_K,
              "emitting": False, "stuck": None}
     period = 1.0 / RATE_HZ
     started = last = time.monotonic()
@@ -129,16 +131,8 @@ def main() -> int:
             state["emitting"] = laser
         state["v"] += (speed_cmd - state["v"]) * min(dt / STAGE_TIME_CONSTANT_S, 1.0)
         state["s"] += state["v"] * dt
-        if laser and not state["was_on"]:
-            state["H"], state["T"] = 0.7e-3, 2000.0  # a pre-heated pool forms
-        state["was_on"] = laser
-        for _ in range(5):
-            if laser and state["v"] > 1e-4:
-                dH, dT = time_derivatives(state["H"], state["T"], cmd["power"], state["v"], params)
-            else:
-                dH, dT = -state["H"] / params.tau_H_s, (params.ambient_temperature_K - state["T"]) / params.tau_T_s
-            state["H"] = max(state["H"] + dH * dt / 5, 0.0)
-            state["T"] += dT * dt / 5
+        pool.advance(cmd["power"] if laser else 0.0, max(state["v"], 0.0), dt, laser_on=laser)
+        state["H"], state["T"] = pool.state
         if laser:
             report["laser_on_positions_mm"].append(state["s"] * 1e3)
         stamp = node.get_clock().now().to_msg()

@@ -123,11 +123,11 @@ def test_sockets_on_loopback_and_nodes_die_with_a_killed_launch_script(tmp_path)
             # ports) is bound to loopback: nothing from another host reaches a lapd reader.
             exposed = [(ip, port) for ip, port in sockets if port in listening and ip != LOOPBACK]
             assert not exposed, f"{name}: DDS ports bound beyond loopback: {exposed}"
-            # What is left beyond loopback is Fast DDS's pair of send sockets for the unicast
-            # locator rmw_fastrtps adds under ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (an
-            # ephemeral port each, never read; docs/graph.md, "Network exposure").
+            # And no other socket either, send-only ones included: lapd's profile does the
+            # LOCALHOST range itself, so rmw_fastrtps adds no transport of its own
+            # (lapd_msgs_py.dds; docs/graph.md, "Network exposure").
             others = [(ip, port) for ip, port in sockets if ip != LOOPBACK]
-            assert len(others) <= 2 and all(port >= 32768 for _, port in others), f"{name}: {others}"
+            assert not others, f"{name}: sockets beyond loopback: {others}"
         print({name: sorted(s) for name, s in report.items()})
         os.killpg(proc.pid, 0)  # the group exists
         proc.kill()  # SIGKILL of the launch script alone: no trap runs
@@ -467,24 +467,50 @@ def _finish(proc: subprocess.Popen, timeout_s: float = 60.0) -> str:
     return out
 
 
-@pytest.mark.parametrize("victim, reason", [("nmpc", "NMPC not alive"), ("ancillary", "ancillary proposal silent")])
+@pytest.mark.parametrize("victim, reason", [("nmpc", r"lapd_nmpc failed \(process \d+ ended\)"),
+                                            ("ancillary", r"lapd_ancillary failed \(process \d+ ended\)")],
+                         ids=["nmpc", "ancillary"])
 def test_fault_matrix_kill_a_controller_in_deposit(tmp_path, probe, victim, reason):
-    """kill -9 of the NMPC (the liveliness lease of its plan writer, 0.1 s) or of the ancillary
-    (the proposal deadline, 0.25 s): laser off from the supervisor, seen by this test's subscriber.
-    The ancillary's bound is its deadline plus 50 ms, not the issue's 150 ms: a 0.13 s deadline
-    faulted healthy runs on this machine (docs/graph.md, "Fault matrix")."""
+    """kill -9 of the NMPC or of the ancillary in DEPOSIT: the supervisor watches each
+    controller's process (the identity in its diagnostics, lapd_msgs_py.process_watch) and
+    faults when it ends; laser off from the supervisor, seen by this test's subscriber, within
+    the issue's 150 ms."""
     proc, lines, pids, run = _deposit_run(tmp_path)
     killed = time.monotonic()
     os.kill(pids[victim], signal.SIGKILL)
     off = probe.first("enable", killed, lambda on: not on)
     out = _finish(proc)
     assert off is not None, "".join(lines) + out
-    # The NMPC: its plan writer's liveliness lease (0.1 s), the supervisor's confirmation
-    # (NMPC_LOST_CONFIRM_S, 0.1 s: a healthy NMPC missed the lease under load), the publisher-count
-    # query period (0.05 s) and delivery; the issue's 150 ms is not met (docs/graph.md).
+    record(f"kill -9 {victim} in DEPOSIT (laser off after the kill)", (off - killed) * 1e3, BOUND_LOSS_MS)
+    assert (off - killed) * 1e3 <= BOUND_LOSS_MS, "".join(lines) + out
+    assert re.search(reason, probe.diagnostics["lapd_supervisor"]["fault_reason"])
+    assert proc.returncode != 0
+    probe.assert_commands_sane()
+    assert not wait_gone(pids, within_s=5.0)
+    assert_bag_readable(run / "bag")
+
+
+@pytest.mark.parametrize("victim, reason", [("nmpc", "NMPC not alive"), ("ancillary", "ancillary proposal silent")])
+def test_fault_matrix_a_hung_controller_in_deposit(tmp_path, probe, victim, reason):
+    """A controller that hangs (SIGSTOP: alive, silent) is seen by its silence: the NMPC by the
+    liveliness lease of its plan writer (0.1 s) and the supervisor's confirmation (0.1 s), the
+    ancillary by the proposal deadline (0.25 s).  These bounds are not the issue's 150 ms: a
+    healthy controller paused by this VM for about 0.1 s must not fault (docs/graph.md,
+    "Fault matrix")."""
+    proc, lines, pids, run = _deposit_run(tmp_path)
+    stopped = time.monotonic()
+    os.kill(pids[victim], signal.SIGSTOP)
+    try:
+        off = probe.first("enable", stopped, lambda on: not on, timeout_s=5.0)
+    finally:
+        os.kill(pids[victim], signal.SIGCONT)  # so that the graph can be shut down
+    out = _finish(proc)
+    assert off is not None, "".join(lines) + out
+    # The NMPC: lease, confirmation (NMPC_LOST_CONFIRM_S), the publisher-count query period
+    # (0.05 s) and delivery; the ancillary: its deadline and 50 ms.
     bound_ms = 300.0 if victim == "nmpc" else PROPOSAL_TIMEOUT_S * 1e3 + 50.0
-    record(f"kill -9 {victim} in DEPOSIT (laser off after the kill)", (off - killed) * 1e3, bound_ms)
-    assert (off - killed) * 1e3 <= bound_ms, "".join(lines) + out
+    record(f"SIGSTOP {victim} in DEPOSIT (laser off after the stop)", (off - stopped) * 1e3, bound_ms)
+    assert (off - stopped) * 1e3 <= bound_ms, "".join(lines) + out
     assert reason in probe.diagnostics["lapd_supervisor"]["fault_reason"]
     assert proc.returncode != 0
     probe.assert_commands_sane()

@@ -333,8 +333,7 @@ def test_a_pool_that_never_forms_faults_with_the_ignition_reason_and_the_laser_o
 
 def test_killing_the_nmpc_mid_track_faults_with_the_laser_off(tmp_path):
     run = tmp_path / "run"
-    # The NMPC's plan timeout keeps its default: a SIGKILLed process leaves its publisher in the
-    # DDS graph until its lease expires, so plan silence is what reveals it.
+    # The supervisor watches the NMPC's process (lapd_msgs_py.process_watch): its end is the FAULT.
     proc = subprocess.Popen(["bash", str(LAUNCH_CELL), "--mode", "realtime", "--out", str(run)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
                             start_new_session=True)
@@ -359,7 +358,7 @@ def test_killing_the_nmpc_mid_track_faults_with_the_laser_off(tmp_path):
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode != 0  # a node died
     log = supervisor_log.read_text()
-    assert "-> FAULT" in log and ("NMPC" in log or "lockstep" in log), log[-2000:]
+    assert "-> FAULT" in log and "lapd_nmpc failed (process" in log, log[-2000:]
     assert "shutdown: laser off" in log
     assert_all_gone(pids)
 

@@ -53,6 +53,7 @@ from lapd_model.sampling import Measurement, MeasurementAssembler
 from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_fault import NODE_FAULT_EXIT_CODE, report_node_fault
@@ -64,6 +65,7 @@ from lapd_msgs_py.node_params import (
     declare_settings,
     enter_realtime_priority,
 )
+from lapd_msgs_py.process_watch import process_identity
 from lapd_msgs_py.shutdown import quiesce_signals
 
 NODE_NAME = "lapd_ancillary"
@@ -124,6 +126,7 @@ class AncillaryNode(Node):
         self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
         if self.build is not None:  # each layer's reference, from the layer the supervisor's build names
             self.create_subscription(Float64MultiArray, topics.BUILD_STATE_TOPIC, self._on_build, qos.latched_qos())
+        self.identity = process_identity()
         self.create_timer(1.0, self._publish_diagnostics)
         # Real time: a plan that came in is adopted once the answer to the next sample is out and
         # served, from this guard condition (run after the ready messages of that wake-up), so
@@ -263,12 +266,14 @@ class AncillaryNode(Node):
         status = packing.diagnostic_status(f"{NODE_NAME}: ancillary loop", level, message,
                                            {**counters, "skewed_samples": self.assembler.skewed,
                                             "malformed_plans": self.malformed_plans,
-                                            "refused_samples": self.refused_samples})
+                                            "refused_samples": self.refused_samples,
+                                            **self.identity})  # lapd_msgs_py.process_watch
         self.diag_pub.publish(packing.diagnostic_array([status], self.get_clock().now().nanoseconds * 1e-9))
 
 
 def main(args=None) -> int:
     die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init(args=args)
     node = executor = None
     try:

@@ -37,6 +37,7 @@ import numpy as np
 from lapd_bag.bag_reader import open_any_reader, read_metadata, read_records
 from lapd_bag.bag_writer import Qos, adapt_offer_qos
 from lapd_model.progress import Progress
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.shutdown import quiesce_signals
 
 
@@ -91,6 +92,7 @@ def play(bag, rate: float, topics: list[str] | None, clock: bool) -> int:
     if rate <= 0:
         print("lapd-bag play: --rate must be > 0", file=sys.stderr)
         return 2
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init()
     node = Node("lapd_bag_player", start_parameter_services=False)
     code = 0
@@ -206,6 +208,7 @@ def play_lockstep(bag, topics: list[str] | None, answer_timeout_s: float, ready_
     proposal_topic = lapd_topics.ANCILLARY_PROPOSAL_TOPIC
     recorded_proposals = {stamp_ns(m.header.stamp) for m in map(decode, read_records(bag, [proposal_topic]))}
 
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init()
     player = _LockstepPlayer(bag, play_topics, recorded_proposals)
     try:

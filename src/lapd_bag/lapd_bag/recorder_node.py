@@ -53,6 +53,7 @@ from lapd_model.settings import check_fields, setting
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import qos as lapd_qos
 from lapd_msgs_py import topics as lapd_topics
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_settings
@@ -239,6 +240,33 @@ class RecorderNode(Node):
 
 _stop = {"signal": None}
 
+#: How long the recorder goes on taking what is queued for it after SIGINT/SIGTERM [s].
+DRAIN_S = 2.0
+
+
+def drain(executor: LeanExecutor, within_s: float = DRAIN_S, settle_s: float = 0.05) -> int:
+    """Take what the middleware holds for the recorder's readers before the bag is closed.
+
+    Why: the launch stops the recorder after the rest of the graph, but a recorder that fell
+    behind (a loaded machine: a lockstep run outpaces it) still has messages queued in its
+    readers; closing at once lost the end of the run from the bag.  Takes until nothing more
+    came for ``settle_s`` or ``within_s`` is up; returns how many messages it took.
+    """
+    deadline = time.monotonic() + within_s
+    taken = 0
+    quiet_since = time.monotonic()
+    while time.monotonic() < deadline:
+        batch = executor.drain_subscriptions()
+        taken += batch
+        now = time.monotonic()
+        if batch:
+            quiet_since = now
+        elif now - quiet_since >= settle_s:
+            break
+        else:
+            time.sleep(0.005)
+    return taken
+
 
 def _on_signal(signum, _frame) -> None:
     _stop["signal"] = signum
@@ -248,6 +276,7 @@ def main(args=None) -> int:
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
     die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = executor = None
     code = 0
@@ -275,6 +304,8 @@ def main(args=None) -> int:
         pass
     finally:
         if executor is not None:
+            if node is not None and rclpy.ok():
+                drain(executor)
             executor.shutdown()
         if node is not None:
             try:

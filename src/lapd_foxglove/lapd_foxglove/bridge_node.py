@@ -56,6 +56,7 @@ from lapd_foxglove.channels import (
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import qos as lapd_qos
 from lapd_msgs_py import topics as lapd_topics
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_settings
@@ -156,6 +157,7 @@ class _Stop:
 
 def main(args: list[str] | None = None) -> int:
     """Console script ``lapd-foxglove-node``; exit 2 on a bad parameter or a busy port."""
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = _Stop()
     signal.signal(signal.SIGINT, stop)

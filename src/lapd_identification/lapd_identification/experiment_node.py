@@ -44,6 +44,7 @@ from lapd_model.parameters import load_model_parameters
 from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_params import (
@@ -179,6 +180,7 @@ def main(args: list[str] | None = None) -> int:
     supervisor sees the proposals stop and faults on their silence (laser off).
     """
     die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init(args=args)
     node = None
     rc = 1

@@ -47,6 +47,7 @@ from lapd_model.config_files import load_controller_sections, load_run_files
 from lapd_model.stability import StabilityConditionError
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_fault import NODE_FAULT_EXIT_CODE, report_node_fault
@@ -57,6 +58,7 @@ from lapd_msgs_py.node_params import (
     declare_run_parameters,
     enter_realtime_priority,
 )
+from lapd_msgs_py.process_watch import process_identity
 from lapd_msgs_py.shutdown import quiesce_signals
 from lapd_nmpc.config import nmpc_config_from_mapping
 from lapd_nmpc.nominal_mpc import NominalMPC, SolverStatistics
@@ -88,6 +90,7 @@ class NmpcNode(Node):
         self.create_subscription(Float64MultiArray, topics.PLAN_REQUEST_TOPIC, self._on_request, qos.command_qos())
         if self.build is not None:  # each layer's reference, from the layer the supervisor's build names
             self.create_subscription(Float64MultiArray, topics.BUILD_STATE_TOPIC, self._on_build, qos.latched_qos())
+        self.identity = process_identity()
         self.create_timer(1.0, self._publish_diagnostics)
         self._warm_up()
         self.get_logger().info(
@@ -157,6 +160,7 @@ class NmpcNode(Node):
             "reprepared": stats.reprepared,
             "last_plan_at_m": self.last_plan_at_m,
             "refused_requests": self.refused_requests,
+            **self.identity,  # the supervisor watches this process (lapd_msgs_py.process_watch)
         }
         message = f"{stats.solves} solves, {stats.failures} failures"
         status = packing.diagnostic_status(f"{NODE_NAME}: nominal NMPC", level, message, values)
@@ -165,6 +169,7 @@ class NmpcNode(Node):
 
 def main(args=None) -> int:
     die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init(args=args)
     node = executor = None
     try:

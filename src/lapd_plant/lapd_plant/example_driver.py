@@ -75,6 +75,7 @@ from std_msgs.msg import Bool, Float64
 from lapd_model.parameters import load_model_parameters
 from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.deadman import COMMAND_TIMEOUT_S, CommandWatch
 from lapd_msgs_py.node_params import declare_settings
 from lapd_msgs_py.shutdown import quiesce_signals
@@ -393,6 +394,7 @@ class ExampleCellDriver(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console script ``lapd-example-driver``; exit 2 on a bad parameter."""
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init(args=args)  # rclpy's handlers: SIGINT and SIGTERM end the spin
     node = None
     try:

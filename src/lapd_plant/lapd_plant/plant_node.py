@@ -60,6 +60,7 @@ from lapd_model.config_files import load_run_files
 from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.deadman import COMMAND_TIMEOUT_S, CommandWatch
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
@@ -426,6 +427,7 @@ class PlantNode(Node):
 def main(args=None) -> int:
     """Entry point of ``lapd-plant-node``; returns the exit code (2 on a bad parameter or file)."""
     die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init(args=args)
     node = executor = None
     code = 0

@@ -43,6 +43,7 @@ from rclpy.utilities import remove_ros_args
 
 from lapd_model.stability import StabilityConditionError
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_params import enter_realtime_priority
@@ -118,6 +119,7 @@ def main(args: list[str] | None = None) -> int:
     argv = list(sys.argv if args is None else args)
     # Own signal handling, as the supervisor's process: rclpy's would shut the context down
     # before the laser-off publish.
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     request = _ShutdownRequest()
     signal.signal(signal.SIGTERM, request)

@@ -34,6 +34,7 @@ from geometry_msgs.msg import Vector3Stamped
 from std_msgs.msg import Float64
 
 from lapd_msgs_py import qos, topics
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_sim.bench import machine_info, summarise_ms
 
 
@@ -64,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init(args=[], signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     node = rclpy.create_node("lapd_latency_probe")
     supervisor: dict[str, str] = {}

@@ -21,6 +21,7 @@ from pathlib import Path
 from lapd_ancillary.tube_loop import load_controller_config
 from lapd_model.progress import Progress
 from lapd_model.validation import ConfigError
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_sim.metrics import format_summary
 
 RECORDER_NODE = "lapd_recorder"
@@ -53,6 +54,7 @@ def wait_for_nodes(names: list[str], timeout_s: float, recorded: list[str] | Non
     # Ctrl-C): exit quietly, whenever it comes (rclpy's handler would turn it into a
     # traceback during init).
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("lapd_launch_wait", start_parameter_services=False)
 

@@ -42,6 +42,7 @@ from lapd_model.plan import check_plan
 from lapd_model.settings import setting
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
 from lapd_msgs_py.node_params import NODE_OPTIONS, declare_run_parameters, declare_settings
@@ -286,6 +287,7 @@ def _int(value) -> int | None:
 
 def main(args=None) -> int:
     die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init(args=args)
     node = executor = None
     code = 0

@@ -21,6 +21,7 @@ from rclpy.executors import ExternalShutdownException
 from std_srvs.srv import Trigger
 
 from lapd_msgs_py import topics
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.shutdown import quiesce_signals
 
 SERVICES = {"start": topics.START_SERVICE, "stop": topics.STOP_SERVICE, "abort": topics.ABORT_SERVICE,
@@ -61,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not args.timeout > 0.0:
         parser.error(f"--timeout = {args.timeout!r}: must be > 0 s")
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init()
     node = rclpy.create_node("lapd_supervisor_call")
     try:

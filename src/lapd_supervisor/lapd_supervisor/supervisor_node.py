@@ -61,10 +61,11 @@ from lapd_model.settings import setting, settings_of
 from lapd_model.startup import IGNITION_MARGIN, ignition_timeout_s
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
+from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.deadman import COMMAND_REFRESH_PERIOD_S
 from lapd_msgs_py.executor import LeanExecutor
 from lapd_msgs_py.lifeline import die_with_launcher
-from lapd_msgs_py.node_fault import NODE_FAULT_EXIT_CODE, node_fault_of
+from lapd_msgs_py.node_fault import CONTROL_NODES, NODE_FAULT_EXIT_CODE, node_fault_of
 from lapd_msgs_py.node_params import (
     NODE_OPTIONS,
     declare_lockstep,
@@ -74,6 +75,7 @@ from lapd_msgs_py.node_params import (
     enter_realtime_priority,
     refuse_sim_time_in_real_time,
 )
+from lapd_msgs_py.process_watch import ProcessWatch
 from lapd_supervisor.build_runner import BuildRunner, BuildSettings
 from lapd_supervisor.loop_latency import LoopLatency
 from lapd_supervisor.state_machine import (
@@ -239,9 +241,14 @@ class SupervisorNode(Node):
         self._plan_sub = self.create_subscription(
             Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.plan_qos(),
             event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_plan_liveliness))
-        # A control node that fails reports it here before it exits (lapd_msgs_py.node_fault).
+        # A control node that fails reports it here before it exits (lapd_msgs_py.node_fault);
+        # one on this host that is killed outright ends its watched process
+        # (lapd_msgs_py.process_watch): a FAULT at once, not after its silence.
         self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, self._on_diagnostics,
                                  qos.diagnostics_qos())
+        self._ended_processes: collections.deque[tuple[str, int]] = collections.deque()
+        self._process_ended = self.create_guard_condition(self._on_process_ended)
+        self.process_watch = ProcessWatch(self._report_process_end)
 
         self._build_pub = self.create_publisher(Float64MultiArray, topics.BUILD_STATE_TOPIC, qos.latched_qos())
         self._build_revision = -1
@@ -576,11 +583,33 @@ class SupervisorNode(Node):
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         found = node_fault_of(msg)
         if found is None:
+            for status in msg.status:
+                name = status.name.split(":", 1)[0].strip()
+                if name in CONTROL_NODES:
+                    self.process_watch.watch(name, packing.diagnostic_values(status))
             return
         node, what = found
         self._node_faults.append(node)
         self.supervisor.fault(self._now(), f"{node} failed (node fault: {what})")
         self._tick()
+
+    def _report_process_end(self, name: str, pid: int) -> None:
+        """From the process watch's thread: hand the end of ``name``'s process to the executor."""
+        self._ended_processes.append((name, pid))
+        self._process_ended.trigger()
+
+    def _on_process_ended(self) -> None:
+        while self._ended_processes:
+            name, pid = self._ended_processes.popleft()
+            self._node_faults.append(name)
+            self.supervisor.fault(self._now(), f"{name} failed (process {pid} ended)")
+        self._tick()
+
+    def destroy_node(self) -> None:
+        watch = getattr(self, "process_watch", None)  # absent when the configuration was refused
+        if watch is not None:
+            watch.close()
+        super().destroy_node()
 
     def _watch_actuator_publishers(self) -> bool:
         """FAULT, laser off re-asserted, while any other node publishes an actuator topic.
@@ -758,6 +787,7 @@ def main(args: list[str] | None = None) -> int:
     """Console script ``lapd-supervisor-node``; exit 2 on a bad parameter."""
     # Own signal handling: rclpy's would shut the context down before the laser-off publish.
     die_with_launcher()  # SIGTERM when the launch script is gone (lapd_msgs_py.lifeline)
+    apply_loopback_profile()  # before rclpy.init: lapd's profile does LOCALHOST (lapd_msgs_py.dds)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     request = _ShutdownRequest()
     signal.signal(signal.SIGTERM, request)
