@@ -15,11 +15,14 @@ import pytest
 from lapd_ancillary.tube_loop import load_controller_config
 from lapd_bag.report import build_report
 from lapd_model.build import load_build
+from lapd_msgs_py import topics
 from lapd_sim.build_run import run_build
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH_CELL = REPO / "scripts" / "launch_cell.sh"
-BUILD = REPO / "lapd_ws" / "config" / "builds" / "wall_3.yaml"
+BUILDS = REPO / "lapd_ws" / "config" / "builds"
+BUILD = BUILDS / "wall_3.yaml"
+WALL_10 = BUILDS / "wall_10.yaml"
 PER_LAYER_KEYS = ("max_abs_height_error_mm", "mean_abs_temperature_error_K", "mean_abs_height_error_mm",
                   "rms_temperature_error_K", "samples")
 
@@ -29,10 +32,13 @@ def launch(*args: str) -> subprocess.Popen:
                             text=True, cwd=REPO, start_new_session=True)
 
 
-def assert_report_equals_live(run: Path, tmp_path: Path) -> dict:
-    """lapd-report on the bag gives the monitor's per-layer metrics within 1 %."""
+def assert_report_equals_live(run: Path, tmp_path: Path, build_file: Path = BUILD) -> dict:
+    """The bag reads (lapd-bag info) and lapd-report on it gives the monitor's per-layer metrics within 1 %."""
+    info = subprocess.run(["lapd-bag", "info", str(run / "bag")], capture_output=True, text=True, timeout=120)
+    assert info.returncode == 0, info.stderr
+    assert topics.BUILD_STATE_TOPIC in info.stdout and topics.PYROMETER_TOPIC in info.stdout
     live = json.loads((run / "metrics.json").read_text())
-    report = build_report(run / "bag", tmp_path / "report", build_file=str(BUILD))
+    report = build_report(run / "bag", tmp_path / "report", build_file=str(build_file))
     assert [layer["layer"] for layer in report["layers"]] == [layer["layer"] for layer in live["layers"]]
     for mine, theirs in zip(report["layers"], live["layers"]):
         for key in PER_LAYER_KEYS:
@@ -79,17 +85,23 @@ class BuildWatcher:
 
     def __init__(self):
         import rclpy
-        from std_msgs.msg import Bool, Float64MultiArray, String
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Bool, Float64, Float64MultiArray, String
         from std_srvs.srv import Trigger
 
-        from lapd_msgs_py import packing, qos, topics
+        from lapd_msgs_py import packing, qos
 
-        self.rclpy, self.packing, self.Trigger = rclpy, packing, Trigger
+        self.rclpy, self.packing, self.Trigger, self.Float64, self.qos = rclpy, packing, Trigger, Float64, qos
         rclpy.init()
         self.node = rclpy.create_node("test_build_watcher")
         self.builds: list[dict] = []
         self.enable: list[bool] = []
         self.state = ""
+        self.position_m = float("nan")
+        self.rogue = None
+        self.node.create_subscription(JointState, topics.STAGE_TOPIC,
+                                      lambda m: setattr(self, "position_m", packing.stage_from_msg(m)[0]),
+                                      qos.sensor_qos())
         self.node.create_subscription(Float64MultiArray, topics.BUILD_STATE_TOPIC,
                                       lambda m: self.builds.append(packing.build_state_from_msg(m)),
                                       qos.latched_qos())
@@ -114,7 +126,19 @@ class BuildWatcher:
         self.spin_until(future.done, 20.0, f"the {name} service")
         return future.result().success, future.result().message
 
+    def start_rogue_power_publisher(self) -> None:
+        """A second publisher of the laser power command appears (a stray tool started on the cell's
+        network): an interlock of the public contract, the supervisor being the only publisher of the
+        actuator topics (docs/interfaces.md).  It never sends a message."""
+        self.rogue = self.node.create_publisher(self.Float64, topics.POWER_CMD_TOPIC, self.qos.command_qos())
+
+    def stop_rogue_power_publisher(self) -> None:
+        if self.rogue is not None:
+            self.node.destroy_publisher(self.rogue)
+            self.rogue = None
+
     def close(self) -> None:
+        self.stop_rogue_power_publisher()
         self.node.destroy_node()
         self.rclpy.try_shutdown()
 
@@ -157,16 +181,101 @@ def test_a_fault_in_layer_1_names_it_with_the_laser_off_and_a_resume_at_layer_1_
     assert live["final_state"] == "DONE" and live["layers_run"] == [0, 1, 2]
 
 
-def test_realtime_build_close_to_lapd_sim_layer_by_layer_and_the_bag_gives_the_same_layers(tmp_path, config_dir):
-    """Real time, the shipped defaults: every layer within the single track's real-time bound (30 % of
-    lapd-sim --build with the controller launch_cell.sh uses in real time)."""
+FAULT_LAYER = 4  # the issue's "layer 4", in the numbering of the build state topic and the log (layer 0 first)
+
+
+def test_wall_10_a_rogue_publisher_mid_layer_4_names_it_with_the_laser_off_and_a_resume_at_layer_4_completes(
+        tmp_path, config_dir):
+    """Lockstep, the bundled 10-layer wall, the shipped defaults.  Mid-layer 4 a second publisher of the
+    laser power command appears (the fault a user can cause through the public interface in lockstep;
+    the supervisor is the actuators' only publisher): the build ends in FAULT with the laser off and
+    layer 4 named; once it is gone, reset + start resumes at layer 4 and the build completes all ten
+    layers; the bag reads and lapd-report gives the monitor's per-layer metrics."""
     run = tmp_path / "build"
-    proc = launch("--mode", "realtime", "--build", str(BUILD), "--out", str(run))
-    out, _ = proc.communicate(timeout=600)
+    length_m = load_build(WALL_10).scenario.track_length_m
+    watcher = BuildWatcher()
+    proc = launch("--mode", "lockstep", "--build", str(WALL_10), "--out", str(run), "--build-resume-wait", "300")
+    started = time.monotonic()
+    try:
+        watcher.spin_until(lambda: bool(watcher.builds) and watcher.builds[-1]["phase"] == "LAYER"
+                           and watcher.builds[-1]["layer"] == FAULT_LAYER and watcher.state == "DEPOSIT"
+                           and watcher.position_m >= 0.4 * length_m, 1200.0, f"mid-layer {FAULT_LAYER}")
+        reached_s = time.monotonic() - started
+        assert watcher.enable and watcher.enable[-1]
+        injected_at_m = watcher.position_m
+        watcher.start_rogue_power_publisher()
+        watcher.spin_until(lambda: watcher.builds[-1]["phase"] == "FAULT", 20.0, "the build's FAULT")
+        fault = watcher.builds[-1]
+        assert fault["layer"] == FAULT_LAYER and injected_at_m <= fault["position_m"] < length_m, fault
+        watcher.spin_until(lambda: watcher.enable[-1] is False, 5.0, "laser off")
+        watcher.stop_rogue_power_publisher()
+        deadline = time.monotonic() + 2.0  # the supervisor sees the publisher go (laser stays off meanwhile)
+        while time.monotonic() < deadline:
+            watcher.rclpy.spin_once(watcher.node, timeout_sec=0.05)
+        assert watcher.enable[-1] is False and watcher.builds[-1]["phase"] == "FAULT"  # the build did not go on
+        ok, message = watcher.call("start")
+        assert not ok and "reset first" in message
+        assert watcher.call("reset") == (True, "IDLE")
+        ok, message = watcher.call("start")  # resumes at the faulted layer
+        assert ok, message
+        watcher.spin_until(lambda: watcher.builds[-1]["phase"] == "DONE", 1200.0, "the build's end")
+        out, _ = proc.communicate(timeout=300)
+        total_s = time.monotonic() - started
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.communicate(timeout=30)
+        watcher.close()
     assert proc.returncode == 0, out[-4000:]
-    live = assert_report_equals_live(run, tmp_path)
-    assert live["final_state"] == "DONE" and live["layers_run"] == [0, 1, 2]
-    build = load_build(BUILD)
+    print(f"wall_10 lockstep: layer {FAULT_LAYER} at {reached_s:.0f} s, the whole run {total_s:.0f} s wall time; "
+          f"fault at s = {fault['position_m'] * 1e3:.3f} mm (rogue publisher at {injected_at_m * 1e3:.3f} mm)")
+    phases = [(b["phase"], b["layer"]) for b in watcher.builds]
+    at_fault = phases.index(("FAULT", FAULT_LAYER))
+    assert [k for phase, k in phases[:at_fault] if phase == "LAYER"] == list(range(FAULT_LAYER + 1))
+    assert [k for phase, k in phases[at_fault:] if phase == "LAYER"] == list(range(FAULT_LAYER, 10))
+    assert phases[-1] == ("DONE", 9)
+    log = (run / "logs" / "supervisor.log").read_text()
+    assert (f"build FAULT layer {FAULT_LAYER} of 10: layer {FAULT_LAYER} (forth) at s = "
+            f"{fault['position_m'] * 1e3:.3f} mm: another publisher of {topics.POWER_CMD_TOPIC}") in log
+    assert "DEPOSIT -> FAULT" in log and "build DONE layer 9 of 10" in log
+    live = assert_report_equals_live(run, tmp_path, WALL_10)
+    assert live["final_state"] == "DONE" and live["layers_run"] == list(range(10))
+    assert [layer["direction"] for layer in live["layers"]] == ["forth", "back"] * 5
+    build = load_build(WALL_10)
+    sim = run_build(build, build.scenario.nominal_parameters(),
+                    load_controller_config(config_dir / "controller.yaml")).metrics
+    for graph, offline in zip(live["layers"], sim["layers"]):
+        print(f"layer {graph['layer']}: lockstep max|e_H| {graph['max_abs_height_error_mm']:.4f} mm, mean|e_T| "
+              f"{graph['mean_abs_temperature_error_K']:.3f} K; lapd-sim {offline['max_abs_height_error_mm']:.4f} mm, "
+              f"{offline['mean_abs_temperature_error_K']:.3f} K")
+        assert graph["inputs_within_bounds"] and graph["nmpc_failures"] == 0
+        assert graph["max_abs_height_error_mm"] == pytest.approx(offline["max_abs_height_error_mm"], rel=0.05)
+        if graph["layer"] < FAULT_LAYER:
+            # Before the fault the graph ran lapd-sim's schedule, the part heated the same way; from the
+            # resumed layer 4 on, the part also holds the heat of the faulted pass (docs/builds.md).
+            assert graph["mean_abs_temperature_error_K"] == pytest.approx(offline["mean_abs_temperature_error_K"],
+                                                                          rel=0.05), graph["layer"]
+    # Laser on only on the layers' tracks: [0, L] of each layer's coordinate, within a sample.
+    step_mm = 0.25 / 8
+    on = [float(row.split(",")[1]) for row in (run / "laser_samples.csv").read_text().splitlines()[1:]
+          if row.endswith(",1")]
+    assert on and min(on) >= 0.0 and max(on) <= length_m * 1e3 + step_mm + 1e-6
+
+
+@pytest.mark.parametrize("build_file", [WALL_10], ids=lambda path: path.stem)
+def test_realtime_build_close_to_lapd_sim_layer_by_layer_and_the_bag_gives_the_same_layers(tmp_path, config_dir,
+                                                                                          build_file):
+    """Real time through launch_cell.sh, the shipped defaults: DONE, every layer within the single track's
+    real-time bound (30 % of lapd-sim --build with the controller launch_cell.sh uses in real time)."""
+    run = tmp_path / "build"
+    build = load_build(build_file)
+    started = time.monotonic()
+    proc = launch("--mode", "realtime", "--build", str(build_file), "--out", str(run))
+    out, _ = proc.communicate(timeout=900)
+    print(f"{build_file.stem} real time: {time.monotonic() - started:.0f} s wall time")
+    assert proc.returncode == 0, out[-4000:]
+    live = assert_report_equals_live(run, tmp_path, build_file)
+    assert live["final_state"] == "DONE" and live["layers_run"] == list(range(len(build.layers)))
     sim = run_build(build, build.scenario.nominal_parameters(),
                     load_controller_config(config_dir / "controller_realtime.yaml")).metrics
     for graph, offline in zip(live["layers"], sim["layers"]):
