@@ -33,6 +33,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
 
@@ -59,6 +60,19 @@ from lapd_sim.metrics import (
 )
 
 NODE_NAME = "lapd_monitor"
+#: History depth of the monitor's trace subscriptions (samples, plans).  The metrics need every
+#: sample; with the contract's keep-last 100 a monitor that falls 100 samples behind (a loaded
+#: machine, lockstep running as fast as the controllers) lost the oldest from its reader's
+#: history: 61 samples in a row in a wall_10 lockstep run whose bag (the recorder asks 1000)
+#: had them all, and a layer's live mean |e_T| 4.5 % off lapd-report's.  Depth does not enter
+#: QoS matching, so the offers are unchanged.
+TRACE_HISTORY_DEPTH = 1000
+
+
+def _deep(profile: QoSProfile) -> QoSProfile:
+    """``profile`` with the monitor's history depth (:data:`TRACE_HISTORY_DEPTH`)."""
+    profile.depth = TRACE_HISTORY_DEPTH
+    return profile
 
 
 @dataclass(frozen=True)
@@ -113,9 +127,10 @@ class MonitorNode(Node):
         self.fault_reason = ""
         self.deposit_wall_s = math.nan
 
-        self.create_subscription(Float64MultiArray, topics.ANCILLARY_SAMPLE_TOPIC, self._on_sample, qos.sample_qos())
+        self.create_subscription(Float64MultiArray, topics.ANCILLARY_SAMPLE_TOPIC, self._on_sample,
+                                 _deep(qos.sample_qos()))
         # Every plan counts (solve times), so a deep history rather than the latched depth 1.
-        self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, qos.sample_qos())
+        self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, _deep(qos.sample_qos()))
         self.create_subscription(String, topics.SUPERVISOR_STATE_TOPIC, self._on_state, qos.latched_qos())
         self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
         self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, qos.sensor_qos())
