@@ -1,7 +1,10 @@
-"""A multi-layer build through the real launch script (lockstep, the shipped defaults): the
-supervisor runs the layers, the plant's part heats up, the monitor and lapd-report give the
-same per-layer metrics; a fault in a layer names it with the laser off, and a resume at that
-layer completes the build (issue: multi-layer builds)."""
+"""Multi-layer builds through the real launch script, the shipped defaults (issue: multi-layer builds).
+
+Lockstep: wall_3 against lapd-sim --build on every layer, and the abort service in a layer that
+runs back, resumed there; the bundled 10-layer wall with a second actuator publisher mid-layer 4,
+laser off, layer 4 named, resumed at layer 4 to the end.  Real time: the 10-layer wall against
+lapd-sim --build with the real-time controller file.  Every run: the bag reads and lapd-report
+gives the monitor's per-layer metrics."""
 
 from __future__ import annotations
 
@@ -85,6 +88,7 @@ class BuildWatcher:
 
     def __init__(self):
         import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Bool, Float64, Float64MultiArray, String
         from std_srvs.srv import Trigger
@@ -98,6 +102,9 @@ class BuildWatcher:
         self.enable: list[bool] = []
         self.state = ""
         self.position_m = float("nan")
+        self.plant_laser: list[tuple[float, str]] = []  # the plant's (sim_time_s, laser_on) on /diagnostics
+        self.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, self._on_diagnostics,
+                                      qos.diagnostics_qos())
         self.rogue = None
         self.node.create_subscription(JointState, topics.STAGE_TOPIC,
                                       lambda m: setattr(self, "position_m", packing.stage_from_msg(m)[0]),
@@ -125,6 +132,12 @@ class BuildWatcher:
         future = client.call_async(self.Trigger.Request())
         self.spin_until(future.done, 20.0, f"the {name} service")
         return future.result().success, future.result().message
+
+    def _on_diagnostics(self, msg) -> None:
+        for status in msg.status:
+            if status.name.startswith("lapd_plant"):
+                values = self.packing.diagnostic_values(status)
+                self.plant_laser.append((float(values["sim_time_s"]), values["laser_on"]))
 
     def start_rogue_power_publisher(self) -> None:
         """A second publisher of the laser power command appears (a stray tool started on the cell's
@@ -208,6 +221,12 @@ def test_wall_10_a_rogue_publisher_mid_layer_4_names_it_with_the_laser_off_and_a
         fault = watcher.builds[-1]
         assert fault["layer"] == FAULT_LAYER and injected_at_m <= fault["position_m"] < length_m, fault
         watcher.spin_until(lambda: watcher.enable[-1] is False, 5.0, "laser off")
+        # At the laser: the plant's own reports (/diagnostics, every 1 s of simulated time) from 50 ms of
+        # simulated time after the fault (8 lockstep steps at 5 mm/s) on.
+        after_s = fault["stamp_s"] + 0.05
+        watcher.spin_until(lambda: any(t > after_s for t, _ in watcher.plant_laser), 20.0,
+                           "the plant's diagnostics after the fault")
+        assert all(on == "False" for t, on in watcher.plant_laser if t > after_s), watcher.plant_laser
         watcher.stop_rogue_power_publisher()
         deadline = time.monotonic() + 2.0  # the supervisor sees the publisher go (laser stays off meanwhile)
         while time.monotonic() < deadline:
@@ -278,9 +297,15 @@ def test_realtime_build_close_to_lapd_sim_layer_by_layer_and_the_bag_gives_the_s
     assert live["final_state"] == "DONE" and live["layers_run"] == list(range(len(build.layers)))
     sim = run_build(build, build.scenario.nominal_parameters(),
                     load_controller_config(config_dir / "controller_realtime.yaml")).metrics
+    # What a layer off its bound went through: the cell's dead-man (no command for 0.1 s: laser off) and
+    # the supervisor's stalls (its process not scheduled), as the logs say.
+    plant_log = (run / "logs" / "plant.log").read_text().splitlines()
+    supervisor_log = (run / "logs" / "supervisor.log").read_text().splitlines()
+    disturbances = (f"{sum(']: stall ' in line for line in supervisor_log)} supervisor stalls, dead-man trips: "
+                    f"{[line for line in plant_log if 'dead-man: no actuator command' in line]}")
     for graph, offline in zip(live["layers"], sim["layers"]):
         print(f"layer {graph['layer']}: real time max|e_H| {graph['max_abs_height_error_mm']:.4f} mm, mean|e_T| "
               f"{graph['mean_abs_temperature_error_K']:.3f} K; lapd-sim {offline['max_abs_height_error_mm']:.4f} mm, "
               f"{offline['mean_abs_temperature_error_K']:.3f} K")
         for key in ("max_abs_height_error_mm", "mean_abs_temperature_error_K"):
-            assert graph[key] == pytest.approx(offline[key], rel=0.30), (graph["layer"], key)
+            assert graph[key] == pytest.approx(offline[key], rel=0.30), (graph["layer"], key, disturbances)
