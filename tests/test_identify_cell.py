@@ -71,21 +71,37 @@ def test_program_respects_its_rate_limits(nominal):
     program = ex.ExcitationProgram(ex.default_experiment(), nominal.melting_temperature_K)
     rows = _run_program(program, lambda stamp, position: 2000.0 if position >= 0.0 else 300.0)
     dt = np.diff(rows[:, 0])
-    assert np.all(np.abs(np.diff(rows[:, 2])) <= ex.PROGRAM_MAX_POWER_RATE_W_PER_S * dt + 1e-9)
-    assert np.all(np.abs(np.diff(rows[:, 3])) <= ex.PROGRAM_MAX_SPEED_RATE_M_PER_S2 * dt + 1e-12)
+    rates = ex.ProgramRates()
+    assert np.all(np.abs(np.diff(rows[:, 2])) <= rates.max_power_rate_W_per_s * dt + 1e-9)
+    assert np.all(np.abs(np.diff(rows[:, 3])) <= rates.max_speed_rate_m_per_s2 * dt + 1e-12)
     # half the supervisor's limits: the supervisor never has to clamp a proposal
     from lapd_supervisor.state_machine import SupervisorConfig
     fields = SupervisorConfig.__dataclass_fields__
-    assert ex.PROGRAM_MAX_POWER_RATE_W_PER_S <= 0.5 * fields["max_power_rate_W_per_s"].default
-    assert ex.PROGRAM_MAX_SPEED_RATE_M_PER_S2 <= 0.5 * fields["max_speed_rate_m_per_s2"].default
+    assert rates.max_power_rate_W_per_s <= 0.5 * fields["max_power_rate_W_per_s"].default
+    assert rates.max_speed_rate_m_per_s2 <= 0.5 * fields["max_speed_rate_m_per_s2"].default
 
 
-@pytest.mark.parametrize("field, value", [("melting_temperature_K", 0.0), ("max_power_rate_W_per_s", -1.0),
-                                          ("max_speed_rate_m_per_s2", float("nan"))])
-def test_program_refuses_bad_settings(nominal, field, value):
-    kwargs = {"melting_temperature_K": nominal.melting_temperature_K, field: value}
-    with pytest.raises(ConfigError, match=field):
-        ex.ExcitationProgram(ex.default_experiment(), **kwargs)
+@pytest.mark.parametrize("field, value", [("max_power_rate_W_per_s", -1.0), ("max_speed_rate_m_per_s2", float("nan"))])
+def test_program_refuses_bad_rates(field, value):
+    with pytest.raises(ConfigError, match=rf"{field} = .*: must be a number in \(0, inf\) \(rate limit"):
+        ex.ProgramRates(**{field: value})
+
+
+def test_program_refuses_a_bad_melting_temperature():
+    with pytest.raises(ConfigError, match=r"melting_temperature_K = 0.0: must be a number in \(0, inf\)"):
+        ex.ExcitationProgram(ex.default_experiment(), 0.0)
+
+
+@pytest.mark.parametrize("segment, words", [
+    ({"duration_s": 0.5, "power_W": 800.0}, r"missing key segments\[1\]\.speed_m_per_s \(stage speed"),
+    ({"duration_s": -0.5, "power_W": 800.0, "speed_m_per_s": 0.005},
+     r"segments\[1\]\.duration_s = -0.5: must be a number in \(0, inf\) \(duration of the step, s\)"),
+    ({"duration_s": 0.5, "power_W": 800.0, "speed_mm_s": 5.0}, r"unknown key segments\[1\]\.'speed_mm_s'"),
+])
+def test_an_experiment_file_is_refused_naming_the_segment_field(segment, words):
+    good = {"duration_s": 0.5, "power_W": 800.0, "speed_m_per_s": 0.005}
+    with pytest.raises(ConfigError, match=words):
+        ex.experiment_from_mapping({"segments": [good, segment]}, "x.yaml")
 
 
 def test_the_track_holds_ignition_and_experiment(nominal, tmp_path):

@@ -36,6 +36,7 @@ import numpy as np
 
 from lapd_model.model import InputBox
 from lapd_model.parameters import THETA_NAMES, ModelParameters
+from lapd_model.settings import check_fields, from_mapping, setting, settings_of
 from lapd_model.steady_state import coupled_steady_state
 from lapd_model.validation import ConfigError, load_yaml, require_mapping
 
@@ -48,11 +49,15 @@ DEFAULT_NOISE_TEMPERATURE_K = 5.0
 
 @dataclass(frozen=True)
 class Segment:
-    """One step of the experiment: hold (q, v) for ``duration_s``."""
+    """One step of the experiment: hold (q, v) for ``duration_s`` (an entry of ``segments``)."""
 
-    duration_s: float
-    power_W: float
-    speed_m_per_s: float
+    duration_s: float = setting(kind="float", doc="duration of the step", unit="s", low=0.0, low_open=True)
+    power_W: float = setting(kind="float", doc="laser power held during the step", unit="W", low=0.0, low_open=True)
+    speed_m_per_s: float = setting(kind="float", doc="stage speed held during the step", unit="m/s", low=0.0,
+                                   low_open=True)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 #: (duration s, power W, speed mm/s) of the default experiment; see the module docstring.
@@ -82,11 +87,6 @@ class StepExperiment:
     def __post_init__(self) -> None:
         if not self.segments:
             raise ConfigError("experiment: at least one segment is needed")
-        for i, seg in enumerate(self.segments):
-            for name in ("duration_s", "power_W", "speed_m_per_s"):
-                value = getattr(seg, name)
-                if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
-                    raise ConfigError(f"experiment: segments[{i}].{name} = {value!r}: must be a number > 0")
 
     @property
     def duration_s(self) -> float:
@@ -163,10 +163,7 @@ def experiment_from_mapping(data: Any, source: str = "") -> StepExperiment:
             raise ConfigError(f"experiment file: keys {sorted(data)}, expected ['segments']")
         segments = []
         for i, seg in enumerate(data["segments"] or []):
-            seg = require_mapping(seg, f"segments[{i}]")
-            if set(seg) != {"duration_s", "power_W", "speed_m_per_s"}:
-                raise ConfigError(f"segments[{i}]: keys {sorted(seg)}, expected duration_s, power_W, speed_m_per_s")
-            segments.append(Segment(seg["duration_s"], seg["power_W"], seg["speed_m_per_s"]))
+            segments.append(from_mapping(Segment, require_mapping(seg, f"segments[{i}]"), f"segments[{i}]."))
         return StepExperiment(tuple(segments))
     except ConfigError as exc:
         raise ConfigError(prefix + str(exc)) from None
@@ -190,13 +187,24 @@ def write_experiment(experiment: StepExperiment, path: str | Path) -> None:
 # --------------------------------------------------------------------------- the program
 
 
-#: Rate limits of the program's proposals: half the supervisor's actuator limits
-#: (``SupervisorConfig``: 20000 W/s, 0.5 m/s^2).  The program ramps on the sample stamps while
-#: the supervisor limits on its own clock at each arrival; at half the limit the arrival jitter
-#: of a loaded machine never makes the supervisor clamp a proposal, so the recorded commands
-#: are the program's own (a 1000 W step ramps in 0.1 s, an 8 mm/s step in 32 ms).
-PROGRAM_MAX_POWER_RATE_W_PER_S = 10000.0
-PROGRAM_MAX_SPEED_RATE_M_PER_S2 = 0.25
+@dataclass(frozen=True)
+class ProgramRates:
+    """Rate limits of the program's proposals (``lapd-experiment-node`` parameters).
+
+    The defaults are half the supervisor's actuator limits (``SupervisorConfig``).  The
+    program ramps on the sample stamps while the supervisor limits on its own clock at each
+    arrival; at half the limit the arrival jitter of a loaded machine never makes the
+    supervisor clamp a proposal, so the recorded commands are the program's own (a 1000 W
+    step ramps in 0.1 s, an 8 mm/s step in 32 ms).
+    """
+
+    max_power_rate_W_per_s: float = setting(10000.0, doc="rate limit of the proposed power", unit="W/s", low=0.0,
+                                            low_open=True)
+    max_speed_rate_m_per_s2: float = setting(0.25, doc="rate limit of the proposed speed", unit="m/s^2", low=0.0,
+                                             low_open=True)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 class ExcitationProgram:
@@ -222,23 +230,16 @@ class ExcitationProgram:
     experiment : StepExperiment
     melting_temperature_K : float
         T_m [K].
-    max_power_rate_W_per_s, max_speed_rate_m_per_s2 : float
-        Rate limits of the proposals.
+    rates : ProgramRates, optional
+        Rate limits of the proposals (default: :class:`ProgramRates`' defaults).
     """
 
     def __init__(self, experiment: StepExperiment, melting_temperature_K: float,
-                 max_power_rate_W_per_s: float = PROGRAM_MAX_POWER_RATE_W_PER_S,
-                 max_speed_rate_m_per_s2: float = PROGRAM_MAX_SPEED_RATE_M_PER_S2) -> None:
-        for name, value in (("melting_temperature_K", melting_temperature_K),
-                            ("max_power_rate_W_per_s", max_power_rate_W_per_s),
-                            ("max_speed_rate_m_per_s2", max_speed_rate_m_per_s2)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-                    math.isfinite(value) and value > 0.0):
-                raise ConfigError(f"{name} = {value!r}: must be a number > 0")
+                 rates: ProgramRates | None = None) -> None:
+        melting = settings_of(ModelParameters)["melting_temperature_K"][0]
         self.experiment = experiment
-        self.melting_temperature_K = float(melting_temperature_K)
-        self.max_power_rate_W_per_s = float(max_power_rate_W_per_s)
-        self.max_speed_rate_m_per_s2 = float(max_speed_rate_m_per_s2)
+        self.melting_temperature_K = melting.check(melting_temperature_K, "melting_temperature_K")
+        self.rates = ProgramRates() if rates is None else rates
         self.phase = "ignition"
         self.ignition_stamp_s: float | None = None
         self.segment = -1
@@ -269,7 +270,7 @@ class ExcitationProgram:
         if self._last is not None:
             last_stamp, last_power, last_speed = self._last
             dt = max(stamp_s - last_stamp, 0.0)
-            dp, dv = self.max_power_rate_W_per_s * dt, self.max_speed_rate_m_per_s2 * dt
+            dp, dv = self.rates.max_power_rate_W_per_s * dt, self.rates.max_speed_rate_m_per_s2 * dt
             power = min(max(power, last_power - dp), last_power + dp)
             speed = min(max(speed, last_speed - dv), last_speed + dv)
         if self._last is None or stamp_s >= self._last[0]:

@@ -34,14 +34,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState, Temperature
 from std_msgs.msg import String
 
-from lapd_identification.experiment import (
-    PROGRAM_MAX_POWER_RATE_W_PER_S,
-    PROGRAM_MAX_SPEED_RATE_M_PER_S2,
-    ExcitationProgram,
-    load_experiment,
-)
+from lapd_identification.experiment import ExcitationProgram, ProgramRates, load_experiment
 from lapd_model.parameters import load_model_parameters
-from lapd_model.settings import setting
+from lapd_model.settings import setting, settings_of
 from lapd_model.validation import ConfigError
 from lapd_msgs_py import packing, qos, topics
 from lapd_msgs_py.dds import apply_loopback_profile
@@ -61,16 +56,13 @@ EXIT_DONE, EXIT_FAULT = 0, 3
 
 
 @dataclass(frozen=True)
-class ExperimentNodeSettings:
+class ExperimentNodeSettings(ProgramRates):
     """The parameters of ``lapd-experiment-node`` beside the shared ``params_file`` and
-    ``realtime_priority`` (:mod:`lapd_msgs_py.node_params`)."""
+    ``realtime_priority`` (:mod:`lapd_msgs_py.node_params`): the program's rate limits
+    (:class:`~lapd_identification.experiment.ProgramRates`) and the experiment's files."""
 
     experiment_file: str = setting("", doc="step experiment YAML ('' = the default experiment)")
     out_dir: str = setting("", doc="folder for experiment_run.json ('' = none)")
-    max_power_rate_W_per_s: float = setting(PROGRAM_MAX_POWER_RATE_W_PER_S, doc="rate limit of the proposed power",
-                                            unit="W/s", low=0.0, low_open=True)
-    max_speed_rate_m_per_s2: float = setting(PROGRAM_MAX_SPEED_RATE_M_PER_S2, doc="rate limit of the proposed speed",
-                                             unit="m/s^2", low=0.0, low_open=True)
 
 
 class ExperimentNode(Node):
@@ -81,7 +73,7 @@ class ExperimentNode(Node):
 
         own = declare_settings(self, ExperimentNodeSettings)
         experiment_file, out_dir = own["experiment_file"], own["out_dir"]
-        power_rate, speed_rate = own["max_power_rate_W_per_s"], own["max_speed_rate_m_per_s2"]
+        rates = ProgramRates(**{name: own[name] for name in settings_of(ProgramRates)})
         params_file = declare_run_parameters(self, ("params_file",))["params_file"]
         self.realtime_priority = declare_realtime_priority(self)
         try:
@@ -96,7 +88,7 @@ class ExperimentNode(Node):
         if problems:
             raise ConfigError(f"parameter experiment_file = {experiment_file!r}: " + "; ".join(problems))
         try:
-            self.program = ExcitationProgram(experiment, params.melting_temperature_K, power_rate, speed_rate)
+            self.program = ExcitationProgram(experiment, params.melting_temperature_K, rates)
         except ConfigError as exc:
             raise ConfigError(f"parameter {exc}") from None
         self._out = Path(out_dir) if out_dir else None
@@ -114,8 +106,8 @@ class ExperimentNode(Node):
         self.create_subscription(String, topics.SUPERVISOR_STATE_TOPIC, self._on_state, qos.latched_qos())
         self.get_logger().info(
             f"experiment: {len(experiment.segments)} segments, {experiment.duration_s:.2f} s after the melt pool "
-            f"forms (T > {params.melting_temperature_K:g} K); rate limits {power_rate:g} W/s, "
-            f"{speed_rate:g} m/s^2")
+            f"forms (T > {params.melting_temperature_K:g} K); rate limits {rates.max_power_rate_W_per_s:g} W/s, "
+            f"{rates.max_speed_rate_m_per_s2:g} m/s^2")
 
     def _on_stage(self, msg: JointState) -> None:
         try:
