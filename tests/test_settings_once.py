@@ -23,8 +23,11 @@ from lapd_model.settings import (
     TABLE_HEADER,
     Setting,
     check_fields,
+    described_keys,
+    file_sections,
     from_mapping,
     read_section,
+    sections_named,
     setting,
     settings_of,
     settings_table,
@@ -179,21 +182,12 @@ DOCS = SRC.parent / "docs"
 BLOCK = re.compile(r"<!-- settings: (?P<spec>[^>]*?) -->\n(?P<table>.*?)<!-- end settings -->", re.DOTALL)
 
 
-def _sections(spec: str) -> list[tuple[type, str]]:
-    sections = []
-    for entry in spec.split():
-        dotted, _, prefix = entry.partition("=")
-        module_name, _, class_name = dotted.rpartition(".")
-        sections.append((getattr(importlib.import_module(module_name), class_name), prefix))
-    return sections
-
-
 def test_the_docs_show_the_settings_as_their_fields_describe_them():
     """A settings table of the docs is the rendering of the settings (``lapd-model settings``)."""
     blocks = [(path.name, m) for path in sorted(DOCS.glob("*.md")) for m in BLOCK.finditer(path.read_text())]
     assert blocks, "no settings table in docs/"
     for name, match in blocks:
-        expected = "\n".join(settings_table(_sections(match["spec"]))) + "\n"
+        expected = "\n".join(settings_table(sections_named(match["spec"].split()))) + "\n"
         assert match["table"] == expected, f"docs/{name}: regenerate with lapd-model settings {match['spec']}"
 
 
@@ -206,6 +200,76 @@ def test_lapd_model_settings_prints_the_table(capsys):
     assert rows[2] == ("| `plant.noise.height_mm` | mm | a number in [0, inf) | 0.0 "
                        "| std dev of the height measurement noise |")
     assert main(["settings", "lapd_model.scenario.Nothing"]) == 2
+
+
+CONFIG = SRC.parent / "lapd_ws" / "config"
+#: The settings files: every key of them is a setting (scenario and build files hold profiles too,
+#: docs/scenarios.md and docs/builds.md describe those).
+SETTINGS_FILES = ("cell.yaml", "controller.yaml", "controller_realtime.yaml", "model_params.yaml")
+KEY_LINE = re.compile(r"^(?P<indent> *)(?P<key>[A-Za-z_]\w*):(?P<value>.*)$")
+
+
+def _keys(text: str) -> list[tuple[int, str, str]]:
+    """``(line number, dotted key, text after the colon)`` of every key line of a block-style YAML text."""
+    keys, parents = [], []  # parents: (indent, key) of the enclosing sections
+    for number, line in enumerate(text.splitlines(), start=1):
+        match = KEY_LINE.match(line)
+        if match is None:
+            continue
+        indent = len(match["indent"])
+        while parents and parents[-1][0] >= indent:
+            parents.pop()
+        keys.append((number, ".".join([key for _, key in parents] + [match["key"]]), match["value"]))
+        if not match["value"].strip():
+            parents.append((indent, match["key"]))
+    return keys
+
+
+def _words(text: str) -> str:
+    return " ".join(re.sub(r"[^\w]+", " ", text.lower()).split())
+
+
+def test_no_shipped_yaml_file_describes_a_key_beside_it():
+    """A key's meaning, unit and range are its setting's (``lapd-model settings FILE``); a comment on
+    a line of its own says why a value was chosen, never a comment after the value."""
+    files = sorted(CONFIG.rglob("*.yaml"))
+    assert len(files) >= 8
+    offenders = [f"{path.relative_to(CONFIG)}:{number} {key}" for path in files
+                 for number, key, value in _keys(path.read_text()) if re.search(r"\s#", value)]
+    assert not offenders, f"comments after a value (move a why-note onto its own line above the key): {offenders}"
+
+
+@pytest.mark.parametrize("name", SETTINGS_FILES)
+def test_a_settings_file_names_the_settings_of_its_keys_and_repeats_none(name):
+    """The ``# settings:`` line of the file names the dataclasses whose fields are its keys (so
+    ``lapd-model settings FILE`` documents each one), and no comment repeats a setting's doc."""
+    text = (CONFIG / name).read_text()
+    sections = file_sections(text, name)
+    described = {key: setting_ for key, (setting_, _) in described_keys(sections).items()}
+    # model_params.yaml groups the flat fields of ModelParameters in sections (lapd_model.parameters.SECTIONS)
+    unprefixed = {key for key in described if "." not in key}
+    leaves = [(number, key) for number, key, value in _keys(text) if value.strip()]
+    assert leaves
+    undescribed = [f"{name}:{number} {key}" for number, key in leaves
+                   if key not in described and key.rpartition(".")[2] not in unprefixed]
+    assert not undescribed, f"keys the '# settings:' line does not describe: {undescribed}"
+    comments = _words(" ".join(line.lstrip()[1:] for line in text.splitlines() if line.lstrip().startswith("#")))
+    repeated = [key for key, setting_ in described.items()
+                if len(setting_.doc.split()) >= 3 and _words(setting_.doc) in comments]
+    assert not repeated, f"{name}: comments repeat the description of {repeated}"
+
+
+def test_lapd_model_settings_documents_a_settings_file(capsys):
+    from lapd_model.cli import main
+
+    assert main(["settings", str(CONFIG / "cell.yaml")]) == 0
+    rows = capsys.readouterr().out.splitlines()
+    assert rows[:2] == list(TABLE_HEADER)
+    assert "| `pyrometer.rate_hz` | Hz | a number in (0, inf) | 200.0 | sample rate |" in rows
+    assert "| `ccd.rate_hz` | Hz | a number in (0, inf) | 100.0 | sample rate |" in rows  # the section's default
+    assert any(row.startswith("| `part_heat.absorptivity` |") for row in rows)
+    assert main(["settings", str(CONFIG / "scenarios" / "drift.yaml")]) == 2
+    assert "no '# settings: MODULE.CLASS[=PREFIX] ...' line" in capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------- the kinds the nodes and files need

@@ -1,42 +1,43 @@
-# Tube-based NMPC settings for the graph in real time (scripts/launch_*.sh --mode realtime).
-# The same as controller.yaml but for the ancillary step: M = 1, the paper's, so that a
-# real-time run compares with lapd-sim's paper case study.  The M = 8 gains of
-# controller.yaml (designed for a delay-free loop at 0.03 mm) oscillated while the loop
-# sensor -> ancillary -> supervisor -> stage had 5-20 ms of delay; since that delay is
-# ~2 ms (docs/graph.md, CPU budget) they run in real time too:
-# `launch_cell.sh --mode realtime --controller-config lapd_ws/config/controller.yaml` gave
-# max |e_H| 0.0131-0.0134 mm and mean |e_T| 0.87-0.98 K in two runs (M = 1: 0.045 mm, 5.1 K).
-# Missing keys take the paper's case-study values.
+# Tube-based NMPC settings for the graph in real time (scripts/launch_*.sh --mode realtime):
+# controller.yaml with the paper's ancillary step M = 1, so that a real-time run compares with
+# lapd-sim's paper case study (docs/graph.md, "realtime", gives the figures of both files in
+# real time).  Every key is described once, by its setting:
+# `lapd-model settings lapd_ws/config/controller_realtime.yaml` prints them.
+# settings: lapd_ancillary.tube_loop.ControllerConfig
 
 # Nominal NMPC, Eqs. (16)-(21).
 nmpc:
-  step_m: 2.5e-4              # Delta s, spatial sampling length (0.25 mm)
-  prediction_steps: 8         # N_p
-  reference_steps: 4          # N: re-plan every N Delta s
-  q11: 1440.0                 # Q = diag(q11, q22) on the normalised errors
+  step_m: 2.5e-4
+  prediction_steps: 8
+  reference_steps: 4
+  q11: 1440.0
   q22: 510.0
-  r11: 0.0013                 # R = diag(r11, r22) on the normalised inputs
+  r11: 0.0013
   r22: 0.0013
-  K1: 0.05                    # terminal controller (A.3)
+  K1: 0.05
   K2: 0.6
-  input_tightening: 0.9       # alpha_2: V is U shrunk by 0.9 about its centre
-  rate_limit_power: 0.21      # Delta V on q / q_bar per step
-  rate_limit_speed: 0.20      # Delta V on v / v_bar per step
-  terminal_constraint: false  # Eq. (21); see docs/controller.md
-  integrator_substeps: 2      # RK4 steps per Delta s
-  solver: sqp-condensed       # compiled Gauss-Newton SQP + DAQP (fastest converged); rti (one step per
-                              # plan: preparation before the measurement, feedback after); sqp, sqp-qpoases, ipopt
-  hessian: gauss-newton       # sqp, sqp-qpoases: the cost's Hessian (17)-(18), constant; or exact
-  rescue_solver: ipopt        # re-solves a failed solve from the same guess; or sqp-qpoases, none
+  input_tightening: 0.9
+  rate_limit_power: 0.21
+  rate_limit_speed: 0.20
+  # Eq. (21) is left out: docs/controller.md says why.
+  terminal_constraint: false
+  integrator_substeps: 2
+  # The fastest solver that converges (docs/controller.md, "Solvers").
+  solver: sqp-condensed
+  hessian: gauss-newton
+  rescue_solver: ipopt
   max_iterations: 50
-  tolerance: 1.0e-6           # primal and dual; tighter costs p99 time, not accuracy
-  compile: true               # compile to C (cached, ~10 s once); without a C compiler: interpreted, logged
+  # A tighter tolerance costs p99 solve time, not accuracy.
+  tolerance: 1.0e-6
+  compile: true
 
 # Ancillary LQR loop and its tube, Eqs. (22)-(30).
 ancillary:
-  Q_K: [100.0, 10.0]          # ancillary 1 of the paper
+  # Ancillary 1 of the paper.
+  Q_K: [100.0, 10.0]
   R_K: [1.0, 0.1]
-  substeps: 1                 # M: ancillary step = Delta s / M (M = 1 is the paper)
-  disturbance_height_m: 2.0e-4       # W: |w_H| <= 0.2 mm per Delta s
-  disturbance_temperature_K: 100.0   # W: |w_T| <= 100 K per Delta s
-  saturate: true              # saturate the applied input to U
+  # M = 1: the paper's.
+  substeps: 1
+  disturbance_height_m: 2.0e-4
+  disturbance_temperature_K: 100.0
+  saturate: true

@@ -1,32 +1,36 @@
 # Control-oriented MIMO model of the laser cladding process (paper Sec. 2.2).
 # SI units throughout; the unit is part of every key.  Floats are written as
-# floats.  `lapd-model check FILE` validates a file like this one.
+# floats.  `lapd-model check FILE` validates a file like this one.  Every key is
+# described once, by its setting: `lapd-model settings lapd_ws/config/model_params.yaml`
+# prints them (the sections below only group them).
+# settings: lapd_model.parameters.ModelParameters
 
-# Table 1: identified parameters (Theta of Sec. 2.3).
+# Table 1: identified parameters (Theta of Sec. 2.3); Eqs. (2), (5) and (7).
 identified:
-  tau_H_s: 0.1145             # time constant of the layer height, Eq. (7)
-  tau_T_s: 0.2898             # time constant of the melt-pool temperature, Eq. (7)
-  eta_m0: 0.4224              # maximum powder catch efficiency, Eq. (2)
-  k_T_per_K: 0.0072           # powder catch efficiency rate, Eq. (2)
-  eta_q0: 0.0545              # laser absorptivity scale, Eq. (5)
-  k_q_per_W: 1.357e-4         # laser absorptivity power rate, Eq. (5)
-  k_v_s_per_m: 332.8          # laser absorptivity speed rate, Eq. (5)
-  D_s_per_m_W: -0.0769        # aspect ratio L/W = 1 + (D q + E) v
-  E_s_per_m: -0.9071          # aspect ratio L/W = 1 + (D q + E) v
+  tau_H_s: 0.1145
+  tau_T_s: 0.2898
+  eta_m0: 0.4224
+  k_T_per_K: 0.0072
+  eta_q0: 0.0545
+  k_q_per_W: 1.357e-4
+  k_v_s_per_m: 332.8
+  D_s_per_m_W: -0.0769
+  E_s_per_m: -0.9071
 
 # Table 3: process parameters.
 process:
   melting_temperature_K: 1809.0
   ambient_temperature_K: 293.0
-  track_width_m: 2.0e-3                   # W0
-  density_kg_per_m3: 7800.0               # rho_l
-  liquid_heat_capacity_J_per_kg_K: 804.0  # C_l
-  solid_heat_capacity_J_per_kg_K: 658.0   # C_s
-  solid_liquid_convection_W_per_m2_K: 1400.0  # h_s
-  gas_convection_W_per_m2_K: 24.0         # h_g
+  track_width_m: 2.0e-3
+  density_kg_per_m3: 7800.0
+  liquid_heat_capacity_J_per_kg_K: 804.0
+  solid_heat_capacity_J_per_kg_K: 658.0
+  solid_liquid_convection_W_per_m2_K: 1400.0
+  gas_convection_W_per_m2_K: 24.0
   latent_heat_J_per_kg: 2.7e+5
-  powder_feed_rate_kg_per_s: 1.3333333333333333e-4  # 8 g/min
-  height_scale_m: 1.0e-3                  # H0 of Eq. (12)
+  # 8 g/min.
+  powder_feed_rate_kg_per_s: 1.3333333333333333e-4
+  height_scale_m: 1.0e-3
 
 # Table 3: actuator box U.
 input_bounds:

@@ -7,7 +7,7 @@ Subcommands::
                        [--box actuator|tightened] [--tightening 0.9] [--json]
     lapd-model check   FILE
     lapd-model map     --out DIR [--params FILE] [--tightening F]
-    lapd-model settings MODULE.CLASS[=PREFIX] ...
+    lapd-model settings MODULE.CLASS[=PREFIX] | FILE.yaml ...
 
 Inputs are in SI units (W, m/s, m, K).  Exit status: 0 on success, 1 when
 ``inverse`` finds no feasible inputs, 2 on a configuration or usage error
@@ -20,6 +20,7 @@ import argparse
 import json
 import math
 import sys
+from pathlib import Path
 from typing import Sequence
 
 from lapd_model.validation import ConfigError
@@ -110,22 +111,17 @@ def _cmd_map(args) -> int:
 
 
 def _cmd_settings(args) -> int:
-    import importlib
-
-    from lapd_model.settings import settings_of, settings_table
+    from lapd_model.settings import file_sections, sections_named, settings_table
 
     sections = []
     for spec in args.classes:
-        dotted, _, prefix = spec.partition("=")
-        module_name, _, class_name = dotted.rpartition(".")
-        try:
-            cls = getattr(importlib.import_module(module_name), class_name)
-        except (ImportError, AttributeError, ValueError):
-            raise ConfigError(f"{dotted!r}: no such class (MODULE.CLASS, e.g. lapd_model.scenario.NoiseSection)") \
-                from None
-        if not settings_of(cls):
-            raise ConfigError(f"{dotted}: not a dataclass of settings")
-        sections.append((cls, prefix))
+        path = Path(spec)
+        if path.suffix in (".yaml", ".yml"):
+            if not path.is_file():
+                raise ConfigError(f"{spec}: no such file")
+            sections += file_sections(path.read_text(), spec)
+        else:
+            sections += sections_named([spec])
     print("\n".join(settings_table(sections)))
     return 0
 
@@ -172,9 +168,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_map)
 
     p = sub.add_parser("settings", help="print the Markdown table of settings dataclasses (as in the docs)")
-    p.add_argument("classes", nargs="+", metavar="MODULE.CLASS[=PREFIX]",
+    p.add_argument("classes", nargs="+", metavar="MODULE.CLASS[=PREFIX] | FILE.yaml",
                    help="a dataclass of settings and the prefix of its keys, e.g. lapd_model.scenario.NoiseSection="
-                        "plant.noise.")
+                        "plant.noise.; or a settings file (lapd_ws/config/*.yaml): the classes its '# settings:' "
+                        "line names")
     p.set_defaults(func=_cmd_settings)
     return parser
 

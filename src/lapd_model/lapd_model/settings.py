@@ -22,14 +22,17 @@ scenario's value"; a value given in a file is checked like any other.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import MISSING, dataclass
 from typing import Any, Mapping, TypeVar
 
 from lapd_model.validation import ConfigError, check_keys, require_mapping
 
-__all__ = ["Setting", "check_fields", "from_mapping", "read_section", "setting", "settings_of", "settings_table"]
+__all__ = ["Setting", "check_fields", "described_keys", "file_sections", "from_mapping", "read_section",
+           "sections_named", "setting", "settings_of", "settings_table"]
 
 KINDS = ("float", "int", "bool", "str", "pair", "strings")
 T = TypeVar("T")
@@ -287,16 +290,84 @@ def _shown(default: Any) -> str:
     return str(default)
 
 
+def described_keys(sections: Sequence[tuple[type, str]]) -> dict[str, tuple[Setting, Any]]:
+    """``key -> (Setting, default)`` of every setting of ``(cls, prefix)`` pairs, sections included.
+
+    A field of ``cls`` that is no setting but a section (a nested dataclass of settings, e.g.
+    ``CellConfig.ccd``) gives its settings under ``prefix + field + "."``, with the defaults of
+    the section's default (the CCD's rate is not the pyrometer's).
+    """
+    keys: dict[str, tuple[Setting, Any]] = {}
+    for cls, prefix in sections:
+        _collect(cls, prefix, None, keys)
+    return keys
+
+
+def _collect(cls: type, prefix: str, instance: Any, keys: dict[str, tuple[Setting, Any]]) -> None:
+    for f in dataclasses.fields(cls):
+        if instance is not None:
+            value = getattr(instance, f.name)
+        else:
+            value = f.default_factory() if f.default_factory is not MISSING else f.default
+        described = f.metadata.get("setting")
+        if described is not None:
+            keys[f"{prefix}{f.name}"] = (described, value)
+        elif dataclasses.is_dataclass(value) and not isinstance(value, type):
+            _collect(type(value), f"{prefix}{f.name}.", value, keys)
+
+
 def settings_table(sections: Sequence[tuple[type, str]]) -> list[str]:
     """The Markdown rows (header included) describing the settings of ``(cls, prefix)`` pairs.
 
     The docs show the settings through these tables, so that a setting is described only by
     its field (``lapd-model settings`` prints one; a test compares the docs with them).
+    Sections are expanded (:func:`described_keys`).
     """
     rows = list(TABLE_HEADER)
-    for cls, prefix in sections:
-        for name, (described, default) in settings_of(cls).items():
-            allowed = described.allowed().replace("|", "\\|")
-            rows.append(f"| `{prefix}{name}` | {described.unit or '-'} | {allowed} | {_shown(default)} "
-                        f"| {described.doc} |")
+    for key, (described, default) in described_keys(sections).items():
+        allowed = described.allowed().replace("|", "\\|")
+        rows.append(f"| `{key}` | {described.unit or '-'} | {allowed} | {_shown(default)} | {described.doc} |")
     return rows
+
+
+def sections_named(specs: Sequence[str]) -> list[tuple[type, str]]:
+    """The ``(class, prefix)`` pairs that ``MODULE.CLASS[=PREFIX]`` entries name.
+
+    Raises
+    ------
+    ConfigError
+        For an entry that names no dataclass of settings.
+    """
+    sections = []
+    for spec in specs:
+        dotted, _, prefix = spec.partition("=")
+        module_name, _, class_name = dotted.rpartition(".")
+        try:
+            cls = getattr(importlib.import_module(module_name), class_name)
+        except (ImportError, AttributeError, ValueError):
+            raise ConfigError(f"{dotted!r}: no such class (MODULE.CLASS, e.g. lapd_model.scenario.NoiseSection)") \
+                from None
+        if not (isinstance(cls, type) and dataclasses.is_dataclass(cls) and described_keys([(cls, "")])):
+            raise ConfigError(f"{dotted}: not a dataclass of settings")
+        sections.append((cls, prefix))
+    return sections
+
+
+#: The comment line of a settings file (``lapd_ws/config/*.yaml``) that names the dataclasses
+#: describing its keys, e.g. ``# settings: lapd_nmpc.config.NmpcConfig=nmpc. ...``; the file
+#: itself does not describe them again (tests/test_settings_once.py).
+FILE_SPEC = re.compile(r"^# settings: (?P<spec>.+)$", re.MULTILINE)
+
+
+def file_sections(text: str, source: str = "file") -> list[tuple[type, str]]:
+    """The ``(class, prefix)`` pairs the ``# settings:`` line of a settings file's ``text`` names.
+
+    Raises
+    ------
+    ConfigError
+        When ``text`` has no such line, or it names no dataclass of settings.
+    """
+    found = FILE_SPEC.search(text)
+    if found is None:
+        raise ConfigError(f"{source}: no '# settings: MODULE.CLASS[=PREFIX] ...' line")
+    return sections_named(found["spec"].split())
