@@ -182,3 +182,25 @@ def test_paper_case_starts_with_its_pool(case_study):
     """The paper's pre-heated start: the pool is there at s = 0 (its figures are unchanged)."""
     runs = case_study[0]["runs"]
     assert runs["tube_M1"]["ignition_position_mm"] == 0.0 and runs["tube_M1"]["ignition_time_s"] == 0.0
+
+
+def test_lapd_sim_keeps_the_controller_files_estimator_beside_its_overrides(config_dir, tmp_path):
+    """--ancillary-substeps and --solver override their keys only: the file's estimator section stays."""
+    import argparse
+
+    from lapd_sim.cli import _controller
+
+    path = tmp_path / "controller.yaml"
+    text = (config_dir / "controller.yaml").read_text()
+    path.write_text(text.replace("  tube_sigmas: 3.0", "  tube_sigmas: 2.0"))
+    args = argparse.Namespace(controller_config=path, solver="rti", terminal_constraint=None, ancillary_substeps=1)
+    controller = _controller(args)
+    assert controller.estimator.tube_sigmas == 2.0
+    assert controller.ancillary.substeps == 1 and controller.nmpc.solver == "rti"
+
+
+def test_lapd_sim_refuses_substeps_out_of_the_settings_range(config_dir, tmp_path):
+    result = lapd_sim("--scenario", config_dir / "scenarios" / "paper_case_study.yaml", "--out", tmp_path,
+                      "--ancillary-substeps", "0")
+    assert result.returncode == 2
+    assert "--ancillary-substeps: substeps = 0: must be an integer in [1, inf)" in result.stderr

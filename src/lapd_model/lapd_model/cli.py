@@ -67,6 +67,14 @@ def _cmd_steady(args) -> int:
     return 0
 
 
+def _tightened(box, factor: float):
+    """``box`` shrunk by ``--tightening`` (the range is the one :meth:`InputBox.tightened` checks)."""
+    try:
+        return box.tightened(factor)
+    except ValueError as exc:
+        raise ConfigError(f"--tightening: {exc}") from None
+
+
 def _cmd_inverse(args) -> int:
     from lapd_model.model import InputBox
     from lapd_model.steady_state import inverse_steady_state
@@ -74,9 +82,7 @@ def _cmd_inverse(args) -> int:
     params = _params(args.params)
     box = InputBox.actuator(params)
     if args.box == "tightened":
-        if not 0.0 < args.tightening <= 1.0:
-            raise ConfigError(f"--tightening = {args.tightening!r}: must be in (0, 1]")
-        box = box.tightened(args.tightening)
+        box = _tightened(box, args.tightening)
     result = inverse_steady_state(args.height, args.temperature, params, box)
     if args.json:
         print(json.dumps({
@@ -101,10 +107,10 @@ def _cmd_check(args) -> int:
 
 def _cmd_map(args) -> int:
     from lapd_model.maps import write_operating_window_maps
+    from lapd_model.model import InputBox
 
-    if not 0.0 < args.tightening <= 1.0:
-        raise ConfigError(f"--tightening = {args.tightening!r}: must be in (0, 1]")
     params = _params(args.params)
+    _tightened(InputBox.actuator(params), args.tightening)  # refused before any map is drawn
     for path in write_operating_window_maps(params, args.out, tightening=args.tightening):
         print(path)
     return 0

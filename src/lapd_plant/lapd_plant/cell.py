@@ -79,8 +79,8 @@ class Stage:
     def __init__(self, position_m: float, max_acceleration_m_per_s2: float = 0.5) -> None:
         if not math.isfinite(position_m):
             raise ValueError(f"position_m = {position_m!r}: must be finite")
-        if not (math.isfinite(max_acceleration_m_per_s2) and max_acceleration_m_per_s2 > 0.0):
-            raise ValueError(f"max_acceleration_m_per_s2 = {max_acceleration_m_per_s2!r}: must be > 0")
+        max_acceleration = settings_of(CellConfig)["max_acceleration_m_per_s2"][0]
+        max_acceleration_m_per_s2 = max_acceleration.check(max_acceleration_m_per_s2, "max_acceleration_m_per_s2")
         self.position_m = float(position_m)
         self.velocity_m_per_s = 0.0
         self.max_acceleration_m_per_s2 = float(max_acceleration_m_per_s2)
@@ -169,14 +169,8 @@ class SensorChannel:
         dropout_probability: float = 0.0,
         rng: np.random.Generator | None = None,
     ) -> None:
-        if not (math.isfinite(rate_hz) and rate_hz > 0.0):
-            raise ValueError(f"rate_hz = {rate_hz!r}: must be > 0")
-        if not (math.isfinite(noise_std) and noise_std >= 0.0):
-            raise ValueError(f"noise_std = {noise_std!r}: must be >= 0")
-        if not (math.isfinite(latency_s) and latency_s >= 0.0):
-            raise ValueError(f"latency_s = {latency_s!r}: must be >= 0")
-        if not (0.0 <= dropout_probability < 1.0):
-            raise ValueError(f"dropout_probability = {dropout_probability!r}: must be in [0, 1)")
+        # The ranges are those of a channel's settings (ChannelConfig), described once there.
+        ChannelConfig(rate_hz=rate_hz, noise=noise_std, latency_s=latency_s, dropout_probability=dropout_probability)
         self.rate_hz = float(rate_hz)
         self.period_s = 1.0 / self.rate_hz
         self.noise_std = float(noise_std)

@@ -76,10 +76,12 @@ def _controller(args: argparse.Namespace) -> ControllerConfig:
     if args.terminal_constraint:
         nmpc = dataclasses.replace(nmpc, terminal_constraint=args.terminal_constraint == "on")
     if args.ancillary_substeps is not None:
-        if args.ancillary_substeps < 1:
-            raise ConfigError(f"--ancillary-substeps = {args.ancillary_substeps}: must be an integer >= 1")
-        ancillary = dataclasses.replace(ancillary, substeps=args.ancillary_substeps)
-    return ControllerConfig(nmpc, ancillary)
+        try:  # the range is the setting's (AncillaryConfig.substeps)
+            ancillary = dataclasses.replace(ancillary, substeps=args.ancillary_substeps)
+        except ConfigError as exc:
+            raise ConfigError(f"--ancillary-substeps: {exc}") from None
+    # replace, not rebuild: the file's estimator section stays (offset-free runs use it)
+    return dataclasses.replace(controller, nmpc=nmpc, ancillary=ancillary)
 
 
 def _refuse(exc: Exception) -> int:
