@@ -149,105 +149,13 @@ class CondensedGaussNewton:
     def __init__(self, interval: ca.Function, prediction_steps: int, step_m: float, substeps: int,
                  state_weights, input_weights, input_low, input_high, rate_limit,
                  terminal: Callable | None = None, compile: bool = True) -> None:
-        self.Np = Np = prediction_steps
-        self.nu = nu = 2 * Np
-        self.n_ref = n_ref = 2 * substeps * Np + 1
-        rate_limit = np.asarray(rate_limit, dtype=float)
-
-        # ---- preparation: linearise and condense (SX, so it compiles to flat C)
-        w = ca.SX.sym("w", 2 * nu)
-        zbar, gbar = ca.reshape(w[:nu], 2, Np), ca.reshape(w[nu:], 2, Np)
-        fixed = ca.SX.sym("fixed", 2 + 4 * n_ref + 2 + 2)
-        z0 = fixed[:2]
-        refs = ca.reshape(fixed[2: 2 + 4 * n_ref], 4, n_ref)
-        theta = fixed[2 + 4 * n_ref: 4 + 4 * n_ref]
-        last = fixed[4 + 4 * n_ref:]
-        dg = ca.SX.sym("dg", 2, Np)
-        dz0 = ca.SX.sym("dz0", 2)
-        zs, us = ca.SX.sym("zs", 2), ca.SX.sym("us", 2)
-        Q = ca.diag(ca.DM(state_weights))
-        R = ca.diag(ca.DM(input_weights))
-
-        cost = 0
-        dz_prev, z_prev = dz0, z0
-        dz_all = []
-        for k in range(Np):
-            window = refs[:, 2 * substeps * k: 2 * substeps * (k + 1) + 1]
-            end = interval(zs, us, window, theta)
-            point = ca.vertcat(z_prev, gbar[:, k])
-            A = ca.substitute(ca.jacobian(end, zs), ca.vertcat(zs, us), point)
-            B = ca.substitute(ca.jacobian(end, us), ca.vertcat(zs, us), point)
-            gap = interval(z_prev, gbar[:, k], window, theta) - zbar[:, k]
-            # Eq. (17) on the linearised trajectory (exactly quadratic in the steps).
-            cost += step_m * (ca.bilin(Q, z_prev + dz_prev) + ca.bilin(R, gbar[:, k] + dg[:, k]))
-            dz = ca.mtimes(A, dz_prev) + ca.mtimes(B, dg[:, k]) + gap
-            dz_all.append(dz)
-            dz_prev, z_prev = dz, zbar[:, k]
-        terminal_state = zbar[:, Np - 1] + dz_prev
-        cost += 0.5 * ca.dot(terminal_state, terminal_state)  # Eq. (18)
-
-        dgv, dzv = ca.vec(dg), ca.vertcat(*dz_all)
-        steps = ca.vertcat(dgv, dz0)
-
-        def at0(e):
-            return ca.substitute(e, steps, ca.DM.zeros(nu + 2))
-
-        H, grad = ca.hessian(cost, dgv)
-        previous = ca.vertcat(last, w[nu: 2 * nu - 2])
-        rate_now = w[nu:] - previous  # the rates at the guess; the QP bounds their change
-        rates = ca.repmat(ca.DM(rate_limit), Np, 1)
-        pieces = [
-            H, at0(grad), ca.jacobian(grad, dz0),  # the gradient is q0 + G dz0
-            ca.jacobian(dzv, dgv), ca.jacobian(dzv, dz0), at0(dzv),  # dz = S dg + S0 dz0 + s_d
-            -rates - rate_now, rates - rate_now,
-            ca.repmat(ca.DM(input_low), Np, 1) - w[nu:], ca.repmat(ca.DM(input_high), Np, 1) - w[nu:],
-            w,
-        ]
-        if terminal is not None:
-            c = terminal(terminal_state, gbar[:, Np - 1] + dg[:, Np - 1], refs[:, n_ref - 1], theta)
-            # Eq. (21) linearised, its row scaled to unit largest coefficient (DAQP's tolerances are absolute).
-            row = at0(ca.jacobian(c, dgv))
-            scale = 1.0 / ca.fmax(ca.mmax(ca.fabs(row)), 1e-12)
-            pieces += [scale * at0(c), scale * row, scale * at0(ca.jacobian(c, dz0))]
-        layout = [p.shape for p in pieces]
-        flat = ca.vertcat(*[ca.vec(ca.densify(p)) for p in pieces])
-        prepare = ca.Function("lapd_nmpc_prepare", [w, fixed], [flat])
-
-        # ---- feedback: unpack, shift the gradient by dz0, solve the QP (DAQP)
-        n_term = 1 if terminal is not None else 0
-        D = ca.sparsify(ca.DM(np.eye(nu) - np.eye(nu, k=-2)))  # gamma_k - gamma_{k-1}
-        A_sparsity = ca.Sparsity.dense(nu + n_term, nu) if n_term else D.sparsity()
-        qp = ca.conic("lapd_nmpc_qp", "daqp", {"h": ca.Sparsity.dense(nu, nu), "a": A_sparsity},
-                      {"error_on_fail": False})
-        data = ca.MX.sym("data", flat.numel())
-        measured = ca.MX.sym("measured", 4)  # (z0, last input) minus what the preparation assumed
-        dz0_m, dlast = measured[:2], measured[2:]
-        parts, offset = [], 0
-        for rows, cols in layout:
-            parts.append(ca.reshape(data[offset: offset + rows * cols], rows, cols))
-            offset += rows * cols
-        H_m, q0, G, S, S0, s_d, lba, uba, lbx, ubx, w_m = parts[:11]
-        # The first rate is measured from the last applied input.
-        shift = ca.vertcat(dlast, ca.DM.zeros(nu - 2))
-        lba, uba = lba + shift, uba + shift
-        A_m = D
-        if n_term:
-            c0, Jc, Jc0 = parts[11:]
-            A_m = ca.vertcat(D, Jc)
-            lba = ca.vertcat(lba, -ca.inf)
-            uba = ca.vertcat(uba, -(c0 + ca.mtimes(Jc0, dz0_m)))
-        dg_m = qp(h=H_m, g=q0 + ca.mtimes(G, dz0_m), a=A_m, lba=lba, uba=uba, lbx=lbx, ubx=ubx)["x"]
-        w_new = w_m + ca.vertcat(ca.mtimes(S, dg_m) + ca.mtimes(S0, dz0_m) + s_d, dg_m)
-        # Largest violation of V, Delta V (and Eq. 21, linearised) by the step: a failed QP shows here.
-        rows = ca.mtimes(A_m, dg_m)
-        violation = ca.mmax(ca.vertcat(lbx - dg_m, dg_m - ubx, lba - rows, rows - uba))
-        feedback = ca.Function("lapd_nmpc_feedback", [data, measured], [w_new, violation])
-        # ---- one full SQP step at the prepared z0, with the step's size, for the converged mode
-        w_in, fixed_in = ca.MX.sym("w", 2 * nu), ca.MX.sym("fixed", fixed.numel())
-        w_out, violation_out = feedback(prepare(w_in, fixed_in), ca.DM.zeros(4))
-        step = ca.Function("lapd_nmpc_sqp_step", [w_in, fixed_in],
-                           [w_out, ca.norm_inf(w_out - w_in), violation_out])
-
+        self.Np = prediction_steps
+        self.nu = 2 * prediction_steps
+        self.n_ref = 2 * substeps * prediction_steps + 1
+        prepare, layout = _preparation(interval, prediction_steps, step_m, substeps, state_weights, input_weights,
+                                       input_low, input_high, np.asarray(rate_limit, dtype=float), terminal)
+        feedback = _feedback(layout, self.nu, terminal is not None)
+        step = _sqp_step(prepare, feedback)
         self.compiled, self.compile_note = False, "not asked"
         if compile:
             library, why = compiled_library([prepare, feedback, step], "condensed_sqp", link_daqp=True)
@@ -299,6 +207,111 @@ class CondensedGaussNewton:
                 return w.copy(), iteration, True
             previous = size
         return w.copy(), max_iterations, False
+
+
+def _preparation(interval: ca.Function, Np: int, step_m: float, substeps: int, state_weights, input_weights,
+                 input_low, input_high, rate_limit: np.ndarray,
+                 terminal: Callable | None) -> tuple[ca.Function, list[tuple[int, int]]]:
+    """The preparation phase (linearise and condense about the guess; SX, so it compiles to flat C)
+    and the shapes of the pieces its one output vector packs."""
+    nu = 2 * Np
+    n_ref = 2 * substeps * Np + 1
+    w = ca.SX.sym("w", 2 * nu)
+    zbar, gbar = ca.reshape(w[:nu], 2, Np), ca.reshape(w[nu:], 2, Np)
+    fixed = ca.SX.sym("fixed", 2 + 4 * n_ref + 2 + 2)
+    z0 = fixed[:2]
+    refs = ca.reshape(fixed[2: 2 + 4 * n_ref], 4, n_ref)
+    theta = fixed[2 + 4 * n_ref: 4 + 4 * n_ref]
+    last = fixed[4 + 4 * n_ref:]
+    dg = ca.SX.sym("dg", 2, Np)
+    dz0 = ca.SX.sym("dz0", 2)
+    zs, us = ca.SX.sym("zs", 2), ca.SX.sym("us", 2)
+    Q = ca.diag(ca.DM(state_weights))
+    R = ca.diag(ca.DM(input_weights))
+
+    cost = 0
+    dz_prev, z_prev = dz0, z0
+    dz_all = []
+    for k in range(Np):
+        window = refs[:, 2 * substeps * k: 2 * substeps * (k + 1) + 1]
+        end = interval(zs, us, window, theta)
+        point = ca.vertcat(z_prev, gbar[:, k])
+        A = ca.substitute(ca.jacobian(end, zs), ca.vertcat(zs, us), point)
+        B = ca.substitute(ca.jacobian(end, us), ca.vertcat(zs, us), point)
+        gap = interval(z_prev, gbar[:, k], window, theta) - zbar[:, k]
+        # Eq. (17) on the linearised trajectory (exactly quadratic in the steps).
+        cost += step_m * (ca.bilin(Q, z_prev + dz_prev) + ca.bilin(R, gbar[:, k] + dg[:, k]))
+        dz = ca.mtimes(A, dz_prev) + ca.mtimes(B, dg[:, k]) + gap
+        dz_all.append(dz)
+        dz_prev, z_prev = dz, zbar[:, k]
+    terminal_state = zbar[:, Np - 1] + dz_prev
+    cost += 0.5 * ca.dot(terminal_state, terminal_state)  # Eq. (18)
+
+    dgv, dzv = ca.vec(dg), ca.vertcat(*dz_all)
+    steps = ca.vertcat(dgv, dz0)
+
+    def at0(e):
+        return ca.substitute(e, steps, ca.DM.zeros(nu + 2))
+
+    H, grad = ca.hessian(cost, dgv)
+    previous = ca.vertcat(last, w[nu: 2 * nu - 2])
+    rate_now = w[nu:] - previous  # the rates at the guess; the QP bounds their change
+    rates = ca.repmat(ca.DM(rate_limit), Np, 1)
+    pieces = [
+        H, at0(grad), ca.jacobian(grad, dz0),  # the gradient is q0 + G dz0
+        ca.jacobian(dzv, dgv), ca.jacobian(dzv, dz0), at0(dzv),  # dz = S dg + S0 dz0 + s_d
+        -rates - rate_now, rates - rate_now,
+        ca.repmat(ca.DM(input_low), Np, 1) - w[nu:], ca.repmat(ca.DM(input_high), Np, 1) - w[nu:],
+        w,
+    ]
+    if terminal is not None:
+        c = terminal(terminal_state, gbar[:, Np - 1] + dg[:, Np - 1], refs[:, n_ref - 1], theta)
+        # Eq. (21) linearised, its row scaled to unit largest coefficient (DAQP's tolerances are absolute).
+        row = at0(ca.jacobian(c, dgv))
+        scale = 1.0 / ca.fmax(ca.mmax(ca.fabs(row)), 1e-12)
+        pieces += [scale * at0(c), scale * row, scale * at0(ca.jacobian(c, dz0))]
+    layout = [p.shape for p in pieces]
+    flat = ca.vertcat(*[ca.vec(ca.densify(p)) for p in pieces])
+    return ca.Function("lapd_nmpc_prepare", [w, fixed], [flat]), layout
+
+
+def _feedback(layout: list[tuple[int, int]], nu: int, terminal: bool) -> ca.Function:
+    """The feedback phase: unpack the preparation, shift the gradient by dz0, solve the QP (DAQP)."""
+    n_term = 1 if terminal else 0
+    D = ca.sparsify(ca.DM(np.eye(nu) - np.eye(nu, k=-2)))  # gamma_k - gamma_{k-1}
+    A_sparsity = ca.Sparsity.dense(nu + n_term, nu) if n_term else D.sparsity()
+    qp = ca.conic("lapd_nmpc_qp", "daqp", {"h": ca.Sparsity.dense(nu, nu), "a": A_sparsity},
+                  {"error_on_fail": False})
+    data = ca.MX.sym("data", sum(rows * cols for rows, cols in layout))
+    measured = ca.MX.sym("measured", 4)  # (z0, last input) minus what the preparation assumed
+    dz0_m, dlast = measured[:2], measured[2:]
+    parts, offset = [], 0
+    for rows, cols in layout:
+        parts.append(ca.reshape(data[offset: offset + rows * cols], rows, cols))
+        offset += rows * cols
+    H_m, q0, G, S, S0, s_d, lba, uba, lbx, ubx, w_m = parts[:11]
+    # The first rate is measured from the last applied input.
+    shift = ca.vertcat(dlast, ca.DM.zeros(nu - 2))
+    lba, uba = lba + shift, uba + shift
+    A_m = D
+    if n_term:
+        c0, Jc, Jc0 = parts[11:]
+        A_m = ca.vertcat(D, Jc)
+        lba = ca.vertcat(lba, -ca.inf)
+        uba = ca.vertcat(uba, -(c0 + ca.mtimes(Jc0, dz0_m)))
+    dg_m = qp(h=H_m, g=q0 + ca.mtimes(G, dz0_m), a=A_m, lba=lba, uba=uba, lbx=lbx, ubx=ubx)["x"]
+    w_new = w_m + ca.vertcat(ca.mtimes(S, dg_m) + ca.mtimes(S0, dz0_m) + s_d, dg_m)
+    # Largest violation of V, Delta V (and Eq. 21, linearised) by the step: a failed QP shows here.
+    rows = ca.mtimes(A_m, dg_m)
+    violation = ca.mmax(ca.vertcat(lbx - dg_m, dg_m - ubx, lba - rows, rows - uba))
+    return ca.Function("lapd_nmpc_feedback", [data, measured], [w_new, violation])
+
+
+def _sqp_step(prepare: ca.Function, feedback: ca.Function) -> ca.Function:
+    """One full SQP step at the prepared z0, with the step's size, for the converged mode."""
+    w_in, fixed_in = ca.MX.sym("w", prepare.size1_in(0)), ca.MX.sym("fixed", prepare.size1_in(1))
+    w_out, violation_out = feedback(prepare(w_in, fixed_in), ca.DM.zeros(4))
+    return ca.Function("lapd_nmpc_sqp_step", [w_in, fixed_in], [w_out, ca.norm_inf(w_out - w_in), violation_out])
 
 
 class BufferedCall:
