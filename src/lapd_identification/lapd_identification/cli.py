@@ -36,10 +36,14 @@ import json
 import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from lapd_model.parameters import THETA_NAMES, load_model_parameters, write_model_parameters
 from lapd_model.progress import Progress
 from lapd_model.validation import ConfigError
+
+if TYPE_CHECKING:
+    from lapd_identification.identify import FitResult
 
 PROG = "lapd-identify"
 
@@ -67,10 +71,9 @@ def _write_controller(path: Path, base: str | None, disturbance: dict, bag: str)
     import yaml
 
     from lapd_ancillary.tube_loop import load_controller_config
-    from lapd_model.parameters import config_dir
     from lapd_model.validation import load_yaml
 
-    base_path = Path(base) if base else config_dir() / "controller_realtime.yaml"
+    base_path = _controller_base(base)
     data = dict(load_yaml(base_path) or {})
     ancillary = dict(data.get("ancillary") or {})
     ancillary["disturbance_height_m"] = float(disturbance["disturbance_height_m"])
@@ -119,39 +122,57 @@ def _plot(path: Path, data, fitted_traj, initial_traj) -> None:
     plt.close(fig)
 
 
+def _controller_base(base: str | None) -> Path:
+    """The controller file the tube is written into (default ``controller_realtime.yaml``)."""
+    from lapd_model.parameters import config_dir
+
+    return Path(base) if base else config_dir() / "controller_realtime.yaml"
+
+
 def _controller_step_m(base: str | None) -> float:
     """Delta s [m] of the controller file the tube is written into."""
     from lapd_ancillary.tube_loop import load_controller_config
-    from lapd_model.parameters import config_dir
 
-    return float(load_controller_config(Path(base) if base else config_dir() / "controller_realtime.yaml").nmpc.step_m)
+    return float(load_controller_config(_controller_base(base)).nmpc.step_m)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit code."""
-    args = _parser().parse_args(argv)
+def _read_inputs(args: argparse.Namespace):
+    """The initial and true parameters and the bag's data on the fit grid; every input is refused first.
+
+    Raises
+    ------
+    ConfigError, IdentificationError, OSError
+    """
     from lapd_identification import identify
     from lapd_identification.bagdata import read_recording
 
-    out = Path(args.out)
-    try:
-        if args.max_iter < 1:
-            raise ConfigError(f"--max-iter = {args.max_iter}: must be >= 1")
-        initial = load_model_parameters(args.initial)
-        true = load_model_parameters(args.true) if args.true else None
-        if args.max_std_error is not None and not args.max_std_error > 0.0:
-            raise ConfigError(f"--max-std-error = {args.max_std_error}: must be > 0")
-        _controller_step_m(args.controller_base)  # a bad base file is refused before the fit
-        rec = read_recording(args.bag)
-        data = identify.prepare(rec, initial, args.dt or identify.DEFAULT_DT_S)
-    except (ConfigError, identify.IdentificationError, OSError) as exc:
-        print(f"{PROG}: {exc}", file=sys.stderr, flush=True)
-        return 2
+    if args.max_iter < 1:
+        raise ConfigError(f"--max-iter = {args.max_iter}: must be >= 1")
+    initial = load_model_parameters(args.initial)
+    true = load_model_parameters(args.true) if args.true else None
+    if args.max_std_error is not None and not args.max_std_error > 0.0:
+        raise ConfigError(f"--max-std-error = {args.max_std_error}: must be > 0")
+    _controller_step_m(args.controller_base)  # a bad base file is refused before the fit
+    rec = read_recording(args.bag)
+    return initial, true, identify.prepare(rec, initial, args.dt or identify.DEFAULT_DT_S)
 
-    lo, hi = data.window_s
-    print(f"{PROG}: fit window {lo:.3f}-{hi:.3f} s ({hi - lo:.2f} s, {data.steps} grid steps of "
-          f"{data.dt_s * 1e3:g} ms; {data.height_samples[0].size} height and "
-          f"{data.temperature_samples[0].size} temperature samples)", file=sys.stderr, flush=True)
+
+@dataclasses.dataclass(frozen=True)
+class _Fit:
+    """The fit's outcome: the result (both passes summed), the first pass, the parameters fitted
+    and those held at their initial value (name -> relative standard error with all free)."""
+
+    result: FitResult
+    first_pass: FitResult
+    free: list[str]
+    held: dict[str, float]
+    max_std_error: float
+
+
+def _fit_identifiable(args: argparse.Namespace, data, initial) -> _Fit:
+    """Fit all of Theta, then, unless ``--fit-all``, again with the parameters the bag does not
+    determine held at their initial value."""
+    from lapd_identification import identify
 
     def fit(start, free=None):
         # Iterations (of the budget) and the best objective so far, on a terminal only.
@@ -177,33 +198,19 @@ def main(argv: list[str] | None = None) -> int:
                                      evaluations=first_pass.evaluations + result.evaluations,
                                      restarts=first_pass.restarts + result.restarts,
                                      seconds=first_pass.seconds + result.seconds)
-    fitted = result.params
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_model_parameters(fitted, out, header=(
-        f"Identified by {PROG} from {args.bag} (paper Sec. 2.3, Nelder-Mead on objective (9)).\n"
-        f"Initial parameters: {args.initial or 'the default parameter file'}.\n"
-        + (f"Held at the initial value (not determined by the bag): {', '.join(held)}." if held
-           else "All nine parameters of Theta identified.")))
-    try:
-        load_model_parameters(out)
-    except ConfigError as exc:
-        print(f"{PROG}: the fitted parameters are not a valid parameter file: {exc}", file=sys.stderr)
-        return 1
+    return _Fit(result, first_pass, free, held, max_se)
 
+
+def _report(args: argparse.Namespace, out: Path, data, initial, true, fit: _Fit, ident, noise, periods,
+            controller_path: Path, disturbance: dict) -> dict:
+    """The content of ``report.json``."""
+    from lapd_identification import identify
+
+    fitted, result, held = fit.result.params, fit.result, fit.held
     errors = identify.relative_rms_errors(data, fitted)
     errors_initial = identify.relative_rms_errors(data, initial)
-    noise, periods = identify.residual_noise(data, fitted)
-    ident = identify.identifiability_of(
-        data, fitted, (max(noise[0], 1e-9), max(noise[1], 1e-6)), periods, free)
-    controller_step_m = _controller_step_m(args.controller_base)
-    disturbance = identify.tube_disturbance(data, fitted, controller_step_m)
-    controller_path = out.parent / "controller.yaml"
-    try:
-        _write_controller(controller_path, args.controller_base, disturbance, args.bag)
-    except (ConfigError, OSError) as exc:
-        print(f"{PROG}: cannot write {controller_path}: {exc}", file=sys.stderr)
-        return 1
     alpha = identify.sample_weights(data)  # the objective's weights
+    lo, hi = data.window_s
     report = {
         "bag": str(args.bag),
         "parameter_file": str(out),
@@ -231,11 +238,11 @@ def main(argv: list[str] | None = None) -> int:
         "initial_state": {"height_m": data.initial_state[0], "temperature_K": data.initial_state[1]},
         "residual_rms": {"height_m": noise[0], "temperature_K": noise[1]},
         "residual_independent_sample_period_s": {"height": periods[0], "temperature": periods[1]},
-        "identified": free,
+        "identified": fit.free,
         "held_at_initial": {n: {"value": float(getattr(fitted, n)), "relative_std_error_all_free": e}
                             for n, e in held.items()},
-        "max_relative_std_error": max_se,
-        "first_pass": {n: float(getattr(first_pass.params, n)) for n in THETA_NAMES} if held else None,
+        "max_relative_std_error": fit.max_std_error,
+        "first_pass": {n: float(getattr(fit.first_pass.params, n)) for n in THETA_NAMES} if held else None,
         "identifiability": ident.to_dict(),
         "controller_file": str(controller_path),
         "tube_disturbance": disturbance,
@@ -244,30 +251,81 @@ def main(argv: list[str] | None = None) -> int:
         rec_err = identify.recovery_errors(fitted.theta(), true.theta())
         report["true_parameters"] = {name: float(getattr(true, name)) for name in THETA_NAMES}
         report["recovery_error_percent"] = {k: 100.0 * v for k, v in rec_err.items()}
-    report_path = out.parent / "report.json"
-    report_path.write_text(json.dumps(report, indent=2, allow_nan=True) + "\n")
-    if not args.no_plot:
-        obj = identify.Objective(data, initial)
-        _plot(out.parent / "identification.png", data, obj.trajectory(fitted.theta()), obj.trajectory(initial.theta()))
+    return report
 
+
+def _print_summary(report: dict, fit: _Fit, initial, true, ident) -> None:
+    """The fit's outcome on stdout: effort, errors, identifiability, each parameter, the tube."""
+    result, fitted, held = fit.result, fit.result.params, fit.held
     print(f"{PROG}: {result.iterations} iterations, {result.evaluations} evaluations, {result.restarts} restart(s), "
           f"{result.seconds:.1f} s; objective {result.objective_initial:.4e} -> {result.objective_final:.4e}")
-    print(f"relative RMS error: height {errors['relative_rms_height_percent']:.3f} %, temperature "
-          f"{errors['relative_rms_temperature_percent']:.3f} % (paper: 3.44 %, 1.32 %)")
-    print(f"identifiability along the data: rank {ident.rank}/{len(free)}, condition number "
+    print(f"relative RMS error: height {report['relative_rms_height_percent']:.3f} %, temperature "
+          f"{report['relative_rms_temperature_percent']:.3f} % (paper: 3.44 %, 1.32 %)")
+    print(f"identifiability along the data: rank {ident.rank}/{len(fit.free)}, condition number "
           f"{ident.condition_number:.3g}; held at the initial value: {', '.join(held) or 'none'}")
     for name in THETA_NAMES:
         line = f"  {name:>14s} = {getattr(fitted, name): .6g}  (initial {getattr(initial, name): .6g}"
         if true is not None:
-            line += f", true {getattr(true, name): .6g}, error {100.0 * rec_err[name]:.3f} %"
+            line += f", true {getattr(true, name): .6g}, error {report['recovery_error_percent'][name]:.3f} %"
         se = ident.relative_std_error[name]
         if name in held:
             line += f", held: std error {100.0 * held[name]:.2g} % with all free)"
         else:
             line += f", std error {100.0 * se:.2g} %)" if math.isfinite(se) else ")"
         print(line)
+    disturbance = report["tube_disturbance"]
     print(f"tube: W = {disturbance['disturbance_height_m'] * 1e6:.3g} um, "
           f"{disturbance['disturbance_temperature_K']:.3g} K per Delta s (largest one-step residual)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit code."""
+    args = _parser().parse_args(argv)
+    from lapd_identification import identify
+
+    out = Path(args.out)
+    try:
+        initial, true, data = _read_inputs(args)
+    except (ConfigError, identify.IdentificationError, OSError) as exc:
+        print(f"{PROG}: {exc}", file=sys.stderr, flush=True)
+        return 2
+
+    lo, hi = data.window_s
+    print(f"{PROG}: fit window {lo:.3f}-{hi:.3f} s ({hi - lo:.2f} s, {data.steps} grid steps of "
+          f"{data.dt_s * 1e3:g} ms; {data.height_samples[0].size} height and "
+          f"{data.temperature_samples[0].size} temperature samples)", file=sys.stderr, flush=True)
+    fit = _fit_identifiable(args, data, initial)
+    fitted, held = fit.result.params, fit.held
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_model_parameters(fitted, out, header=(
+        f"Identified by {PROG} from {args.bag} (paper Sec. 2.3, Nelder-Mead on objective (9)).\n"
+        f"Initial parameters: {args.initial or 'the default parameter file'}.\n"
+        + (f"Held at the initial value (not determined by the bag): {', '.join(held)}." if held
+           else "All nine parameters of Theta identified.")))
+    try:
+        load_model_parameters(out)
+    except ConfigError as exc:
+        print(f"{PROG}: the fitted parameters are not a valid parameter file: {exc}", file=sys.stderr)
+        return 1
+
+    noise, periods = identify.residual_noise(data, fitted)
+    ident = identify.identifiability_of(
+        data, fitted, (max(noise[0], 1e-9), max(noise[1], 1e-6)), periods, fit.free)
+    disturbance = identify.tube_disturbance(data, fitted, _controller_step_m(args.controller_base))
+    controller_path = out.parent / "controller.yaml"
+    try:
+        _write_controller(controller_path, args.controller_base, disturbance, args.bag)
+    except (ConfigError, OSError) as exc:
+        print(f"{PROG}: cannot write {controller_path}: {exc}", file=sys.stderr)
+        return 1
+    report = _report(args, out, data, initial, true, fit, ident, noise, periods, controller_path, disturbance)
+    report_path = out.parent / "report.json"
+    report_path.write_text(json.dumps(report, indent=2, allow_nan=True) + "\n")
+    if not args.no_plot:
+        obj = identify.Objective(data, initial)
+        _plot(out.parent / "identification.png", data, obj.trajectory(fitted.theta()), obj.trajectory(initial.theta()))
+
+    _print_summary(report, fit, initial, true, ident)
     print(f"wrote {out}, {controller_path}, {report_path}"
           + ("" if args.no_plot else f", {out.parent / 'identification.png'}"))
     return 0
