@@ -249,6 +249,56 @@ def _check_profile_range(reference: ReferencePair, track_length_m: float) -> Non
             )
 
 
+def _reference_from_mapping(section: Any, track_length_m: float, base_dir: str | Path | None) -> ReferencePair:
+    """The ``reference`` section: both profiles, each > 0 along the track."""
+    section = require_mapping(section, "reference")
+    check_keys(section, _REFERENCE_KEYS, "reference.")
+    for key in _REFERENCE_KEYS:
+        if key not in section:
+            raise ConfigError(f"missing key reference.{key}")
+    reference = ReferencePair(
+        height=profile_from_mapping(section["height_mm"], 1e-3, "reference.height_mm", base_dir),
+        temperature=profile_from_mapping(section["temperature_K"], 1.0, "reference.temperature_K", base_dir),
+    )
+    _check_profile_range(reference, track_length_m)
+    return reference
+
+
+def _plant_from_mapping(section: Any) -> tuple[dict[str, ScaleSchedule], NoiseSection, AdditiveSection]:
+    """The ``plant`` section: the scale schedules of eta_m and eta_q, the noise and the additive disturbance."""
+    plant = require_mapping(section, "plant")
+    check_keys(plant, list(PLANT_SCALES) + ["noise", "additive"], "plant.")
+    schedules = {key: scale_schedule_from_value(plant.get(key, 1.0), "plant.", key, constant)
+                 for key, constant in PLANT_SCALES.items()}
+    noise = from_mapping(NoiseSection, plant.get("noise") or {}, "plant.noise.")
+    additive = from_mapping(AdditiveSection, plant.get("additive") or {}, "plant.additive.")
+    return schedules, noise, additive
+
+
+def _parameter_file(value: str | None, base_dir: str | Path | None) -> Path | None:
+    """The ``parameters`` file, relative to the scenario's folder; it must exist (None: absent)."""
+    if value is None:
+        return None
+    if not value.strip():
+        raise ConfigError(f"parameters = {value!r}: must be a file name (relative to the scenario file)")
+    parameter_file = Path(value)
+    if not parameter_file.is_absolute() and base_dir is not None:
+        parameter_file = Path(base_dir) / parameter_file
+    if not parameter_file.is_file():
+        raise ConfigError(f"parameters = {value!r}: file not found ({parameter_file})")
+    return parameter_file
+
+
+def _cold_start(reference: ReferencePair, parameter_file: Path | None) -> InitialSection:
+    """The start of a scenario without ``initial``: a cold start, like a real cell: nothing
+    deposited, the part at ambient, and the start-up input of the model (lapd_model.startup)
+    until the melt pool forms."""
+    nominal = load_model_parameters(parameter_file)
+    power, speed = reference_startup_input(reference, nominal)
+    return InitialSection(height_mm=0.0, temperature_K=nominal.ambient_temperature_K, power_W=power,
+                          speed_mm_s=speed * 1e3)
+
+
 def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | None = None) -> Scenario:
     """Validate a scenario mapping (the parsed YAML) and convert it to SI.
 
@@ -280,27 +330,9 @@ def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | No
             raise ConfigError(f"name = {name!r}: must be a non-empty string")
         track_length_m = header.track_length_mm * 1e-3
 
-        reference_section = require_mapping(data["reference"], "reference")
-        check_keys(reference_section, _REFERENCE_KEYS, "reference.")
-        for key in _REFERENCE_KEYS:
-            if key not in reference_section:
-                raise ConfigError(f"missing key reference.{key}")
-        reference = ReferencePair(
-            height=profile_from_mapping(reference_section["height_mm"], 1e-3, "reference.height_mm", base_dir),
-            temperature=profile_from_mapping(
-                reference_section["temperature_K"], 1.0, "reference.temperature_K", base_dir
-            ),
-        )
-        _check_profile_range(reference, track_length_m)
-
+        reference = _reference_from_mapping(data["reference"], track_length_m, base_dir)
         initial = from_mapping(InitialSection, data["initial"], "initial.") if data.get("initial") is not None else None
-
-        plant = require_mapping(data.get("plant", {}) or {}, "plant")
-        check_keys(plant, list(PLANT_SCALES) + ["noise", "additive"], "plant.")
-        schedules = {key: scale_schedule_from_value(plant.get(key, 1.0), "plant.", key, constant)
-                     for key, constant in PLANT_SCALES.items()}
-        noise = from_mapping(NoiseSection, plant.get("noise") or {}, "plant.noise.")
-        additive = from_mapping(AdditiveSection, plant.get("additive") or {}, "plant.additive.")
+        schedules, noise, additive = _plant_from_mapping(data.get("plant", {}) or {})
 
         metrics = from_mapping(MetricsSection, data.get("metrics") or {}, "metrics.")
         skip_m = metrics.skip_mm * 1e-3
@@ -310,24 +342,9 @@ def scenario_from_mapping(data: Any, source: str = "", base_dir: str | Path | No
                 f"{track_length_m * 1e3!r}"
             )
 
-        parameter_file = None
-        if header.parameters is not None:
-            value = header.parameters
-            if not value.strip():
-                raise ConfigError(f"parameters = {value!r}: must be a file name (relative to the scenario file)")
-            parameter_file = Path(value)
-            if not parameter_file.is_absolute() and base_dir is not None:
-                parameter_file = Path(base_dir) / parameter_file
-            if not parameter_file.is_file():
-                raise ConfigError(f"parameters = {value!r}: file not found ({parameter_file})")
-
+        parameter_file = _parameter_file(header.parameters, base_dir)
         if initial is None:
-            # A cold start, like a real cell: nothing deposited, the part at ambient, and the
-            # start-up input of the model (lapd_model.startup) until the melt pool forms.
-            nominal = load_model_parameters(parameter_file)
-            power, speed = reference_startup_input(reference, nominal)
-            initial = InitialSection(height_mm=0.0, temperature_K=nominal.ambient_temperature_K, power_W=power,
-                                     speed_mm_s=speed * 1e3)
+            initial = _cold_start(reference, parameter_file)
         return Scenario(
             name=name,
             track_length_m=track_length_m,
