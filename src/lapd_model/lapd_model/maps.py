@@ -141,39 +141,13 @@ def _box_dict(box: InputBox) -> dict:
     }
 
 
-def write_operating_window_maps(params: ModelParameters, out_dir, tightening: float = 0.9,
-                                resolution: int = 161) -> list[Path]:
-    """Write the operating-window maps and their JSON summary.
-
-    Parameters
-    ----------
-    params : ModelParameters
-        The model parameters (the actuator box U is taken from them).
-    out_dir : path-like
-        Folder to write to; created if missing.
-    tightening : float
-        Factor of the tightened box V = ``InputBox.actuator(params).tightened(tightening)``.
-    resolution : int
-        Grid points per axis.
-
-    Returns
-    -------
-    list of Path
-        ``operating_window_height.png``, ``operating_window_temperature.png``,
-        ``operating_window.png`` (both side by side) and ``operating_window.json``,
-        in that order.
-    """
+def _draw_maps(out: Path, params: ModelParameters, grid: dict, actuator: InputBox, tightened: InputBox,
+               tightening: float) -> list[Path]:
+    """The height and temperature maps, each alone and side by side; their paths."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    actuator = InputBox.actuator(params)
-    tightened = actuator.tightened(tightening)
-    grid = operating_window_grid(params, resolution, actuator)
-    inside = operating_window_grid(params, resolution, tightened)
 
     height_mm = grid["height_m"] * 1e3
     temperature = grid["temperature_K"]
@@ -213,8 +187,14 @@ def write_operating_window_maps(params: ModelParameters, out_dir, tightening: fl
     fig.savefig(path, dpi=130)
     plt.close(fig)
     written.append(path)
+    return written
 
-    summary = {
+
+def _summary(params: ModelParameters, grid: dict, inside: dict, actuator: InputBox, tightened: InputBox,
+             tightening: float, resolution: int, written: list[Path]) -> dict:
+    """The content of ``operating_window.json``: the boxes and the ranges of the steady state over U and V."""
+    temperature = grid["temperature_K"]
+    return {
         "description": "coupled steady state H_ss, T_ss of Eqs. (3) and (6); SI units",
         "resolution": int(resolution),
         "actuator_box_U": _box_dict(actuator),
@@ -233,6 +213,38 @@ def write_operating_window_maps(params: ModelParameters, out_dir, tightening: fl
         "min_aspect_ratio": float(params.min_aspect_ratio),
         "maps": [p.name for p in written],
     }
+
+
+def write_operating_window_maps(params: ModelParameters, out_dir, tightening: float = 0.9,
+                                resolution: int = 161) -> list[Path]:
+    """Write the operating-window maps and their JSON summary.
+
+    Parameters
+    ----------
+    params : ModelParameters
+        The model parameters (the actuator box U is taken from them).
+    out_dir : path-like
+        Folder to write to; created if missing.
+    tightening : float
+        Factor of the tightened box V = ``InputBox.actuator(params).tightened(tightening)``.
+    resolution : int
+        Grid points per axis.
+
+    Returns
+    -------
+    list of Path
+        ``operating_window_height.png``, ``operating_window_temperature.png``,
+        ``operating_window.png`` (both side by side) and ``operating_window.json``,
+        in that order.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    actuator = InputBox.actuator(params)
+    tightened = actuator.tightened(tightening)
+    grid = operating_window_grid(params, resolution, actuator)
+    inside = operating_window_grid(params, resolution, tightened)
+    written = _draw_maps(out, params, grid, actuator, tightened, tightening)
+    summary = _summary(params, grid, inside, actuator, tightened, tightening, resolution, written)
     path = out / SUMMARY_JSON
     path.write_text(json.dumps(summary, indent=2) + "\n")
     written.append(path)
