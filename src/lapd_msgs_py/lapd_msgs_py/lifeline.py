@@ -1,7 +1,7 @@
 """A node dies with the launch script that started it.
 
 A launch script traps INT and TERM and stops its graph laser first; a SIGKILLed
-script runs no trap, and its nodes used to go on running (and lasing).  The launch
+script runs no trap, and its nodes would go on running (and lasing).  The launch
 scripts therefore export ``LAPD_LAUNCH_PID`` (their own PID) to every process they
 start, and each lapd node calls :func:`die_with_launcher` first thing in ``main()``:
 Linux then sends the node ``SIGTERM`` the moment its parent exits
