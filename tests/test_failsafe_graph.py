@@ -23,32 +23,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from graph_helpers import (
+    LAUNCH_CELL,
+    LAUNCH_CONTROLLERS,
+    REPO,
+    alive,
+    read_until,
+    start_launch,
+    started_pids,
+    wait_gone,
+)
 
 from lapd_supervisor.state_machine import SupervisorConfig
 
-REPO = Path(__file__).resolve().parents[1]
-LAUNCH_CELL = REPO / "scripts" / "launch_cell.sh"
-LAUNCH_CONTROLLERS = REPO / "scripts" / "launch_controllers.sh"
 LOOPBACK = "127.0.0.1"
-
-
-def started_pids(output: str) -> dict[str, int]:
-    """Node name -> PID, from the launch script's 'started NAME (pid N)' lines."""
-    return {m.group(1): int(m.group(2)) for m in re.finditer(r"started (\w+) \(pid (\d+)\)", output)}
-
-
-def alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except OSError:
-        return False
-
-
-def wait_gone(pids: dict[str, int], within_s: float) -> dict[str, int]:
-    deadline = time.monotonic() + within_s
-    while time.monotonic() < deadline and any(alive(p) for p in pids.values()):
-        time.sleep(0.05)
-    return {name: pid for name, pid in pids.items() if alive(pid)}
 
 
 def _udp_table() -> dict[int, tuple[str, int]]:
@@ -97,19 +85,10 @@ def test_sockets_on_loopback_and_nodes_die_with_a_killed_launch_script(tmp_path)
     """DDS on loopback for real, and SIGKILL of the launch script (no trap runs): every node
     it started goes, the supervisor laser first, the recorder closing its bag."""
     run = tmp_path / "run"
-    proc = subprocess.Popen(["bash", str(LAUNCH_CONTROLLERS), "--mode", "realtime", "--out", str(run)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
-                            start_new_session=True)
+    proc = start_launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--out", str(run))
     lines: list[str] = []
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "controllers ready" in line:
-                break
+        read_until(proc, lines, line_with="controllers ready")
         pids = started_pids("".join(lines))
         assert {"recorder", "monitor", "nmpc", "ancillary", "supervisor"} <= set(pids), "".join(lines)
         domain = int(os.environ["ROS_DOMAIN_ID"])
@@ -141,24 +120,6 @@ def test_sockets_on_loopback_and_nodes_die_with_a_killed_launch_script(tmp_path)
             if alive(pid):
                 os.kill(pid, signal.SIGKILL)
     assert "shutdown: laser off" in (run / "logs" / "supervisor.log").read_text()
-
-
-def start_launch(script: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen(["bash", str(script), *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, cwd=REPO, start_new_session=True)
-
-
-def read_until(proc: subprocess.Popen, lines: list[str], done, timeout_s: float = 120.0) -> dict[str, int]:
-    """Read the launch output into ``lines`` until ``done(pids)``; returns the started PIDs."""
-    deadline = time.monotonic() + timeout_s
-    pids: dict[str, int] = {}
-    while time.monotonic() < deadline and not done(pids):
-        line = proc.stdout.readline()
-        if not line:
-            break
-        lines.append(line)
-        pids.update(started_pids(line))
-    return pids
 
 
 def wait_for_log(path: Path, text: str, timeout_s: float) -> None:

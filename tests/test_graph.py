@@ -17,63 +17,29 @@ import time
 from pathlib import Path
 
 import pytest
+from graph_helpers import (
+    LAUNCH_CELL,
+    LAUNCH_CONTROLLERS,
+    REPO,
+    TRACK_MM,
+    assert_all_gone,
+    assert_close,
+    example_driver,
+    laser_positions_mm,
+    launch,
+    offline,
+    read_until,
+    start_launch,
+    started_pids,
+    stop_driver,
+)
 
 from lapd_ancillary.tube_loop import load_controller_config
-from lapd_model.config_files import load_scenario_and_parameters
 from lapd_sim.closed_loop import run_closed_loop
-
-REPO = Path(__file__).resolve().parents[1]
-LAUNCH_CELL = REPO / "scripts" / "launch_cell.sh"
-LAUNCH_CONTROLLERS = REPO / "scripts" / "launch_controllers.sh"
-TRACK_MM = 50.0
 
 # Every test runs the graph with the shipped supervisor defaults: a late sample holds the
 # commands (sensor_timeout_s), only a sensor silent for 0.5 mm of stage travel faults
 # (docs/graph.md, "A late sample is not a lost sensor").
-
-
-def started_pids(output: str) -> dict[str, int]:
-    """Node name -> PID, from the launch script's 'started NAME (pid N)' lines."""
-    return {m.group(1): int(m.group(2)) for m in re.finditer(r"started (\w+) \(pid (\d+)\)", output)}
-
-
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:  # a zombie is gone for our purposes
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except OSError:
-        return False
-
-
-def assert_all_gone(pids: dict[str, int], within_s: float = 5.0) -> None:
-    deadline = time.monotonic() + within_s
-    while time.monotonic() < deadline and any(alive(p) for p in pids.values()):
-        time.sleep(0.1)
-    left = {name: pid for name, pid in pids.items() if alive(pid)}
-    assert not left, f"processes left behind: {left}"
-
-
-def laser_positions_mm(run: Path) -> list[float]:
-    """Stage positions [mm] of the recorded stage samples taken while the laser was on."""
-    with open(run / "laser_samples.csv") as f:
-        return [float(row["position_mm"]) for row in csv.DictReader(f) if row["laser_on"] == "1"]
-
-
-def launch(script: Path, *args: str, timeout: float = 300.0) -> subprocess.CompletedProcess:
-    return subprocess.run(["bash", str(script), *args], capture_output=True, text=True, timeout=timeout,
-                          cwd=REPO, start_new_session=True)
-
-
-def offline(controller_file: Path, scenario_file: str = ""):
-    scenario, params = load_scenario_and_parameters(scenario_file)
-    return run_closed_loop(scenario, params, load_controller_config(controller_file)).metrics
-
-
-def assert_close(graph: dict, sim: dict, key: str, rel: float) -> None:
-    assert abs(graph[key] - sim[key]) <= rel * sim[key], f"{key}: graph {graph[key]:.5g} vs lapd-sim {sim[key]:.5g}"
 
 
 @pytest.mark.parametrize("scenario", ["paper_case_study", "cold_start"])
@@ -179,20 +145,6 @@ def test_realtime_graph_close_to_lapd_sim(tmp_path, config_dir):
     assert min(positions) >= 0.0 and max(positions) <= TRACK_MM + 0.05  # one sample of travel at most
 
 
-def example_driver(report: Path, *params: str) -> subprocess.Popen:
-    """The example cell driver (docs/interfaces.md): its own process, the normal scheduler, the
-    contract only, a cold start (5 mm before the start point, at rest; the part at ambient)."""
-    args = sum((["-p", p] for p in (f"report_file:={report}", *params)), [])
-    return subprocess.Popen(["lapd-example-driver", "--ros-args", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
-
-
-def stop_driver(driver: subprocess.Popen) -> str:
-    driver.send_signal(signal.SIGINT)
-    out, _ = driver.communicate(timeout=15)
-    return out
-
-
 def supervisor_log(run: Path) -> str:
     return (run / "logs" / "supervisor.log").read_text()
 
@@ -232,20 +184,11 @@ def test_controllers_wait_for_the_start_service(tmp_path):
     """Without --auto-start nothing moves: the laser stays off, the stage at rest."""
     report = tmp_path / "cell.json"
     driver = example_driver(report)
-    proc = subprocess.Popen(["bash", str(LAUNCH_CONTROLLERS), "--mode", "realtime", "--out", str(tmp_path / "run")],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
-                            start_new_session=True)
-    lines = []
+    proc = start_launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--out", str(tmp_path / "run"))
+    lines: list[str] = []
     try:
         # The launch says when the controllers listen and the supervisor waits for the service.
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "waiting for the start service" in line:
-                break
+        read_until(proc, lines, line_with="waiting for the start service")
         time.sleep(2.0)
         assert proc.poll() is None  # still waiting for /lapd/supervisor/start
     finally:
@@ -334,20 +277,10 @@ def test_a_pool_that_never_forms_faults_with_the_ignition_reason_and_the_laser_o
 def test_killing_the_nmpc_mid_track_faults_with_the_laser_off(tmp_path):
     run = tmp_path / "run"
     # The supervisor watches the NMPC's process (lapd_msgs_py.process_watch): its end is the FAULT.
-    proc = subprocess.Popen(["bash", str(LAUNCH_CELL), "--mode", "realtime", "--out", str(run)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
-                            start_new_session=True)
-    lines = []
-    pids: dict[str, int] = {}
+    proc = start_launch(LAUNCH_CELL, "--mode", "realtime", "--out", str(run))
+    lines: list[str] = []
     deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        lines.append(line)
-        pids.update(started_pids(line))
-        if "plant" in pids:
-            break
+    pids = read_until(proc, lines, lambda started: "plant" in started, timeout_s=90)
     assert "nmpc" in pids, "".join(lines)
     # Wait until the track is being deposited, then kill the NMPC without warning.
     supervisor_log = run / "logs" / "supervisor.log"
@@ -365,16 +298,8 @@ def test_killing_the_nmpc_mid_track_faults_with_the_laser_off(tmp_path):
 
 def test_sigint_stops_everything_laser_first(tmp_path):
     run = tmp_path / "run"
-    proc = subprocess.Popen(["bash", str(LAUNCH_CELL), "--mode", "realtime", "--out", str(run)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
-                            start_new_session=True)
-    pids: dict[str, int] = {}
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline and "plant" not in pids:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        pids.update(started_pids(line))
+    proc = start_launch(LAUNCH_CELL, "--mode", "realtime", "--out", str(run))
+    pids = read_until(proc, [], lambda started: "plant" in started, timeout_s=90)
     time.sleep(4.0)  # mid-track
     proc.send_signal(signal.SIGINT)
     sent = time.monotonic()

@@ -10,13 +10,11 @@ from __future__ import annotations
 import json
 import re
 import signal
-import subprocess
 import time
 
-from test_graph import (
+from graph_helpers import (
     LAUNCH_CELL,
     LAUNCH_CONTROLLERS,
-    REPO,
     TRACK_MM,
     assert_all_gone,
     assert_close,
@@ -24,6 +22,8 @@ from test_graph import (
     laser_positions_mm,
     launch,
     offline,
+    read_until,
+    start_launch,
     started_pids,
     stop_driver,
 )
@@ -95,20 +95,11 @@ def test_ctrl_c_mid_track_puts_the_laser_off_with_the_composed_controllers(tmp_p
     shows its laser switched off before the driver was stopped, short of the track's end."""
     report = tmp_path / "cell.json"
     driver = example_driver(report)
-    proc = subprocess.Popen(["bash", str(LAUNCH_CONTROLLERS), "--mode", "realtime", "--auto-start", "--compose",
-                             "--out", str(tmp_path / "run")],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
-                            start_new_session=True)
+    proc = start_launch(LAUNCH_CONTROLLERS, "--mode", "realtime", "--auto-start", "--compose",
+                        "--out", str(tmp_path / "run"))
     lines: list[str] = []
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "controllers ready" in line:
-                break
+        read_until(proc, lines, line_with="controllers ready")
         # The start interlock, the run-up (5 mm from rest) and the ignition take about 2 s; the
         # deposit 10 s: 6 s after "ready" the laser is on mid-track.
         time.sleep(6.0)

@@ -302,17 +302,11 @@ def _cell(report: Path, *params: str) -> subprocess.Popen:
 
 
 def _launch_and_wait_for_line(args, line_wanted: str, timeout_s: float = 120.0):
-    proc = subprocess.Popen(["bash", str(IDENTIFY_CELL), *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, cwd=REPO, start_new_session=True, env=_env())
-    import time
-    lines, deadline = [], time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        lines.append(line)
-        if line_wanted in line:
-            break
+    from graph_helpers import read_until, start_launch
+
+    proc = start_launch(IDENTIFY_CELL, *args, env=_env())
+    lines: list[str] = []
+    read_until(proc, lines, line_with=line_wanted, timeout_s=timeout_s)
     return proc, lines
 
 
