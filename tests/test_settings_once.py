@@ -202,6 +202,43 @@ def test_lapd_model_settings_prints_the_table(capsys):
     assert main(["settings", "lapd_model.scenario.Nothing"]) == 2
 
 
+#: Prose of the docs that names a setting's default: "`compile` (default true", "`rescue_solver`,
+#: default `ipopt`", "`lockstep_max_dt_s`. Its default 0".
+DEFAULT_IN_PROSE = re.compile(r"`(?P<key>\w+)`[^`|\n]{0,12}?\bdefault:? `?(?P<value>[-+\w.]+)")
+WORD_VALUES = {"true": True, "on": True, "false": False, "off": False}
+
+
+def _same_default(text: str, default) -> bool:
+    if isinstance(default, bool):
+        return WORD_VALUES.get(text.lower()) is default
+    if isinstance(default, (int, float)):
+        try:
+            return float(text) == float(default)
+        except ValueError:
+            return False
+    return text == str(default)
+
+
+def test_the_docs_prose_gives_each_setting_its_own_default():
+    """Where the docs' prose names a setting's default, it is the field's (a default written twice
+    must not drift); a name that several settings share must match one of them."""
+    defaults: dict[str, list] = {}
+    for cls in _settings_dataclasses():
+        for name, (_, default) in settings_of(cls).items():
+            defaults.setdefault(name, []).append(default)
+    checked, drifted = 0, []
+    for path in sorted(DOCS.glob("*.md")) + [SRC.parent / "README.md"]:
+        for match in DEFAULT_IN_PROSE.finditer(path.read_text()):
+            if match["key"] not in defaults:
+                continue
+            checked += 1
+            if not any(_same_default(match["value"], default) for default in defaults[match["key"]]):
+                drifted.append(f"{path.name}: `{match['key']}` default {match['value']} "
+                               f"(the setting's: {defaults[match['key']]})")
+    assert checked >= 5
+    assert not drifted, drifted
+
+
 CONFIG = SRC.parent / "lapd_ws" / "config"
 #: The settings files: every key of them is a setting (scenario and build files hold profiles too,
 #: docs/scenarios.md and docs/builds.md describe those).
