@@ -4,12 +4,15 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from lapd_model.model import ReferencePoint, time_derivatives
+from lapd_model.model import NOMINAL_DRIFT, ReferencePoint, time_derivatives
 from lapd_model.parameters import load_model_parameters
 from lapd_model.stability import StabilityConditionError, terminal_constraint
 from lapd_model.validation import ConfigError
 from lapd_nmpc.config import NmpcConfig, nmpc_config_from_mapping
 from lapd_nmpc.nominal_mpc import NominalMPC
+
+#: The nominal model's drift (scales of eta_m0, eta_q0 and T_0 offset), the NLP parameter theta.
+THETA = np.array(NOMINAL_DRIFT)
 
 
 def ca_dense(matrix):
@@ -318,15 +321,15 @@ def test_rti_feedback_embeds_the_measured_state(params):
     last = np.array([power / params.power_max_W, speed / params.speed_max_m_per_s])
     z_predicted = np.array([0.02, -0.01])
     w, _, converged = condensed.solve(np.concatenate([mpc._previous[0].ravel(), mpc._previous[1].ravel()]),
-                                      CondensedGaussNewton.fixed_vector(z_predicted, refs, np.ones(2), last),
+                                      CondensedGaussNewton.fixed_vector(z_predicted, refs, THETA, last),
                                       1e-12, 50)
     assert converged
     errors = []
     for size in (1e-2, 1e-3):
         z_measured = z_predicted + size * np.array([1.0, -1.0])
-        prepared = condensed.prepare(w, CondensedGaussNewton.fixed_vector(z_predicted, refs, np.ones(2), last))
+        prepared = condensed.prepare(w, CondensedGaussNewton.fixed_vector(z_predicted, refs, THETA, last))
         embedded, _ = condensed.feedback(prepared, np.concatenate([z_measured - z_predicted, np.zeros(2)]))
-        exact = condensed.prepare(w, CondensedGaussNewton.fixed_vector(z_measured, refs, np.ones(2), last))
+        exact = condensed.prepare(w, CondensedGaussNewton.fixed_vector(z_measured, refs, THETA, last))
         direct, _ = condensed.feedback(exact, np.zeros(4))
         errors.append(np.max(np.abs(embedded - direct)))
     assert errors[1] < 0.02 * errors[0] + 1e-12

@@ -84,6 +84,19 @@ def test_controller_file_with_a_bad_estimator_key_is_refused(tmp_path):
         load_controller_config(path)
 
 
+def test_lapd_sim_takes_the_estimator_settings_of_its_controller_file(tmp_path):
+    """``lapd-sim --controller-config FILE`` runs with FILE's estimator section (it used to keep
+    only the nmpc and ancillary sections and run the default estimator)."""
+    from lapd_sim.cli import _controller, _parser
+
+    path = tmp_path / "controller.yaml"
+    path.write_text("estimator:\n  process_noise_temperature_K: 12.0\n  scale_random_walk: 0.7\n")
+    controller = _controller(_parser().parse_args(["--out", str(tmp_path), "--controller-config", str(path),
+                                                   "--ancillary-substeps", "4"]))
+    assert controller.estimator.process_noise_temperature_K == 12.0 and controller.estimator.scale_random_walk == 0.7
+    assert controller.ancillary.substeps == 4
+
+
 # --------------------------------------------------------------------------- the filter's model
 def test_transition_is_the_plants_model(params):
     """The filter's CasADi transition integrates Eq. (7) of the scaled model as the plant does."""
@@ -201,6 +214,20 @@ def test_nmpc_plans_with_the_scales_as_parameters(params, controller):
         mpc.plan(0.0, 0.8e-3, 2100.0, 840.0, 5e-3, scenario.reference.at, scales=(0.0, 1.0))
 
 
+def test_nmpc_plans_with_the_estimated_t0_as_a_parameter(params, controller):
+    """The third drift entry is T_0's offset: the same NLP with (1, 1, 300 K) plans as an NMPC
+    built on a model whose T_0 is 300 K higher (one model definition, the offset an NLP parameter)."""
+    scenario = _constant_scenario(1.0, 1.0)
+    mpc = NominalMPC(params, controller.nmpc)
+    offset = mpc.plan(0.0, 0.8e-3, 2100.0, 840.0, 5e-3, scenario.reference.at, scales=(1.0, 1.0, 300.0))
+    mpc.reset()
+    nominal = mpc.plan(0.0, 0.8e-3, 2100.0, 840.0, 5e-3, scenario.reference.at)
+    warm = NominalMPC(params.replace(ambient_temperature_K=params.ambient_temperature_K + 300.0), controller.nmpc)
+    reference = warm.plan(0.0, 0.8e-3, 2100.0, 840.0, 5e-3, scenario.reference.at)
+    assert_allclose(offset.inputs, reference.inputs, rtol=1e-6, atol=1e-9)
+    assert np.all(offset.power_W[1:] < nominal.power_W[1:])  # a warmer part needs less power
+
+
 def test_ancillary_linearises_the_estimated_model(params, controller):
     ancillary = AncillaryController(params, controller.ancillary, controller.nmpc.step_m)
     ref = _constant_scenario(1.0, 1.0).reference.at(0.0)
@@ -208,6 +235,8 @@ def test_ancillary_linearises_the_estimated_model(params, controller):
     F_scaled, A_scaled, _ = ancillary.linearise([0.0, 0.0], [0.6, 0.5], ref, scales=(1.1, 1.1))
     assert not np.allclose(F_nominal, F_scaled)
     assert_allclose(ancillary.linearise([0.0, 0.0], [0.6, 0.5], ref, scales=NOMINAL_SCALES)[0], F_nominal)
+    F_warm, _, _ = ancillary.linearise([0.0, 0.0], [0.6, 0.5], ref, scales=(1.0, 1.0, 300.0))
+    assert F_warm[1] > F_nominal[1]  # a warmer T_0: the temperature error grows faster
 
 
 @pytest.mark.parametrize("eta_m_scale, eta_q_scale", [

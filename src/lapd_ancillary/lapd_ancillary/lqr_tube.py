@@ -59,9 +59,10 @@ import scipy.linalg
 from lapd_ancillary.config import AncillaryConfig
 from lapd_model.integrators import build_error_integrator, reference_matrix, reference_nodes
 from lapd_model.model import (
-    NOMINAL_SCALES,
+    NOMINAL_DRIFT,
     InputBox,
     ReferencePoint,
+    drift_vector,
     errors_from_state,
     inputs_from_normalised,
     state_from_errors,
@@ -282,20 +283,20 @@ def reduce_generators(generators: np.ndarray, max_generators: int) -> np.ndarray
 
 
 def build_linearisation(params: ModelParameters) -> ca.Function:
-    """CasADi function ``(z[2], u[2], r[4], theta[2]) -> (F[2], A = dF/dz, B = dF/du, G = dF/dtheta)``.
+    """CasADi function ``(z[2], u[2], r[4], theta[3]) -> (F[2], A = dF/dz, B = dF/du, G = dF/dtheta)``.
 
     ``r = (H_d, dH_d/ds, T_d, dT_d/ds)``; F is
     :func:`lapd_model.model.tracking_error_dynamics` (Eqs. 13-15) of the model
-    ``params.scaled(*theta)`` (theta = (1, 1): the nominal model; an estimate of
-    the plant's eta_m, eta_q scales otherwise).  G says how much an error of
+    ``params.scaled(*theta)`` (theta = (1, 1, 0): the nominal model; an estimate of
+    the plant's eta_m, eta_q scales and T_0 offset otherwise).  G says how much an error of
     theta moves e' (the tube of the offset-free controller).
     """
     z = ca.SX.sym("z", 2)
     u = ca.SX.sym("u", 2)
     r = ca.SX.sym("r", 4)
-    theta = ca.SX.sym("theta", 2)
+    theta = ca.SX.sym("theta", len(NOMINAL_DRIFT))
     f1, f2 = tracking_error_dynamics(
-        z[0], z[1], u[0], u[1], ReferencePoint(r[0], r[1], r[2], r[3]), params.scaled(theta[0], theta[1])
+        z[0], z[1], u[0], u[1], ReferencePoint(r[0], r[1], r[2], r[3]), params.scaled(theta[0], theta[1], theta[2])
     )
     F = ca.vertcat(f1, f2)
     return ca.Function(
@@ -440,23 +441,24 @@ class AncillaryController:
         self._plan: NominalPlan | None = None
 
     # ----------------------------------------------------------------- model
-    def linearise(self, errors, inputs, reference: ReferencePoint, scales=NOMINAL_SCALES):
+    def linearise(self, errors, inputs, reference: ReferencePoint, scales=NOMINAL_DRIFT):
         """(F, A, B) of Eq. (22) at a point, as numpy arrays ((2,), (2, 2), (2, 2)), of the
-        model with eta_m0, eta_q0 scaled by ``scales`` (the nominal model by default)."""
+        model with the drift ``scales`` (:func:`~lapd_model.model.drift_vector`; the nominal
+        model by default)."""
         F, A, B, _ = self._linearisation(
             np.asarray(errors, dtype=float), np.asarray(inputs, dtype=float), _reference_vector(reference),
-            np.asarray(scales, dtype=float),
+            drift_vector(scales),
         )
         return np.asarray(F).reshape(2), np.asarray(A), np.asarray(B)
 
     def _linearise_steps(self, errors: np.ndarray, inputs: np.ndarray, refs: np.ndarray,
-                         scales=NOMINAL_SCALES):
-        """:meth:`linearise` at K points at once: errors, inputs (K, 2), refs (K, 4), scales (2,) ->
-        F (K, 2), A (K, 2, 2), B (K, 2, 2), G = dF/dtheta (K, 2, 2)."""
+                         scales=NOMINAL_DRIFT):
+        """:meth:`linearise` at K points at once: errors, inputs (K, 2), refs (K, 4), drift (3,) ->
+        F (K, 2), A (K, 2, 2), B (K, 2, 2), G = dF/dtheta (K, 2, 3)."""
         count = errors.shape[0]
-        F, A, B, G = self._mapped(self._linearisation, count)(errors.T, inputs.T, refs.T, scales)
-        # CasADi's map stacks the outputs side by side: (2, 2 K) -> (K, 2, 2)
-        unstack = lambda m: np.asarray(m).reshape(2, count, 2).transpose(1, 0, 2)  # noqa: E731
+        F, A, B, G = self._mapped(self._linearisation, count)(errors.T, inputs.T, refs.T, drift_vector(scales))
+        # CasADi's map stacks the outputs side by side: (2, n K) -> (K, 2, n)
+        unstack = lambda m: np.asarray(m).reshape(2, count, -1).transpose(1, 0, 2)  # noqa: E731
         return np.asarray(F).T, unstack(A), unstack(B), unstack(G)
 
     def _mapped(self, function: ca.Function, count: int) -> ca.Function:
@@ -483,7 +485,7 @@ class AncillaryController:
         plan: NominalPlan,
         reference_points: Sequence[ReferencePoint] | None = None,
         reference_at: Callable[[np.ndarray], ReferencePoint] | None = None,
-        scales=NOMINAL_SCALES,
+        scales=NOMINAL_DRIFT,
         scale_uncertainty=None,
         model_error=None,
         measurement_error=None,
@@ -502,11 +504,11 @@ class AncillaryController:
             measurements into errors and to integrate the nominal model).
             When omitted, the reference of step k is extended linearly from
             ``reference_points[k]`` with its slopes.
-        scales : (2,) float, optional
-            Scales of eta_m0 and eta_q0 of the model the plan was made with
+        scales : (2,) or (3,) float, optional
+            Drift (scales of eta_m0 and eta_q0, T_0 offset) of the model the plan was made with
             (the offset-free controller's estimate, :mod:`lapd_ancillary.estimator`):
             the linearisations and the nominal samples use the same model.
-        scale_uncertainty : (2,) float, optional
+        scale_uncertainty : (2,) or (3,) float, optional
             Half-widths of what remains uncertain about ``scales``.  When given,
             the tube's disturbance set per sample is what that uncertainty can
             do to e' over one sample, ``|dF/dtheta| scale_uncertainty delta s``
@@ -532,9 +534,7 @@ class AncillaryController:
         steps = plan.steps
         step_refs = self._step_references(s_grid, reference_points, reference_at)
         sample_s, node_refs, sample_refs = self._sample_references(s_grid, step_refs, reference_at)
-        scales = np.asarray(scales, dtype=float).reshape(2)
-        if not (np.all(np.isfinite(scales)) and np.all(scales > 0.0)):
-            raise ValueError(f"scales = {scales.tolist()}: must be finite and > 0")
+        scales = drift_vector(scales)
         # Steps 1-3 of the module notes for all N reference steps at once: one CasADi call,
         # one batched expm and one batched doubling DARE per plan, not N of each.
         F, A, B, G = self._linearise_steps(errors[:steps], inputs, step_refs, scales)
@@ -653,8 +653,10 @@ class AncillaryController:
         steps = G.shape[0]
         if scale_uncertainty is None:
             return np.broadcast_to(self.disturbance_generators, (steps, 2, 2))
-        spread = np.asarray(scale_uncertainty, dtype=float).reshape(2)
-        if not (np.all(np.isfinite(spread)) and np.all(spread >= 0.0)):
+        spread = np.asarray(scale_uncertainty, dtype=float).ravel()
+        if spread.size == 2:  # the scales only: the T_0 offset is not uncertain
+            spread = np.append(spread, 0.0)
+        if spread.size != G.shape[2] or not (np.all(np.isfinite(spread)) and np.all(spread >= 0.0)):
             raise ValueError(f"scale_uncertainty = {spread.tolist()}: must be finite and >= 0")
         # The box hull of G dtheta delta s over |dtheta_j| <= spread_j, one per step.
         step_disturbance = np.zeros((steps, 2, 2))

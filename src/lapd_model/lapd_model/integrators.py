@@ -5,11 +5,11 @@ nominal samples (length Delta s / M) both integrate
 ``e' = F(e, u; reference(s))`` with the input held, by classic RK4 with the
 reference sampled at the RK4 nodes (start, middle, end of each step).
 
-Both take the model's scales ``theta = (eta_m scale, eta_q scale)`` as an
-input: the model is ``params.scaled(*theta)`` (Eqs. 2 and 5 are proportional
-to eta_m0 and eta_q0), so an estimate of the plant's scales reaches the
-controllers as a number, without rebuilding a CasADi function (theta = (1, 1)
-is the nominal model).
+Both take the model's drift ``theta = (eta_m scale, eta_q scale, T_0 offset [K])``
+as an input: the model is ``params.scaled(*theta)`` (Eqs. 2 and 5 are proportional
+to eta_m0 and eta_q0, T_0 enters Eq. 6), so an estimate of the plant's drift reaches
+the controllers as a number, without rebuilding a CasADi function (theta = (1, 1, 0)
+is the nominal model, :data:`~lapd_model.model.NOMINAL_DRIFT`).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from lapd_model.model import ReferencePoint, tracking_error_dynamics
+from lapd_model.model import NOMINAL_DRIFT, ReferencePoint, tracking_error_dynamics
 from lapd_model.parameters import ModelParameters
 
 
@@ -34,18 +34,18 @@ def rk4_step(dynamics: Callable, z, u, refs, h):
 
 def build_error_integrator(params: ModelParameters, length_m: float, rk4_steps: int,
                            name: str = "lapd_error_integrator") -> ca.Function:
-    """CasADi function ``(z[2], u[2], refs[4, 2 n + 1], theta[2]) -> z_end`` over ``length_m`` in
+    """CasADi function ``(z[2], u[2], refs[4, 2 n + 1], theta[3]) -> z_end`` over ``length_m`` in
     ``n`` RK4 steps.
 
-    ``theta`` scales eta_m0 and eta_q0 of ``params`` (module notes); ``refs`` holds
+    ``theta`` scales eta_m0 and eta_q0 of ``params`` and offsets its T_0 (module notes); ``refs`` holds
     (H_d, dH_d/ds, T_d, dT_d/ds) at the nodes
     ``s_start + j length / (2 n)``, j = 0..2n (see :func:`reference_nodes`).
     """
     z = ca.SX.sym("z", 2)
     u = ca.SX.sym("u", 2)
     refs = ca.SX.sym("refs", 4, 2 * rk4_steps + 1)
-    theta = ca.SX.sym("theta", 2)
-    model = params.scaled(theta[0], theta[1])
+    theta = ca.SX.sym("theta", len(NOMINAL_DRIFT))
+    model = params.scaled(theta[0], theta[1], theta[2])
 
     def dynamics(state, inputs, ref):
         f1, f2 = tracking_error_dynamics(state[0], state[1], inputs[0], inputs[1], ref, model)

@@ -37,8 +37,33 @@ from lapd_model.parameters import ModelParameters
 #: Scales (eta_m0, eta_q0) of the nominal model: ``params.scaled(*NOMINAL_SCALES)`` is ``params``.
 #: The offset-free controller replaces them by its estimate of the plant's.
 NOMINAL_SCALES = (1.0, 1.0)
-#: The model's state augmented with those scales (the drift estimator's state), in order.
+#: The drift of the nominal model: (eta_m scale, eta_q scale, offset of T_0 [K]).
+#: ``params.scaled(*NOMINAL_DRIFT)`` is ``params``; the controllers plan with a drift vector
+#: ``theta`` of this length (NLP parameters), the offset-free controller's estimate of the plant's.
+NOMINAL_DRIFT = (1.0, 1.0, 0.0)
+#: The model's state augmented with the scales (the drift estimator's state), in order.
 AUGMENTED_STATE_LABELS = ("height_m", "temperature_K", "eta_m_scale", "eta_q_scale")
+
+
+def drift_vector(disturbance: Any = NOMINAL_DRIFT) -> np.ndarray:
+    """The drift ``theta`` (3,) to plan with from a loop's disturbance estimate.
+
+    Two entries are the scales of eta_m0 and eta_q0 (the T_0 offset 0 K), three the scales and
+    the T_0 offset [K] (:meth:`~lapd_model.parameters.ModelParameters.scaled`).
+
+    Raises
+    ------
+    ValueError
+        On another length, a non-finite entry or a scale <= 0.
+    """
+    theta = np.asarray(disturbance, dtype=float).ravel()
+    if theta.size == 2:
+        theta = np.append(theta, 0.0)
+    if theta.size != 3 or not (np.all(np.isfinite(theta)) and np.all(theta[:2] > 0.0)):
+        raise ValueError(f"drift = {theta.tolist()}: must be (eta_m scale, eta_q scale[, T_0 offset K]), "
+                         "finite, scales > 0")
+    return theta
+
 
 def _scalar_exp(x: float) -> float:
     try:

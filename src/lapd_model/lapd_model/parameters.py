@@ -96,7 +96,9 @@ class ModelParameters:
                 f"input_bounds.speed_min_m_per_s = {self.speed_min_m_per_s!r}: must be below "
                 f"speed_max_m_per_s = {self.speed_max_m_per_s!r}"
             )
-        if self.ambient_temperature_K >= self.melting_temperature_K:
+        # (a CasADi symbol, the offset-free controller's estimated T_0 offset in :meth:`scaled`, is not checked)
+        ambient = self.ambient_temperature_K
+        if isinstance(ambient, (int, float)) and ambient >= self.melting_temperature_K:
             raise ConfigError(
                 f"process.ambient_temperature_K = {self.ambient_temperature_K!r}: must be below "
                 f"melting_temperature_K = {self.melting_temperature_K!r}"
@@ -106,15 +108,19 @@ class ModelParameters:
         """Return a copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
-    def scaled(self, eta_m_scale: Any = 1.0, eta_q_scale: Any = 1.0) -> "ModelParameters":
-        """Parameters of a plant whose eta_m and eta_q are scaled (Sec. 4 disturbance).
+    def scaled(self, eta_m_scale: Any = 1.0, eta_q_scale: Any = 1.0, ambient_offset_K: Any = 0.0) -> "ModelParameters":
+        """Parameters of a plant whose eta_m and eta_q are scaled (Sec. 4 disturbance) and whose
+        ambient temperature T_0 is offset by ``ambient_offset_K`` [K].
 
         Eqs. (2) and (5) are proportional to eta_m0 and eta_q0, so scaling
         those scales eta_m(T) and eta_q(q, v) exactly.  The scaled values may
         exceed 1 only as far as the physics allows, so no range check here.
+        T_0 enters Eq. (6) through the liquid/gas conductance: a part that earlier
+        layers heated is a warmer T_0 (docs/plant_model.md, "Part heat").
         """
         return dataclasses.replace(
-            self, eta_m0=self.eta_m0 * eta_m_scale, eta_q0=self.eta_q0 * eta_q_scale
+            self, eta_m0=self.eta_m0 * eta_m_scale, eta_q0=self.eta_q0 * eta_q_scale,
+            ambient_temperature_K=self.ambient_temperature_K + ambient_offset_K,
         )
 
     def theta(self) -> tuple[float, ...]:

@@ -218,11 +218,12 @@ def _preparation(interval: ca.Function, Np: int, step_m: float, substeps: int, s
     n_ref = 2 * substeps * Np + 1
     w = ca.SX.sym("w", 2 * nu)
     zbar, gbar = ca.reshape(w[:nu], 2, Np), ca.reshape(w[nu:], 2, Np)
-    fixed = ca.SX.sym("fixed", 2 + 4 * n_ref + 2 + 2)
+    n_theta = interval.size1_in(3)  # the model's drift (lapd_model.integrators)
+    fixed = ca.SX.sym("fixed", 2 + 4 * n_ref + n_theta + 2)
     z0 = fixed[:2]
     refs = ca.reshape(fixed[2: 2 + 4 * n_ref], 4, n_ref)
-    theta = fixed[2 + 4 * n_ref: 4 + 4 * n_ref]
-    last = fixed[4 + 4 * n_ref:]
+    theta = fixed[2 + 4 * n_ref: 2 + 4 * n_ref + n_theta]
+    last = fixed[2 + 4 * n_ref + n_theta:]
     dg = ca.SX.sym("dg", 2, Np)
     dz0 = ca.SX.sym("dz0", 2)
     zs, us = ca.SX.sym("zs", 2), ca.SX.sym("us", 2)

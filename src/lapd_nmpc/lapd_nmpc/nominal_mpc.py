@@ -14,8 +14,8 @@ alpha_2); rate limits |gamma_k - gamma_{k-1}| <= Delta V with gamma_{-1} the
 last applied input; optionally the terminal half-space (21).
 
 The NLP is built once (with the reference samples, the measured state, the
-last input and the model's scales theta of eta_m0 and eta_q0 as parameters:
-theta = (1, 1) is the nominal model, the offset-free controller passes its
+last input and the model's drift theta, the scales of eta_m0 and eta_q0 and the offset of T_0,
+as parameters: theta = (1, 1, 0) is the nominal model, the offset-free controller passes its
 estimate of the plant's, so planning with the estimated model needs no rebuild), and each solve is warm
 started from the previous solution shifted by the N steps that elapsed.
 
@@ -49,7 +49,7 @@ import casadi as ca
 import numpy as np
 
 from lapd_model.integrators import build_error_integrator, reference_matrix, reference_nodes
-from lapd_model.model import NOMINAL_SCALES, InputBox, ReferencePoint, errors_from_state, state_from_errors
+from lapd_model.model import NOMINAL_DRIFT, InputBox, ReferencePoint, drift_vector, errors_from_state, state_from_errors
 from lapd_model.parameters import ModelParameters
 from lapd_model.plan import NominalPlan, PlanRequest
 from lapd_model.stability import require_parameter_conditions, terminal_constraint
@@ -121,7 +121,7 @@ class NominalMPC:
         self._previous: tuple[np.ndarray, np.ndarray] | None = None  # (z_1..z_Np, gamma_0..Np-1)
         self._prepared: tuple | None = None  # rti: (s0, linearisation, z0, last input, scales)
         self._previous_s0_m = math.nan
-        self._previous_scales = np.asarray(NOMINAL_SCALES, dtype=float)
+        self._previous_scales = np.asarray(NOMINAL_DRIFT, dtype=float)
         self._build()
 
     # ------------------------------------------------------------------ build
@@ -145,7 +145,7 @@ class NominalMPC:
         z0 = ca.SX.sym("z0", 2)
         last_input = ca.SX.sym("u_last", 2)
         refs = ca.SX.sym("refs", 4, n_ref)
-        theta = ca.SX.sym("theta", 2)  # scales of eta_m0, eta_q0 of the model planned with
+        theta = ca.SX.sym("theta", len(NOMINAL_DRIFT))  # drift of the model planned with (eta_m0, eta_q0, T_0)
         Q = ca.diag(ca.DM([c.q11, c.q22]))
         R = ca.diag(ca.DM([c.r11, c.r22]))
 
@@ -169,7 +169,7 @@ class NominalMPC:
         if c.terminal_constraint:
             terminal_ref = ReferencePoint(*ca.vertsplit(refs[:, n_ref - 1]))
             constraints.append(terminal_constraint(terminal[0], terminal[1], inputs[0, Np - 1], terminal_ref,
-                                                   c.r22, c.K2, p.scaled(theta[0], theta[1])))
+                                                   c.r22, c.K2, p.scaled(theta[0], theta[1], theta[2])))
             lbg.append([-np.inf])
             ubg.append([0.0])
         self._terminal_index = 4 * Np if c.terminal_constraint else None
@@ -189,7 +189,7 @@ class NominalMPC:
         if c.solver in CONDENSED_SOLVERS:
             def horizon_end(z_end, gamma_end, ref_end, scales):  # Eq. (21) at the horizon's end
                 return terminal_constraint(z_end[0], z_end[1], gamma_end[0], ReferencePoint(*ca.vertsplit(ref_end)),
-                                           c.r22, c.K2, p.scaled(scales[0], scales[1]))
+                                           c.r22, c.K2, p.scaled(scales[0], scales[1], scales[2]))
             self._condensed = CondensedGaussNewton(
                 self._interval, Np, c.step_m, n_sub, [c.q11, c.q22], [c.r11, c.r22], self.input_low,
                 self.input_high, self.rate_limit, horizon_end if c.terminal_constraint else None, compile=c.compile)
@@ -265,13 +265,14 @@ class NominalMPC:
         """The plan a :class:`~lapd_model.plan.PlanRequest` asks for (Table 2, step 1).
 
         The first request of a track forgets the warm start of the last track; a request
-        with a two-entry ``disturbance`` (the offset-free controller's) plans with those scales.
+        with a two- or three-entry ``disturbance`` (the offset-free controller's) plans with that drift.
         """
         if request.first_of_track:
             self.reset()
-        # A disturbance of two entries is the offset-free estimator's: the scales of eta_m0 and
-        # eta_q0 to plan with (lapd_ancillary.estimator); none means the nominal model.
-        scales = tuple(request.disturbance) if len(request.disturbance) == 2 else NOMINAL_SCALES
+        # A disturbance of two or three entries is the offset-free estimator's: the scales of eta_m0
+        # and eta_q0 (and the offset of T_0) to plan with (lapd_ancillary.estimator); none means the
+        # nominal model.
+        scales = tuple(request.disturbance) if len(request.disturbance) in (2, 3) else NOMINAL_DRIFT
         return self.plan(request.position_m, request.height_m, request.temperature_K, request.last_power_W,
                          request.last_speed_m_per_s, reference_at, source_stamp_s=request.stamp_s,
                          scales=scales)
@@ -279,7 +280,7 @@ class NominalMPC:
     def plan(self, s0_m: float, height_m: float, temperature_K: float,
              last_power_W: float, last_speed_m_per_s: float,
              reference_at: ReferenceFunction, source_stamp_s: float = float("nan"),
-             scales=NOMINAL_SCALES) -> NominalPlan:
+             scales=NOMINAL_DRIFT) -> NominalPlan:
         """Solve Eq. (19) from the measured state and return the whole prediction.
 
         The first N steps (``plan.head(config.reference_steps)``) are the
@@ -298,10 +299,11 @@ class NominalMPC:
             Desired profile at an array of positions [m].
         source_stamp_s : float, optional
             Stamp of the measurement, carried in the plan.
-        scales : (2,) float, optional
-            Scales of eta_m0 and eta_q0 of the model to plan with (NLP
-            parameters): the nominal model by default, the estimate of the
-            plant's for the offset-free controller.
+        scales : (2,) or (3,) float, optional
+            Drift of the model to plan with (NLP parameters): the scales of eta_m0
+            and eta_q0 and the offset of T_0 [K] (0 if absent,
+            :func:`~lapd_model.model.drift_vector`): the nominal model by default, the
+            estimate of the plant's for the offset-free controller.
         """
         c, p = self.config, self.params
         Np = c.prediction_steps
@@ -312,9 +314,7 @@ class NominalMPC:
         last_input = np.array([last_power_W / p.power_max_W, last_speed_m_per_s / p.speed_max_m_per_s])
         last_input = np.clip(np.nan_to_num(last_input, nan=0.5), self.input_low - self.rate_limit,
                              self.input_high + self.rate_limit)
-        scales = np.asarray(scales, dtype=float).reshape(2)
-        if not (np.all(np.isfinite(scales)) and np.all(scales > 0.0)):
-            raise ValueError(f"scales = {scales.tolist()}: must be finite and > 0")
+        scales = drift_vector(scales)
         parameters = np.concatenate([z0, last_input, ref_matrix.T.ravel(), scales])
         if c.solver == "rti":
             started = self._feedback_ready(s0_m, z0, last_input, ref_matrix, reference_at, scales)
@@ -378,7 +378,7 @@ class NominalMPC:
         last input, reference matrix) and no plan yet, about the cold-start guess."""
         c = self.config
         offsets = self.reference_offsets_m
-        scales = np.asarray(scales, dtype=float).reshape(2)
+        scales = drift_vector(scales)
         shifted, previous = self._shifted(), self._previous
         if shifted is not None and previous is not None:  # a shifted plan comes from a previous one
             ref_matrix = reference_matrix(reference_at(s0_m + offsets), offsets.size)
@@ -488,7 +488,7 @@ class NominalMPC:
         """Cold-start guess: the inputs whose steady state (of the model planned with) is the
         reference at each step."""
         n2 = 2 * self.config.integrator_substeps
-        model = self.params if tuple(scales) == NOMINAL_SCALES else self.params.scaled(*scales)
+        model = self.params if tuple(scales) == NOMINAL_DRIFT else self.params.scaled(*scales)
         inputs = []
         for k in range(self.config.prediction_steps):
             height, temperature = ref_matrix[0, n2 * (k + 1)], ref_matrix[2, n2 * (k + 1)]

@@ -21,7 +21,7 @@ import casadi as ca
 import numpy as np
 
 from lapd_model.integrators import reference_matrix
-from lapd_model.model import ReferencePoint, errors_from_state, state_from_errors
+from lapd_model.model import NOMINAL_DRIFT, ReferencePoint, drift_vector, errors_from_state, state_from_errors
 from lapd_model.parameters import ModelParameters
 from lapd_model.plan import NominalPlan
 from lapd_nmpc.config import NmpcConfig
@@ -54,7 +54,7 @@ class DoMpcPlanner:
         u_prev = model.set_variable("_x", "u_prev", (2, 1))
         gamma = model.set_variable("_u", "gamma", (2, 1))
         window = model.set_variable("_tvp", "refs", (4, n_ref_interval))
-        theta = model.set_variable("_tvp", "theta", (2, 1))
+        theta = model.set_variable("_tvp", "theta", (len(NOMINAL_DRIFT), 1))
         model.set_rhs("z", self._lapd._interval(z, gamma, window, theta))
         model.set_rhs("u_prev", gamma)
         model.setup()
@@ -77,7 +77,7 @@ class DoMpcPlanner:
         mpc.set_nl_cons("rate_down", u_prev - gamma, ub=self._lapd.rate_limit)
         self._template = mpc.get_tvp_template()
         self._windows = np.zeros((c.prediction_steps + 1, 4, n_ref_interval))
-        self._theta = np.ones(2)
+        self._theta = np.asarray(NOMINAL_DRIFT, dtype=float)
         mpc.set_tvp_fun(self._tvp)
         mpc.setup()
         self._mpc = mpc
@@ -115,7 +115,7 @@ class DoMpcPlanner:
         for k in range(c.prediction_steps):
             self._windows[k] = ref_matrix[:, n2 * k: n2 * (k + 1) + 1]
         self._windows[-1] = self._windows[-2]
-        self._theta = np.asarray(scales, dtype=float).reshape(2)
+        self._theta = drift_vector(scales)
         z0 = np.array(errors_from_state(height_m, temperature_K, ReferencePoint(*ref_matrix[:, 0]), p), dtype=float)
         last = np.clip([last_power_W / p.power_max_W, last_speed_m_per_s / p.speed_max_m_per_s],
                        self._lapd.input_low - self._lapd.rate_limit, self._lapd.input_high + self._lapd.rate_limit)
