@@ -17,7 +17,7 @@ from lapd_ancillary.estimator import (
 )
 from lapd_ancillary.lqr_tube import AncillaryController
 from lapd_ancillary.tube_loop import load_controller_config
-from lapd_model.model import NOMINAL_SCALES, time_derivatives
+from lapd_model.model import NOMINAL_DRIFT, NOMINAL_SCALES, time_derivatives
 from lapd_model.parameters import load_model_parameters
 from lapd_model.scale_schedule import ScaleSchedule, scale_schedule_from_value
 from lapd_model.scenario import load_scenario, scenario_from_mapping
@@ -70,6 +70,9 @@ def _config_file():
     ({"scale_min": 1.2}, "estimator.scale_min = 1.2: must be a number in (0, 1]"),
     ({"scale_max": "1.5"}, "estimator.scale_max = '1.5': must be a number"),
     ({"scale_max": 1.0}, "the box must hold the nominal scale 1.0 inside"),
+    ({"ambient_random_walk_K": -1.0}, "estimator.ambient_random_walk_K = -1.0: must be a number in [0, inf)"),
+    ({"initial_ambient_std_K": 0.0}, "estimator.initial_ambient_std_K = 0.0: must be a number in (0, inf)"),
+    ({"ambient_offset_min_K": 5.0}, "estimator.ambient_offset_min_K = 5.0: must be a number in (-inf, 0]"),
 ])
 def test_bad_estimator_settings_are_refused_naming_the_field(mapping, message):
     with pytest.raises(ConfigError, match=None) as info:
@@ -103,7 +106,7 @@ def test_transition_is_the_plants_model(params):
     sample_step_m = 0.25e-3 / 8
     estimator = DriftEstimator(params, EstimatorConfig(), sample_step_m)
     transition = build_augmented_transition(params, estimator.rk4_steps)
-    power, speed, scales = 900.0, 6e-3, (1.1, 0.9)
+    power, speed, scales = 900.0, 6e-3, (1.1, 0.9, 250.0)
     duration = sample_step_m / speed
     plant = SimulatedPlant(params.scaled(*scales), 0.75e-3, 2080.0, max_step_s=duration / 50)
     plant.advance(power, speed, duration)
@@ -112,8 +115,8 @@ def test_transition_is_the_plants_model(params):
     assert_allclose(np.asarray(x_next).ravel()[2:], scales)
     # The Jacobian is CasADi's of the same expression: check it against central differences.
     x0 = np.array([0.75e-3, 2080.0, *scales])
-    for j, h in enumerate((1e-9, 1e-3, 1e-6, 1e-6)):
-        step = np.zeros(4)
+    for j, h in enumerate((1e-9, 1e-3, 1e-4, 1e-4, 1e-3)):
+        step = np.zeros(5)
         step[j] = h
         plus = np.asarray(transition(x0 + step, [power, speed], duration)[0]).ravel()
         minus = np.asarray(transition(x0 - step, [power, speed], duration)[0]).ravel()
@@ -190,6 +193,99 @@ def test_estimator_ignores_non_finite_samples_and_inputs(params):
     assert_allclose(estimator.estimate.state, before.state)
     estimator.reset()
     assert estimator.estimate is None and estimator.scales == NOMINAL_SCALES
+
+
+def _observability_rank(params, points):
+    """Rank of the linearised pair (A, C) of the filter's 5-state model, stacked over the
+    operating points ``(q, v, H, T)``: O = [C; C A; ...; C A^4] at each point (time-invariant
+    within a point, the points side by side as a track visits them)."""
+    transition = build_augmented_transition(params, 4)
+    rows = []
+    for power, speed, height, temperature in points:
+        _, F = transition([height, temperature, 1.0, 1.0, 0.0], [power, speed], 1e-3)
+        F = np.asarray(F)
+        C = np.hstack([np.eye(2), np.zeros((2, 3))])
+        block, power_of_F = [], np.eye(5)
+        for _ in range(5):
+            block.append(C @ power_of_F)
+            power_of_F = F @ power_of_F
+        rows.append(np.vstack(block))
+    observability = np.vstack(rows)
+    # The states' units differ by orders of magnitude (m, K, 1, K): rank of the column-scaled O.
+    observability = observability / np.linalg.norm(observability, axis=0)
+    singular = np.linalg.svd(observability, compute_uv=False)
+    return int(np.sum(singular > 1e-9 * singular[0])), singular
+
+
+def test_eta_q_scale_and_ambient_offset_share_one_direction_at_one_operating_point(params):
+    """At one (q, v, H) theta_q and the T_0 offset enter Eq. (6) through one number, T_ss: the
+    five states are not observable from (H, T) there (rank 4); two operating points of a track
+    tell them apart (rank 5), weakly (docs/controller.md, "Offset-free")."""
+    one = [(840.0, 5e-3, 0.8e-3, 2100.0)]
+    rank_one, _ = _observability_rank(params, one)
+    assert rank_one == 4
+    rank_two, singular = _observability_rank(params, one + [(1100.0, 4e-3, 1.0e-3, 2150.0)])
+    assert rank_two == 5
+    assert singular[-1] / singular[0] < 1e-2  # weakly: a prior of its own keeps the filter well posed
+
+
+def test_ambient_offset_is_an_additive_t0_of_eq_6(params):
+    """The offset enters the model as T_0 + d_0 (Eq. 6), nothing else."""
+    moved = params.scaled(1.0, 1.0, 300.0)
+    assert moved.ambient_temperature_K == params.ambient_temperature_K + 300.0
+    assert moved.replace(ambient_temperature_K=params.ambient_temperature_K) == params
+    x = [0.8e-3, 2100.0, 1.0, 1.0, 300.0]
+    transition = build_augmented_transition(params, 4)
+    warm = params.replace(ambient_temperature_K=params.ambient_temperature_K + 300.0)
+    reference = build_augmented_transition(warm, 4)
+    assert_allclose(np.asarray(transition(x, [840.0, 5e-3], 5e-3)[0]).ravel()[:2],
+                    np.asarray(reference([*x[:4], 0.0], [840.0, 5e-3], 5e-3)[0]).ravel()[:2], rtol=1e-12)
+
+
+def _run_open_loop(estimator, plant, inputs, samples_each):
+    for power, speed in inputs:
+        duration = 0.25e-3 / 8 / speed
+        for _ in range(samples_each):
+            estimator.update(*plant.measure())
+            plant.advance(power, speed, duration)
+            estimator.predict(power, speed, duration)
+
+
+def test_estimator_attributes_a_warmer_part_to_the_ambient_offset(params):
+    """A plant on a part 300 K above T_0 (the nominal scales), visited at several operating
+    points: the filter predicts T right (innovation ~0), moves d_0 up towards the truth, and the
+    eta_q scale stays within 1.5 % of 1 (a scale-only filter reads the same part as eta_q ~1.03)."""
+    estimator = DriftEstimator(params, EstimatorConfig(), 0.25e-3 / 8)
+    plant = SimulatedPlant(params.scaled(1.0, 1.0, 300.0), 0.7e-3, 2000.0)
+    inputs = [(800.0, 5e-3), (1100.0, 4e-3), (700.0, 6e-3), (1000.0, 5e-3)] * 3
+    _run_open_loop(estimator, plant, inputs, 200)
+    estimate = estimator.estimate
+    assert abs(estimate.innovation[1]) < 0.5
+    assert 100.0 < estimate.ambient_offset_K < 450.0
+    assert abs(estimate.scales[1] - 1.0) < 0.015
+    assert abs(estimate.scales[0] - 1.0) < 0.01
+
+
+def test_estimator_keeps_the_ambient_offset_in_its_box_and_carries_it_over(params):
+    config = EstimatorConfig(ambient_offset_max_K=50.0, scale_min=0.99, scale_max=1.01)
+    estimator = DriftEstimator(params, config, 0.25e-3 / 8)
+    plant = SimulatedPlant(params.scaled(1.0, 1.0, 600.0), 0.7e-3, 2000.0)
+    _run_open_loop(estimator, plant, [(800.0, 5e-3)], 300)
+    assert estimator.estimate.ambient_offset_K == 50.0
+    learned, covariance = estimator.drift, estimator.estimate.covariance[2:, 2:]
+    estimator.carry_over()
+    assert estimator.drift == pytest.approx(learned)
+    first = estimator.update(0.7e-3, 2000.0)
+    assert first.drift == pytest.approx(learned)
+    assert_allclose(first.covariance[2:, 2:], covariance)
+    fresh = DriftEstimator(params, config, 0.25e-3 / 8)
+    assert fresh.drift == (1.0, 1.0, 0.0)
+    assert_allclose(fresh.update(0.7e-3, 2000.0).ambient_offset_std_K, config.initial_ambient_std_K)
+
+
+def test_ambient_box_must_keep_t0_below_melting(params):
+    with pytest.raises(ValueError, match="estimator.ambient_offset_max_K = 1600.0"):
+        DriftEstimator(params, EstimatorConfig(ambient_offset_max_K=1600.0), 0.25e-3 / 8)
 
 
 # --------------------------------------------------------------------------- the controllers
@@ -365,7 +461,7 @@ def test_loop_estimator_runs_only_with_a_melt_pool_and_uses_the_stage_travel(par
 
     estimator = DriftStateEstimator(params, EstimatorConfig(), 0.25e-3 / 8)
     cold = estimator.update(Measurement(0.0, -1e-3, 0.0, 0.0, 300.0), 0.0, 0.0)
-    assert cold.disturbance == NOMINAL_SCALES and cold.filter is None and math.isnan(cold.scale_std[0])
+    assert cold.disturbance == NOMINAL_DRIFT and cold.filter is None and math.isnan(cold.scale_std[0])
     plant = SimulatedPlant(params.scaled(1.1, 0.9), 0.7e-3, 2000.0)
     power, command = 850.0, 5e-3
     position, estimate = 0.0, None
@@ -376,7 +472,8 @@ def test_loop_estimator_runs_only_with_a_melt_pool_and_uses_the_stage_travel(par
         actual = 0.8 * command  # the stage lags its command: the filter must use what it did
         plant.advance(power, actual, 0.006)
         position += actual * 0.006
-    assert_allclose(estimate.disturbance, (1.1, 0.9), rtol=2e-3)
+    assert_allclose(estimate.disturbance[:2], (1.1, 0.9), rtol=2e-3)
+    assert abs(estimate.disturbance[2]) < 5.0  # the part is at T_0: no offset [K]
     assert estimate.filter is not None and estimate.height_m == pytest.approx(plant.state[0], rel=1e-2)
     estimator.update(Measurement(plant.time_s, position, 0.0, 0.0, 500.0), 0.0, 0.0)  # laser off
     assert estimator.filter.estimate is None and estimator.filter.scales == NOMINAL_SCALES

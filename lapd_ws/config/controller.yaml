@@ -42,7 +42,7 @@ ancillary:
   saturate: true
 
 # Drift estimator of the offset-free controller (--controller offset-free): an EKF on
-# (H, T, eta_m scale, eta_q scale); docs/controller.md, "Offset-free".
+# (H, T, eta_m scale, eta_q scale, T_0 offset); docs/controller.md, "Offset-free".
 estimator:
   measurement_noise_height_m: 5.0e-6
   measurement_noise_temperature_K: 2.0
@@ -53,3 +53,7 @@ estimator:
   scale_min: 0.5
   scale_max: 1.5
   tube_sigmas: 3.0
+  ambient_random_walk_K: 1000.0
+  initial_ambient_std_K: 30.0
+  ambient_offset_min_K: -100.0
+  ambient_offset_max_K: 1000.0

@@ -14,9 +14,9 @@ from lapd_model.validation import ConfigError
 class EstimatorConfig:
     """Settings of the drift estimator (each field's setting says what it is).
 
-    The measurement noises are R of the filter, the process noises and the scale random
-    walk its Q (per sqrt(m) of track); the offset-free tube is sized for ``tube_sigmas``
-    standard deviations of the scale estimate.
+    The measurement noises are R of the filter, the process noises and the random walks of
+    the scales and of the T_0 offset its Q (per sqrt(m) of track); the offset-free tube is
+    sized for ``tube_sigmas`` standard deviations of the drift estimate.
     """
 
     measurement_noise_height_m: float = setting(
@@ -36,6 +36,17 @@ class EstimatorConfig:
         0.5, doc="lower edge of the admissible box of the scales", unit="1", low=0.0, high=1.0, low_open=True)
     scale_max: float = setting(1.5, doc="upper edge of the admissible box of the scales", unit="1", low=1.0)
     tube_sigmas: float = setting(3.0, doc="the tube holds this many std devs of the scale error", low=0.0)
+    ambient_random_walk_K: float = setting(
+        1000.0, doc="random walk of the offset of the ambient (part) temperature T_0 per sqrt(m) of track",
+        unit="K/sqrt(m)", low=0.0)
+    initial_ambient_std_K: float = setting(
+        30.0, doc="std dev of the T_0 offset at the start of a track (prior mean 0 K)", unit="K", low=0.0,
+        low_open=True)
+    ambient_offset_min_K: float = setting(
+        -100.0, doc="lower edge of the admissible box of the T_0 offset", unit="K", high=0.0)
+    ambient_offset_max_K: float = setting(
+        1000.0, doc="upper edge of the admissible box of the T_0 offset (T_0 plus it stays below T_m)", unit="K",
+        low=0.0)
 
     def __post_init__(self) -> None:
         check_fields(self)

@@ -41,8 +41,8 @@ NOMINAL_SCALES = (1.0, 1.0)
 #: ``params.scaled(*NOMINAL_DRIFT)`` is ``params``; the controllers plan with a drift vector
 #: ``theta`` of this length (NLP parameters), the offset-free controller's estimate of the plant's.
 NOMINAL_DRIFT = (1.0, 1.0, 0.0)
-#: The model's state augmented with the scales (the drift estimator's state), in order.
-AUGMENTED_STATE_LABELS = ("height_m", "temperature_K", "eta_m_scale", "eta_q_scale")
+#: The model's state augmented with that drift (the drift estimator's state), in order.
+AUGMENTED_STATE_LABELS = ("height_m", "temperature_K", "eta_m_scale", "eta_q_scale", "ambient_offset_K")
 
 
 def drift_vector(disturbance: Any = NOMINAL_DRIFT) -> np.ndarray:
