@@ -53,7 +53,7 @@ estimator:
   scale_min: 0.5
   scale_max: 1.5
   tube_sigmas: 3.0
-  ambient_random_walk_K: 1000.0
+  ambient_random_walk_K: 500.0
   initial_ambient_std_K: 30.0
   ambient_offset_min_K: -100.0
   ambient_offset_max_K: 1000.0

@@ -37,7 +37,7 @@ class EstimatorConfig:
     scale_max: float = setting(1.5, doc="upper edge of the admissible box of the scales", unit="1", low=1.0)
     tube_sigmas: float = setting(3.0, doc="the tube holds this many std devs of the scale error", low=0.0)
     ambient_random_walk_K: float = setting(
-        1000.0, doc="random walk of the offset of the ambient (part) temperature T_0 per sqrt(m) of track",
+        500.0, doc="random walk of the offset of the ambient (part) temperature T_0 per sqrt(m) of track",
         unit="K/sqrt(m)", low=0.0)
     initial_ambient_std_K: float = setting(
         30.0, doc="std dev of the T_0 offset at the start of a track (prior mean 0 K)", unit="K", low=0.0,
