@@ -471,23 +471,26 @@ def estimate_msg(stamp_s: float, s_m: float, state, innovation, covariance) -> F
     ----------
     stamp_s, s_m : float
         Stamp [s] and track position [m] of the measurement it answers.
-    state : (4,) H [m], T [K], eta_m scale, eta_q scale
+    state : (n,) H [m], T [K], eta_m scale, eta_q scale, T_0 offset [K] (:data:`ESTIMATE_STATE`)
     innovation : (2,) measurement minus prediction (H [m], T [K])
-    covariance : (4, 4) the state's covariance
+    covariance : (n, n) the state's covariance
     """
-    values = np.concatenate([[stamp_s, s_m], np.asarray(state, dtype=float).reshape(4),
+    n = len(ESTIMATE_STATE)
+    values = np.concatenate([[stamp_s, s_m], np.asarray(state, dtype=float).reshape(n),
                              np.asarray(innovation, dtype=float).reshape(2),
-                             np.asarray(covariance, dtype=float).reshape(16)])
+                             np.asarray(covariance, dtype=float).reshape(n * n)])
     return _multiarray(values, ("field",))
 
 
 def estimate_from_msg(msg: Float64MultiArray) -> dict:
-    """An estimate as ``{"stamp_s", "s_m", "state" (4,), "innovation" (2,), "covariance" (4, 4)}``."""
+    """An estimate as ``{"stamp_s", "s_m", "state" (n,), "innovation" (2,), "covariance" (n, n)}``
+    (n = ``len(ESTIMATE_STATE)``)."""
     values = _from_multiarray(msg, ("field",), topics.ESTIMATOR_TOPIC)
     if values.size != len(ESTIMATE_FIELDS):
         raise ValueError(f"{topics.ESTIMATOR_TOPIC}: {values.size} fields, expected {len(ESTIMATE_FIELDS)}")
-    return {"stamp_s": float(values[0]), "s_m": float(values[1]), "state": values[2:6].copy(),
-            "innovation": values[6:8].copy(), "covariance": values[8:].reshape(4, 4).copy()}
+    n = len(ESTIMATE_STATE)
+    return {"stamp_s": float(values[0]), "s_m": float(values[1]), "state": values[2:2 + n].copy(),
+            "innovation": values[2 + n:4 + n].copy(), "covariance": values[4 + n:].reshape(n, n).copy()}
 
 
 #: Columns of ``/lapd/ancillary/tube`` (one row per s sample).
