@@ -76,3 +76,27 @@ def test_the_dead_man_switches_emission_off_and_stops_the_stage(tmp_path):
     assert len(data["laser_intervals_mm"]) == 1 and data["laser_intervals_mm"][0][1] is not None
     assert "dead-man: no actuator command" in out
     assert data["max_power_W"] == 800.0 and data["non_finite_commands"] == 0
+
+
+def test_in_a_build_the_head_goes_to_the_next_layer_only_with_the_laser_off_and_the_stage_at_rest():
+    """docs/interfaces.md, "A cell in a build": in the dwell the example driver's hardware takes
+    the head to the next layer's run-up position; never while emitting or moving."""
+    from lapd_model.parameters import load_model_parameters
+    from lapd_plant.example_driver import SimulatedHardware
+
+    hardware = SimulatedHardware(load_model_parameters(), -5e-3, 0.1, laser_failure=False)
+    hardware.emitting, hardware.power_W, hardware.speed_cmd_m_per_s = True, 800.0, 5e-3
+    hardware.advance(3.0)  # a layer: under way, lasing
+    assert hardware.position_m() > 0.0
+    hardware.request_layer(1)
+    hardware.advance(0.1)
+    assert hardware.layer == 0 and hardware.position_m() > 0.0  # not while lasing and moving
+    hardware.emitting = False
+    hardware.advance(0.1)
+    assert hardware.layer == 0  # not while the stage still moves
+    hardware.speed_cmd_m_per_s = 0.0
+    hardware.advance(1.0)  # the stage stops under its acceleration limit, then the head moves
+    assert hardware.layer == 1 and hardware.repositions == 1
+    assert hardware.position_m() == pytest.approx(-5e-3)
+    hardware.advance(1.0)
+    assert hardware.repositions == 1  # once

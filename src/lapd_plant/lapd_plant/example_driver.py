@@ -18,7 +18,11 @@ own process:
   crash, a cut cable) so leaves the laser on for at most ``command_timeout_s``, not until
   someone presses the e-stop: the enable topic is latched, and "obey the latest" alone
   would lase on.  Arrival is judged on this process's monotonic clock;
-* takes part in no handshake (no ``/clock``, no ``/lapd/sim/step_done``).
+* takes part in no handshake (no ``/clock``, no ``/lapd/sim/step_done``);
+* in a multi-layer build, takes the head to the next layer's run-up position in each dwell
+  (``/lapd/supervisor/build`` in phase DWELL, the laser off, the stage at rest): the stage then
+  counts from ``stage_start_m`` in that layer's coordinate (docs/interfaces.md, "A cell in a
+  build").
 
 Everything a real cell does in hardware is in :class:`SimulatedHardware`: a
 stage with an acceleration limit, a laser, and a melt pool integrated from the
@@ -70,7 +74,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import JointState, Temperature
-from std_msgs.msg import Bool, Float64
+from std_msgs.msg import Bool, Float64, Float64MultiArray
 
 from lapd_model.parameters import load_model_parameters
 from lapd_model.settings import setting
@@ -78,6 +82,7 @@ from lapd_model.validation import ConfigError
 from lapd_msgs_py.dds import apply_loopback_profile
 from lapd_msgs_py.deadman import COMMAND_TIMEOUT_S, CommandWatch
 from lapd_msgs_py.node_params import declare_settings
+from lapd_msgs_py.packing import build_state_from_msg
 from lapd_msgs_py.shutdown import quiesce_signals
 from lapd_plant.cell import Stage
 from lapd_plant.simulated_plant import SimulatedPlant
@@ -85,6 +90,7 @@ from lapd_plant.simulated_plant import SimulatedPlant
 #: The contract (docs/interfaces.md): topic names, and the QoS of each side.
 PYROMETER, CCD, STAGE = "/lapd/pyrometer/temperature", "/lapd/ccd/layer_height", "/lapd/stage/joint_states"
 POWER_CMD, SPEED_CMD, LASER_ENABLE = "/lapd/laser/power_cmd", "/lapd/stage/speed_cmd", "/lapd/laser/enable"
+BUILD_STATE = "/lapd/supervisor/build"  # a multi-layer build's phase and layer (latched)
 COMMAND_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 KELVIN_OFFSET = 273.15  # REP 103: sensor_msgs/Temperature carries deg C
@@ -124,6 +130,25 @@ class SimulatedHardware:
         self.power_W = 0.0
         self.speed_cmd_m_per_s = 0.0
         self.emitting = False
+        self.stage_start_m = float(stage_start_m)
+        self.layer = 0
+        self.pending_layer: int | None = None
+        self.repositions = 0
+
+    def request_layer(self, index: int) -> None:
+        """A build's next layer (``/lapd/supervisor/build`` in phase DWELL): the head goes to its
+        run-up position once the laser is off and the stage at rest (docs/interfaces.md, "A cell
+        in a build")."""
+        self.pending_layer = int(index)
+
+    def _reposition(self) -> None:
+        if self.pending_layer is None or self.emitting or self.stage.velocity_m_per_s != 0.0:
+            return
+        # One layer up, back to the start or turned: either way the stage counts from the
+        # next layer's run-up position in that layer's track coordinate, as at the start.
+        self.stage.position_m = self.stage_start_m
+        self.layer, self.pending_layer = self.pending_layer, None
+        self.repositions += 1
 
     def advance(self, dt_s: float) -> None:
         """Let ``dt_s`` of time pass under the current commands."""
@@ -135,6 +160,7 @@ class SimulatedHardware:
             mean_speed = max((self.stage.position_m - start) / dt, 0.0)
             on = self.emitting and not self.laser_failure
             self.pool.advance(self.power_W if on else 0.0, mean_speed, dt, laser_on=on)
+            self._reposition()
             remaining -= dt
 
     # What the sensors read.
@@ -239,6 +265,8 @@ class ExampleCellDriver(Node):
         self.create_subscription(Float64, POWER_CMD, self._on_power, COMMAND_QOS)
         self.create_subscription(Float64, SPEED_CMD, self._on_speed, COMMAND_QOS)
         self.create_subscription(Bool, LASER_ENABLE, self._on_enable, LATCHED_QOS)
+        # A multi-layer build: the head goes to the next layer in each dwell.
+        self.create_subscription(Float64MultiArray, BUILD_STATE, self._on_build, LATCHED_QOS)
         self._last_physics = time.monotonic()
         self._gap: tuple[float, float] | None = None  # wall time the gap began, its length
         self.report: dict[str, Any] = {
@@ -282,6 +310,19 @@ class ExampleCellDriver(Node):
             self._speed_cmd = msg.data
             self._watch.arrived("speed")
             self._obey()
+
+    def _on_build(self, msg: Float64MultiArray) -> None:
+        try:
+            build = build_state_from_msg(msg)
+        except ValueError as exc:
+            self.get_logger().warning(f"ignoring a build state: {exc}", throttle_duration_sec=1.0)
+            return
+        self._physics()
+        if build["phase"] == "DWELL":
+            self.hardware.request_layer(build["layer"])
+        elif build["phase"] == "LAYER" and build["layer"] != self.hardware.layer:
+            self.hardware.layer = build["layer"]  # resumed where the head already is
+        self.report["layers"] = max(self.report.get("layers", 0), build["layer"] + 1)
 
     def _on_enable(self, msg: Bool) -> None:
         self._physics()
@@ -386,6 +427,7 @@ class ExampleCellDriver(Node):
         if not self.report_file:
             return
         self.report["final_position_mm"] = self.hardware.position_m() * 1e3
+        self.report["repositions"] = self.hardware.repositions  # head moves between a build's layers
         self.report["rates_hz"] = self.rates_hz
         self.report["publish_intervals_ms"] = {name: iv.summary_ms() for name, iv in self.intervals.items()}
         with open(self.report_file, "w") as f:
