@@ -240,3 +240,34 @@ def test_nodes_of_another_context_are_refused(context):
         node.destroy_node()
         stranger.destroy_node()
         rclpy.try_shutdown(context=other)
+
+
+def test_a_signal_then_a_shutdown_that_wakes_nothing_still_ends_the_spin(context):
+    """rclpy's signal thread triggers the signal guard condition, then shuts the context down;
+    nothing wakes a wait entered in between in a node without timers (the run monitor slept on
+    after its launch script was SIGKILLed).  After the signal the executor looks at the context
+    every SIGNAL_POLL_S, so the spin ends."""
+    node = rclpy.create_node("lean_signal", context=context)
+    executor = LeanExecutor(node)
+    ended: list = []
+
+    def spin():
+        try:
+            executor.spin()
+        except ExternalShutdownException:
+            ended.append(time.monotonic())
+
+    thread = threading.Thread(target=spin, daemon=True)
+    thread.start()
+    time.sleep(0.2)
+    executor._sigint.trigger()  # the signal thread's first step (rclpy's signal guard condition)
+    time.sleep(0.2)  # the spin has woken, seen the context still up, and waits again
+    shut_down = time.monotonic()
+    context.shutdown()  # the second step: wakes no wait set
+    thread.join(timeout=5.0)
+    try:
+        assert ended, "the spin did not end after the shutdown"
+        assert ended[0] - shut_down < 1.0
+    finally:
+        executor.shutdown()
+        node.destroy_node()

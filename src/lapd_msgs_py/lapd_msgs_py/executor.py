@@ -45,6 +45,8 @@ from rclpy.waitable import NumberOfEntities
 
 #: How often the QoS event handlers (incompatible QoS or type: a warning to log) join the wait [s].
 EVENT_POLL_S = 0.1
+#: Once a signal woke the executor, how often it looks whether the context is shut down [s].
+SIGNAL_POLL_S = 0.01
 
 
 class LeanExecutor:
@@ -72,6 +74,7 @@ class LeanExecutor:
         self._entities: _Entities | None = None
         self._next_event_poll = 0.0
         self._shutdown = False
+        self._signalled = False
 
     # ------------------------------------------------------------------ API
     def wake(self) -> None:
@@ -136,6 +139,11 @@ class LeanExecutor:
         until = deadline
         if entities.event_handlers and not poll_events:
             until = self._next_event_poll if until is None else min(until, self._next_event_poll)
+        if self._signalled:
+            # rclpy's signal thread triggers the signal guard condition first and shuts the
+            # context down after: a wait entered in between is woken by nothing else in a node
+            # without timers (the run monitor slept on after its launch script was killed).
+            until = now + SIGNAL_POLL_S if until is None else min(until, now + SIGNAL_POLL_S)
         wait_set.wait(-1 if until is None else max(0, int((until - now) * 1e9)))
         if not self.context.ok():
             raise ExternalShutdownException()
@@ -164,6 +172,8 @@ class LeanExecutor:
         ready = wait_set.get_ready_entities("guard_condition")
         if ready:
             ran = True
+            if self._sigint.handle.pointer in ready:
+                self._signalled = True
             for pointer, gc in entities.guards:
                 if pointer in ready and gc.callback is not None:
                     _call(gc.callback)
