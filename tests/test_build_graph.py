@@ -156,6 +156,18 @@ class BuildWatcher:
         self.rclpy.try_shutdown()
 
 
+def resume_after_the_fault(watcher, done_within_s: float) -> None:
+    """What a user does after a build's fault: the build did not go on, start is refused until
+    reset, reset + start resumes at the faulted layer and the build runs to its end."""
+    assert watcher.enable[-1] is False and watcher.builds[-1]["phase"] == "FAULT"  # the build did not go on
+    ok, message = watcher.call("start")
+    assert not ok and "reset first" in message
+    assert watcher.call("reset") == (True, "IDLE")
+    ok, message = watcher.call("start")  # resumes at the faulted layer
+    assert ok, message
+    watcher.spin_until(lambda: watcher.builds[-1]["phase"] == "DONE", done_within_s, "the build's end")
+
+
 def test_a_fault_in_layer_1_names_it_with_the_laser_off_and_a_resume_at_layer_1_completes_the_build(tmp_path):
     run = tmp_path / "build"
     watcher = BuildWatcher()
@@ -171,13 +183,7 @@ def test_a_fault_in_layer_1_names_it_with_the_laser_off_and_a_resume_at_layer_1_
         watcher.spin_until(lambda: watcher.enable[-1] is False, 5.0, "laser off")
         time.sleep(1.0)
         watcher.rclpy.spin_once(watcher.node, timeout_sec=0.1)
-        assert watcher.enable[-1] is False and watcher.builds[-1]["phase"] == "FAULT"  # the build did not go on
-        ok, message = watcher.call("start")
-        assert not ok and "reset first" in message
-        assert watcher.call("reset") == (True, "IDLE")
-        ok, message = watcher.call("start")  # resumes at the faulted layer
-        assert ok, message
-        watcher.spin_until(lambda: watcher.builds[-1]["phase"] == "DONE", 300.0, "the build's end")
+        resume_after_the_fault(watcher, done_within_s=300.0)
         out, _ = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
@@ -231,13 +237,7 @@ def test_wall_10_a_rogue_publisher_mid_layer_4_names_it_with_the_laser_off_and_a
         deadline = time.monotonic() + 2.0  # the supervisor sees the publisher go (laser stays off meanwhile)
         while time.monotonic() < deadline:
             watcher.rclpy.spin_once(watcher.node, timeout_sec=0.05)
-        assert watcher.enable[-1] is False and watcher.builds[-1]["phase"] == "FAULT"  # the build did not go on
-        ok, message = watcher.call("start")
-        assert not ok and "reset first" in message
-        assert watcher.call("reset") == (True, "IDLE")
-        ok, message = watcher.call("start")  # resumes at the faulted layer
-        assert ok, message
-        watcher.spin_until(lambda: watcher.builds[-1]["phase"] == "DONE", 1200.0, "the build's end")
+        resume_after_the_fault(watcher, done_within_s=1200.0)
         out, _ = proc.communicate(timeout=300)
         total_s = time.monotonic() - started
     finally:

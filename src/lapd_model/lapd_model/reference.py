@@ -32,7 +32,7 @@ import numpy as np
 
 from lapd_model.model import ReferencePoint
 from lapd_model.settings import Setting, from_mapping, setting, settings_of
-from lapd_model.validation import ConfigError, check_keys, require_mapping
+from lapd_model.validation import ConfigError, check_keys, existing_file, require_mapping
 
 #: Profile types accepted by :func:`profile_from_mapping`.
 PROFILE_TYPES = ("sine", "piecewise_linear", "csv")
@@ -282,12 +282,5 @@ def profile_from_mapping(
         return _piecewise_from_points(mapping["points_mm"], unit_scale, where)
     # csv
     check_keys(mapping, ["type", "path"], prefix)
-    path = mapping.get("path")
-    if not isinstance(path, str) or not path.strip():
-        raise ConfigError(f"{prefix}path = {path!r}: must be a file name (relative to the scenario file)")
-    full = Path(path)
-    if not full.is_absolute() and base_dir is not None:
-        full = Path(base_dir) / full
-    if not full.is_file():
-        raise ConfigError(f"{prefix}path = {path!r}: file not found ({full})")
+    full = existing_file(f"{prefix}path", mapping.get("path"), base_dir)
     return CsvProfile(full, unit_scale, f"{prefix}path")

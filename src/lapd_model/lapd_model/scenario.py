@@ -35,7 +35,7 @@ from lapd_model.scale_schedule import ScaleSchedule, scale_schedule_from_value
 from lapd_model.settings import Setting, from_mapping, setting
 from lapd_model.startup import reference_startup_input
 from lapd_model.steady_state import inverse_steady_state
-from lapd_model.validation import ConfigError, check_keys, load_yaml, require_mapping
+from lapd_model.validation import ConfigError, check_keys, existing_file, load_yaml, require_mapping
 
 #: Top-level keys of a scenario file.
 SCENARIO_KEYS = ("name", "track_length_mm", "reference", "initial", "plant", "metrics", "parameters")
@@ -279,14 +279,7 @@ def _parameter_file(value: str | None, base_dir: str | Path | None) -> Path | No
     """The ``parameters`` file, relative to the scenario's folder; it must exist (None: absent)."""
     if value is None:
         return None
-    if not value.strip():
-        raise ConfigError(f"parameters = {value!r}: must be a file name (relative to the scenario file)")
-    parameter_file = Path(value)
-    if not parameter_file.is_absolute() and base_dir is not None:
-        parameter_file = Path(base_dir) / parameter_file
-    if not parameter_file.is_file():
-        raise ConfigError(f"parameters = {value!r}: file not found ({parameter_file})")
-    return parameter_file
+    return existing_file("parameters", value, base_dir)
 
 
 def _cold_start(reference: ReferencePair, parameter_file: Path | None) -> InitialSection:

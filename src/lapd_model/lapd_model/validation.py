@@ -78,3 +78,16 @@ def load_yaml(path: str | Path) -> Any:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""
         raise ConfigError(f"{path}: malformed YAML{at}: {getattr(exc, 'problem', exc)}") from exc
+
+
+def existing_file(label: str, value: Any, base_dir: str | Path | None) -> Path:
+    """The file ``value`` names, relative to ``base_dir`` (the folder of the file that names it)
+    unless absolute; ConfigError naming ``label`` if it is no file name or does not exist."""
+    if not isinstance(value, str) or not value.strip():
+        raise ConfigError(f"{label} = {value!r}: must be a file name (relative to the scenario file)")
+    path = Path(value)
+    if not path.is_absolute() and base_dir is not None:
+        path = Path(base_dir) / path
+    if not path.is_file():
+        raise ConfigError(f"{label} = {value!r}: file not found ({path})")
+    return path
