@@ -44,7 +44,10 @@ CONSTANT_SCALE = Setting(doc="true/nominal scale", unit="1", low=0.0, low_open=T
 #: ``type: step``: the scale before the first step, and an entry [s_mm, scale] of ``steps_mm``.
 STEP_INITIAL = Setting(doc="scale before the first step", unit="1", low=0.0, low_open=True)
 STEP_POSITION = Setting(doc="step position", unit="mm", low=0.0)
-STEP_VALUE = Setting(doc="scale from there on", unit="1", low=0.0, low_open=True)
+STEP_VALUE = Setting(doc="scale from there on (also a point's value of type: piecewise_linear)", unit="1",
+                     low=0.0, low_open=True)
+#: The keys of a ``type: step`` schedule (the docs' table; the settings above).
+STEP_KEYS = {"initial": STEP_INITIAL, "steps_mm[i][0]": STEP_POSITION, "steps_mm[i][1]": STEP_VALUE}
 
 
 @dataclass(frozen=True)
@@ -87,10 +90,10 @@ class ScaleSchedule:
         return float(out) if out.ndim == 0 else out
 
 
-def _positive_values(values: Sequence[float] | np.ndarray, label: str) -> None:
+def _scale_values(values: Sequence[float] | np.ndarray, label: str) -> None:
+    """Each value of a ``points_mm`` list is a scale (:data:`STEP_VALUE`'s range)."""
     for i, v in enumerate(values):
-        if not v > 0.0:
-            raise ConfigError(f"{label}: value {float(v)!r} at point {i}: must be > 0 (a scale of eta)")
+        STEP_VALUE.check(float(v), f"{label}[{i}][1]")
 
 
 def scale_schedule_from_value(value: Any, section: str, name: str,
@@ -125,7 +128,7 @@ def scale_schedule_from_value(value: Any, section: str, name: str,
         if "points_mm" not in mapping:
             raise ConfigError(f"missing key {prefix}points_mm (list of [s_mm, value] pairs)")
         profile: PiecewiseLinearProfile = _piecewise_from_points(mapping["points_mm"], 1.0, where)
-        _positive_values(profile.values, f"{prefix}points_mm")
+        _scale_values(profile.values, f"{prefix}points_mm")
         return ScaleSchedule(tuple(profile.points_s_m.tolist()), tuple(profile.values.tolist()))
     if kind == "ramp":
         check_keys(mapping, ["type", *RAMP_KEYS], prefix)

@@ -303,7 +303,11 @@ def described_keys(sections: Sequence[tuple[type, str]]) -> dict[str, tuple[Sett
     return keys
 
 
-def _collect(cls: type, prefix: str, instance: Any, keys: dict[str, tuple[Setting, Any]]) -> None:
+def _collect(cls: Any, prefix: str, instance: Any, keys: dict[str, tuple[Setting, Any]]) -> None:
+    if isinstance(cls, Mapping):  # a map of keys to settings (YAML keys that are no Python names)
+        for name, described in cls.items():
+            keys[f"{prefix}{name}"] = (described, MISSING)
+        return
     for f in dataclasses.fields(cls):
         if instance is not None:
             value = getattr(instance, f.name)
@@ -347,8 +351,10 @@ def sections_named(specs: Sequence[str]) -> list[tuple[type, str]]:
         except (ImportError, AttributeError, ValueError):
             raise ConfigError(f"{dotted!r}: no such class (MODULE.CLASS, e.g. lapd_model.scenario.NoiseSection)") \
                 from None
-        if not (isinstance(cls, type) and dataclasses.is_dataclass(cls) and described_keys([(cls, "")])):
-            raise ConfigError(f"{dotted}: not a dataclass of settings")
+        settings_map = isinstance(cls, Mapping) and bool(cls) and all(isinstance(v, Setting) for v in cls.values())
+        if not (settings_map or (isinstance(cls, type) and dataclasses.is_dataclass(cls)
+                                 and described_keys([(cls, "")]))):
+            raise ConfigError(f"{dotted}: not a dataclass of settings (nor a map of keys to settings)")
         sections.append((cls, prefix))
     return sections
 
