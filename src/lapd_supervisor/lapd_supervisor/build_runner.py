@@ -23,7 +23,7 @@ build; every interlock stays the track's.  Phases (``BUILD_PHASES`` of
   long (a sensor, the control loop), is a FAULT naming the layer.
 * **FAULT**: the track's fault (laser off at once, the track state machine's
   job) ends the build; the reason names the layer and the position, e.g.
-  ``layer 4 (back) at s = 12.031 mm: abort requested``.  After :meth:`reset`
+  ``layer 3 (back) at s = 12.031 mm: abort requested``.  After :meth:`reset`
   a :meth:`start` resumes at that layer (or at any layer given).
 
 ``stop`` stops the current layer (run-out) and ends the build after it, in
