@@ -168,7 +168,7 @@ def test_bag_has_no_gap_from_the_run_up_on(run):
     """Every plant step from the first recorded one on is in the bag: the recorded /clock ticks
     and the supervisor's answers are the same stamps, and they cover the whole run-up, track
     and run-out the monitor saw.  (Before the run-up, in IDLE, the lockstep plant and supervisor
-    at nice -10 can outrun a recorder's acknowledgements; a reliable keep-last-10 writer then
+    at nice -10 can outrun a recorder's acknowledgements; a reliable keep-last writer (depth 1000) then
     drops the oldest for it, so steps before the start may be missing.)"""
     store = typestore_from_definitions(schemas(run["full"]))
 

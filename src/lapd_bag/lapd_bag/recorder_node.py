@@ -158,7 +158,7 @@ class RecorderNode(Node):
         # What the contract's publishers offer; /clock's subscribers take best effort (as
         # rclpy's TimeSource), but its publisher, the lockstep plant, offers reliable, and only
         # a reliable reader gets the first tick repaired if it matched after the writer did.
-        offer = lapd_qos.command_qos if topic == lapd_topics.CLOCK_TOPIC else lapd_qos.TOPIC_QOS[topic]
+        offer = lapd_qos.lockstep_qos if topic == lapd_topics.CLOCK_TOPIC else lapd_qos.TOPIC_QOS[topic]
         contract = qos_from_rclpy(offer())
         request = adapt_request_qos([contract])  # the contract's policies, the recorder's depth
         sub = self.create_subscription(message_class(msgtype), topic, self._callback(topic),

@@ -37,11 +37,19 @@ def command_qos() -> QoSProfile:
     return _profile(10, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 
 
-def step_done_qos() -> QoSProfile:
-    """The lockstep handshake: reliable, volatile, keep last 100. A reliable keep-last writer
-    drops its oldest unacknowledged sample for a reader that lags by more than its depth: with
-    10, the recorder (behind the faster lockstep loop) lost one answer in 3000 of a run's bag."""
-    return _profile(100, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
+#: History depth of the lockstep writers (:func:`lockstep_qos`) [samples].
+LOCKSTEP_DEPTH = 1000
+
+
+def lockstep_qos() -> QoSProfile:
+    """The lockstep handshake, ``/lapd/sim/step_done`` and the plant's ``/clock`` writer:
+    reliable, volatile, keep last :data:`LOCKSTEP_DEPTH`.  A reliable keep-last writer drops
+    its oldest unacknowledged sample for a reader that lags by more than its depth, and the
+    lockstep loop waits for nobody but the supervisor: a recorder that a loaded machine stops
+    for a moment lags by the steps the loop ran meanwhile.  With 10 a bag lost an answer in
+    3000, with 10 on ``/clock`` two ticks of a run (a CI run); 1000 steps is more than a second
+    of the lockstep loop at its fastest."""
+    return _profile(LOCKSTEP_DEPTH, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 
 
 def latched_qos() -> QoSProfile:
@@ -96,6 +104,6 @@ TOPIC_QOS: dict[str, Callable[[], QoSProfile]] = {
     t.ESTIMATOR_TOPIC: sample_qos,
     t.SUPERVISOR_STATE_TOPIC: latched_qos,
     t.BUILD_STATE_TOPIC: latched_qos,
-    t.STEP_DONE_TOPIC: step_done_qos,
+    t.STEP_DONE_TOPIC: lockstep_qos,
     t.CLOCK_TOPIC: clock_qos,
 }

@@ -160,8 +160,8 @@ class PlantNode(Node):
         else:
             # Reliable, so that no simulated tick is lost; rclpy's TimeSource subscribes best
             # effort, which a reliable publisher serves.
-            self._pub_clock = self.create_publisher(Clock, topics.CLOCK_TOPIC, qos.command_qos())
-            self.create_subscription(Header, topics.STEP_DONE_TOPIC, self._on_step_done, qos.step_done_qos())
+            self._pub_clock = self.create_publisher(Clock, topics.CLOCK_TOPIC, qos.lockstep_qos())
+            self.create_subscription(Header, topics.STEP_DONE_TOPIC, self._on_step_done, qos.lockstep_qos())
         self.get_logger().info(
             f"{self.mode} plant: scenario {self.scenario.name!r}, stage at {self.cell.stage.position_m * 1e3:g} mm"
         )

@@ -229,7 +229,7 @@ class SupervisorNode(Node):
         self._speed_pub = self.create_publisher(Float64, topics.SPEED_CMD_TOPIC, qos.command_qos())
         self._state_pub = self.create_publisher(String, topics.SUPERVISOR_STATE_TOPIC, qos.latched_qos())
         self._diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, qos.diagnostics_qos())
-        self._step_done_pub = self.create_publisher(Header, topics.STEP_DONE_TOPIC, qos.step_done_qos())
+        self._step_done_pub = self.create_publisher(Header, topics.STEP_DONE_TOPIC, qos.lockstep_qos())
 
         self.create_subscription(Temperature, topics.PYROMETER_TOPIC, self._on_temperature, qos.sensor_qos())
         self.create_subscription(PointStamped, topics.CCD_TOPIC, self._on_height, qos.sensor_qos())
