@@ -85,6 +85,15 @@ def read_until(proc: subprocess.Popen, lines: list[str], done: Callable[[dict[st
     return pids
 
 
+#: Slack on "the laser is off before s = 0" in real time [mm].  The run monitor gives a stage
+#: sample the laser state of the enable messages published before the sample was
+#: (laser_samples.csv), but the sample's position is the cell's at its stamp, which is a little
+#: earlier than its publication: a sample taken just before the switch and published just after
+#: it counts as lit.  Seen: -0.0001 mm, 20 us of travel at 5 mm/s (a CI run); 1 um is 0.2 ms.
+#: Lockstep has no such slack: its samples and commands are ordered by the simulated clock.
+REALTIME_START_SLACK_MM = 0.001
+
+
 def laser_positions_mm(run: Path) -> list[float]:
     """Stage positions [mm] of the recorded stage samples taken while the laser was on."""
     with open(run / "laser_samples.csv") as f:

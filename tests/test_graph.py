@@ -20,6 +20,7 @@ import pytest
 from graph_helpers import (
     LAUNCH_CELL,
     LAUNCH_CONTROLLERS,
+    REALTIME_START_SLACK_MM,
     REPO,
     TRACK_MM,
     assert_all_gone,
@@ -142,7 +143,8 @@ def test_realtime_graph_close_to_lapd_sim(tmp_path, config_dir):
     # stall on this VM may cost a few samples); bench.sh reports the rate too
     assert graph["ancillary_rate_hz"] >= 180.0
     positions = laser_positions_mm(run)
-    assert min(positions) >= 0.0 and max(positions) <= TRACK_MM + 0.05  # one sample of travel at most
+    # off past L within one stage sample's travel at most
+    assert min(positions) >= -REALTIME_START_SLACK_MM and max(positions) <= TRACK_MM + 0.05
 
 
 def supervisor_log(run: Path) -> str:

@@ -15,6 +15,7 @@ import time
 from graph_helpers import (
     LAUNCH_CELL,
     LAUNCH_CONTROLLERS,
+    REALTIME_START_SLACK_MM,
     TRACK_MM,
     assert_all_gone,
     assert_close,
@@ -84,7 +85,7 @@ def test_composed_realtime_track_close_to_lapd_sim(tmp_path, config_dir):
             f"{key}: graph {graph[key]:.5g} vs lapd-sim {sim[key]:.5g}"
     assert graph["final_state"] == "DONE" and graph["ancillary_rate_hz"] >= 180.0
     positions = laser_positions_mm(run)
-    assert min(positions) >= 0.0 and max(positions) <= TRACK_MM + 0.05
+    assert min(positions) >= -REALTIME_START_SLACK_MM and max(positions) <= TRACK_MM + 0.05
     assert "shutdown: laser off" in (run / "logs" / "controllers.log").read_text()
     assert_all_gone(pids)
 
