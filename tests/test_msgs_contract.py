@@ -233,7 +233,7 @@ def test_proposal_round_trip():
 def test_sample_round_trip_and_missing_keys():
     row = {name: 0.5 + i for i, name in enumerate(pk.SAMPLE_FIELDS)}
     msg = pk.sample_msg(row)
-    assert [(d.label, d.size) for d in msg.layout.dim] == [('field', 23)]
+    assert [(d.label, d.size) for d in msg.layout.dim] == [('field', 25)]
     back = pk.sample_from_msg(msg)
     assert list(back) == list(pk.SAMPLE_FIELDS)
     assert_allclose([back[k] for k in pk.SAMPLE_FIELDS], [row[k] for k in pk.SAMPLE_FIELDS], rtol=0)
@@ -241,6 +241,20 @@ def test_sample_round_trip_and_missing_keys():
     assert partial['s_m'] == 0.02 and partial['time_s'] == 3.0 and math.isnan(partial['height_m'])
     with pytest.raises(ValueError, match='unknown'):
         pk.sample_msg({'not_a_field': 1.0})
+
+
+def test_a_sample_of_the_layout_before_the_t0_offset_reads_with_it_nan():
+    older = {name: 0.5 + i for i, name in enumerate(pk.SAMPLE_FIELDS_BEFORE_T0_OFFSET)}
+    msg = pk.sample_msg(older)
+    msg.data = list(msg.data)[:len(pk.SAMPLE_FIELDS_BEFORE_T0_OFFSET)]
+    msg.layout.dim[0].size = msg.layout.dim[0].stride = len(msg.data)
+    back = pk.sample_from_msg(msg)
+    assert [back[k] for k in older] == list(older.values())
+    assert math.isnan(back['ambient_offset_est_K']) and math.isnan(back['ambient_offset_std_K'])
+    msg.data = list(msg.data)[:-1]
+    msg.layout.dim[0].size = msg.layout.dim[0].stride = len(msg.data)
+    with pytest.raises(ValueError, match='22 fields, expected 25'):
+        pk.sample_from_msg(msg)
 
 
 def test_sample_fields_are_trace_columns_plus_stamp():

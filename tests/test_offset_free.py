@@ -364,7 +364,12 @@ def test_paper_scenario_scales_found_by_5_mm(params, controller, config_dir):
     at = np.searchsorted(trace.s_m, 5e-3 - 1e-12)
     assert_allclose([trace.eta_m_scale_est[at], trace.eta_q_scale_est[at]], [1.1, 1.1], rtol=0.02)
     assert_allclose(trace.eta_m_scale_true, 1.1)
-    assert np.all(np.isnan(run_closed_loop(scenario, params, controller, "tube").trace.eta_m_scale_est))
+    # The paper's plant has the nominal T_0: the offset estimate (a trace column) stays within
+    # its own standard deviation of 0.
+    assert np.all(np.isfinite(trace.ambient_offset_est_K)) and np.all(trace.ambient_offset_std_K > 0.0)
+    assert abs(trace.ambient_offset_est_K[at]) <= trace.ambient_offset_std_K[at]
+    tube = run_closed_loop(scenario, params, controller, "tube").trace
+    assert np.all(np.isnan(tube.eta_m_scale_est)) and np.all(np.isnan(tube.ambient_offset_est_K))
 
 
 # --------------------------------------------------------------------------- moving scales

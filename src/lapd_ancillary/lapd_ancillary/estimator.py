@@ -327,6 +327,11 @@ class DriftEstimate(Estimate):
         """Standard deviations of the two scales (NaN before the melt pool)."""
         return self.filter.scale_std if self.filter is not None else (math.nan, math.nan)
 
+    @property
+    def ambient_offset_std_K(self) -> float:
+        """Standard deviation of the T_0 offset [K] (NaN before the melt pool)."""
+        return self.filter.ambient_offset_std_K if self.filter is not None else math.nan
+
 
 class DriftStateEstimator:
     """:class:`DriftEstimator` as the loop's state estimator (``TubeLoop``'s ``estimator``).

@@ -175,6 +175,10 @@ class ScaleEstimate(Protocol):
     def scale_std(self) -> tuple[float, float]:
         """Standard deviations of the two scales."""
 
+    @property
+    def ambient_offset_std_K(self) -> float:
+        """Standard deviation of the T_0 offset [K]."""
+
 
 class MeasuredState:
     """The default estimator: the measurement is the state, no disturbance is estimated."""
@@ -537,7 +541,9 @@ class TubeLoop:
         row = trace_row(measurement, out, power, speed, tube, self.reference)
         if self.mode == "offset-free":
             row.update(eta_m_scale_est=estimate.disturbance[0], eta_q_scale_est=estimate.disturbance[1])
-            row.update(zip(("eta_m_scale_std", "eta_q_scale_std"), cast(ScaleEstimate, estimate).scale_std))
+            drift = cast(ScaleEstimate, estimate)
+            row.update(zip(("eta_m_scale_std", "eta_q_scale_std"), drift.scale_std))
+            row.update(ambient_offset_est_K=estimate.disturbance[2], ambient_offset_std_K=drift.ambient_offset_std_K)
         return self._applied(measurement, power, speed, row, estimate)
 
     def _applied(self, measurement: Measurement, power_W: float, speed_m_per_s: float,

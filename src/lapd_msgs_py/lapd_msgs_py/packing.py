@@ -384,7 +384,11 @@ SAMPLE_FIELDS = (
     "eta_q_scale_std",
     "eta_m_scale_true",
     "eta_q_scale_true",
+    "ambient_offset_est_K",
+    "ambient_offset_std_K",
 )
+#: Fields of a sample recorded before the T_0 offset's two columns (read with those NaN).
+SAMPLE_FIELDS_BEFORE_T0_OFFSET = SAMPLE_FIELDS[:-2]
 
 
 #: Fields of a plan request, in order (SI units); the disturbance estimate follows them.
@@ -445,10 +449,15 @@ def sample_msg(row: Mapping[str, float]) -> Float64MultiArray:
 
 
 def sample_from_msg(msg: Float64MultiArray) -> dict[str, float]:
-    """One trace row as ``{field: value}`` over :data:`SAMPLE_FIELDS` (SI units)."""
+    """One trace row as ``{field: value}`` over :data:`SAMPLE_FIELDS` (SI units).  A sample of
+    the older layout (:data:`SAMPLE_FIELDS_BEFORE_T0_OFFSET`, bags recorded before the T_0
+    offset's columns) reads with those columns NaN."""
     values = _from_multiarray(msg, ("field",), topics.ANCILLARY_SAMPLE_TOPIC)
+    if values.size == len(SAMPLE_FIELDS_BEFORE_T0_OFFSET):
+        values = np.concatenate([values, np.full(len(SAMPLE_FIELDS) - values.size, math.nan)])
     if values.size != len(SAMPLE_FIELDS):
-        raise ValueError(f"{topics.ANCILLARY_SAMPLE_TOPIC}: {values.size} fields, expected {len(SAMPLE_FIELDS)}")
+        raise ValueError(f"{topics.ANCILLARY_SAMPLE_TOPIC}: {values.size} fields, expected {len(SAMPLE_FIELDS)} "
+                         f"(or {len(SAMPLE_FIELDS_BEFORE_T0_OFFSET)}, the layout before the T_0 offset)")
     return {name: float(v) for name, v in zip(SAMPLE_FIELDS, values)}
 
 

@@ -42,10 +42,13 @@ CSV_COLUMNS: dict[str, tuple[str, float]] = {
     "eta_q_scale_std": ("eta_q_scale_std", 1.0),
     "eta_m_scale_true": ("eta_m_scale_true", 1.0),
     "eta_q_scale_true": ("eta_q_scale_true", 1.0),
+    # The offset-free controller's estimate of the T_0 offset (the heat of earlier layers) [K].
+    "ambient_offset_est_K": ("T0_offset_est_K", 1.0),
+    "ambient_offset_std_K": ("T0_offset_std_K", 1.0),
 }
 #: Columns a trace may lack (files written before the estimator existed): NaN then.
 OPTIONAL_COLUMNS = ("eta_m_scale_est", "eta_q_scale_est", "eta_m_scale_std", "eta_q_scale_std",
-                    "eta_m_scale_true", "eta_q_scale_true")
+                    "eta_m_scale_true", "eta_q_scale_true", "ambient_offset_est_K", "ambient_offset_std_K")
 
 #: Keys of :func:`compute_metrics`, in order.
 METRIC_KEYS = (
@@ -84,6 +87,9 @@ class Trace:
     eta_m_scale_est, eta_q_scale_est, eta_m_scale_std, eta_q_scale_std :
         the drift estimate of the offset-free controller and its std devs (NaN otherwise)
     eta_m_scale_true, eta_q_scale_true : the true plant's scales where known (NaN otherwise)
+    ambient_offset_est_K, ambient_offset_std_K :
+        the offset-free controller's estimate of the T_0 offset (Eq. 6) and its std dev [K]
+        (NaN otherwise)
     """
 
     s_m: np.ndarray
@@ -108,6 +114,8 @@ class Trace:
     eta_q_scale_std: np.ndarray | None = None
     eta_m_scale_true: np.ndarray | None = None
     eta_q_scale_true: np.ndarray | None = None
+    ambient_offset_est_K: np.ndarray | None = None
+    ambient_offset_std_K: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         lengths = set()
