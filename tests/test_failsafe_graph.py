@@ -645,6 +645,11 @@ def test_fault_matrix_a_callback_exception_is_a_fault_of_that_node(tmp_path, pro
                               stderr=subprocess.STDOUT, text=True, start_new_session=True)
     try:
         wait_for_log(log, "supervisor ready", 60.0)
+        # The measurement ends at this test's reception of the FAULT state: wait until its
+        # reader has matched the new supervisor's state writer (the latched IDLE is in). A CI
+        # run without this saw the FAULT 2.45 s late, as the match completed, though the
+        # supervisor's log had it 1 ms after the report.
+        assert probe.first("state", 0.0, lambda s: s == "IDLE", timeout_s=30.0) is not None
         trigger = _trigger(probe, node)
         deadline = time.monotonic() + 60.0
         while victim.poll() is None and time.monotonic() < deadline:

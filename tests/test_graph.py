@@ -158,7 +158,7 @@ def faults(log: str) -> list[str]:
 def test_controllers_close_the_loop_on_a_cell_that_speaks_only_the_contract(tmp_path):
     """The example driver, cold, 250/125/125 Hz, 0.1 m/s^2, eta 10 % above Table 1, against the
     controllers' defaults: the track completes with the paper's errors and the laser on only over
-    [0, L] (to one pyrometer sample's travel)."""
+    [0, L] (to one pyrometer sample's travel; late at the start to one stage sample's)."""
     report = tmp_path / "cell.json"
     driver = example_driver(report)
     try:
@@ -177,7 +177,13 @@ def test_controllers_close_the_loop_on_a_cell_that_speaks_only_the_contract(tmp_
     [(on, off)] = data["laser_intervals_mm"]
     [(v_on, v_off)] = data["laser_speeds_mm_s"]
     travel = [v / data["rates_hz"]["pyrometer"] for v in (v_on, v_off)]
-    assert -travel[0] <= on <= travel[0] + 0.01 and TRACK_MM - 0.01 <= off <= TRACK_MM + travel[1]
+    # Outside [0, L]: not beyond one pyrometer sample's travel at either end.  Late at the start
+    # (a bead a little short, never light outside the track): within one stage sample's travel
+    # (0.04 mm), the sensor the supervisor switches on, and 0.01 mm (2 ms) more; the driver obeys
+    # after its own wake-up at the normal priority beside the controllers (0.7-6.5 ms late in
+    # issue 10's ten runs, 8 ms once in CI, 0.040 mm: one pyrometer sample's travel was too tight).
+    stage_travel = v_on / data["rates_hz"]["stage"]
+    assert -travel[0] <= on <= stage_travel + 0.01 and TRACK_MM - 0.01 <= off <= TRACK_MM + travel[1]
     assert data["final_position_mm"] > TRACK_MM + 2.0  # the run-out, then to rest
     assert_all_gone(started_pids(result.stdout))
 
