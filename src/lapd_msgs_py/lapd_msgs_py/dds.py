@@ -5,7 +5,7 @@ the project) limits discovery only.  Under it rmw_fastrtps adds a UDPv4 transpor
 without an interface whitelist, to whatever the Fast DDS profile sets up; Fast DDS then opens a
 pair of send sockets per process on 0.0.0.0 and on the interface address (docs/graph.md,
 "Network exposure").  lapd's profile (``lapd_ws/config/fastdds_loopback.xml``, selected by
-``lapd_ws/env.sh``) sets up shared memory and UDPv4 on 127.0.0.1 only, with unicast discovery
+``lapd_ws/env.sh``) sets up UDPv4 on 127.0.0.1 only (no shared memory: see the profile), with unicast discovery
 to the 127.0.0.1 peers and no multicast: the LOCALHOST range, done by the transport itself.
 
 :func:`apply_loopback_profile` is called by every lapd process before ``rclpy.init``: when
