@@ -484,10 +484,11 @@ class Supervisor:
         if last is None or not self._discount_stalls:
             return
         # The node steps the machine at its watchdog rate and feeds it every sample: a longer
-        # gap between two of its calls means this process was not scheduled at all (on this
-        # machine the whole VM pauses for ~0.1 s under load, FIFO processes included), so it
-        # saw nothing of that time; the samples that came meanwhile are still queued. Such a
-        # gap beyond stall_gap_s is not counted as silence of the sensors or controllers.
+        # gap between two of its calls means this process was not running at all (the VM pauses
+        # now and then, FIFO processes included; docs/graph.md, "A late sample is not a lost
+        # sensor"), so it saw nothing of that time; the samples that came meanwhile are still
+        # queued. Such a gap beyond stall_gap_s is not counted as silence of the sensors or
+        # controllers.
         unseen = now - last - self.config.stall_gap_s
         if unseen > 0.0:
             self._unobserved_s += unseen
