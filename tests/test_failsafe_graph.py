@@ -241,7 +241,13 @@ class Probe:
     """This test's own view of the graph, with CLOCK_MONOTONIC arrival times: the laser enable,
     the power and speed commands (non-finite or outside U counted), the supervisor's state, the
     plant's laser and the supervisor's and ancillary's /diagnostics; and the faults it injects:
-    a rogue actuator publisher, a garbage plan, proposals outside U."""
+    a rogue actuator publisher, a garbage plan, proposals outside U.
+
+    An arrival is the sample's DDS reception in this process (``received_timestamp``, stamped
+    by the transport's receive thread), not the later Python callback: this test runs at the
+    normal priority beside the graph's SCHED_FIFO and nice -10 processes, and its executor
+    thread's wake-up (tens of ms at times, shared with the test's own thread) is no part of
+    the graph's reaction."""
 
     def __init__(self) -> None:
         import rclpy
@@ -265,6 +271,8 @@ class Probe:
         self.node_faults: list[tuple[float, str]] = []
         self.bad_commands: list[tuple[str, float]] = []
         self.commands = 0
+        # The system clock's offset from CLOCK_MONOTONIC, for the reception stamps [s].
+        self._wall_minus_monotonic = time.time() - time.monotonic()
         self.node.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
         self.node.create_subscription(Float64, topics.POWER_CMD_TOPIC, lambda m: self._on_command("power", m.data),
                                       qos.command_qos())
@@ -285,9 +293,13 @@ class Probe:
         while not self._stop.is_set():
             self.executor.spin_once(timeout_sec=0.005)
 
-    def _on_enable(self, msg) -> None:
+    def _arrival(self, info) -> float:
+        """The DDS reception of a sample [s, CLOCK_MONOTONIC]."""
+        return int(info["received_timestamp"]) * 1e-9 - self._wall_minus_monotonic
+
+    def _on_enable(self, msg, info) -> None:
         with self.lock:
-            self.enable.append((time.monotonic(), bool(msg.data)))
+            self.enable.append((self._arrival(info), bool(msg.data)))
 
     def _on_command(self, name: str, value: float) -> None:
         # 0 W is the laser-off power and 0 m/s the stop; anything else must lie in U.
@@ -297,14 +309,14 @@ class Probe:
             if not math.isfinite(value) or not (value == 0.0 or low <= value <= high + 1e-12):
                 self.bad_commands.append((name, value))
 
-    def _on_state(self, msg) -> None:
+    def _on_state(self, msg, info) -> None:
         with self.lock:
-            self.state.append((time.monotonic(), msg.data))
+            self.state.append((self._arrival(info), msg.data))
 
-    def _on_diag(self, msg) -> None:
+    def _on_diag(self, msg, info) -> None:
         from lapd_msgs_py.node_fault import node_fault_of
 
-        now = time.monotonic()
+        now = self._arrival(info)
         found = node_fault_of(msg)
         if found is not None:
             with self.lock:

@@ -184,8 +184,11 @@ def test_auto_start_deposit_clamp_and_pyrometer_loss(graph, tmp_path):
         cell.wait_for(lambda r: [p for p in r["power"] if p[1] == pytest.approx(1400.0)], 2.0, "power 1400 W")
         with cell.lock:
             # From the command sent with the laser-on (just before the enable) onwards; the
-            # power-0 refreshes of RUN_UP before it do not count.
-            powers = [v for t, v, _ in cell.received["power"] if t >= on[0] - 0.1 and not (v == 0.0 and t < on[0])]
+            # power-0 refreshes of RUN_UP before it do not count.  In the supervisor's order of
+            # publication (source timestamps): two topics' callbacks here may run in either
+            # order, and a CI run saw the last 0 W refresh of RUN_UP arrive after the enable.
+            enable_sent = next(t for t, v in cell.sent["enable"] if v is True)
+            powers = [v for t, v in cell.sent["power"] if t >= enable_sent - 0.1 and not (v == 0.0 and t < enable_sent)]
         assert max(powers) <= 1400.0 and min(powers) >= 400.0
         # The commands that answered proposals on the ramp are timed from the stamp of the
         # measurement behind each (same host: one clock) and reported on /diagnostics.
