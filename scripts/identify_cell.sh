@@ -92,13 +92,21 @@ if [ "$mode" = lockstep ]; then exp_sim=(-p use_sim_time:=true); else exp_sim=()
 
 start_flag=false
 [ "$auto_start" -eq 1 ] && start_flag=true
+# The experiment's input sequence ends the run, also one that ends while the graph is still
+# being checked: 0 when the supervisor reached DONE, 3 on FAULT.
+END_NODE=experiment
+run_succeeded() {
+    [ -e "$out/bag" ] || { echo "lapd: no bag at ${out}/bag; see ${out}/logs/recorder.log" >&2; return 1; }
+    echo "lapd: experiment done; bag ${out}/bag (closed when the recorder stops)"
+    echo "lapd: next: lapd-identify ${out}/bag --out ${out}/params.yaml"
+}
 echo "lapd: identification experiment in ${mode} mode, track ${track_mm} mm, auto start ${start_flag}, run folder ${out}"
 start_recorder
 start_node experiment lapd-experiment-node -p "experiment_file:=${out}/experiment.yaml" \
     -p "params_file:=${params:-''}" -p "out_dir:=${out}" "${exp_sim[@]}"
 wait_for_nodes
 start_node supervisor lapd-supervisor-node "${common[@]}" "${sim[@]}" -p "auto_start:=${start_flag}" \
-    -p require_plans:=false "${supervisor_params[@]}"
+    -p require_plans:=false -p "recorder_node:=${RECORDER_NODE}" "${supervisor_params[@]}"
 # what the controllers' side publishes: the cell should start only when the recorder listens
 topics_to_record=(/lapd/ancillary/proposal /lapd/supervisor/state /lapd/laser/enable /lapd/laser/power_cmd
     /lapd/stage/speed_cmd)
@@ -114,13 +122,6 @@ else
     [ "$start_flag" = false ] && echo "lapd: waiting for the start service /lapd/supervisor/start"
 fi
 
-# The experiment's input sequence ends the run: 0 when the supervisor reached DONE, 3 on FAULT.
-END_NODE=experiment
-run_succeeded() {
-    [ -e "$out/bag" ] || { echo "lapd: no bag at ${out}/bag; see ${out}/logs/recorder.log" >&2; return 1; }
-    echo "lapd: experiment done; bag ${out}/bag (closed when the recorder stops)"
-    echo "lapd: next: lapd-identify ${out}/bag --out ${out}/params.yaml"
-}
 rc=0
 wait_for_track || rc=$?
 finish "$rc"

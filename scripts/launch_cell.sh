@@ -22,7 +22,7 @@ trap 'on_signal TERM 143' TERM
 echo "lapd: cell in ${mode} mode, controller ${controller}${build:+, build ${build}}, run folder ${out}"
 start_recorder
 start_node monitor lapd-monitor-node "${common[@]}" "${monitor_params[@]}"
-start_controllers -p auto_start:=true \
+start_controllers -p auto_start:=true -p "recorder_node:=${RECORDER_NODE}" \
     "${supervisor_params[@]}"
 # The plant starts the track clock: start it only when the controllers and the monitor are up,
 # and the recorder listens to every topic they publish.

@@ -25,7 +25,7 @@ start_flag=false
 echo "lapd: controllers in ${mode} mode, controller ${controller}, auto start ${start_flag}, run folder ${out}"
 start_recorder
 start_node monitor lapd-monitor-node "${common[@]}" "${monitor_params[@]}"
-start_controllers -p "auto_start:=${start_flag}" \
+start_controllers -p "auto_start:=${start_flag}" -p "recorder_node:=${RECORDER_NODE}" \
     "${supervisor_params[@]}"
 # Tell the cell (or lapd-bag play --lockstep) when the controllers listen and the recorder
 # records everything they publish.

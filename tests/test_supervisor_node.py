@@ -3,6 +3,7 @@
 The supervisor runs as its console script in a subprocess; the fakes run in this
 process on their own rclpy context and executor thread.
 """
+import importlib
 import os
 import shutil
 import signal
@@ -226,6 +227,59 @@ def test_auto_start_deposit_clamp_and_pyrometer_loss(graph, tmp_path):
     finally:
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=10)
+    assert rc == 0, _log_text(log)
+
+
+class FakeRecorder(Node):
+    """A node named like a run's recorder that subscribes to every topic of the start interlock."""
+
+    def __init__(self, context, name):
+        from lapd_supervisor.recording import RECORDED_AT_START
+        super().__init__(name, context=context)
+        self.received = {topic: [] for topic in RECORDED_AT_START}
+        for topic in RECORDED_AT_START:
+            package, _, name = topics.TOPIC_TYPES[topic].split("/")
+            msg_type = getattr(importlib.import_module(f"{package}.msg"), name)
+            self.create_subscription(msg_type, topic, self.received[topic].append, qos.TOPIC_QOS[topic]())
+
+
+def test_a_start_waits_for_the_recorder(graph, tmp_path):
+    """With ``recorder_node`` set, neither auto_start nor the start service starts the track
+    before that node subscribes to the supervisor's outputs, the sensors and the proposals: the
+    recording of a run holds its start (IDLE -> RUN_UP)."""
+    cell = graph
+    proc, log = _supervisor(tmp_path, "auto_start:=true", "recorder_node:=run_recorder")
+    recorder_context = None
+    try:
+        cell.wait_for(lambda r: r["state"] and cell.pyro_pub.get_subscription_count() > 0
+                      and cell.proposal_pub.get_subscription_count() > 0, 10.0, "the supervisor to come up")
+        # sensors and proposals are fresh, the plan topic matched: only the recorder is missing
+        time.sleep(1.5)
+        with cell.lock:
+            assert [v for _, v, _ in cell.received["state"]] == ["IDLE"], cell.received["state"]
+        assert "start refused: the recorder run_recorder does not subscribe to" in _log_text(log)
+        recorder_context = rclpy.Context()
+        rclpy.init(context=recorder_context, signal_handler_options=SignalHandlerOptions.NO)
+        recorder = FakeRecorder(recorder_context, "run_recorder")
+        executor = SingleThreadedExecutor(context=recorder_context)
+        executor.add_node(recorder)
+        states, speeds = recorder.received[topics.SUPERVISOR_STATE_TOPIC], recorder.received[topics.SPEED_CMD_TOPIC]
+        deadline = time.monotonic() + 10.0
+        while not (states and states[-1].data == "RUN_UP" and speeds and speeds[-1].data > 0.0) \
+                and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert "auto_start: started" in _log_text(log)
+        # the recorder heard the start itself: its writers had matched it before, so the first
+        # command of RUN_UP (the run-up speed, volatile: not re-sent to a late reader) reached it
+        assert states and states[-1].data == "RUN_UP", _log_text(log)
+        assert speeds and speeds[-1].data == pytest.approx(SPEED), _log_text(log)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=10)
+        if recorder_context is not None:
+            executor.shutdown(timeout_sec=1.0)
+            recorder.destroy_node()
+            rclpy.try_shutdown(context=recorder_context)
     assert rc == 0, _log_text(log)
 
 

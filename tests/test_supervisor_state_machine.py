@@ -5,6 +5,7 @@ import math
 import pytest
 
 from lapd_model.validation import ConfigError
+from lapd_supervisor.recording import RECORDED_AT_START, not_recorded
 from lapd_supervisor.state_machine import (
     Command,
     State,
@@ -370,6 +371,30 @@ def test_start_needs_the_nmpc_connected():
     assert not ok and "NMPC's plan topic is not connected" in message and rig.sup.state is State.IDLE
     rig.sup.set_nmpc_connected(True)
     assert rig.sup.start(rig.t) == (True, "RUN_UP")
+
+
+def test_start_waits_for_the_recorder():
+    """A run started before its recorder listens has a bag without its start: refused, with
+    what the recorder still lacks in the reason."""
+    rig = Rig(make())
+    rig.sample()
+    rig.sup.set_recording("the recorder lapd_recorder does not subscribe to /lapd/laser/enable yet")
+    ok, message = rig.sup.start(rig.t)
+    assert not ok and rig.sup.state is State.IDLE
+    assert message == "start refused: the recorder lapd_recorder does not subscribe to /lapd/laser/enable yet"
+    rig.sup.set_recording("")
+    assert rig.sup.start(rig.t) == (True, "RUN_UP")
+
+
+@pytest.mark.parametrize("subscriptions, expected", [
+    ({}, "the recorder rec does not subscribe to /lapd/supervisor/state yet"),
+    ({t: ["rec"] for t in RECORDED_AT_START if t != "/lapd/ccd/layer_height"},
+     "the recorder rec does not subscribe to /lapd/ccd/layer_height yet"),
+    ({t: ["other", "rec"] for t in RECORDED_AT_START}, ""),
+])
+def test_not_recorded_names_the_first_topic_the_recorder_lacks(subscriptions, expected):
+    assert not_recorded("rec", lambda topic: subscriptions.get(topic, [])) == expected
+    assert not_recorded("", lambda topic: []) == ""  # no recorder required
 
 
 def test_no_proposal_ever_in_deposit_faults():

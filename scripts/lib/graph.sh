@@ -117,6 +117,9 @@ prepare_run() {
 # The recorder is not one of the graph's nodes: it starts before them and stops after them
 # (on an EXIT trap), so the bag holds the whole run, shutdown included.
 REC_PID=""
+# The supervisor refuses a start until this node subscribes to the run's topics
+# (its recorder_node parameter): no run starts before its bag listens.
+RECORDER_NODE=lapd_recorder
 REC_DIED=""  # "pid N, exit code C" once the recorder is found dead (not stopped by us)
 start_recorder() {
     local rec_args=(-p "output_dir:=${out}/bag")
@@ -318,6 +321,18 @@ wait_for_nodes() {  # wait_for_nodes [TOPIC...]: every node started so far is in
             kill "$WAIT_PID" 2>/dev/null || true
             wait "$WAIT_PID" 2>/dev/null || true
             WAIT_PID=""
+            if [ "$dead" = "$END_NODE" ]; then
+                # A real cell's run may start and end before this look at the graph does (the
+                # supervisor's start interlock, the recorder included, does not wait for it):
+                # the END_NODE's verdict, DONE or FAULT, is the run's result.
+                reap_end_node
+                if [ "$END_RC" -eq 0 ] || [ "$END_RC" -eq 3 ]; then
+                    echo "lapd: the run ended (${END_NODE} exit code ${END_RC}) before the graph check did"
+                    finish "$END_RC"
+                fi
+                echo "lapd: ${dead} exited with code ${END_RC} while the graph was coming up; see ${out}/logs/${dead}.log" >&2
+                finish 10
+            fi
             echo "lapd: ${dead} exited while the graph was coming up; see ${out}/logs/${dead}.log" >&2
             finish 10
         fi
@@ -389,6 +404,13 @@ on_signal() {
 # The node whose exit ends the run, with the run's result as its exit code: the run monitor
 # (identify_cell.sh: the experiment's input sequence).
 END_NODE=monitor
+END_RC=""
+reap_end_node() {  # the exited END_NODE's exit code into END_RC; it is no longer a node to stop
+    END_RC=0
+    wait "${PIDS[$END_NODE]}" || END_RC=$?
+    unset "PIDS[$END_NODE]"
+    ORDER=("${ORDER[@]/$END_NODE}")
+}
 # Wait until the END_NODE reports the track done (its exit code), a node dies, or the timeout.
 wait_for_track() {
     local start=$SECONDS name pid rc
@@ -400,10 +422,8 @@ wait_for_track() {
             return 12
         fi
         if ! alive "${PIDS[$END_NODE]}"; then
-            rc=0; wait "${PIDS[$END_NODE]}" || rc=$?
-            unset "PIDS[$END_NODE]"
-            ORDER=("${ORDER[@]/$END_NODE}")
-            return "$rc"
+            reap_end_node
+            return "$END_RC"
         fi
         for name in "${ORDER[@]}"; do
             # The END_NODE's exit is the track's end, handled above: had it exited between that

@@ -315,6 +315,7 @@ class Supervisor:
         self._plan_time: float | None = None
         self._nmpc_alive = True
         self._nmpc_connected = True
+        self._not_recorded = ""  # what the run's recorder does not yet listen to ('' = all of it)
         self._idle_since: float | None = None
         self._state_since: float | None = None
         self._last_time: float | None = None
@@ -613,6 +614,11 @@ class Supervisor:
         interlock needs it (default True: a caller without that knowledge is not blocked)."""
         self._nmpc_connected = bool(connected)
 
+    def set_recording(self, not_recorded: str) -> None:
+        """What the run's recorder does not yet subscribe to, in words ('' = it listens to all of
+        it, or no recorder is required); the start interlock refuses while it is not ''."""
+        self._not_recorded = str(not_recorded)
+
     # ---------------------------------------------------------------- requests
     def start(self, now_s: float) -> tuple[bool, str]:
         """IDLE or DONE -> RUN_UP.  Returns (accepted, message)."""
@@ -638,6 +644,10 @@ class Supervisor:
         # a second or more on a loaded machine), so wait for it here.
         if self.config.require_plans and not self._nmpc_connected:
             return False, "start refused: the NMPC's plan topic is not connected yet"
+        # A run that starts before the recorder listens has a bag without its start: messages
+        # published before a reader matches are not delivered to it.
+        if self._not_recorded:
+            return False, f"start refused: {self._not_recorded}"
         self._proposal = None
         self._proposal_time = None
         self._laser_on_time = self._laser_on_position_m = self._laser_off_position_m = None

@@ -11,8 +11,8 @@ Parameters (validated at start; a bad one stops the node with a message naming i
 each is described by its setting, which is also the parameter's description):
 ``scenario_file``, ``params_file`` (:class:`~lapd_msgs_py.node_params.RunFiles`),
 ``lockstep``, ``realtime_priority`` (:class:`~lapd_msgs_py.node_params.ProcessSettings`),
-``auto_start``, ``watchdog_rate_hz``, ``ignition_timeout_s``, ``ignition_margin``
-(:class:`SupervisorNodeSettings`) and the timeouts and limits of
+``auto_start``, ``recorder_node``, ``watchdog_rate_hz``, ``ignition_timeout_s``,
+``ignition_margin`` (:class:`SupervisorNodeSettings`) and the timeouts and limits of
 :class:`~lapd_supervisor.state_machine.SupervisorConfig` (the two-level sensor policy
 ``sensor_timeout_s`` / ``sensor_trip_*``, ``run_out_m``, ...).
 In real time ``/diagnostics`` also carries the loop latency
@@ -78,6 +78,7 @@ from lapd_msgs_py.node_params import (
 from lapd_msgs_py.process_watch import ProcessWatch
 from lapd_supervisor.build_runner import BuildRunner, BuildSettings
 from lapd_supervisor.loop_latency import LoopLatency
+from lapd_supervisor.recording import not_recorded
 from lapd_supervisor.state_machine import (
     SAFE_COMMAND,
     SENSOR_WORDS,
@@ -105,7 +106,9 @@ SWITCH_MARGIN_S = 1e-4
 #: 2-core VM a healthy NMPC missed its 0.1 s lease by more than 15 ms under load (a real-time
 #: run with the live bridge faulted), so a killed NMPC is seen after about 0.2-0.25 s.
 NMPC_LOST_CONFIRM_S = 0.1
-
+#: How often the start interlock looks up the recorder's subscriptions in the graph [s] (IDLE
+#: only, until it listens to all of them).
+RECORDER_CHECK_PERIOD_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -113,6 +116,9 @@ class SupervisorNodeSettings:
     """The supervisor node's own parameters."""
 
     auto_start: bool = setting(False, doc="start the track once all three sensors have been seen")
+    recorder_node: str = setting(
+        "", doc="the node recording the run (the launch scripts: lapd_recorder): a start is refused until it "
+                "subscribes to the supervisor's outputs, the sensors and the proposals ('' = no recorder required)")
     # 125 Hz: a lost sensor is seen within sensor_timeout_s + 8 ms (40 + 8 < 50 ms) without the
     # CPU a faster timer takes from the control loop on a 2-core machine.  At least 50 Hz: the
     # watchdog period adds to every trip limit (0.13 s + 20 ms = 150 ms).
@@ -182,6 +188,7 @@ class SupervisorNode(Node):
         files = declare_run_parameters(self, ("scenario_file", "params_file", "build_file"))
         own = declare_settings(self, SupervisorNodeSettings)
         self._auto_start, self._rate_hz = own["auto_start"], own["watchdog_rate_hz"]
+        self._recorder_node = own["recorder_node"]
         self._lockstep = declare_lockstep(self)
         self.realtime_priority = declare_realtime_priority(self)
         refuse_sim_time_in_real_time(self, self._lockstep)
@@ -275,6 +282,8 @@ class SupervisorNode(Node):
         self._next_liveness_s = 0.0
         self._auto_started = False
         self._auto_start_refusal = ""
+        self._not_recorded = f"the recorder {self._recorder_node} is not checked yet" if self._recorder_node else ""
+        self._next_recorder_check_s = -math.inf
         self._bad_messages = 0
         self._rogue_seen = False
         self._rogue_count = 0
@@ -334,6 +343,7 @@ class SupervisorNode(Node):
         return True
     def start(self, now_s: float) -> tuple[bool, str]:
         """The start request: the track's; in a build the build's, at ``build_start_layer`` (read now)."""
+        self._check_recorder()
         if not isinstance(self.sequencer, BuildRunner):
             return self.supervisor.start(now_s)
         layer = int(self.get_parameter("build_start_layer").value)
@@ -417,12 +427,31 @@ class SupervisorNode(Node):
             else:
                 self.get_logger().info(text)
 
+    def _check_recorder(self) -> None:
+        """The start interlock's view of the recorder: looked up in the graph (and our writers'
+        matches) every RECORDER_CHECK_PERIOD_S until it gets all of
+        lapd_supervisor.recording.RECORDED_AT_START (then for good: a recorder that dies ends
+        the launch)."""
+        wall = time.monotonic()
+        if not self._not_recorded or wall < self._next_recorder_check_s:
+            return
+        self._next_recorder_check_s = wall + RECORDER_CHECK_PERIOD_S
+        own = {topics.SUPERVISOR_STATE_TOPIC: self._state_pub, topics.LASER_ENABLE_TOPIC: self._enable_pub,
+               topics.POWER_CMD_TOPIC: self._power_pub, topics.SPEED_CMD_TOPIC: self._speed_pub}
+        self._not_recorded = not_recorded(
+            self._recorder_node, lambda topic: [i.node_name for i in self.get_subscriptions_info_by_topic(topic)],
+            lambda topic: own[topic].get_subscription_count() if topic in own else None)
+        self.supervisor.set_recording(self._not_recorded)
+        if not self._not_recorded:
+            self.get_logger().info(f"recorder {self._recorder_node} subscribes to the run's topics")
+
     def _try_auto_start(self, now: float) -> bool:
         """Start the track if auto_start is pending and the start interlock passes; True once started."""
         sup = self.supervisor
         if sup.state in (State.IDLE, State.DONE):
             # matched in DDS, not only present in the graph (see the start interlock)
             sup.set_nmpc_connected(self._plan_sub.get_publisher_count() > 0)
+            self._check_recorder()
         if self._auto_start and not self._auto_started and sup.state is State.IDLE and sup.sensors_seen():
             ok, message = self.start(now)
             if ok:
