@@ -554,6 +554,12 @@ def test_fault_matrix_rogue_publisher_in_idle(tmp_path, probe):
     lines: list[str] = []
     try:
         pids = read_until(proc, lines, lambda p: any("waiting for the start service" in line for line in lines))
+        # The probe measures from its own DDS participant, which must know the supervisor's first
+        # (its latched IDLE and laser off here) and, by the same discovery, be known to it: in a
+        # CI run the two had not discovered each other 1 s after the launch was ready, so the
+        # supervisor's graph never showed the rogue and the probe saw no FAULT or laser off.
+        assert probe.first("state", 0.0, lambda s: s == "IDLE", timeout_s=30.0) is not None, "".join(lines)
+        assert probe.first("enable", 0.0, lambda on: not on, timeout_s=30.0) is not None, "".join(lines)
         time.sleep(1.0)
         created, first = probe.rogue(1.0)
         fault = probe.first("state", created, lambda s: s == "FAULT")
@@ -572,6 +578,9 @@ def test_fault_matrix_rogue_publisher_in_idle(tmp_path, probe):
     record("rogue actuator publisher in IDLE (laser off re-asserted after its first message)",
            (off - first) * 1e3, BOUND_LOSS_MS)
     assert (fault - created) * 1e3 <= BOUND_LOSS_MS and (off - first) * 1e3 <= BOUND_LOSS_MS
+    # The rogue is named in the log, also when the stand-in cell matched it before the
+    # supervisor's graph showed it and obeyed it first (a CI run: 5000 W, the pyrometer at
+    # 3622 K, an over-temperature FAULT before the supervisor saw the second publisher).
     assert "another publisher of" in (run / "logs" / "supervisor.log").read_text()
     assert not wait_gone(pids, within_s=5.0)
     assert_bag_readable(run / "bag")

@@ -283,6 +283,33 @@ def test_a_start_waits_for_the_recorder(graph, tmp_path):
     assert rc == 0, _log_text(log)
 
 
+def test_a_rogue_publisher_is_named_also_after_another_fault(graph, tmp_path):
+    """A cell that obeyed a second actuator publisher before the supervisor's graph showed it
+    may fault on the consequence first (an over-temperature); the rogue is named all the same."""
+    from std_srvs.srv import Trigger
+
+    cell = graph
+    proc, log = _supervisor(tmp_path)
+    try:
+        cell.wait_for(lambda r: r["state"], 10.0, "the supervisor to come up")
+        client = cell.create_client(Trigger, topics.ABORT_SERVICE)
+        assert client.wait_for_service(timeout_sec=10.0)
+        future = client.call_async(Trigger.Request())
+        cell.wait_for(lambda r: future.done() and r["state"][-1][1] == "FAULT", 10.0, "FAULT after the abort")
+        rogue = cell.create_publisher(Bool, topics.LASER_ENABLE_TOPIC, qos.latched_qos())
+        deadline = time.monotonic() + 5.0
+        while "another publisher of" not in _log_text(log) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        text = _log_text(log)
+        assert "another publisher of /lapd/laser/enable (/fake_cell)" in text, text
+        assert "(in FAULT already: abort requested)" in text, text
+        cell.destroy_publisher(rogue)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=10)
+    assert rc == 0, _log_text(log)
+
+
 def test_sigterm_in_deposit_switches_laser_off(graph, tmp_path):
     cell = graph
     proc, log = _supervisor(tmp_path, "auto_start:=true")

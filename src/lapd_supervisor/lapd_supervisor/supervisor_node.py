@@ -660,9 +660,13 @@ class SupervisorNode(Node):
                             for i in self.get_publishers_info_by_topic(t) if (i.node_name, i.node_namespace) != me})
             self._rogue_seen = True
             self._rogue_count += 1
-            self.supervisor.fault(self._now(), f"another publisher of {', '.join(foreign)} "
-                                               f"({', '.join(names) or 'a node named like this one'}): "
-                                               "the supervisor must be the only one")
+            reason = (f"another publisher of {', '.join(foreign)} ({', '.join(names) or 'a node named like this one'}): "
+                      "the supervisor must be the only one")
+            if self.supervisor.state is State.FAULT:
+                # A cell that matched the rogue before our graph showed it may already have obeyed
+                # it (an over-temperature FAULT first, say): the rogue is named all the same.
+                self.get_logger().error(f"{reason} (in FAULT already: {self.supervisor.fault_reason})")
+            self.supervisor.fault(self._now(), reason)
         self._tick(assert_all=True)
         return True
 
