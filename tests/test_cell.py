@@ -66,6 +66,28 @@ def test_stage_segments_do_not_move_it():
     assert stage.position_m == 1e-3 and stage.velocity_m_per_s == 0.0
 
 
+@pytest.mark.parametrize("v0, cmd", [(5e-3, 3.8e-3), (2e-3, 10e-3), (5e-3, 5e-3), (0.0, 5e-3)])
+def test_stage_motion_is_the_pool_ride_of_advance(v0, cmd):
+    """Stage.motion moves the stage as advance does and splits the interval into the pieces a
+    pool rides on: back to back, no accelerating piece longer than the plant step, at the mean
+    speed of each (their distances sum to the stage's travel), split at each break."""
+    moved, ride = Stage(0.0, 0.5), Stage(0.0, 0.5)
+    moved.velocity_m_per_s = ride.velocity_m_per_s = v0
+    dt, max_piece = 6.25e-3, 1e-3
+    moved.advance(dt, cmd)
+    pieces = ride.motion(dt, cmd, max_piece, breaks_s=[2.5e-3])
+    assert (ride.position_m, ride.velocity_m_per_s) == (moved.position_m, moved.velocity_m_per_s)
+    starts = [start for start, _, _ in pieces]
+    np.testing.assert_allclose(starts[1:], np.cumsum([d for _, d, _ in pieces])[:-1], atol=1e-15)
+    assert sum(d for _, d, _ in pieces) == pytest.approx(dt, abs=1e-15)
+    assert sum(d * v for _, d, v in pieces) == pytest.approx(moved.position_m, abs=1e-15)
+    assert any(start == pytest.approx(2.5e-3, abs=1e-15) for start in starts)
+    ramp_s = abs(cmd - v0) / 0.5
+    for start, duration, _ in pieces:
+        if start < ramp_s - 1e-12:  # accelerating
+            assert duration <= max_piece + 1e-15
+
+
 # --------------------------------------------------------------------------- cell
 
 

@@ -158,7 +158,7 @@ def faults(log: str) -> list[str]:
 def test_controllers_close_the_loop_on_a_cell_that_speaks_only_the_contract(tmp_path):
     """The example driver, cold, 250/125/125 Hz, 0.1 m/s^2, eta 10 % above Table 1, against the
     controllers' defaults: the track completes with the paper's errors and the laser on only over
-    [0, L] (to one pyrometer sample's travel; late at the start to one stage sample's)."""
+    [0, L] (early to one pyrometer sample's travel, late to one stage sample's)."""
     report = tmp_path / "cell.json"
     driver = example_driver(report)
     try:
@@ -182,8 +182,12 @@ def test_controllers_close_the_loop_on_a_cell_that_speaks_only_the_contract(tmp_
     # (0.04 mm), the sensor the supervisor switches on, and 0.01 mm (2 ms) more; the driver obeys
     # after its own wake-up at the normal priority beside the controllers (0.7-6.5 ms late in
     # issue 10's ten runs, 8 ms once in CI, 0.040 mm: one pyrometer sample's travel was too tight).
+    # Late at the stop point: within one stage sample's travel too (the supervisor switched at
+    # the predicted crossing, its log says s = 50.0009 mm, and a run of this test saw the driver obey
+    # 4.7 ms later, 0.0247 mm, more than one pyrometer sample's 0.021 mm).
     stage_travel = v_on / data["rates_hz"]["stage"]
-    assert -travel[0] <= on <= stage_travel + 0.01 and TRACK_MM - 0.01 <= off <= TRACK_MM + travel[1]
+    stage_travel_off = v_off / data["rates_hz"]["stage"]
+    assert -travel[0] <= on <= stage_travel + 0.01 and TRACK_MM - 0.01 <= off <= TRACK_MM + stage_travel_off
     assert data["final_position_mm"] > TRACK_MM + 2.0  # the run-out, then to rest
     assert_all_gone(started_pids(result.stdout))
 

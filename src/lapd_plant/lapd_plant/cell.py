@@ -137,6 +137,38 @@ class Stage:
             self.velocity_m_per_s = v1
         return segs
 
+    def motion(self, dt_s: float, speed_cmd_m_per_s: float, max_piece_s: float,
+               breaks_s: tuple[float, ...] | list[float] = (),
+               start_s: float = 0.0) -> list[tuple[float, float, float]]:
+        """Move for ``dt_s`` like :meth:`advance`; return how a melt pool rides along:
+        ``[(start, duration, mean speed), ...]`` [s, s, m/s], starts counted from ``start_s``.
+
+        Pieces of an accelerating segment are no longer than ``max_piece_s`` (the plant's RK4
+        step), each at its mean velocity (exact for the distance); pieces also end at each
+        time of ``breaks_s`` (on the clock of ``start_s``: a laser switch).  The one
+        integration of a pool on this stage, for the cell and for ``lapd-sim`` alike.  The
+        times are summed on the caller's clock: the NMPC's plan near the corners of a
+        temperature profile turns a 1e-10 K difference of the pool into a 10 % change of the
+        offset-free controller's 1 um height error, so the cell keeps its arithmetic.
+        """
+        pieces = []
+        t = float(start_s)
+        breaks = sorted(breaks_s)
+        for duration, v0, v1 in self.advance(dt_s, speed_cmd_m_per_s):
+            seg_start, seg_end = t, t + duration
+            accel = (v1 - v0) / duration if duration > 0.0 else 0.0
+            while t < seg_end - _EPS:
+                nxt = seg_end
+                upcoming = [b for b in breaks if b > t + _EPS]
+                if upcoming:
+                    nxt = min(nxt, upcoming[0])
+                if accel != 0.0:
+                    nxt = min(nxt, t + max_piece_s)
+                pieces.append((t, nxt - t, max(v0 + accel * (0.5 * (t + nxt) - seg_start), 0.0)))
+                t = nxt
+            t = seg_end
+        return pieces
+
 
 # --------------------------------------------------------------------------- sensors
 
@@ -458,22 +490,10 @@ class Cell:
             self._laser_cmd = bool(laser_on)
             self._laser_events.append((t0 + self.config.laser_response_s, self._laser_cmd))
         self._apply_laser_events(t0)
-        max_piece = self.plant.max_step_s
-        t = t0
-        for duration, v0, v1 in self.stage.advance(dt, cmd):
-            seg_start, seg_end = t, t + duration
-            accel = (v1 - v0) / duration if duration > 0.0 else 0.0
-            while t < seg_end - _EPS:
-                self._apply_laser_events(t)
-                nxt = seg_end
-                if self._laser_events and self._laser_events[0][0] > t + _EPS:
-                    nxt = min(nxt, self._laser_events[0][0])
-                if accel != 0.0:
-                    nxt = min(nxt, t + max_piece)
-                mean_v = v0 + accel * (0.5 * (t + nxt) - seg_start)
-                self.plant.advance(power, max(mean_v, 0.0), nxt - t, laser_on=self._laser_on)
-                t = nxt
-            t = seg_end
+        switches = [when for when, _ in self._laser_events]
+        for start, duration, mean_speed in self.stage.motion(dt, cmd, self.plant.max_step_s, switches, start_s=t0):
+            self._apply_laser_events(start)
+            self.plant.advance(power, mean_speed, duration, laser_on=self._laser_on)
         self._time = t0 + dt
         self._apply_laser_events(self._time)
         if not self._at_start and self.stage.position_m >= -START_TOLERANCE_M:

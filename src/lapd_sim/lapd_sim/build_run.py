@@ -40,7 +40,7 @@ from lapd_nmpc.nominal_mpc import NominalMPC
 from lapd_plant.part_heat import PartHeat, PartHeatConfig
 from lapd_plant.simulated_plant import plant_from_scenario
 from lapd_sim.case_study import write_run
-from lapd_sim.closed_loop import run_closed_loop, run_track
+from lapd_sim.closed_loop import STAGE_ACCELERATION_M_PER_S2, run_closed_loop, run_track
 from lapd_sim.figures import write_wall_figure
 from lapd_sim.metrics import Trace, compute_metrics, write_metrics_json, write_trace_csv
 
@@ -81,7 +81,8 @@ class BuildResult:
 
 
 def run_build(build: Build, params: ModelParameters, controller: ControllerConfig, mode: str = "tube",
-              part_heat: PartHeatConfig | None = None) -> BuildResult:
+              part_heat: PartHeatConfig | None = None,
+              stage_acceleration_m_per_s2: float | None = None) -> BuildResult:
     """Deposit every layer of ``build`` in closed loop (module docstring).
 
     Parameters
@@ -94,6 +95,8 @@ def run_build(build: Build, params: ModelParameters, controller: ControllerConfi
         A :data:`~lapd_ancillary.tube_loop.MODES` controller mode.
     part_heat : PartHeatConfig, optional
         The part's lumped heat (``cell.yaml`` ``part_heat``; default: its defaults).
+    stage_acceleration_m_per_s2 : float, optional
+        The stage's acceleration limit [m/s^2] (``cell.yaml``; default the simulated cell's).
     """
     scenario = build.scenario
     mpc = NominalMPC(params, controller.nmpc)
@@ -118,7 +121,9 @@ def run_build(build: Build, params: ModelParameters, controller: ControllerConfi
         solves, failures = len(mpc.statistics.solve_times_s), mpc.statistics.failures
         part_start, time_start = part.temperature_K, plant.time_s
         started = time.perf_counter()
-        trace = run_track(loop, mpc, plant, layer_scenario, controller.sample_step_m).trace()
+        trace = run_track(loop, mpc, plant, layer_scenario, controller.sample_step_m,
+                          STAGE_ACCELERATION_M_PER_S2 if stage_acceleration_m_per_s2 is None
+                          else stage_acceleration_m_per_s2).trace()
         wall = time.perf_counter() - started
         history.append((plant.time_s, part.temperature_K))
         runs.append(LayerRun(layer.index, layer.reversed, trace, part_start, part.temperature_K,
@@ -216,7 +221,8 @@ _TABLE_KEYS = ("max_abs_height_error_mm", "mean_abs_temperature_error_K")
 
 
 def run_build_table(build: Build, params: ModelParameters, controller: ControllerConfig, out_dir: str | Path,
-                    part_heat: PartHeatConfig | None = None, modes: Sequence[str] = TABLE_MODES) -> dict[str, Any]:
+                    part_heat: PartHeatConfig | None = None, modes: Sequence[str] = TABLE_MODES,
+                    stage_acceleration_m_per_s2: float | None = None) -> dict[str, Any]:
     """Each controller on the build and on its single track: one table, every layer.
 
     For each mode: the single track (the build's first layer as a scenario, the
@@ -237,9 +243,10 @@ def run_build_table(build: Build, params: ModelParameters, controller: Controlle
     out = Path(out_dir)
     summary: dict[str, Any] = {"build": build.name, "modes": {}, "checks": {}}
     for mode in modes:
-        single = run_closed_loop(build.scenario, params, controller, mode)
+        single = run_closed_loop(build.scenario, params, controller, mode,
+                                 stage_acceleration_m_per_s2=stage_acceleration_m_per_s2)
         write_run(single, out / mode / "single", f"{mode} MPC, single track")
-        result = run_build(build, params, controller, mode, part_heat)
+        result = run_build(build, params, controller, mode, part_heat, stage_acceleration_m_per_s2)
         write_build(result, out / mode / "build", f"{build.name}: {mode} MPC")
         layers = []
         for entry in result.metrics["layers"]:

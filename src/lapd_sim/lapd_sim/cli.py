@@ -47,7 +47,8 @@ def _parser() -> argparse.ArgumentParser:
                         help="with --build: the paper's tube MPC and the offset-free one, each on the build and on "
                              "its single track, one table over every layer (into --out DIR)")
     parser.add_argument("--cell", type=Path, metavar="FILE",
-                        help="cell settings whose part_heat the build's plant uses (default cell.yaml)")
+                        help="cell settings of the offline cell: its stage's acceleration limit and, in a "
+                             "build, its part_heat (default cell.yaml)")
     parser.add_argument("--case-study", type=Path, metavar="DIR",
                         help="run the paper's comparisons into DIR and print the table")
     parser.add_argument("--offset-free-benchmark", type=Path, metavar="DIR",
@@ -129,7 +130,9 @@ def main(argv: list[str] | None = None) -> int:
             print(format_table(summary))
             print(f"\nwrote runs, figures and case_study.json to {args.case_study}")
             return 0 if all(summary["checks"].values()) else 1
-        result = run_closed_loop(scenario, params, controller, args.controller)
+        cell = load_cell_config(args.cell or config_dir() / "cell.yaml")
+        result = run_closed_loop(scenario, params, controller, args.controller,
+                                 stage_acceleration_m_per_s2=cell.max_acceleration_m_per_s2)
     except (ConfigError, StabilityConditionError) as exc:
         return _refuse(exc)
     _warn_infeasible(result.warnings)
@@ -147,13 +150,15 @@ def _run_build(args: argparse.Namespace) -> int:
         controller = _controller(args)
         cell = load_cell_config(args.cell or config_dir() / "cell.yaml")
         if args.build_table:
-            summary = run_build_table(build, params, controller, args.out, cell.part_heat)
+            summary = run_build_table(build, params, controller, args.out, cell.part_heat,
+                                      stage_acceleration_m_per_s2=cell.max_acceleration_m_per_s2)
             print(f"{build.name}: {len(build.layers)} layers, direction {build.direction}, dwell {build.dwell_s:g} s "
                   f"(metrics over s >= {build.scenario.metrics_skip_m * 1e3:g} mm of every layer):\n")
             print(format_build_table(summary))
             print(f"\nwrote {args.out}/build_table.json and each controller's single track and build")
             return 0 if all(summary["checks"].values()) else 1
-        result = run_build(build, params, controller, args.controller, cell.part_heat)
+        result = run_build(build, params, controller, args.controller, cell.part_heat,
+                           cell.max_acceleration_m_per_s2)
     except (ConfigError, StabilityConditionError) as exc:
         return _refuse(exc)
     _warn_infeasible(result.warnings)

@@ -9,9 +9,13 @@ applies the ancillary law (tube mode) or the nominal input alone (nominal
 mode, the paper's "non-tube MPC"); in offset-free mode the loop's drift
 estimator corrects the model the NMPC and the ancillary law use.  A plan request is answered here by a
 direct call of the NMPC, and the input is held while the stage travels
-``delta s``, which the plant integrates in time (``delta s / v`` seconds, RK4
-steps of at most 1 ms).  The lockstep graph waits for every plan in the same
-way, so the two give the same numbers.
+``delta s``.  The stage is the simulated cell's (:class:`lapd_plant.cell.Stage`: the speed
+command followed under the cell's acceleration limit, 0.5 m/s^2 by default), at the run-up
+speed as the track starts; the plant integrates the pool riding on it
+(:meth:`~lapd_plant.cell.Stage.motion`, RK4 steps of at most 1 ms), and each sample is
+taken when the stage has travelled ``delta s``
+(:func:`~lapd_plant.cell.lockstep_step_duration`), as the lockstep plant does.  The
+lockstep graph waits for every plan in the same way, so the two give the same numbers.
 """
 
 from __future__ import annotations
@@ -29,10 +33,14 @@ from lapd_model.parameters import ModelParameters
 from lapd_model.sampling import Measurement
 from lapd_model.scenario import Scenario
 from lapd_nmpc.nominal_mpc import NominalMPC
+from lapd_plant.cell import CellConfig, Stage, default_lockstep_max_dt_s, lockstep_step_duration
 from lapd_plant.simulated_plant import SimulatedPlant, plant_from_scenario
 from lapd_sim.metrics import Trace, compute_metrics, ignition_metrics, time_summary_ms
 
-__all__ = ["RunResult", "TraceRecorder", "run_closed_loop", "run_track"]
+__all__ = ["STAGE_ACCELERATION_M_PER_S2", "RunResult", "TraceRecorder", "run_closed_loop", "run_track"]
+
+#: The stage's acceleration limit of ``lapd-sim`` [m/s^2]: the simulated cell's default.
+STAGE_ACCELERATION_M_PER_S2 = CellConfig().max_acceleration_m_per_s2
 
 
 @dataclass
@@ -68,6 +76,7 @@ def run_closed_loop(
     controller: ControllerConfig,
     mode: str = "tube",
     planner: Any = None,
+    stage_acceleration_m_per_s2: float | None = None,
 ) -> RunResult:
     """Run one track of a scenario in closed loop.
 
@@ -86,6 +95,9 @@ def run_closed_loop(
         What answers the plan requests, with the interface of :class:`NominalMPC`
         (``answer``, ``statistics``, ``tightened_box``); default ``NominalMPC(params,
         controller.nmpc)``.  The benchmark passes outside references (do-mpc) here.
+    stage_acceleration_m_per_s2 : float, optional
+        The stage's acceleration limit [m/s^2] (a cell file's ``max_acceleration_m_per_s2``;
+        default :data:`STAGE_ACCELERATION_M_PER_S2`, the simulated cell's).
     """
     nmpc_config = controller.nmpc
     mpc = planner if planner is not None else NominalMPC(params, nmpc_config)
@@ -97,7 +109,9 @@ def run_closed_loop(
     actuator = InputBox.actuator(params)
 
     started = time.perf_counter()
-    trace = run_track(loop, mpc, plant, scenario, controller.sample_step_m).trace()
+    trace = run_track(loop, mpc, plant, scenario, controller.sample_step_m,
+                      STAGE_ACCELERATION_M_PER_S2 if stage_acceleration_m_per_s2 is None
+                      else stage_acceleration_m_per_s2).trace()
     wall = time.perf_counter() - started
     metrics = compute_metrics(
         trace, scenario.metrics_skip_m, actuator, mpc.statistics.solve_times_s,
@@ -123,27 +137,34 @@ def run_closed_loop(
 
 
 def run_track(loop: TubeLoop, mpc: NominalMPC, plant: SimulatedPlant, scenario: Scenario,
-              sample_step_m: float) -> TraceRecorder:
+              sample_step_m: float,
+              stage_acceleration_m_per_s2: float = STAGE_ACCELERATION_M_PER_S2) -> TraceRecorder:
     """Deposit one track, s = 0 to the scenario's length, from the plant's present state.
 
-    The plant is sampled every ``sample_step_m`` [m]; each sample is one call of
-    ``loop``, whose plan requests ``mpc`` answers at once; the input is held
-    while the stage travels to the next sample.  Returns the rows of the
-    samples answered under a plan.
+    The plant is sampled every ``sample_step_m`` [m] of stage travel; each sample is one call
+    of ``loop``, whose plan requests ``mpc`` answers at once; the input is held while the
+    stage, under its acceleration limit [m/s^2], travels to the next sample.  Returns the
+    rows of the samples answered under a plan.
     """
     samples = int(math.floor(scenario.track_length_m / sample_step_m + 1e-9)) + 1
-    speed = scenario.initial_speed_m_per_s
+    # The cell's stage, at the start point at the run-up speed (the supervisor's run-up reaches
+    # it millimetres before s = 0).
+    stage = Stage(0.0, stage_acceleration_m_per_s2)
+    stage.velocity_m_per_s = scenario.initial_speed_m_per_s
+    longest_step_s = default_lockstep_max_dt_s(sample_step_m, plant.params.speed_min_m_per_s)
     recorder = TraceRecorder()
     for i in range(samples):
         height, temperature = plant.measure()
-        measurement = Measurement(plant.time_s, i * sample_step_m, speed, height, temperature)
+        measurement = Measurement(plant.time_s, i * sample_step_m, stage.velocity_m_per_s, height, temperature)
         answer = _answer(loop, loop.step(measurement), mpc, scenario)
         if answer.row is not None:  # with the true plant's scales where the plant is (they may move)
             true_m, true_q = scenario.plant_scales_at(plant.track_position_m)
             recorder.add(**answer.row, eta_m_scale_true=true_m, eta_q_scale_true=true_q)
-        speed = answer.speed_m_per_s
         if i + 1 < samples:
-            plant.advance(answer.power_W, speed, sample_step_m / speed)
+            speed = answer.speed_m_per_s
+            duration = lockstep_step_duration(stage, speed, sample_step_m, longest_step_s)
+            for _, piece_s, mean_speed in stage.motion(duration, speed, plant.max_step_s, start_s=plant.time_s):
+                plant.advance(answer.power_W, mean_speed, piece_s)
     return recorder
 
 

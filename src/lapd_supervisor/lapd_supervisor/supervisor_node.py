@@ -660,8 +660,8 @@ class SupervisorNode(Node):
                             for i in self.get_publishers_info_by_topic(t) if (i.node_name, i.node_namespace) != me})
             self._rogue_seen = True
             self._rogue_count += 1
-            reason = (f"another publisher of {', '.join(foreign)} ({', '.join(names) or 'a node named like this one'}): "
-                      "the supervisor must be the only one")
+            who = ", ".join(names) or "a node named like this one"
+            reason = f"another publisher of {', '.join(foreign)} ({who}): the supervisor must be the only one"
             if self.supervisor.state is State.FAULT:
                 # A cell that matched the rogue before our graph showed it may already have obeyed
                 # it (an over-temperature FAULT first, say): the rogue is named all the same.
