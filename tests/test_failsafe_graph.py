@@ -580,7 +580,7 @@ def test_fault_matrix_rogue_publisher_in_idle(tmp_path, probe):
     assert (fault - created) * 1e3 <= BOUND_LOSS_MS and (off - first) * 1e3 <= BOUND_LOSS_MS
     # The rogue is named in the log, also when the stand-in cell matched it before the
     # supervisor's graph showed it and obeyed it first (a CI run: 5000 W, the pyrometer at
-    # 3622 K, an over-temperature FAULT before the supervisor saw the second publisher).
+    # 3622 K, an over-temperature FAULT while the supervisor did not know the second publisher).
     assert "another publisher of" in (run / "logs" / "supervisor.log").read_text()
     assert not wait_gone(pids, within_s=5.0)
     assert_bag_readable(run / "bag")

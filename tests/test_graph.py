@@ -177,7 +177,7 @@ def test_controllers_close_the_loop_on_a_cell_that_speaks_only_the_contract(tmp_
     [(on, off)] = data["laser_intervals_mm"]
     [(v_on, v_off)] = data["laser_speeds_mm_s"]
     travel = [v / data["rates_hz"]["pyrometer"] for v in (v_on, v_off)]
-    # Outside [0, L]: not beyond one pyrometer sample's travel at either end.  Late at the start
+    # Before s = 0: not beyond one pyrometer sample's travel.  Late at the start
     # (a bead a little short, never light outside the track): within one stage sample's travel
     # (0.04 mm), the sensor the supervisor switches on, and 0.01 mm (2 ms) more; the driver obeys
     # after its own wake-up at the normal priority beside the controllers (0.7-6.5 ms late in
