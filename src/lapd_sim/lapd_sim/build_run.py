@@ -40,7 +40,7 @@ from lapd_nmpc.nominal_mpc import NominalMPC
 from lapd_plant.part_heat import PartHeat, PartHeatConfig
 from lapd_plant.simulated_plant import plant_from_scenario
 from lapd_sim.case_study import write_run
-from lapd_sim.closed_loop import run_closed_loop, run_track
+from lapd_sim.closed_loop import STAGE_ACCELERATION_M_PER_S2, run_closed_loop, run_track
 from lapd_sim.figures import write_wall_figure
 from lapd_sim.metrics import Trace, compute_metrics, write_metrics_json, write_trace_csv
 
@@ -122,7 +122,8 @@ def run_build(build: Build, params: ModelParameters, controller: ControllerConfi
         part_start, time_start = part.temperature_K, plant.time_s
         started = time.perf_counter()
         trace = run_track(loop, mpc, plant, layer_scenario, controller.sample_step_m,
-                          stage_acceleration_m_per_s2).trace()
+                          STAGE_ACCELERATION_M_PER_S2 if stage_acceleration_m_per_s2 is None
+                          else stage_acceleration_m_per_s2).trace()
         wall = time.perf_counter() - started
         history.append((plant.time_s, part.temperature_K))
         runs.append(LayerRun(layer.index, layer.reversed, trace, part_start, part.temperature_K,

@@ -109,7 +109,9 @@ def run_closed_loop(
     actuator = InputBox.actuator(params)
 
     started = time.perf_counter()
-    trace = run_track(loop, mpc, plant, scenario, controller.sample_step_m, stage_acceleration_m_per_s2).trace()
+    trace = run_track(loop, mpc, plant, scenario, controller.sample_step_m,
+                      STAGE_ACCELERATION_M_PER_S2 if stage_acceleration_m_per_s2 is None
+                      else stage_acceleration_m_per_s2).trace()
     wall = time.perf_counter() - started
     metrics = compute_metrics(
         trace, scenario.metrics_skip_m, actuator, mpc.statistics.solve_times_s,
@@ -136,19 +138,18 @@ def run_closed_loop(
 
 def run_track(loop: TubeLoop, mpc: NominalMPC, plant: SimulatedPlant, scenario: Scenario,
               sample_step_m: float,
-              stage_acceleration_m_per_s2: float | None = None) -> TraceRecorder:
+              stage_acceleration_m_per_s2: float = STAGE_ACCELERATION_M_PER_S2) -> TraceRecorder:
     """Deposit one track, s = 0 to the scenario's length, from the plant's present state.
 
     The plant is sampled every ``sample_step_m`` [m] of stage travel; each sample is one call
     of ``loop``, whose plan requests ``mpc`` answers at once; the input is held while the
-    stage, under its acceleration limit [m/s^2; None: :data:`STAGE_ACCELERATION_M_PER_S2`],
-    travels to the next sample.  Returns the rows of the samples answered under a plan.
+    stage, under its acceleration limit [m/s^2], travels to the next sample.  Returns the
+    rows of the samples answered under a plan.
     """
     samples = int(math.floor(scenario.track_length_m / sample_step_m + 1e-9)) + 1
     # The cell's stage, at the start point at the run-up speed (the supervisor's run-up reaches
     # it millimetres before s = 0).
-    stage = Stage(0.0, STAGE_ACCELERATION_M_PER_S2 if stage_acceleration_m_per_s2 is None
-                  else stage_acceleration_m_per_s2)
+    stage = Stage(0.0, stage_acceleration_m_per_s2)
     stage.velocity_m_per_s = scenario.initial_speed_m_per_s
     longest_step_s = default_lockstep_max_dt_s(sample_step_m, plant.params.speed_min_m_per_s)
     recorder = TraceRecorder()
