@@ -12,8 +12,9 @@ import yaml
 from numpy.testing import assert_allclose
 
 from lapd_ancillary.tube_loop import load_controller_config
-from lapd_model.build import build_from_mapping, load_build
+from lapd_model.build import ReversedProfile, build_from_mapping, load_build
 from lapd_model.model import steady_state_temperature
+from lapd_model.reference import PiecewiseLinearProfile
 from lapd_model.validation import ConfigError
 from lapd_plant.cell import cell_config_from_mapping, load_cell_config
 from lapd_plant.part_heat import PartHeat, PartHeatConfig
@@ -59,6 +60,20 @@ def test_a_layer_that_runs_back_sees_the_reference_mirrored(wall_file):
     assert_allclose(back.height.slope(s), -np.asarray(forth.height.slope(length - s)), rtol=1e-12)
     assert_allclose(back.temperature.value(s), forth.temperature.value(length - s), rtol=1e-12)
     assert_allclose(build.layers[1].part_position_m(s), length - s)
+
+
+@pytest.mark.parametrize("s_m", [0.034, 0.050 - 0.016, np.nextafter(0.034, 0.0)])
+def test_a_layer_that_runs_back_takes_the_slope_ahead_at_a_corner(s_m):
+    """Running back from x = 50 mm, the corner at x = 16 mm (s = 34 mm) starts the part's
+    segment [12, 16] mm in the direction of travel: its slope, mirrored, also where rounding
+    puts s on either side of the corner."""
+    forth = PiecewiseLinearProfile([0.0, 0.012, 0.016, 0.030], [2050.0, 2050.0, 2150.0, 2150.0])
+    back = ReversedProfile(forth, 0.050)
+    assert back.slope(s_m) == pytest.approx(-25000.0)
+    assert back.slope(s_m, side="left") == 0.0
+    assert back.slope(0.034 - 1e-9) == 0.0 and back.slope(0.034 + 1e-9) == pytest.approx(-25000.0)
+    with pytest.raises(ValueError, match="side = 'ahead'"):
+        back.slope(s_m, side="ahead")
 
 
 def test_each_layer_its_own_reference(wall_data):

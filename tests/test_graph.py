@@ -79,7 +79,7 @@ def test_lockstep_graph_reproduces_lapd_sim(tmp_path, config_dir, scenario):
     print(f"lockstep graph wall time {wall:.1f} s")  # measured by bench.sh; reported, not asserted
 
 
-@pytest.mark.parametrize("scenario", ["paper_case_study", "drift"])
+@pytest.mark.parametrize("scenario", ["paper_case_study", "mixed_sign", "drift"])
 def test_lockstep_offset_free_graph_reproduces_lapd_sim(tmp_path, config_dir, scenario):
     """--controller offset-free in lockstep (shipped defaults, M = 8): every figure of the
     offset-free benchmark's row within 5 % of lapd-sim's, relative, no absolute floor on the
@@ -103,7 +103,7 @@ def test_lockstep_offset_free_graph_reproduces_lapd_sim(tmp_path, config_dir, sc
     figures[SCALE] = (scale_error_at(sim.trace, 5e-3), scale_error_at(trace, 5e-3, track))
     for key, (offline_value, graph_value) in figures.items():
         print(f"{scenario} {key}: lapd-sim {offline_value:.6g}, graph {graph_value:.6g}")
-        assert graph_close(offline_value, graph_value, key), \
+        assert graph_close(offline_value, graph_value), \
             f"{key}: graph {graph_value:.6g} vs lapd-sim {offline_value:.6g}"
     assert graph["mean_abs_temperature_error_K"] <= 1.0 and graph["tube_containment_fraction"] >= 0.99
     assert figures[SCALE][1] <= 0.02 or scenario == "drift"

@@ -6,6 +6,7 @@ from numpy.testing import assert_allclose
 
 from lapd_model.model import NOMINAL_DRIFT, ReferencePoint, time_derivatives
 from lapd_model.parameters import load_model_parameters
+from lapd_model.reference import PiecewiseLinearProfile, ReferencePair, SineProfile
 from lapd_model.stability import StabilityConditionError, terminal_constraint
 from lapd_model.validation import ConfigError
 from lapd_nmpc.config import NmpcConfig, nmpc_config_from_mapping
@@ -354,3 +355,18 @@ def test_failed_condensed_step_is_rescued(params):
     plan = mpc.plan(0.0, 0.8e-3, 2100.0, 880.0, 5e-3, sine_reference)
     assert plan.solved
     assert (mpc.statistics.rescues, mpc.statistics.rescued, mpc.statistics.failures) == (1, 1, 0)
+
+
+def test_a_plan_from_a_reference_corner_does_not_depend_on_rounding(params):
+    """A lockstep run reached the temperature corner at 12 mm as s0 = 11.999999999999998 mm,
+    lapd-sim as 12 mm, in the same state: the plans differed by 2.7 W (the first reference
+    point took the slope of the flat segment behind the corner), and with them the track's
+    max |e_H| by 7 %.  From either side of the corner the plan is now one plan."""
+    reference = ReferencePair(SineProfile(0.8e-3, 0.2e-3, 25e-3),
+                              PiecewiseLinearProfile([0.0, 0.012, 0.016, 0.030], [2050.0, 2050.0, 2150.0, 2150.0]))
+    state = (0.825066675803103e-3, 2050.5116576608266, 849.0, 4.81e-3)
+    at_corner = NominalMPC(params).plan(0.012, *state, reference.at)
+    rounded_below = NominalMPC(params).plan(0.011999999999999998, *state, reference.at)
+    assert at_corner.solved and rounded_below.solved
+    assert_allclose(rounded_below.power_W, at_corner.power_W, rtol=1e-9)
+    assert_allclose(rounded_below.speed_m_per_s, at_corner.speed_m_per_s, rtol=1e-9)

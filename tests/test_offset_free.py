@@ -388,6 +388,18 @@ def test_scale_schedules(value, s_mm, expected):
     assert_allclose([schedule.value(s * 1e-3) for s in s_mm], expected)
 
 
+def test_a_step_takes_effect_at_a_position_rounding_puts_just_before_it():
+    """A stage reaches the step at 10 mm as a sum of steps, on either side of it by rounding:
+    the step holds there either way, and 1 nm before it does not."""
+    schedule = scale_schedule_from_value({"type": "step", "initial": 1.0, "steps_mm": [[10.0, 0.9]]},
+                                         "plant.", "eta_q_scale")
+    assert schedule.value(np.nextafter(0.010, 0.0)) == 0.9 and schedule.value(0.010) == 0.9
+    assert schedule.value(0.010 - 1e-9) == 1.0
+    ramp = scale_schedule_from_value({"type": "ramp", "start_mm": 10.0, "end_mm": 30.0, "from": 1.0, "to": 1.2},
+                                     "plant.", "eta_q_scale")
+    assert ramp.value(np.nextafter(0.010, 0.0)) == 1.0 and ramp.value(np.nextafter(0.030, 0.0)) == pytest.approx(1.2)
+
+
 @pytest.mark.parametrize("value, message", [
     ({"type": "ramp", "start_mm": 10.0, "end_mm": 5.0, "from": 1.0, "to": 1.2},
      "plant.eta_q_scale.end_mm = 5.0: must be > start_mm = 10.0"),
@@ -511,11 +523,11 @@ def test_loop_estimator_freezes_past_the_stop_point(params):
     assert hot.filter is None and not estimator.filter.started
 
 
-def test_graph_comparison_is_relative_with_the_measured_floors_and_printed_side_by_side():
-    """The --graph check: 5 % of lapd-sim's figure, or the figure's floor where that is larger;
-    the table prints lapd-sim, graph and their relative difference for every figure."""
+def test_graph_comparison_is_relative_and_printed_side_by_side():
+    """The --graph check: within 5 % of lapd-sim's figure, relative, with no absolute floor
+    under small figures; the table prints lapd-sim, graph and their relative difference for
+    every figure."""
     from lapd_sim.offset_free_benchmark import (
-        GRAPH_FLOOR,
         SCALE,
         format_graph_comparison,
         graph_checks,
@@ -524,8 +536,11 @@ def test_graph_comparison_is_relative_with_the_measured_floors_and_printed_side_
     )
 
     H, T = "max_abs_height_error_mm", "mean_abs_temperature_error_K"
-    assert graph_close(0.6, 0.629, T) and not graph_close(0.6, 0.631, T)  # 5 % relative, no floor added
-    assert graph_close(0.0245, 0.0245 + GRAPH_FLOOR[T], T) and not graph_close(0.0245, 0.0245 + 1.1 * GRAPH_FLOOR[T], T)
+    assert graph_close(0.6, 0.629) and not graph_close(0.6, 0.631)
+    assert graph_close(0.0245, 0.0257) and not graph_close(0.0245, 0.0258)  # small figures alike
+    assert graph_close(5e-6, 5.2e-6) and not graph_close(5e-6, 6e-6)
+    assert graph_close(0.0, 0.0) and not graph_close(0.0, 1e-12) and graph_close(None, None)
+    assert not graph_close(None, 1.0) and not graph_close(1.0, None)
     assert relative_difference(0.02, 0.021) == pytest.approx(0.05) and relative_difference(None, 1.0) is None
 
     def run(h, t, scale=None):
@@ -535,5 +550,10 @@ def test_graph_comparison_is_relative_with_the_measured_floors_and_printed_side_
         "tube": run(0.0129, 0.62), "offset-free": run(0.001, 0.0245, 1e-8),
         "graph": {"tube": run(0.0127, 0.62), "offset-free": run(0.001, 0.0264, 2e-8)}}}
     assert all(graph_checks(row["runs"]["tube"], row["runs"]["graph"]["tube"], "tube").values())
+    checks = graph_checks(row["runs"]["offset-free"], row["runs"]["graph"]["offset-free"])
+    assert [name for name, ok in checks.items() if not ok] == [
+        "graph offset-free mean|e_T| within 5 % of lapd-sim",
+        "graph offset-free scale error @5mm within 5 % of lapd-sim"]
     table = format_graph_comparison({"rows": [row]})
-    assert "-1.55" in table and "+7.76" in table and "floor" in table and "5 %" in table
+    assert "-1.55" in table and "+7.76" in table and "+100.00" in table
+    assert [line.split()[-1] for line in table.splitlines()[2:]] == ["%", "MET"]  # "5 %", "NOT MET"

@@ -75,6 +75,28 @@ def test_piecewise_linear_values_slopes_and_extension():
         PiecewiseLinearProfile([0.0, 0.0], [1.0, 2.0])
 
 
+@pytest.mark.parametrize("s_m", [0.012, 0.011999999999999998, np.nextafter(0.012, 1.0), 0.012 + 5e-13])
+def test_a_position_within_rounding_of_a_breakpoint_is_at_it(s_m):
+    """A lockstep stage reaches the corner at 12 mm as 11.999999999999998 mm, lapd-sim's sum as
+    12 mm: the slope there is the segment's that starts at the corner either way (and with
+    side="left" the one's that ends there), so the NMPC plans the same from both."""
+    p = PiecewiseLinearProfile([0.0, 0.012, 0.016], [2050.0, 2050.0, 2150.0])
+    assert p.slope(s_m) == pytest.approx(25000.0)
+    assert p.slope(s_m, side="left") == 0.0
+    slopes = p.slope(np.array([s_m, 0.014]), side="left")
+    np.testing.assert_allclose(slopes, [0.0, 25000.0])
+    assert p.value(s_m) == pytest.approx(2050.0, abs=1e-6)
+
+
+def test_a_breakpoint_is_a_point_not_a_band():
+    """1 nm before the corner is still the flat segment: the tolerance is rounding, 1 pm."""
+    p = PiecewiseLinearProfile([0.0, 0.012, 0.016], [2050.0, 2050.0, 2150.0])
+    assert p.slope(0.012 - 1e-9) == 0.0 and p.slope(0.016 - 1e-9) == pytest.approx(25000.0)
+    assert p.slope(0.012 + 1e-9, side="left") == pytest.approx(25000.0)
+    with pytest.raises(ValueError, match="side = 'up': must be 'right' or 'left'"):
+        p.slope(0.012, side="up")
+
+
 def test_csv_profile(tmp_path):
     path = tmp_path / "h.csv"
     path.write_text("s_mm,value\n0,0.5\n10,1.5\n20,1.5\n")

@@ -178,6 +178,31 @@ def test_nominal_mode_has_no_tube_and_stays_in_U(setup):
     assert row["applied_power_W"] == pytest.approx(row["nominal_power_W"])
 
 
+def test_answers_keep_within_the_cell_supervisors_rate_limits(setup):
+    """The supervisor clips an answer that moves faster than its rate limits (20000 W/s,
+    0.5 m/s^2 in DEPOSIT, from the start-up power at the laser on), and then the cell applies
+    another input than the one the loop's estimator and the next plan's rate limits take as
+    applied: the loop keeps within them, its first answer one sample's travel after the held
+    initial input (as after the cell's run-up)."""
+    scenario, _, config, _ = setup
+    rates = config.ancillary
+    loop = make_loop(setup, wait_for_plans=True)
+    step = loop.step(sample(0.0))
+    first = loop.offer_plan(solve(setup, step.request)).answer
+    one_sample_s = loop.sample_step_m / 5e-3
+    assert abs(first.power_W - scenario.initial_power_W) <= rates.max_power_rate_W_per_s * one_sample_s + 1e-9
+    limited = loop.counters["rate_limited"]
+    # 0.2 us later the pool reads 200 K hotter: the tube law asks for much less power at once.
+    later = sample(1e-9, temperature_K=2300.0)
+    answer = loop.step(later).answer
+    dt = later.stamp_s - first.measurement.stamp_s
+    assert abs(answer.power_W - first.power_W) <= rates.max_power_rate_W_per_s * dt + 1e-9
+    assert abs(answer.speed_m_per_s - first.speed_m_per_s) <= rates.max_speed_rate_m_per_s2 * dt + 1e-12
+    assert answer.power_W < first.power_W and loop.counters["rate_limited"] == limited + 1
+    assert answer.row["applied_power_W"] == answer.power_W  # the trace shows what was answered
+    assert (loop.last_power_W, loop.last_speed_m_per_s) == (answer.power_W, answer.speed_m_per_s)
+
+
 def test_bad_mode_is_refused(setup):
     with pytest.raises(ValueError, match="mode = 'mpc'"):
         make_loop(setup, wait_for_plans=True, mode="mpc")

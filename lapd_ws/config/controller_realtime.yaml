@@ -41,3 +41,7 @@ ancillary:
   disturbance_height_m: 2.0e-4
   disturbance_temperature_K: 100.0
   saturate: true
+  # At most the cell supervisor's DEPOSIT rate limits (its defaults): an answer it clips is not
+  # the input the estimator and the NMPC take as applied (docs/controller.md, "The loop").
+  max_power_rate_W_per_s: 20000.0
+  max_speed_rate_m_per_s2: 0.5

@@ -35,6 +35,15 @@ class AncillaryConfig:
     disturbance_temperature_K: float = setting(
         100.0, doc="half-width of W in temperature per reference step Delta s", unit="K", low=0.0)
     saturate: bool = setting(True, doc="clip the applied input to the actuator box U")
+    # The cell's supervisor limits the rate of the commands it passes on (supervisor parameters
+    # max_power_rate_W_per_s, max_speed_rate_m_per_s2): an answer it clipped is not the input the
+    # estimator and the NMPC's rate limits take as applied.  The loop keeps within them itself.
+    max_power_rate_W_per_s: float = setting(
+        20000.0, doc="rate limit of the answered laser power (at most the cell supervisor's)", unit="W/s",
+        low=0.0, low_open=True)
+    max_speed_rate_m_per_s2: float = setting(
+        0.5, doc="rate limit of the answered stage speed (at most the cell supervisor's)", unit="m/s^2",
+        low=0.0, low_open=True)
 
     def __post_init__(self) -> None:
         check_fields(self)

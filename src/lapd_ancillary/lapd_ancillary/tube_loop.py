@@ -323,7 +323,8 @@ class TubeLoop:
         ``nmpc_deadline_misses`` (plans whose solve took longer than the stage
         needs to travel one ancillary sample from the request), ``rejected_plans``
         (plans refused by :func:`~lapd_model.plan.check_plan`: not finite, wrong shapes or
-        outside U).
+        outside U), ``rate_limited`` (answers held to the cell supervisor's rate limits,
+        :meth:`_rate_limited`).
     """
 
     def __init__(self, params: ModelParameters, controller: ControllerConfig, reference: ReferencePair,
@@ -350,7 +351,8 @@ class TubeLoop:
             estimator = DriftStateEstimator(params, controller.estimator, self.sample_step_m, end_m=track_length_m)
         self.estimator: StateEstimator = estimator or MeasuredState()
         self.counters = {"samples": 0, "plans": 0, "late_plans": 0, "shifted_plans": 0, "no_plan": 0,
-                         "saturated": 0, "fallback": 0, "nmpc_deadline_misses": 0, "rejected_plans": 0}
+                         "saturated": 0, "fallback": 0, "nmpc_deadline_misses": 0, "rejected_plans": 0,
+                         "rate_limited": 0}
         self._plans: dict[float, NominalPlan] = {}
         self.reset()
 
@@ -370,6 +372,7 @@ class TubeLoop:
         #: The estimate the current plan was requested with (None before the first plan).
         self.plan_estimate: Estimate | None = None
         self.last_power_W, self.last_speed_m_per_s = self.initial_input
+        self._last_answer_stamp_s = math.nan
         self.startup.reset()
         self.estimator.reset()
 
@@ -537,7 +540,7 @@ class TubeLoop:
         self.counters["samples"] += 1
         self.counters["saturated"] += int(out.saturated)
         self.counters["fallback"] += int(out.fallback)
-        power, speed = float(power), float(speed)
+        power, speed = self._rate_limited(measurement, float(power), float(speed))
         row = trace_row(measurement, out, power, speed, tube, self.reference)
         if self.mode == "offset-free":
             row.update(eta_m_scale_est=estimate.disturbance[0], eta_q_scale_est=estimate.disturbance[1])
@@ -546,7 +549,29 @@ class TubeLoop:
             row.update(ambient_offset_est_K=estimate.disturbance[2], ambient_offset_std_K=drift.ambient_offset_std_K)
         return self._applied(measurement, power, speed, row, estimate)
 
+    def _rate_limited(self, measurement: Measurement, power_W: float, speed_m_per_s: float) -> tuple[float, float]:
+        """The answer within the cell supervisor's rate limits from the last answer.
+
+        The supervisor clips what moves faster (its DEPOSIT rate limits, from the start-up
+        power at the laser on); the loop keeps within the same limits itself, so that the
+        input the cell applies is the one the estimator predicts with and the NMPC's rate
+        limits start from (``counters["rate_limited"]``).  The first answer of a track follows
+        the held initial input by one sample's travel, as it does after the cell's run-up.
+        """
+        if math.isfinite(self._last_answer_stamp_s):
+            dt = max(measurement.stamp_s - self._last_answer_stamp_s, 0.0)  # answered again: hold
+        else:
+            velocity = measurement.velocity_m_per_s if math.isfinite(measurement.velocity_m_per_s) else 0.0
+            dt = self.sample_step_m / max(abs(velocity), self.params.speed_min_m_per_s)
+        settings = self.controller.config
+        dp, dv = settings.max_power_rate_W_per_s * dt, settings.max_speed_rate_m_per_s2 * dt
+        power = min(max(power_W, self.last_power_W - dp), self.last_power_W + dp)
+        speed = min(max(speed_m_per_s, self.last_speed_m_per_s - dv), self.last_speed_m_per_s + dv)
+        self.counters["rate_limited"] += int(power != power_W or speed != speed_m_per_s)
+        return power, speed
+
     def _applied(self, measurement: Measurement, power_W: float, speed_m_per_s: float,
                  row: dict[str, float] | None, estimate: Estimate | None = None) -> LoopAnswer:
         self.last_power_W, self.last_speed_m_per_s = power_W, speed_m_per_s
+        self._last_answer_stamp_s = measurement.stamp_s
         return LoopAnswer(measurement, power_W, speed_m_per_s, row, estimate)

@@ -65,7 +65,9 @@ class SubstrateSection:
 class ReversedProfile:
     """A profile r(x) of the part coordinate seen from a layer that runs back: r(L - s).
 
-    ``value(s) = r(L - s)`` and ``slope(s) = -r'(L - s)`` (d/ds of the composition).
+    ``value(s) = r(L - s)`` and ``slope(s) = -r'(L - s)`` (d/ds of the composition); at a
+    breakpoint, r' of the part's segment that ends there, which is the one that starts there
+    in the layer's direction of travel.
     """
 
     profile: Any
@@ -74,8 +76,11 @@ class ReversedProfile:
     def value(self, s_m):
         return self.profile.value(self.track_length_m - np.asarray(s_m, dtype=float))
 
-    def slope(self, s_m):
-        return -1.0 * self.profile.slope(self.track_length_m - np.asarray(s_m, dtype=float))
+    def slope(self, s_m, side: str = "right"):
+        backwards = {"right": "left", "left": "right"}.get(side)
+        if backwards is None:
+            raise ValueError(f"side = {side!r}: must be 'right' or 'left'")
+        return -1.0 * self.profile.slope(self.track_length_m - np.asarray(s_m, dtype=float), side=backwards)
 
     def breakpoints_m(self) -> np.ndarray:
         breaks = getattr(self.profile, "breakpoints_m", lambda: np.empty(0))()

@@ -15,7 +15,11 @@ Profiles are vectorised: ``value(s_m)`` and ``slope(s_m)`` (d/ds, per metre)
 take a float or an array of positions in metres and return the same shape.
 Tabulated profiles are extended as constants outside their points (slope 0
 there); at a breakpoint the slope is the one of the segment that *starts*
-there (the direction of travel).  The values are in SI: the mapping's
+there (the direction of travel; ``side="left"``: the one that ends there, for a
+profile read backwards).  A position within :data:`BREAKPOINT_TOLERANCE_M` of a
+breakpoint is at it: a position that reaches a breakpoint as a sum of steps (the
+stage's, the NMPC's grid) lands on either side of it by rounding, and the slope
+there must not depend on which.  The values are in SI: the mapping's
 ``unit_scale`` (1e-3 for ``height_mm``, 1.0 for ``temperature_K``) converts
 them once, at load.
 """
@@ -37,6 +41,13 @@ from lapd_model.validation import ConfigError, check_keys, existing_file, requir
 #: Profile types accepted by :func:`profile_from_mapping`.
 PROFILE_TYPES = ("sine", "piecewise_linear", "csv")
 
+#: Positions closer than this to a breakpoint are at it [m].  A lockstep stage reaches the
+#: corner at 12 mm as 11.999999999999998 mm, where lapd-sim's sum gives 12 mm: the slopes on
+#: the two sides of the corner differ by 25 K/mm, and the NMPC's plan there by 2.7 W.  1 pm is
+#: 10^4 times the rounding seen on a 50 mm lockstep track (5e-17 m at its end) and far below
+#: any stage's resolution.
+BREAKPOINT_TOLERANCE_M = 1e-12
+
 
 def _out(array: np.ndarray):
     """A 0-d result as a float, else the array."""
@@ -50,8 +61,9 @@ class ReferenceProfile(Protocol):
     def value(self, s_m):
         """r(s) at positions ``s_m`` [m] (float or array)."""
 
-    def slope(self, s_m):
-        """dr/ds [unit/m] at positions ``s_m`` [m] (float or array)."""
+    def slope(self, s_m, side: str = "right"):
+        """dr/ds [unit/m] at positions ``s_m`` [m] (float or array); at a breakpoint that of the
+        segment starting there (``side="right"``) or ending there (``"left"``)."""
 
 
 @dataclass(frozen=True)
@@ -73,7 +85,7 @@ class SineProfile:
     def value(self, s_m):
         return _out(self.offset + self.amplitude * np.sin(self._angle(s_m)))
 
-    def slope(self, s_m):
+    def slope(self, s_m, side: str = "right"):
         return _out(self.amplitude * 2.0 * math.pi / self.period_m * np.cos(self._angle(s_m)))
 
     def breakpoints_m(self) -> np.ndarray:
@@ -111,11 +123,16 @@ class PiecewiseLinearProfile:
     def value(self, s_m):
         return _out(np.interp(np.asarray(s_m, dtype=float), self.points_s_m, self.values))
 
-    def slope(self, s_m):
+    def slope(self, s_m, side: str = "right"):
         s = np.asarray(s_m, dtype=float)
         if self._slopes.size == 0:
             return _out(np.zeros_like(s))
-        index = np.searchsorted(self.points_s_m, s, side="right") - 1
+        if side == "right":  # the segment that starts at a breakpoint within the tolerance
+            index = np.searchsorted(self.points_s_m, s + BREAKPOINT_TOLERANCE_M, side="right") - 1
+        elif side == "left":  # the segment that ends there
+            index = np.searchsorted(self.points_s_m, s - BREAKPOINT_TOLERANCE_M, side="left") - 1
+        else:
+            raise ValueError(f"side = {side!r}: must be 'right' or 'left'")
         inside = (index >= 0) & (index < self._slopes.size)
         return _out(np.where(inside, self._slopes[np.clip(index, 0, self._slopes.size - 1)], 0.0))
 

@@ -26,7 +26,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from lapd_model.reference import PiecewiseLinearProfile, _piecewise_from_points
+from lapd_model.reference import BREAKPOINT_TOLERANCE_M, PiecewiseLinearProfile, _piecewise_from_points
 from lapd_model.settings import Setting
 from lapd_model.validation import ConfigError, check_keys, require_mapping
 
@@ -79,13 +79,16 @@ class ScaleSchedule:
         points = np.asarray(self.points_s_m)
         values = np.asarray(self.values)
         # np.interp is left-continuous at a repeated abscissa; the last of equal points wins
-        # by searching from the right: the jump takes effect at s itself.
-        index = np.searchsorted(points, s, side="right")
+        # by searching from the right: the jump takes effect at s itself, and at a position
+        # within rounding of it (BREAKPOINT_TOLERANCE_M: a stage reaches a point as a sum of
+        # steps, on either side of it).
+        index = np.searchsorted(points, s + BREAKPOINT_TOLERANCE_M, side="right")
         lo = np.clip(index - 1, 0, points.size - 1)
         hi = np.clip(index, 0, points.size - 1)
         span = points[hi] - points[lo]
         with np.errstate(invalid="ignore", divide="ignore"):
             weight = np.where(span > 0.0, (s - points[lo]) / np.where(span > 0.0, span, 1.0), 0.0)
+        weight = np.clip(weight, 0.0, 1.0)
         out = np.where(index == 0, values[0], values[lo] + weight * (values[hi] - values[lo]))
         return float(out) if out.ndim == 0 else out
 

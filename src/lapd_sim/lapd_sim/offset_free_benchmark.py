@@ -17,7 +17,7 @@ scenarios, its estimated scales within 2 % of a constant truth by s = 5 mm, and 
 With ``--graph`` every case runs, with both controllers, on the lockstep graph as well
 (``scripts/launch_cell.sh --mode lockstep``, the shipped controller file at the case's M) and
 each figure of the table is checked against lapd-sim's: within 5 % relative
-(:data:`GRAPH_RTOL`, floors in :data:`GRAPH_FLOOR`; docs/controller.md).
+(:data:`GRAPH_RTOL`, no absolute floor; docs/controller.md).
 """
 
 from __future__ import annotations
@@ -40,19 +40,12 @@ from lapd_sim.closed_loop import run_closed_loop
 from lapd_sim.metrics import Trace, read_trace_csv
 
 H, T, SCALE = "max_abs_height_error_mm", "mean_abs_temperature_error_K", "scale_error_at_5mm"
-#: Agreement asked of the lockstep graph: relative, on every figure of the table.
+#: Agreement asked of the lockstep graph: relative, on every figure of the table, no floor.
+#: Both drive the one loop core and the one cell model; the graph's figures equal lapd-sim's to
+#: 0.02 % or better (docs/controller.md, "The lockstep graph against lapd-sim").
 GRAPH_RTOL = 0.05
 #: The offset-free controller's target on the relative error of its scales at s = 5 mm.
 SCALE_TARGET = 0.02
-#: Absolute floors of that agreement, where 5 % of a figure is below what is left between the
-#: two once both step the cell's stage (measured; docs/controller.md, "The lockstep graph
-#: against lapd-sim"): differences of 1e-13 to 1e-7 (the wire's deg C round trip, stamps in ns,
-#: another sum of the same times) that the plan's ill-conditioned end near the corners of the
-#: temperature profile amplifies: 0.1 um on max |e_H| (measured up to 77 nm), 3 mK on mean
-#: |e_T| (measured up to 2.2 mK); on the relative scale error at 5 mm, 5 % of its 2e-2 target
-#: (figures of 2e-6 to 3e-4, a split between eta_q and the T_0 offset that one operating point
-#: hardly observes; measured differences up to 2.7e-4).
-GRAPH_FLOOR = {H: 1e-4, T: 3e-3, SCALE: GRAPH_RTOL * SCALE_TARGET}
 #: The figures compared, per controller.
 GRAPH_FIGURES = {"tube": (H, T), "offset-free": (H, T, SCALE)}
 
@@ -191,12 +184,11 @@ def relative_difference(offline: float | None, graph: float | None) -> float | N
     return (graph - offline) / abs(offline)
 
 
-def graph_close(offline: float | None, graph: float | None, key: str) -> bool:
-    """Whether a graph figure is within :data:`GRAPH_RTOL` of lapd-sim's (or within the
-    figure's :data:`GRAPH_FLOOR`)."""
+def graph_close(offline: float | None, graph: float | None) -> bool:
+    """Whether a graph figure is within :data:`GRAPH_RTOL` of lapd-sim's, relative."""
     if offline is None or graph is None:
         return offline is None and graph is None
-    return abs(graph - offline) <= max(GRAPH_RTOL * abs(offline), GRAPH_FLOOR[key])
+    return abs(graph - offline) <= GRAPH_RTOL * abs(offline)
 
 
 _FIGURE_WORDS = {H: "max|e_H|", T: "mean|e_T|", SCALE: "scale error @5mm"}
@@ -205,7 +197,7 @@ _FIGURE_WORDS = {H: "max|e_H|", T: "mean|e_T|", SCALE: "scale error @5mm"}
 def graph_checks(offline: dict, graph: dict, mode: str = "offset-free") -> dict[str, bool]:
     """The checks of one controller's lockstep run against its lapd-sim run."""
     return {f"graph {mode} {_FIGURE_WORDS[key]} within 5 % of lapd-sim":
-            graph_close(figure(offline, key), figure(graph, key), key) for key in GRAPH_FIGURES[mode]}
+            graph_close(figure(offline, key), figure(graph, key)) for key in GRAPH_FIGURES[mode]}
 
 
 def _checks(case: BenchmarkCase, runs: dict) -> dict[str, bool]:
@@ -243,17 +235,16 @@ def format_graph_comparison(summary: dict[str, Any]) -> str:
         for mode in CONTROLLERS:
             offline, graph = row["runs"][mode], row["runs"]["graph"][mode]
             cells: tuple[str, ...] = (row["scenario"], str(row["substeps"]), mode)
-            relative = floor = True
+            met = True
             for key in (H, T, SCALE):
                 a, b = figure(offline, key), figure(graph, key)
                 diff = relative_difference(a, b)
                 if key in GRAPH_FIGURES[mode]:
-                    relative = relative and diff is not None and abs(diff) <= GRAPH_RTOL
-                    floor = floor and graph_close(a, b, key)
+                    met = met and graph_close(a, b)
                 if key == SCALE:
                     a, b = (None if x is None else 100.0 * x for x in (a, b))
                 cells += (_number(a, key), _number(b, key), "-" if diff is None else f"{100.0 * diff:+.2f}")
-            table.append(cells + ("5 %" if relative else "floor" if floor else "NOT MET",))
+            table.append(cells + ("5 %" if met else "NOT MET",))
     return "\n".join(_table(table))
 
 
