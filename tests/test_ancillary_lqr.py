@@ -117,6 +117,26 @@ def test_set_plan_linearises_every_step_as_linearise_does(params, scales):
             np.testing.assert_allclose(batched, single, rtol=1e-14)
 
 
+@pytest.mark.parametrize("substeps", [1, 8])
+def test_nominal_samples_integrate_each_step_sample_by_sample(params, substeps):
+    """set_plan integrates the M samples of every step in one call (the sample integrator
+    chained M times): the nominal errors are those of M single-sample integrations from the
+    step's plan state, bit for bit, and every step restarts from its plan state."""
+    controller, plan = controller_with_plan(params, AncillaryConfig(substeps=substeps))
+    samples = controller.plan_samples()
+    theta = np.array([1.0, 1.0, 0.0])
+    node = 2 * controller.integration_steps + 1
+    refs = np.tile(np.array([FLAT.height_m, FLAT.dheight_ds, FLAT.temperature_K, FLAT.dtemperature_ds])[:, None],
+                   (1, node))
+    for k in range(plan.steps):
+        z = plan.errors[k]
+        assert np.array_equal(samples.nominal_errors[k * substeps], z)
+        for j in range(1, substeps):
+            z = np.asarray(controller._sample_integrator(z, plan.inputs[k], refs, theta)).ravel()
+            assert np.array_equal(samples.nominal_errors[k * substeps + j], z)
+    assert np.array_equal(samples.nominal_errors[-1], plan.errors[plan.steps])
+
+
 def test_zoh_matches_expm_and_euler_for_small_steps(params):
     F, A, B = linear_point(params)
     c = np.array([3.0, -2.0])

@@ -274,3 +274,24 @@ def test_casadi_jacobian_matches_finite_differences(params, point):
     # Eq. (22): B[0, 0] = dF1/du1 = 0 (the height error does not depend on the power).
     assert analytic[0, 2] == 0.0
     assert numeric[0, 2] == 0.0
+
+
+def test_held_input_dynamics_are_time_derivatives_bit_for_bit():
+    """The plant's RK4 evaluates Eq. (7) under a held input with the input's terms computed
+    once (model.held_input_dynamics): the same numbers as time_derivatives, to the last bit,
+    at any state and input, for floats and numpy arrays; CasADi symbols to its own exp and pow."""
+    params = load_model_parameters()
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        q, v = float(rng.uniform(400.0, 1400.0)), float(rng.uniform(2e-3, 10e-3))
+        dynamics = model.held_input_dynamics(q, v, params)
+        for _ in range(4):
+            H, T = float(rng.uniform(0.0, 1.5e-3)), float(rng.uniform(1500.0, 2600.0))
+            assert dynamics(H, T) == model.time_derivatives(H, T, q, v, params)
+    H, T = np.array([0.7e-3, 0.9e-3]), np.array([2000.0, 2200.0])
+    assert_allclose(np.array(model.held_input_dynamics(800.0, 5e-3, params)(H, T)),
+                    np.array(model.time_derivatives(H, T, 800.0, 5e-3, params)), rtol=0)
+    x = ca.SX.sym("x", 2)
+    symbolic = ca.Function("f", [x], [ca.vertcat(*model.held_input_dynamics(800.0, 5e-3, params)(x[0], x[1]))])
+    assert_allclose(np.asarray(symbolic([0.8e-3, 2100.0])).ravel(),  # CasADi's exp and pow: ~1e-14
+                    model.time_derivatives(0.8e-3, 2100.0, 800.0, 5e-3, params), rtol=1e-12)

@@ -385,6 +385,20 @@ class AncillaryPlanSamples:
 # --------------------------------------------------------------------------- #
 # Controller                                                                   #
 # --------------------------------------------------------------------------- #
+def _chained(sample: ca.Function, count: int, nodes: int) -> ca.Function:
+    """``count`` calls of the sample integrator ``sample`` in a row, as one function
+    ``(z, u, refs[4, count nodes], theta) -> z after each sample [2, count]`` (the same
+    evaluations, one call from Python instead of ``count``)."""
+    z, u = ca.MX.sym("z", 2), ca.MX.sym("u", 2)
+    refs = ca.MX.sym("refs", 4, count * nodes)
+    theta = ca.MX.sym("theta", sample.size1_in(3))
+    states, state = [], z
+    for j in range(count):
+        state = sample(state, u, refs[:, j * nodes:(j + 1) * nodes], theta)
+        states.append(state)
+    return ca.Function(f"{sample.name()}_x{count}", [z, u, refs, theta], [ca.horzcat(*states)])
+
+
 class AncillaryController:
     """Local LQR feedback along the nominal plan and the reachable-set tube.
 
@@ -430,6 +444,7 @@ class AncillaryController:
         self._linearisation = build_linearisation(params)
         self._sample_integrator = build_error_integrator(
             params, self.sample_step_m, self.integration_steps, "lapd_ancillary_sample")
+        self._step_samples = _chained(self._sample_integrator, self.substeps, 2 * self.integration_steps + 1)
         # Disturbance set per ancillary sample, normalised (Eq. 12), as generators.
         self.disturbance_generators = np.diag(
             [
@@ -635,13 +650,13 @@ class AncillaryController:
         M = self.substeps
         P = steps * M
         nominal = np.zeros((P + 1, 2))
-        integrate = self._mapped(self._sample_integrator, steps)
-        state = errors[:steps].copy()
-        for j in range(M):
-            samples = np.arange(steps) * M + j
-            nominal[samples] = state
-            state = np.asarray(integrate(state.T, inputs.T, node_refs[:, samples, :].reshape(4, -1), scales)).T
-        end_mismatch = np.max(np.abs(state - errors[1:steps + 1]), axis=1)
+        # The M samples of every step in one call (the sample integrator chained M times,
+        # mapped over the steps): (2, N M), step k's samples side by side.
+        after = np.asarray(self._mapped(self._step_samples, steps)(
+            errors[:steps].T, inputs.T, node_refs.reshape(4, -1), scales)).T.reshape(steps, M, 2)
+        nominal[1:P + 1] = after.reshape(P, 2)
+        nominal[0:P:M] = errors[:steps]  # each step restarted from its plan state
+        end_mismatch = np.max(np.abs(after[:, -1] - errors[1:steps + 1]), axis=1)
         nominal[P] = errors[steps]
         if not np.all(np.isfinite(nominal)):
             raise ValueError("nominal trajectory is not finite (model integration failed)")
@@ -781,18 +796,15 @@ class AncillaryController:
         nominal_power, nominal_speed = inputs_from_normalised(gamma[0], gamma[1], self.params)
         # eps = x - z, both through Eq. (12) at the sample's reference, z taken
         # from the stored physical nominal state so that x == z gives eps == 0 exactly.
-        nominal_errors = np.array(
-            errors_from_state(nominal_height, nominal_temperature, reference, self.params), dtype=float
-        )
+        nominal_errors = errors_from_state(nominal_height, nominal_temperature, reference, self.params)
         try:
-            measured = np.array(
-                errors_from_state(float(height_m), float(temperature_K), reference, self.params), dtype=float
-            )
+            measured = errors_from_state(float(height_m), float(temperature_K), reference, self.params)
         except (TypeError, ValueError):
-            measured = np.full(2, np.nan)
-        eps = measured - nominal_errors
+            measured = (math.nan, math.nan)
+        eps = np.array([measured[0] - nominal_errors[0], measured[1] - nominal_errors[1]])
         u = gamma + self._gains[k] @ eps
-        if fallback or not (np.all(np.isfinite(eps)) and np.all(np.isfinite(u))):
+        # One sample's two-vectors: math.isfinite on the floats, not numpy on tiny arrays.
+        if fallback or not all(math.isfinite(x) for x in (*eps.tolist(), *u.tolist())):
             fallback = True
             eps = np.zeros(2)
             u = gamma.copy()

@@ -267,11 +267,11 @@ def trace_row(measurement: Measurement, output: AncillaryOutput, power_W: float,
               tube_half_width: tuple[float, float], reference: ReferencePair) -> dict[str, float]:
     """One row of the run's trace: measurement, reference, nominal and applied inputs, tube bounds."""
     tube_height_m, tube_temperature_K = tube_half_width
-    ref = reference.at(np.array([measurement.position_m]))
+    height_ref, temperature_ref = reference.values(np.array([measurement.position_m]))
     return {
         "s_m": measurement.position_m, "time_s": measurement.stamp_s,
         "height_m": measurement.height_m, "temperature_K": measurement.temperature_K,
-        "height_ref_m": float(ref.height_m[0]), "temperature_ref_K": float(ref.temperature_K[0]),
+        "height_ref_m": float(height_ref[0]), "temperature_ref_K": float(temperature_ref[0]),
         "nominal_power_W": output.nominal_power_W, "nominal_speed_m_per_s": output.nominal_speed_m_per_s,
         "applied_power_W": power_W, "applied_speed_m_per_s": speed_m_per_s,
         "nominal_height_m": output.nominal_height_m, "nominal_temperature_K": output.nominal_temperature_K,

@@ -172,23 +172,34 @@ def liquid_gas_area(length_m, height_m, params: ModelParameters):
     return 2.0 * math.pi * m.power(mean, 1.0 / p)
 
 
+def _deposition_denominator(speed_m_per_s, params: ModelParameters):
+    """pi rho W0 v of Eq. (3) [kg/m^2/s per (kg/s)]: the part of H_ss that the speed alone sets."""
+    return math.pi * params.density_kg_per_m3 * params.track_width_m * speed_m_per_s
+
+
+def _steady_height(temperature_K, deposition_denominator, params: ModelParameters):
+    """Eq. (3) from its speed term (:func:`_deposition_denominator`)."""
+    eta_m = powder_catch_efficiency(temperature_K, params)
+    return 4.0 * eta_m * params.powder_feed_rate_kg_per_s / deposition_denominator
+
+
 def steady_state_height(temperature_K, speed_m_per_s, params: ModelParameters):
     """Quasi-steady layer height H_ss(T, v) [m], Eq. (3)."""
-    eta_m = powder_catch_efficiency(temperature_K, params)
-    return (
-        4.0
-        * eta_m
-        * params.powder_feed_rate_kg_per_s
-        / (math.pi * params.density_kg_per_m3 * params.track_width_m * speed_m_per_s)
-    )
+    return _steady_height(temperature_K, _deposition_denominator(speed_m_per_s, params), params)
 
 
-def steady_state_temperature(power_W, speed_m_per_s, height_m, params: ModelParameters):
-    """Steady melt-pool temperature T_ss(q, v, H) [K], Eq. (6)."""
+def _pool_input_terms(power_W, speed_m_per_s, params: ModelParameters):
+    """The terms of Eq. (6) that the input alone sets: the pool length L [m], the solid
+    conductance A_s h_s [W/K] and the absorbed power eta_q q [W]."""
     length = melt_pool_length(power_W, speed_m_per_s, params)
     solid_conductance = liquid_solid_area(length, params) * params.solid_liquid_convection_W_per_m2_K
-    gas_conductance = liquid_gas_area(length, height_m, params) * params.gas_convection_W_per_m2_K
     absorbed_W = laser_absorptivity(power_W, speed_m_per_s, params) * power_W
+    return length, solid_conductance, absorbed_W
+
+
+def _steady_temperature(length_m, solid_conductance, absorbed_W, height_m, params: ModelParameters):
+    """Eq. (6) from its input terms (:func:`_pool_input_terms`) and the height."""
+    gas_conductance = liquid_gas_area(length_m, height_m, params) * params.gas_convection_W_per_m2_K
     return (
         absorbed_W
         + solid_conductance * params.melting_temperature_K
@@ -196,9 +207,37 @@ def steady_state_temperature(power_W, speed_m_per_s, height_m, params: ModelPara
     ) / (solid_conductance + gas_conductance)
 
 
+def steady_state_temperature(power_W, speed_m_per_s, height_m, params: ModelParameters):
+    """Steady melt-pool temperature T_ss(q, v, H) [K], Eq. (6)."""
+    length, solid_conductance, absorbed_W = _pool_input_terms(power_W, speed_m_per_s, params)
+    return _steady_temperature(length, solid_conductance, absorbed_W, height_m, params)
+
+
 # --------------------------------------------------------------------------- #
 # Dynamics                                                                     #
 # --------------------------------------------------------------------------- #
+def held_input_dynamics(power_W, speed_m_per_s, params: ModelParameters):
+    """SYS_t, Eq. (7), under a held input: the function (H, T) -> (dH/dt [m/s], dT/dt [K/s]).
+
+    The terms that the input alone sets (Eq. 3's speed term, Eq. 6's pool length, solid
+    conductance and absorbed power) are evaluated once, here: an integrator that holds the
+    input over its steps (the plant's RK4) evaluates only the state's terms per stage, with
+    the same operations as :func:`time_derivatives`, so the same numbers bit for bit.
+    """
+    deposition_denominator = _deposition_denominator(speed_m_per_s, params)
+    length, solid_conductance, absorbed_W = _pool_input_terms(power_W, speed_m_per_s, params)
+    tau_H, tau_T = params.tau_H_s, params.tau_T_s
+
+    def derivatives(height_m, temperature_K):
+        dheight = (_steady_height(temperature_K, deposition_denominator, params) - height_m) / tau_H
+        dtemperature = (
+            _steady_temperature(length, solid_conductance, absorbed_W, height_m, params) - temperature_K
+        ) / tau_T
+        return dheight, dtemperature
+
+    return derivatives
+
+
 def time_derivatives(height_m, temperature_K, power_W, speed_m_per_s, params: ModelParameters):
     """Time-domain dynamics SYS_t, Eq. (7) (with the A_g erratum of NOTES.md).
 
@@ -206,11 +245,7 @@ def time_derivatives(height_m, temperature_K, power_W, speed_m_per_s, params: Mo
     -------
     (dH/dt [m/s], dT/dt [K/s])
     """
-    dheight = (steady_state_height(temperature_K, speed_m_per_s, params) - height_m) / params.tau_H_s
-    dtemperature = (
-        steady_state_temperature(power_W, speed_m_per_s, height_m, params) - temperature_K
-    ) / params.tau_T_s
-    return dheight, dtemperature
+    return held_input_dynamics(power_W, speed_m_per_s, params)(height_m, temperature_K)
 
 
 def spatial_derivatives(height_m, temperature_K, power_W, speed_m_per_s, params: ModelParameters):
@@ -337,7 +372,10 @@ class InputBox:
         )
 
     def clip(self, power_W, speed_m_per_s):
-        """Saturate (q, v) to the box."""
+        """Saturate (q, v) to the box (NaN stays NaN)."""
+        if type(power_W) is float and type(speed_m_per_s) is float:  # one sample: ~10x cheaper than np.clip
+            return (min(max(power_W, self.power_min_W), self.power_max_W),
+                    min(max(speed_m_per_s, self.speed_min_m_per_s), self.speed_max_m_per_s))
         return (
             np.clip(power_W, self.power_min_W, self.power_max_W),
             np.clip(speed_m_per_s, self.speed_min_m_per_s, self.speed_max_m_per_s),

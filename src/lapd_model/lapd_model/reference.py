@@ -203,6 +203,11 @@ class ReferencePair:
     height: ReferenceProfile
     temperature: ReferenceProfile
 
+    def values(self, s_m) -> tuple[Any, Any]:
+        """Desired height [m] and temperature [K] at ``s_m`` [m] (float or array), without the
+        slopes (the trace of a run needs only these, once per sample)."""
+        return self.height.value(s_m), self.temperature.value(s_m)
+
     def at(self, s_m) -> ReferencePoint:
         """Desired values and slopes at ``s_m`` [m] (float or array), SI."""
         return ReferencePoint(

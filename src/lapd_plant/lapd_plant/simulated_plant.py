@@ -45,7 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lapd_model.model import steady_state_temperature, time_derivatives
+from lapd_model.model import held_input_dynamics, steady_state_temperature, time_derivatives
 from lapd_model.parameters import ModelParameters
 from lapd_plant.part_heat import PartHeat
 
@@ -208,18 +208,33 @@ class SimulatedPlant:
             dtemperature = (p.ambient_temperature_K - temperature) / p.tau_T_s
         return float(dheight) + self._disturbance[0], float(dtemperature) + self._disturbance[1]
 
+    def _held_input(self, power, speed, laser_on):
+        """(H, T) -> derivatives under the held input, with the additive disturbance."""
+        if laser_on and speed >= MIN_DEPOSITION_SPEED_M_PER_S:
+            # Eq. (7) with the input's terms evaluated once for the RK4 stages (the same numbers).
+            dynamics, (w_height, w_temperature) = held_input_dynamics(power, speed, self.params), self._disturbance
+
+            def f(height, temperature):
+                dheight, dtemperature = dynamics(height, temperature)
+                return float(dheight) + w_height, float(dtemperature) + w_temperature
+            return f
+        return lambda height, temperature: self._derivatives(height, temperature, power, speed, laser_on)
+
     def _integrate(self, power, speed, duration, laser_on, travelled=0.0) -> None:
         steps = max(1, int(math.ceil(duration / self.max_step_s - 1e-9)))
         h = duration / steps
         H, T = self._height, self._temperature
-        f = self._derivatives
+        f = self._held_input(power, speed, laser_on)
         for step in range(steps):
             if self._scale_schedule is not None:  # the scales at the step's midpoint
+                params = self.params
                 self._follow_schedule(self.track_position_m + travelled + speed * h * (step + 0.5))
-            k1 = f(H, T, power, speed, laser_on)
-            k2 = f(H + 0.5 * h * k1[0], T + 0.5 * h * k1[1], power, speed, laser_on)
-            k3 = f(H + 0.5 * h * k2[0], T + 0.5 * h * k2[1], power, speed, laser_on)
-            k4 = f(H + h * k3[0], T + h * k3[1], power, speed, laser_on)
+                if self.params is not params:
+                    f = self._held_input(power, speed, laser_on)
+            k1 = f(H, T)
+            k2 = f(H + 0.5 * h * k1[0], T + 0.5 * h * k1[1])
+            k3 = f(H + 0.5 * h * k2[0], T + 0.5 * h * k2[1])
+            k4 = f(H + h * k3[0], T + h * k3[1])
             H = max(H + h / 6.0 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]), 0.0)
             T = T + h / 6.0 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
         if not (math.isfinite(H) and math.isfinite(T)):
