@@ -182,12 +182,16 @@ def test_controllers_close_the_loop_on_a_cell_that_speaks_only_the_contract(tmp_
     # (0.04 mm), the sensor the supervisor switches on, and 0.01 mm (2 ms) more; the driver obeys
     # after its own wake-up at the normal priority beside the controllers (0.7-6.5 ms late in
     # issue 10's ten runs, 8 ms once in CI, 0.040 mm: one pyrometer sample's travel was too tight).
-    # Late at the stop point: within one stage sample's travel too (the supervisor switched at
-    # the predicted crossing, its log says s = 50.0009 mm, and a run of this test saw the driver obey
-    # 4.7 ms later, 0.0247 mm, more than one pyrometer sample's 0.021 mm).
+    # Late at the stop point: the supervisor switches at the predicted crossing, within one stage
+    # sample's travel of L (its log: s = 50.0009 and 50.0011 mm in two runs); the driver obeys
+    # after its own wake-up, as at the start: one stage sample's travel and the same 0.01 mm (a
+    # run of this test saw it obey 4.7 ms after the switch, 0.0247 mm past L; a CI run 7.8 ms,
+    # 0.0423 mm, where one stage sample's travel was 0.0418 mm).
     stage_travel = v_on / data["rates_hz"]["stage"]
     stage_travel_off = v_off / data["rates_hz"]["stage"]
-    assert -travel[0] <= on <= stage_travel + 0.01 and TRACK_MM - 0.01 <= off <= TRACK_MM + stage_travel_off
+    switched = re.search(r"track end reached \(s = ([0-9.]+) mm\)", supervisor_log(tmp_path / "run"))
+    assert switched and TRACK_MM - 1e-4 <= float(switched.group(1)) <= TRACK_MM + stage_travel_off, switched
+    assert -travel[0] <= on <= stage_travel + 0.01 and TRACK_MM - 0.01 <= off <= TRACK_MM + stage_travel_off + 0.01
     assert data["final_position_mm"] > TRACK_MM + 2.0  # the run-out, then to rest
     assert_all_gone(started_pids(result.stdout))
 
