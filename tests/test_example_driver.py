@@ -100,3 +100,37 @@ def test_in_a_build_the_head_goes_to_the_next_layer_only_with_the_laser_off_and_
     assert hardware.position_m() == pytest.approx(-5e-3)
     hardware.advance(1.0)
     assert hardware.repositions == 1  # once
+
+
+def test_a_power_command_acts_from_its_receipt_not_from_the_last_sample():
+    """The melt pool heats under the old power until the new one arrives: the driver lets the
+    time since its last physics update pass under the old power before it applies a command.
+    (Applied from the last update instead, a power step acted up to a sample period early, a
+    stall's length after a stall, where no bag's receipt stamps can see it: the contract-only
+    cell's eta_q0 came out 3-14 % off in tests/test_identify_cell.py.)"""
+    import rclpy
+    from rclpy.context import Context
+    from std_msgs.msg import Bool, Float64
+
+    from lapd_plant.example_driver import ExampleCellDriver
+
+    context = Context()
+    rclpy.init(context=context)
+    node = ExampleCellDriver(context=context)
+    try:
+        advanced: list[tuple[float, float]] = []  # (power it integrated, how long)
+        real_advance = node.hardware.advance
+        node.hardware.advance = lambda dt_s: (advanced.append((node.hardware.power_W, dt_s)), real_advance(dt_s))
+        for command in (node._on_enable, node._on_speed):  # nobody spins: no sample timer runs
+            command(Bool(data=True) if command == node._on_enable else Float64(data=5e-3))
+        node._on_power(Float64(data=800.0))
+        advanced.clear()
+        time.sleep(0.05)
+        node._on_power(Float64(data=1000.0))
+        assert node.hardware.power_W == 1000.0
+        assert len(advanced) == 1
+        power_W, dt_s = advanced[0]
+        assert power_W == 800.0 and dt_s >= 0.05  # the 50 ms before receipt under the old power
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)

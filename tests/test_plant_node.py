@@ -261,3 +261,41 @@ def test_bad_cell_file_exits_naming_the_field(tmp_path):
             proc.wait()
     assert proc.returncode != 0
     assert "pyrometer.rate_hz" in out
+
+
+@pytest.mark.parametrize("command", ["power", "speed", "enable"])
+def test_realtime_a_command_acts_from_its_arrival_not_from_the_last_tick(command):
+    """In real time the cell lives under the old commands until a new one arrives: the plant
+    advances to the arrival before it applies the command (left to the next physics tick, a
+    command acted from the tick before its arrival, up to 5 ms early at 200 Hz, a stall's length
+    after a stall; the example driver had the same defect, tests/test_example_driver.py)."""
+    from lapd_plant.plant_node import PlantNode
+
+    context = Context()
+    rclpy.init(context=context)
+    from rclpy.parameter import Parameter
+
+    # Real time, nobody spins it; the dead-man's timeout at its longest (1 s) so that a loaded
+    # machine's sleep cannot void the held commands (the default's 0.1 s is judged above).
+    plant = PlantNode(context=context, parameter_overrides=[Parameter("command_timeout_s", value=1.0)])
+    try:
+        lived: list[tuple[float, float, float, bool]] = []  # (how long, power, speed, enable)
+        real_advance = plant.cell.advance
+        plant.cell.advance = lambda dt_s, p, v, on: (lived.append((dt_s, p, v, on)), real_advance(dt_s, p, v, on))[1]
+        messages = {"power": Float64(data=900.0), "speed": Float64(data=5e-3), "enable": Bool(data=True)}
+        handlers = {"power": plant._on_power, "speed": plant._on_speed, "enable": plant._on_enable}
+        for name in ("power", "speed", "enable"):  # the tick before: the old commands all held
+            if name != command:
+                handlers[name](messages[name])
+        plant._on_physics()
+        before = (plant._power_W, plant._speed_m_per_s, plant._enable)
+        lived.clear()
+        time.sleep(0.05)
+        handlers[command](messages[command])
+        assert len(lived) == 1, lived
+        dt_s, *held = lived[0]
+        assert dt_s >= 0.05 and tuple(held) == before  # the 50 ms before arrival, under the old commands
+        assert (plant._power_W, plant._speed_m_per_s, plant._enable) != before  # then the new one
+    finally:
+        plant.destroy_node()
+        rclpy.try_shutdown(context=context)

@@ -232,8 +232,9 @@ class _Intervals:
 class ExampleCellDriver(Node):
     """The contract's side of a cell: three sensor topics out, three actuator topics in."""
 
-    def __init__(self) -> None:
-        super().__init__("lapd_example_driver")
+    def __init__(self, **node_options: Any) -> None:
+        # node_options: rclpy Node keywords (a test's own context, say); main() passes none
+        super().__init__("lapd_example_driver", **node_options)
         p = declare_settings(self, ExampleDriverSettings)
         rates = {name: p[f"{name}_rate_hz"] for name in SENSORS}
         stage_start, acceleration = p["stage_start_m"], p["max_acceleration_m_per_s2"]
@@ -301,6 +302,10 @@ class ExampleCellDriver(Node):
 
     def _on_power(self, msg: Float64) -> None:
         if self._valid(msg.data, "max_power_W"):
+            # The melt pool saw the old power up to now: integrate that first, or the new power
+            # would act from the last sample on (up to a sample period early, a stall's length
+            # after a stall), which no bag's receipt stamps can account for.
+            self._physics()
             self.hardware.power_W = msg.data
         self.report["commands"] += 1
 

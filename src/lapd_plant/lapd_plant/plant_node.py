@@ -208,12 +208,14 @@ class PlantNode(Node):
         value = self._command(msg, "power")
         if value is not None:
             with self._lock:
+                self._catch_up()
                 self._power_W = value
 
     def _on_speed(self, msg: Float64) -> None:
         value = self._command(msg, "speed")
         if value is not None:
             with self._lock:
+                self._catch_up()
                 self._speed_m_per_s = value
                 self._watch.arrived("speed")
 
@@ -231,6 +233,7 @@ class PlantNode(Node):
 
     def _on_enable(self, msg: Bool) -> None:
         with self._lock:
+            self._catch_up()
             self._enable = bool(msg.data)
             self._watch.arrived("enable")
 
@@ -276,22 +279,35 @@ class PlantNode(Node):
         self._pub_diag.publish(packing.diagnostic_array([status], stamp_s))
 
     # ------------------------------------------------------------------ realtime
+    def _advance_locked(self, now_s: float) -> bool:
+        """Let the time since the last physics update pass under the commands held until now
+        (the caller holds the lock); return whether the dead-man holds them void."""
+        dt = 0.0 if self._last_s is None else min(max(now_s - self._last_s, 0.0), self._cap_s)
+        self._last_s = now_s
+        enable, speed = self._enable, self._speed_m_per_s
+        # The dead-man: no enable refresh within command_timeout_s -> laser off; no speed
+        # refresh -> stage stopped (under its acceleration limit), until commands return.
+        fresh_enable, fresh_speed = self._watch.fresh("enable"), self._watch.fresh("speed")
+        if not fresh_enable:
+            enable = False
+        if not fresh_speed:
+            speed = 0.0
+        self.cell.advance(dt, self._power_W, speed, enable)
+        return (self._enable and not fresh_enable) or (self._speed_m_per_s > 0.0 and not fresh_speed)
+
+    def _catch_up(self) -> None:
+        """Real time, a command arriving (under the lock): the cell lived under the old commands
+        until now, so it advances to now before the new one takes over.  Left to the next
+        physics tick, a command acted from the tick before its arrival: up to a tick (5 ms at
+        200 Hz) early, a stall's length after a stall, a timing no bag's receipt stamps hold."""
+        if self.mode == "realtime" and self._last_s is not None:  # the clock starts at the first tick
+            self._advance_locked(self.get_clock().now().nanoseconds * 1e-9)
+
     def _on_physics(self) -> None:
         now_s = self.get_clock().now().nanoseconds * 1e-9
         self.ticks += 1
-        dt = 0.0 if self._last_s is None else min(max(now_s - self._last_s, 0.0), self._cap_s)
-        self._last_s = now_s
         with self._lock:
-            enable, speed = self._enable, self._speed_m_per_s
-            # The dead-man: no enable refresh within command_timeout_s -> laser off; no speed
-            # refresh -> stage stopped (under its acceleration limit), until commands return.
-            fresh_enable, fresh_speed = self._watch.fresh("enable"), self._watch.fresh("speed")
-            if not fresh_enable:
-                enable = False
-            if not fresh_speed:
-                speed = 0.0
-            tripped = (self._enable and not fresh_enable) or (self._speed_m_per_s > 0.0 and not fresh_speed)
-            self.cell.advance(dt, self._power_W, speed, enable)
+            tripped = self._advance_locked(now_s)
             ready = self.cell.poll_sensors(now_s)
         if tripped != self._deadman_tripped:
             self._deadman_tripped = tripped
