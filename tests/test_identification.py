@@ -323,10 +323,12 @@ def test_graph_experiment_and_identification(tmp_path, mode):
         for name in report["identified"]:
             assert errors[name] < 2.0, name
         return
-    # Real time: a command lands at the plant's next physics tick (0-5 ms after the recorder
-    # saw it, later on a loaded machine), a timing the bag cannot hold; that jitter leaves
-    # ~0.14 % of H unexplained, the step transients (tau_H, D) carry it (observed D 0.1-4.4 %
-    # over runs), and E is lost in it (observed 25-130 %).
+    # Real time: the plant applies a command when it arrives, the recorder saw it a fraction
+    # of a millisecond before or after (milliseconds on a loaded machine), a timing the bag
+    # cannot hold. On a quiet machine that leaves 0.011 % of H unexplained and every parameter
+    # but E within 0.13 % (docs/identification.md); the bounds are those of a loaded machine,
+    # where the step transients (tau_H, D) carry the jitter (observed D 0.1-4.4 % when the
+    # plant still applied commands from its physics tick before their arrival).
     assert report["relative_rms_height_percent"] < 0.5 and report["relative_rms_temperature_percent"] < 0.2
     for name in WELL_DETERMINED:
         loose = name in ("tau_H_s", "D_s_per_m_W")

@@ -213,9 +213,10 @@ def test_a_residual_that_is_not_white_holds_the_weak_parameters(nominal):
     # white noise of 1 um / 0.5 K every 10 ms: everything but E is determined
     free, held = ident.identifiable_subset(data, nominal, (1e-6, 0.5), (0.01, 0.01))
     assert list(held) == ["E_s_per_m"] and len(free) == 8
-    # the residual of a real-time bag of a contract-only cell (5 um, 2 K, correlated over
-    # 0.25-0.35 s: timing the bag cannot hold): E and k_q are held, and with k_q held eta_q0
-    # is determined
+    # a residual of 5 um, 2 K, correlated over 0.25-0.35 s (timing the bag cannot hold: a
+    # contract-only cell's real-time bag when its driver applied a power command from its last
+    # sample on, docs/identification.md): E and k_q are held, and with k_q held eta_q0 is
+    # determined
     free, held = ident.identifiable_subset(data, nominal, (5e-6, 2.0), (0.25, 0.35))
     assert "E_s_per_m" in held and "k_q_per_W" in held
     assert "eta_q0" in free and "eta_m0" in free

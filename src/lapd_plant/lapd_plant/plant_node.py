@@ -7,8 +7,9 @@ QoS), publishes the three sensor topics (sensor-data QoS) and ``/diagnostics``
 ``realtime``
     A wall timer at ``physics_rate_hz`` advances the cell by the measured
     elapsed node-clock time (capped at max(0.05 s, 10 periods), so a stall
-    does not produce one huge step) and publishes each sensor sample when its
-    channel releases it (rate, noise, latency, dropout of ``cell_file``);
+    does not produce one huge step), and to the arrival of each command before it
+    applies it (a command acts from when it arrived, as on a real cell), and publishes
+    each sensor sample when its channel releases it (rate, noise, latency, dropout of ``cell_file``);
     stamps are the node clock time of the measurement.  The contract's dead-man
     (:mod:`lapd_msgs_py.deadman`): when no ``/lapd/laser/enable`` has arrived for
     ``command_timeout_s`` (0.1 s) the laser is off, when no speed command has, the stage
