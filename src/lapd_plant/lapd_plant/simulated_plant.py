@@ -45,7 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lapd_model.model import held_input_dynamics, steady_state_temperature, time_derivatives
+from lapd_model.model import held_input_dynamics, steady_state_temperature
 from lapd_model.parameters import ModelParameters
 from lapd_plant.part_heat import PartHeat
 
@@ -196,11 +196,11 @@ class SimulatedPlant:
         self._disturbance = (float(w[0]) * a.height_m_per_s, float(w[1]) * a.temperature_K_per_s)
         self._next_draw_s += a.hold_s
 
-    def _derivatives(self, height, temperature, power, speed, laser_on):
+    def _without_deposition(self, height, temperature, power, speed, laser_on):
+        """Derivatives where Eq. (7) deposits nothing (the stage at rest, or the laser off);
+        a deposition runs through :meth:`_held_input`."""
         p = self.params
-        if laser_on and speed >= MIN_DEPOSITION_SPEED_M_PER_S:
-            dheight, dtemperature = time_derivatives(height, temperature, power, speed, p)
-        elif laser_on:  # stationary pool: no deposition, Eq. (6) still finite
+        if laser_on:  # stationary pool: no deposition, Eq. (6) still finite
             dheight = -height / p.tau_H_s
             dtemperature = (steady_state_temperature(power, speed, height, p) - temperature) / p.tau_T_s
         else:
@@ -218,7 +218,7 @@ class SimulatedPlant:
                 dheight, dtemperature = dynamics(height, temperature)
                 return float(dheight) + w_height, float(dtemperature) + w_temperature
             return f
-        return lambda height, temperature: self._derivatives(height, temperature, power, speed, laser_on)
+        return lambda height, temperature: self._without_deposition(height, temperature, power, speed, laser_on)
 
     def _integrate(self, power, speed, duration, laser_on, travelled=0.0) -> None:
         steps = max(1, int(math.ceil(duration / self.max_step_s - 1e-9)))
