@@ -285,13 +285,32 @@ class Probe:
         self._Float64MultiArray, self._Vector3Stamped = Float64MultiArray, Vector3Stamped
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
+        # The node's entities change (a fault's publishers) only between two waits of the spin
+        # thread: a publisher destroyed while that thread put its QoS event handlers in the wait
+        # set raised InvalidHandle there, the thread ended, and what the probe had heard froze
+        # (a CI run read rejected_plans = 0 from a /diagnostics taken before the fault).
+        self._entities = threading.Lock()
+        self.spin_error: BaseException | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
     def _spin(self) -> None:
-        while not self._stop.is_set():
-            self.executor.spin_once(timeout_sec=0.005)
+        try:
+            while not self._stop.is_set():
+                with self._entities:
+                    self.executor.spin_once(timeout_sec=0.005)
+        except BaseException as exc:  # reported by close(): the probe went deaf
+            self.spin_error = exc
+            raise
+
+    def _create_publisher(self, *args):
+        with self._entities:
+            return self.node.create_publisher(*args)
+
+    def _destroy_publisher(self, publisher) -> None:
+        with self._entities:
+            self.node.destroy_publisher(publisher)
 
     def _arrival(self, info) -> float:
         """The DDS reception of a sample [s, CLOCK_MONOTONIC]."""
@@ -347,8 +366,8 @@ class Probe:
         returns the times its publishers were created and of its first message (once the
         cell's subscriptions matched)."""
         created = time.monotonic()
-        enable = self.node.create_publisher(self._Bool, self.topics.LASER_ENABLE_TOPIC, self.qos.latched_qos())
-        power = self.node.create_publisher(self._Float64, self.topics.POWER_CMD_TOPIC, self.qos.command_qos())
+        enable = self._create_publisher(self._Bool, self.topics.LASER_ENABLE_TOPIC, self.qos.latched_qos())
+        power = self._create_publisher(self._Float64, self.topics.POWER_CMD_TOPIC, self.qos.command_qos())
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline and (enable.get_subscription_count() == 0
                                                or power.get_subscription_count() == 0):
@@ -358,8 +377,8 @@ class Probe:
             power.publish(self._Float64(data=power_W))
             enable.publish(self._Bool(data=True))
             time.sleep(0.01)
-        self.node.destroy_publisher(enable)
-        self.node.destroy_publisher(power)
+        self._destroy_publisher(enable)
+        self._destroy_publisher(power)
         return created, first
 
     def garbage_plan(self) -> None:
@@ -371,18 +390,18 @@ class Probe:
                            inputs=np.full((n, 2), 3.0), height_m=np.full(n + 1, math.nan),
                            temperature_K=np.full(n + 1, math.nan), power_W=np.full(n, 5000.0),
                            speed_m_per_s=np.full(n, 0.05), source_stamp_s=time.time())
-        publisher = self.node.create_publisher(self._Float64MultiArray, self.topics.NMPC_REFERENCE_TOPIC,
+        publisher = self._create_publisher(self._Float64MultiArray, self.topics.NMPC_REFERENCE_TOPIC,
                                                self.qos.plan_qos())
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline and publisher.get_subscription_count() < 2:
             time.sleep(0.005)
         publisher.publish(self.packing.plan_to_msg(plan))
         publisher.wait_for_all_acked(self._duration(1.0))
-        self.node.destroy_publisher(publisher)
+        self._destroy_publisher(publisher)
 
     def proposals_outside_u(self, duration_s: float) -> None:
         """Proposals of 5000 W at 100 Hz beside the ancillary's (stamped now)."""
-        publisher = self.node.create_publisher(self._Vector3Stamped, self.topics.ANCILLARY_PROPOSAL_TOPIC,
+        publisher = self._create_publisher(self._Vector3Stamped, self.topics.ANCILLARY_PROPOSAL_TOPIC,
                                                self.qos.command_qos())
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline and publisher.get_subscription_count() == 0:
@@ -391,7 +410,7 @@ class Probe:
         while time.monotonic() - first < duration_s:
             publisher.publish(self.packing.proposal_msg(5000.0, 5e-3, 0.0, time.time()))
             time.sleep(0.01)
-        self.node.destroy_publisher(publisher)
+        self._destroy_publisher(publisher)
 
     @staticmethod
     def _duration(seconds: float):
@@ -407,6 +426,7 @@ class Probe:
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
+        assert self.spin_error is None, f"the probe stopped listening: {self.spin_error!r}"
 
 
 @pytest.fixture()
@@ -706,11 +726,11 @@ def _trigger(probe: Probe, node: str):
 
     packing, topics, qos = probe.packing, probe.topics, probe.qos
     if node == "lapd_nmpc":
-        publisher = probe.node.create_publisher(Float64MultiArray, topics.PLAN_REQUEST_TOPIC, qos.command_qos())
+        publisher = probe._create_publisher(Float64MultiArray, topics.PLAN_REQUEST_TOPIC, qos.command_qos())
         request = PlanRequest(stamp_s=1.0, position_m=0.0, velocity_m_per_s=5e-3, height_m=0.8e-3,
                               temperature_K=2100.0, last_power_W=840.0, last_speed_m_per_s=5e-3, first_of_track=True)
         return lambda: publisher.publish(packing.plan_request_msg(request))
-    publisher = probe.node.create_publisher(Temperature, topics.PYROMETER_TOPIC, qos.sensor_qos())
+    publisher = probe._create_publisher(Temperature, topics.PYROMETER_TOPIC, qos.sensor_qos())
     return lambda: publisher.publish(packing.temperature_msg(2100.0, time.time()))
 
 
@@ -727,7 +747,7 @@ def test_fault_matrix_a_callback_exception_in_the_supervisor_ends_with_the_laser
         deadline = time.monotonic() + 60.0
         while time.monotonic() < deadline and probe.first("enable", 0.0, lambda on: not on, timeout_s=0.1) is None:
             pass  # the supervisor is up: its latched laser off arrived
-        publisher = probe.node.create_publisher(Temperature, probe.topics.PYROMETER_TOPIC, probe.qos.sensor_qos())
+        publisher = probe._create_publisher(Temperature, probe.topics.PYROMETER_TOPIC, probe.qos.sensor_qos())
         while publisher.get_subscription_count() == 0 and time.monotonic() < deadline:
             time.sleep(0.01)
         publisher.publish(probe.packing.temperature_msg(300.0, time.time()))
