@@ -6,7 +6,7 @@ fits Theta by Nelder-Mead on objective (9) starting from ``--initial`` (default:
 parameter file, Table 1), then asks what the bag could determine: the relative standard error
 of every parameter at the fit's residual (its RMS and its correlation length,
 :func:`~lapd_identification.identify.residual_noise`).  Parameters above ``--max-std-error``
-(default 5 %) are held at their initial value, one at a time in
+(default 1 %) are held at their initial value, one at a time in
 :data:`~lapd_identification.identify.HOLD_ORDER` (shape parameters first, the efficiencies
 last), and the rest is fitted again (``--fit-all``: no second pass).  It writes, beside ``--out``:
 
@@ -59,7 +59,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--true", default=None, help="parameter file of the true plant: report the recovery errors")
     p.add_argument("--no-plot", action="store_true", help="do not write identification.png")
     p.add_argument("--max-std-error", type=float, default=None,
-                   help="hold parameters whose relative standard error exceeds this (default 0.05)")
+                   help="hold parameters whose relative standard error exceeds this (default 0.01)")
     p.add_argument("--fit-all", action="store_true", help="fit all nine parameters, hold none")
     p.add_argument("--controller-base", default=None,
                    help="controller file the tube's W is written into (default controller_realtime.yaml)")

@@ -619,8 +619,14 @@ def identifiability_of(data: FitData, params: ModelParameters, noise: tuple[floa
 #: pair is determined as a product and k_q, not eta_q0, is the one to hold.
 HOLD_ORDER = ("E_s_per_m", "k_q_per_W", "k_T_per_K", "k_v_s_per_m", "D_s_per_m_W", "tau_T_s", "tau_H_s",
               "eta_q0", "eta_m0")
-#: Default largest relative standard error of an identified parameter (1 sigma).
-DEFAULT_MAX_STD_ERROR = 0.05
+#: Default largest relative standard error of an identified parameter (1 sigma): 1 %.  The
+#: standard error takes the model and the recorded inputs as exact; what they miss (a command
+#: applied at another time than the bag says, the grid's RK4) is not noise, and the fit puts it
+#: into Theta along its weakest direction.  Over eleven bags (lockstep and real time, the
+#: simulated and the contract-only cell, a quiet and a loaded machine) the weakest pair,
+#: eta_q0 and k_q, came out up to 4.7 times its standard error from the truth, the others
+#: within it.  At 1 % a parameter that is kept is within about 5 % (docs/identification.md).
+DEFAULT_MAX_STD_ERROR = 0.01
 
 
 def identifiable_subset(data: FitData, params: ModelParameters, noise: tuple[float, float],
