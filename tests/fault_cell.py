@@ -19,8 +19,9 @@ position X on (the fault matrix, tests/test_failsafe_graph.py): ``nan-temperatur
 
 At exit it writes a JSON report: the stage positions at which the laser was on, the
 monotonic time (CLOCK_MONOTONIC, comparable across processes) of the last pyrometer
-sample, of the first faulty (or last good) sample, of every laser-off command and of
-every end of emission, and what it was commanded (counts, extremes, non-finite values).
+sample, of the first faulty (or last good) sample, of every laser-off command's arrival (its
+DDS reception) and of every end of emission, and what it was commanded (counts, extremes,
+non-finite values).
 """
 
 from __future__ import annotations
@@ -97,8 +98,15 @@ def main() -> int:
         if math.isfinite(msg.data):
             report["max_speed_m_per_s"] = max(report["max_speed_m_per_s"], msg.data)
 
-    def on_enable(msg):
-        now = time.monotonic()
+    # A command's arrival is its DDS reception in this process (received_timestamp, stamped by the
+    # transport's receive thread) on CLOCK_MONOTONIC, not the later Python callback: this cell runs
+    # at the normal priority beside the graph's SCHED_FIFO processes, and its executor's wake-up
+    # (52 ms once in a CI run, the supervisor's FAULT 0.8 ms after the bad sample) is this
+    # instrument's, not the graph's reaction.  Its own emission follows at its next tick (below).
+    wall_minus_monotonic = time.time() - time.monotonic()
+
+    def on_enable(msg, info):
+        now = int(info["received_timestamp"]) * 1e-9 - wall_minus_monotonic
         if cmd["laser"] and not msg.data and report["laser_off_wall_s"] is None:
             report["laser_off_wall_s"] = now
         if not msg.data:
