@@ -10,9 +10,11 @@ table and the command.
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import math
 import os
+import queue
 import re
 import signal
 import subprocess
@@ -285,11 +287,12 @@ class Probe:
         self._Float64MultiArray, self._Vector3Stamped = Float64MultiArray, Vector3Stamped
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        # The node's entities change (a fault's publishers) only between two waits of the spin
-        # thread: a publisher destroyed while that thread put its QoS event handlers in the wait
+        # The node's entities change (a fault's publishers) only in the spin thread, between two
+        # waits: a publisher destroyed while that thread put its QoS event handlers in the wait
         # set raised InvalidHandle there, the thread ended, and what the probe had heard froze
-        # (a CI run read rejected_plans = 0 from a /diagnostics taken before the fault).
-        self._entities = threading.Lock()
+        # (a CI run read rejected_plans = 0 from a /diagnostics taken before the fault).  A lock
+        # around the waits instead starved the test thread: the spin thread took it again at once.
+        self._calls: queue.SimpleQueue = queue.SimpleQueue()
         self.spin_error: BaseException | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
@@ -298,19 +301,28 @@ class Probe:
     def _spin(self) -> None:
         try:
             while not self._stop.is_set():
-                with self._entities:
-                    self.executor.spin_once(timeout_sec=0.005)
+                self.executor.spin_once(timeout_sec=0.005)
+                while not self._calls.empty():
+                    call, done = self._calls.get()
+                    try:
+                        done.set_result(call())
+                    except Exception as exc:  # noqa: BLE001 - the caller's error, raised in the caller
+                        done.set_exception(exc)
         except BaseException as exc:  # reported by close(): the probe went deaf
             self.spin_error = exc
             raise
 
+    def _in_spin_thread(self, call):
+        """Run ``call`` in the spin thread between two waits (within one wait, 5 ms); its result."""
+        done: concurrent.futures.Future = concurrent.futures.Future()
+        self._calls.put((call, done))
+        return done.result(timeout=10.0)
+
     def _create_publisher(self, *args):
-        with self._entities:
-            return self.node.create_publisher(*args)
+        return self._in_spin_thread(lambda: self.node.create_publisher(*args))
 
     def _destroy_publisher(self, publisher) -> None:
-        with self._entities:
-            self.node.destroy_publisher(publisher)
+        self._in_spin_thread(lambda: self.node.destroy_publisher(publisher))
 
     def _arrival(self, info) -> float:
         """The DDS reception of a sample [s, CLOCK_MONOTONIC]."""
