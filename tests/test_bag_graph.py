@@ -128,6 +128,11 @@ def test_full_bag_has_every_reliable_message_the_graph_published(run):
     assert counts["/clock"] > 0
 
 
+def _laser_samples(path: Path) -> list[tuple[float, float, int]]:
+    rows = path.read_text().strip().splitlines()[1:]
+    return [(float(a), float(b), int(c)) for a, b, c in (row.split(",") for row in rows)]
+
+
 def test_report_reproduces_the_run_metrics(run):
     out = run["base"] / "report"
     proc = subprocess.run(["lapd-report", str(run["full"]), "--out", str(out)], capture_output=True, text=True)
@@ -140,7 +145,17 @@ def test_report_reproduces_the_run_metrics(run):
     assert abs(ours["samples"] - theirs["samples"]) <= 1  # the DONE step's sample (see above)
     assert ours["nmpc_solves"] >= theirs["nmpc_solves"]
     assert ours["wall_s"] == pytest.approx(theirs["wall_s"], rel=0.1)
-    assert ours["laser_on_max_position_mm"] <= theirs["laser_on_max_position_mm"] + 1e-9
+    # The laser check: the monitor saw every stage sample the bag has (from its first on), so
+    # both find the laser off at the same sample, within one step of the stop point.
+    assert ours["laser_on_min_position_mm"] == theirs["laser_on_min_position_mm"]
+    assert ours["laser_on_max_position_mm"] == theirs["laser_on_max_position_mm"]
+    monitor = _laser_samples(run["run"] / "laser_samples.csv")
+    bag = [row for row in _laser_samples(out / "laser_samples.csv") if monitor[0][0] <= row[0] <= monitor[-1][0]]
+    assert monitor == bag
+    # The laser went off at the first sample past the stop point L (to 1 nm of rounding).
+    track_mm = load_scenario_and_parameters()[0].track_length_m * 1e3
+    on = [position for _, position, laser in bag if laser]
+    assert on[-2] <= track_mm + 1e-6 and on[-1] >= track_mm - 1e-6
     for name in ("fig7_outputs.png", "fig8_power.png", "fig9_speed.png", "trace.csv"):
         assert (out / name).stat().st_size > 0
 

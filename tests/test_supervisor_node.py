@@ -296,14 +296,15 @@ def test_a_rogue_publisher_is_named_also_after_another_fault(graph, tmp_path):
         assert client.wait_for_service(timeout_sec=10.0)
         future = client.call_async(Trigger.Request())
         cell.wait_for(lambda r: future.done() and r["state"][-1][1] == "FAULT", 10.0, "FAULT after the abort")
-        rogue = cell.create_publisher(Bool, topics.LASER_ENABLE_TOPIC, qos.latched_qos())
+        # The rogue stays until the fixture destroys the node, after its executor has stopped:
+        # destroying it in the test would remove its QoS event handlers under the spinning executor.
+        cell.create_publisher(Bool, topics.LASER_ENABLE_TOPIC, qos.latched_qos())
         deadline = time.monotonic() + 5.0
         while "another publisher of" not in _log_text(log) and time.monotonic() < deadline:
             time.sleep(0.05)
         text = _log_text(log)
         assert "another publisher of /lapd/laser/enable (/fake_cell)" in text, text
         assert "(in FAULT already: abort requested)" in text, text
-        cell.destroy_publisher(rogue)
     finally:
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=10)

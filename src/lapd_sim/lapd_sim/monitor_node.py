@@ -22,6 +22,7 @@ Parameters: ``scenario_file``, ``params_file``, ``build_file``, ``out_dir`` (req
 
 from __future__ import annotations
 
+import copy
 import math
 import sys
 import time
@@ -66,12 +67,19 @@ NODE_NAME = "lapd_monitor"
 #: machine, lockstep running as fast as the controllers) lost the oldest from its reader's
 #: history: 61 samples in a row in a wall_10 lockstep run whose bag (the recorder asks 1000)
 #: had them all, and a layer's live mean |e_T| 4.5 % off lapd-report's.  Depth does not enter
-#: QoS matching, so the offers are unchanged.
+#: QoS matching, so the offers are unchanged.  The same for the stage samples, the laser enable
+#: and the states, which the laser check and the run's end need every one of: with the sensor
+#: profile's keep-last 5 a lockstep monitor lost 17-44 stage samples a run here, and in a CI run
+#: the one at the stop point's next step (laser_on_max_position_mm 50.0 mm where the bag,
+#: which had it, gave 50.03125 mm).
 TRACE_HISTORY_DEPTH = 1000
 
 
 def _deep(profile: QoSProfile) -> QoSProfile:
-    """``profile`` with the monitor's history depth (:data:`TRACE_HISTORY_DEPTH`)."""
+    """A copy of ``profile`` (its reliability and durability: the contract's) with the monitor's
+    history depth (:data:`TRACE_HISTORY_DEPTH`).  A copy: ``qos.sensor_qos()`` is rclpy's shared
+    ``qos_profile_sensor_data``."""
+    profile = copy.copy(profile)
     profile.depth = TRACE_HISTORY_DEPTH
     return profile
 
@@ -132,13 +140,14 @@ class MonitorNode(Node):
                                  _deep(qos.sample_qos()))
         # Every plan counts (solve times), so a deep history rather than the latched depth 1.
         self.create_subscription(Float64MultiArray, topics.NMPC_REFERENCE_TOPIC, self._on_plan, _deep(qos.sample_qos()))
-        self.create_subscription(String, topics.SUPERVISOR_STATE_TOPIC, self._on_state, qos.latched_qos())
-        self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, qos.latched_qos())
-        self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, qos.sensor_qos())
+        self.create_subscription(String, topics.SUPERVISOR_STATE_TOPIC, self._on_state, _deep(qos.latched_qos()))
+        self.create_subscription(Bool, topics.LASER_ENABLE_TOPIC, self._on_enable, _deep(qos.latched_qos()))
+        self.create_subscription(JointState, topics.STAGE_TOPIC, self._on_stage, _deep(qos.sensor_qos()))
         self.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, self._on_diagnostics,
                                  qos.diagnostics_qos())
         if self.build is not None:
-            self.create_subscription(Float64MultiArray, topics.BUILD_STATE_TOPIC, self._on_build, qos.latched_qos())
+            self.create_subscription(Float64MultiArray, topics.BUILD_STATE_TOPIC, self._on_build,
+                                     _deep(qos.latched_qos()))
             self.create_timer(0.2, self._check_resume_wait)
 
     # ---------------------------------------------------------------- inputs
