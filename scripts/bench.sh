@@ -61,8 +61,24 @@ out="${out:-${LAPD_WS}/runs/bench}"
 mkdir -p "$out"
 
 probe_pid="" client_pid="" launch_pid="" usage_pid=""
+#: How long a latency probe may take to end after SIGINT [s]: it writes its JSON first, then
+#: tears down DDS, which Fast DDS 2.14 can deadlock (eProsima/Fast-DDS#6502; a bench run here
+#: hung in it for 11 minutes); past this the probe, our own child, is killed.
+PROBE_STOP_S=10
+stop_probe() {  # stop_probe PID: SIGINT, then SIGKILL if it has not ended within PROBE_STOP_S
+    local pid="$1" waited=0
+    kill -INT "$pid" 2>/dev/null || return 0
+    while kill -0 "$pid" 2>/dev/null && [ "$waited" -lt $((PROBE_STOP_S * 10)) ]; do
+        sleep 0.1; waited=$((waited + 1))
+    done
+    if kill -0 "$pid" 2>/dev/null; then
+        echo "bench: the latency probe (pid $pid) did not end ${PROBE_STOP_S} s after SIGINT (DDS teardown): killed" >&2
+        kill -KILL "$pid" 2>/dev/null || true
+    fi
+    wait "$pid" 2>/dev/null || true
+}
 cleanup() {
-    if [ -n "$probe_pid" ] && kill -0 "$probe_pid" 2>/dev/null; then kill -INT "$probe_pid"; wait "$probe_pid" || true; fi
+    if [ -n "$probe_pid" ]; then stop_probe "$probe_pid"; fi
     if [ -n "$client_pid" ] && kill -0 "$client_pid" 2>/dev/null; then kill -TERM "$client_pid"; wait "$client_pid" || true; fi
     # A launch in the background ignores SIGINT (a non-interactive shell's background job):
     # TERM runs its trap, laser first.
@@ -101,7 +117,7 @@ if [ "$live_overhead" -eq 1 ]; then
         probe_pid=$!
         bash scripts/launch_cell.sh --mode realtime --out "$dir/realtime_live" --live-port "$port" \
             > "$dir/realtime_live.log" 2>&1 || echo "bench: real-time run with the bridge failed (see $dir/realtime_live.log)" >&2
-        kill -INT "$probe_pid" 2>/dev/null; wait "$probe_pid" || true; probe_pid=""
+        stop_probe "$probe_pid"; probe_pid=""
         wait "$client_pid" || true; client_pid=""  # the bridge stopped with the graph: the client ends
         echo "bench: pair $pair of $pairs done"
     done

@@ -62,3 +62,20 @@ def test_delivery_percentiles_skip_impossible_values():
     out = percentiles_ms(np.array([1e-3, 2e-3, -1.0, np.nan]))
     assert out["samples"] == 2 and out["max"] == pytest.approx(2.0)
     assert percentiles_ms(np.array([]))["p50"] is None
+
+
+def test_probe_report_from_what_it_heard(tmp_path):
+    """The probe's JSON, which it writes before its DDS teardown (that can hang)."""
+    import json
+
+    from lapd_sim.latency_probe import write_report
+
+    out = tmp_path / "sub" / "latency.json"
+    proposals = [0.0, 0.005, 0.010, 0.015, 5.0]  # 200 Hz on the track, then a pause
+    write_report(out, {"loop_latency_p50_ms": "1.25", "loop_latency_p99_ms": "2.5", "loop_latency_max_ms": "9.0",
+                       "loop_latency_samples": "1800"}, [1e-3, 2e-3], proposals)
+    report = json.loads(out.read_text())
+    assert report["sensor_to_actuator_latency_ms"]["p99"] == 2.5
+    assert report["command_delivery_ms"]["samples"] == 2
+    assert report["ancillary_rate_hz"] == pytest.approx(200.0)
+    assert "machine" in report

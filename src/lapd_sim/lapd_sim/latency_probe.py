@@ -91,9 +91,19 @@ def main(argv: list[str] | None = None) -> int:
     try:
         while not stop["now"] and time.monotonic() - started < args.duration:
             rclpy.spin_once(node, timeout_sec=0.05)
+        # The figures are written before the DDS teardown: Fast DDS 2.14 can deadlock in it
+        # (eProsima/Fast-DDS#6502: destroying a writer while the participants of the graph
+        # that just ended are being removed; it hung a bench run here), and whoever started
+        # the probe then kills it with its figures on disk.
+        write_report(args.out, supervisor, delivery_s, proposal_times)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+    return 0
+
+
+def write_report(out: Path, supervisor: dict[str, str], delivery_s: list[float], proposal_times: list[float]) -> None:
+    """The probe's JSON (module docstring) from what it heard."""
     gaps = np.diff(proposal_times)
     active = gaps[gaps < 0.1]  # the track, not the idle time around it
     report = {
@@ -102,9 +112,8 @@ def main(argv: list[str] | None = None) -> int:
         "command_delivery_ms": percentiles_ms(np.asarray(delivery_s)),
         "ancillary_rate_hz": float(1.0 / np.median(active)) if active.size else None,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
-    return 0
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
 
 
 if __name__ == "__main__":
