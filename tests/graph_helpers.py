@@ -94,10 +94,15 @@ def read_until(proc: subprocess.Popen, lines: list[str], done: Callable[[dict[st
 REALTIME_START_SLACK_MM = 0.001
 
 
+def laser_samples(path: Path) -> list[tuple[float, float, bool]]:
+    """(stamp [s], position [mm], laser on) of every row of a ``laser_samples.csv``."""
+    with open(path) as f:
+        return [(float(row["stamp_s"]), float(row["position_mm"]), row["laser_on"] == "1") for row in csv.DictReader(f)]
+
+
 def laser_positions_mm(run: Path) -> list[float]:
     """Stage positions [mm] of the recorded stage samples taken while the laser was on."""
-    with open(run / "laser_samples.csv") as f:
-        return [float(row["position_mm"]) for row in csv.DictReader(f) if row["laser_on"] == "1"]
+    return [position for _, position, on in laser_samples(run / "laser_samples.csv") if on]
 
 
 def example_driver(report: Path, *params: str) -> subprocess.Popen:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from graph_helpers import laser_samples
 from mcap.reader import make_reader
 
 from lapd_bag.bag_reader import read_records, schemas, typestore_from_definitions
@@ -128,11 +129,6 @@ def test_full_bag_has_every_reliable_message_the_graph_published(run):
     assert counts["/clock"] > 0
 
 
-def _laser_samples(path: Path) -> list[tuple[float, float, int]]:
-    rows = path.read_text().strip().splitlines()[1:]
-    return [(float(a), float(b), int(c)) for a, b, c in (row.split(",") for row in rows)]
-
-
 def test_report_reproduces_the_run_metrics(run):
     out = run["base"] / "report"
     proc = subprocess.run(["lapd-report", str(run["full"]), "--out", str(out)], capture_output=True, text=True)
@@ -149,8 +145,8 @@ def test_report_reproduces_the_run_metrics(run):
     # both find the laser off at the same sample, within one step of the stop point.
     assert ours["laser_on_min_position_mm"] == theirs["laser_on_min_position_mm"]
     assert ours["laser_on_max_position_mm"] == theirs["laser_on_max_position_mm"]
-    monitor = _laser_samples(run["run"] / "laser_samples.csv")
-    bag = [row for row in _laser_samples(out / "laser_samples.csv") if monitor[0][0] <= row[0] <= monitor[-1][0]]
+    monitor = laser_samples(run["run"] / "laser_samples.csv")
+    bag = [row for row in laser_samples(out / "laser_samples.csv") if monitor[0][0] <= row[0] <= monitor[-1][0]]
     assert monitor == bag
     # The laser went off at the first sample past the stop point L (to 1 nm of rounding).
     track_mm = load_scenario_and_parameters()[0].track_length_m * 1e3

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from graph_helpers import laser_positions_mm
 
 from lapd_ancillary.tube_loop import load_controller_config
 from lapd_bag.report import build_report
@@ -78,8 +79,7 @@ def test_lockstep_build_runs_every_layer_like_lapd_sim_and_the_bag_gives_the_sam
     assert "build DONE layer 2 of 3" in log
     # Laser on only on the layers' tracks: [0, L] of each layer's coordinate, within a sample.
     step_mm = 0.25 / 8
-    on = [float(row.split(",")[1]) for row in (run / "laser_samples.csv").read_text().splitlines()[1:]
-          if row.endswith(",1")]
+    on = laser_positions_mm(run)
     assert on and min(on) >= 0.0 and max(on) <= 20.0 + step_mm + 1e-6
 
 
@@ -276,8 +276,7 @@ def test_wall_10_a_rogue_publisher_mid_layer_4_names_it_with_the_laser_off_and_a
                                                                           rel=0.05), graph["layer"]
     # Laser on only on the layers' tracks: [0, L] of each layer's coordinate, within a sample.
     step_mm = 0.25 / 8
-    on = [float(row.split(",")[1]) for row in (run / "laser_samples.csv").read_text().splitlines()[1:]
-          if row.endswith(",1")]
+    on = laser_positions_mm(run)
     assert on and min(on) >= 0.0 and max(on) <= length_m * 1e3 + step_mm + 1e-6
 
 
